@@ -1,0 +1,49 @@
+"""Small argument checks shared by the ops and the cache; each names the argument it rejects."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
+def tensor(name: str, value, *, ndim: int | None = None, dtypes: Sequence[torch.dtype] | None = None,
+           device: torch.device | None = None) -> torch.Tensor:
+    """Check that ``value`` is a tensor of the given rank, dtype and device; return it."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if ndim is not None and value.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(value.shape)}")
+    if dtypes is not None and value.dtype not in dtypes:
+        allowed = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+        raise ValueError(f"{name} must have dtype in ({allowed}), got {value.dtype}")
+    if device is not None and value.device != torch.device(device):
+        raise ValueError(f"{name} must be on {device}, got {value.device}")
+    return value
+
+
+def shape(name: str, value: torch.Tensor, expected: Sequence[int | None]) -> None:
+    """Check ``value.shape`` against ``expected`` (``None`` matches any size)."""
+    ok = value.dim() == len(expected) and all(e is None or s == e for s, e in zip(value.shape, expected))
+    if not ok:
+        want = "[" + ", ".join("*" if e is None else str(e) for e in expected) + "]"
+        raise ValueError(f"{name} must have shape {want}, got {list(value.shape)}")
+
+
+def same_device(**named: torch.Tensor) -> None:
+    """Check that all given tensors are on one device."""
+    devices = {name: t.device for name, t in named.items() if t is not None}
+    if len(set(devices.values())) > 1:
+        listed = ", ".join(f"{n} on {d}" for n, d in devices.items())
+        raise ValueError(f"tensors must be on one device: {listed}")
+
+
+def positive_int(name: str, value, *, minimum: int = 1) -> int:
+    """Check that ``value`` is an int >= ``minimum``; return it."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value

@@ -1,0 +1,66 @@
+"""Backend choice for the ops and the cache: Triton kernels or the pure-torch reference.
+
+``"auto"`` picks Triton for CUDA tensors when triton imports, else torch; the ``FVKV_BACKEND``
+environment variable (``torch`` | ``triton``) overrides the argument. An explicitly requested backend
+that cannot run raises; an automatic choice falls back silently. ``TRITON_INTERPRET=1`` lets the
+Triton kernels run on CPU tensors (this is how CI tests them).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import os
+
+import torch
+
+BACKENDS = ("auto", "triton", "torch")
+
+
+@functools.lru_cache(maxsize=1)
+def triton_available() -> bool:
+    """Whether ``triton`` can be imported (checked without importing it)."""
+    return importlib.util.find_spec("triton") is not None
+
+
+def triton_interpreting() -> bool:
+    """Whether the Triton interpreter is on (``TRITON_INTERPRET=1``): kernels then run on CPU tensors."""
+    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+
+
+def resolve_backend(requested: str, device: torch.device | str) -> str:
+    """The backend that will run for tensors on ``device``.
+
+    Parameters
+    ----------
+    requested : str
+        ``"auto"``, ``"triton"`` or ``"torch"``; ``FVKV_BACKEND`` overrides it when set.
+    device : torch.device or str
+        Where the tensors live.
+
+    Returns
+    -------
+    str
+        ``"triton"`` or ``"torch"``.
+    """
+    env = os.environ.get("FVKV_BACKEND", "").strip().lower()
+    if env:
+        if env not in BACKENDS:
+            raise ValueError(f"FVKV_BACKEND must be one of {BACKENDS}, got {env!r}")
+        requested = env
+    if requested not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {requested!r}")
+    device = torch.device(device)
+    can_run = triton_available() and (device.type == "cuda" or triton_interpreting())
+    if requested == "torch":
+        return "torch"
+    if requested == "triton":
+        if not triton_available():
+            raise RuntimeError("backend='triton' was requested but triton is not installed")
+        if not can_run:
+            raise RuntimeError(
+                f"backend='triton' was requested for tensors on {device}; Triton needs CUDA tensors "
+                "(or TRITON_INTERPRET=1 to run its interpreter on the CPU)"
+            )
+        return "triton"
+    return "triton" if (triton_available() and device.type == "cuda") else "torch"

@@ -1,0 +1,1 @@
+"""Evaluation protocol of the FrameVGGT paper: metrics, dataset readers and runners."""
