@@ -49,6 +49,30 @@ def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Ten
     return 1.0 - torch.bmm(a32, b32.transpose(1, 2))
 
 
+def masked_argbest(score: torch.Tensor, mask: torch.Tensor, tie_key: torch.Tensor, *,
+                   largest: bool = True) -> torch.Tensor:
+    """Index of the best score among masked entries of each row; equal scores go to the smallest key.
+
+    Parameters
+    ----------
+    score : Tensor[G, C], float
+    mask : BoolTensor[G, C]
+        Entries that may win. A row without any gives index 0 (callers check ``mask.any``).
+    tie_key : LongTensor[G, C]
+    largest : bool
+        Maximise (default) or minimise the score.
+
+    Returns
+    -------
+    LongTensor[G]
+    """
+    # masked_fill with a Python scalar: no host-to-device copy, so this stays capturable in a CUDA graph.
+    masked = score.masked_fill(~mask, float("-inf") if largest else float("inf"))
+    best = masked.amax(dim=1, keepdim=True) if largest else masked.amin(dim=1, keepdim=True)
+    ties = mask & (masked == best)
+    return torch.where(ties, tie_key, torch.iinfo(torch.long).max).argmin(dim=1)
+
+
 def greedy_kcenter(
     dist: torch.Tensor,
     k: int,
@@ -94,19 +118,15 @@ def greedy_kcenter(
         valid = torch.ones(G, C, dtype=torch.bool, device=device)
     if tie_key is None:
         tie_key = torch.arange(C, device=device).expand(G, C)
+    tie_key = tie_key.long()
     start = start.long()
     selection = torch.full((G, k), -1, dtype=torch.long, device=device)
     selection[:, 0] = start
     available = valid.clone()
     available[rows, start] = False
     cover = dist[rows, start].float()
-    neg_inf = torch.tensor(float("-inf"), device=device)
     for i in range(1, k):
-        score = torch.where(available, cover, neg_inf)
-        best = score.amax(dim=1, keepdim=True)
-        # amax of an all -inf row is -inf: those rows have no candidate left (handled by `any`).
-        ties = available & (score == best)
-        pick = torch.where(ties, tie_key, big).argmin(dim=1)
+        pick = masked_argbest(cover, available, tie_key)
         if forced is not None:
             pending = forced & available
             forced_pick = torch.where(pending, tie_key, big).argmin(dim=1)

@@ -1,0 +1,347 @@
+"""FrameKVCache: a bounded, frame-level KV memory in a static pool, selected per layer by k-center.
+
+Storage. Per layer, keys and values live in one pool ``[L, B, H, P, N, D]`` of P frame slots, allocated
+once. ``update`` writes the incoming frame into the slot the last ``end_frame`` freed and returns the
+layer's pool as a view ``[B, H, P*N, D]``: attention order over keys does not matter, so slots are never
+compacted and nothing is concatenated, gathered or recomputed. The attention length is ``P*N`` from the
+first frame on; until every slot holds a frame, :meth:`FrameKVCache.attn_mask` masks the empty ones.
+
+Selection. ``end_frame`` registers the frame in every layer, computes all layers' prototypes and
+distance rows at once, lets the anchor tier decide promotion, then applies the mid-term policy; each
+group (layer x stream) frees at most one slot, which the next frame is written to. All of this reads
+and writes small device tensors only, so after the pool is full a frame step performs no host sync.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fvkv import _validate as check
+from fvkv import ops
+from fvkv.anchors import AnchorTier, validate_stats
+from fvkv.backend import resolve_backend
+from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.policies import Candidates, make_policy
+from fvkv.reference import masked_argbest
+
+# Tier of each slot (int8 codes in ``slot_tier``).
+EMPTY, FIRST, ANCHOR, MID = 0, 1, 2, 3
+
+_STATE_KEYS = ("k_pool", "v_pool", "proto", "dist", "slot_frame", "slot_tier", "write_slot", "step")
+
+
+class FrameKVCache:
+    """Bounded frame-level KV cache for the global-attention layers of a streaming transformer.
+
+    Parameters
+    ----------
+    cfg : FrameKVConfig
+    device : torch.device or str
+        Where the pool lives; every input must already be there.
+
+    Notes
+    -----
+    Use per frame: ``k_all, v_all = cache.update(k_new, v_new, l)`` for every layer ``l`` (any order),
+    attend with ``attn_mask=cache.attn_mask()``, then ``cache.end_frame(stats_or_None)``.
+    """
+
+    def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
+        if not isinstance(cfg, FrameKVConfig):
+            raise TypeError(f"cfg must be a FrameKVConfig, got {type(cfg).__name__}")
+        if cfg.policy == "token_diversity":
+            raise ValueError("policy='token_diversity' is token-level storage: use fvkv.TokenKVCache")
+        self.cfg = cfg
+        self.backend = resolve_backend(cfg.backend, device)
+        L, B, H, P = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.num_slots
+        N, D = cfg.tokens_per_frame, cfg.head_dim
+        self.k_pool = torch.zeros(L, B, H, P, N, D, dtype=cfg.dtype, device=device)
+        self.v_pool = torch.zeros_like(self.k_pool)
+        self.device = self.k_pool.device
+        i64 = dict(dtype=torch.long, device=self.device)
+        self.proto = torch.zeros(L, B, P, D, dtype=torch.float32, device=self.device)
+        self.dist = torch.zeros(L, B, P, P, dtype=torch.float32, device=self.device)
+        self.slot_frame = torch.full((L, B, P), -1, **i64)
+        self.slot_tier = torch.zeros(L, B, P, dtype=torch.int8, device=self.device)
+        self.write_slot = torch.zeros(L, B, **i64)
+        self.step = torch.zeros((), **i64)
+        self.anchors = AnchorTier(cfg, self.device)
+        self.policy = make_policy(cfg.policy, cfg.seed)
+        self._mask = torch.zeros(B, 1, 1, P * N, dtype=torch.bool, device=self.device)
+        self._slot_ids = torch.arange(P, **i64)
+        self._layer_ids = torch.arange(L, **i64).repeat_interleave(B)
+        self._stream_ids = torch.arange(B, **i64).repeat(L)
+        self._rows = torch.arange(B, **i64)
+        self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
+        self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
+        self._frames_seen = 0
+        self._full = False
+        self._updated = [False] * L
+
+    # ------------------------------------------------------------------ container protocol
+    def __len__(self) -> int:
+        """Number of layers."""
+        return self.cfg.num_layers
+
+    def __iter__(self):
+        """``(keys, values)`` views ``[B, H, P*N, D]`` of every layer."""
+        return iter(zip(self._k_views, self._v_views))
+
+    @property
+    def frames_seen(self) -> int:
+        """Frames ended so far (host count; a replayed CUDA graph advances only the device counter)."""
+        return self._frames_seen
+
+    @property
+    def is_full(self) -> bool:
+        """Whether every slot holds a frame at the next ``update`` (then ``attn_mask()`` is None)."""
+        return self._full
+
+    def nbytes(self) -> int:
+        """Bytes of the preallocated K/V pools (constant for the stream)."""
+        return self.k_pool.nbytes + self.v_pool.nbytes
+
+    # ------------------------------------------------------------------ hot path
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
+        """Store frame t's keys and values of one layer; return the layer's whole K/V.
+
+        Parameters
+        ----------
+        key_states, value_states : Tensor[B, H, N, D]
+            The new frame's (post-norm, post-RoPE) keys and its values, in ``cfg.dtype``.
+        layer_idx : int
+            In ``[0, num_layers)``; each layer once per frame.
+
+        Returns
+        -------
+        keys, values : Tensor[B, H, P*N, D]
+            Views of the layer's pool: every retained frame exactly once plus this frame. Slots
+            that hold no frame yet are masked by :meth:`attn_mask`.
+        """
+        self._check_update(key_states, value_states, layer_idx)
+        if self._check_finite_now():
+            for name, value in (("key_states", key_states), ("value_states", value_states)):
+                if not bool(torch.isfinite(value).all()):
+                    raise ValueError(f"{name} of layer {layer_idx} contains NaN or inf")
+        if not self._full and not any(self._updated):
+            self._refresh_mask()
+        slots = self.write_slot[layer_idx]
+        if self.backend == "triton":
+            from fvkv.kernels.paged import write_frame
+
+            write_frame(self.k_pool[layer_idx], self.v_pool[layer_idx], slots, key_states, value_states)
+        else:
+            self.k_pool[layer_idx][self._rows, :, slots] = key_states
+            self.v_pool[layer_idx][self._rows, :, slots] = value_states
+        self._updated[layer_idx] = True
+        return self._k_views[layer_idx], self._v_views[layer_idx]
+
+    def attn_mask(self) -> torch.Tensor | None:
+        """Mask for the K/V the last ``update`` returned: None once every slot holds a frame.
+
+        Returns
+        -------
+        None or BoolTensor[B, 1, 1, P*N]
+            True where attention may look (an SDPA boolean mask).
+        """
+        return None if self._full else self._mask
+
+    def end_frame(self, stats: FrameStats | None = None) -> None:
+        """Close frame t for every layer: promotion, then selection; free one slot per group.
+
+        Parameters
+        ----------
+        stats : FrameStats or None
+            What the anchor tier needs about this frame (ignored for promotion when None).
+        """
+        missing = [l for l, done in enumerate(self._updated) if not done]
+        if missing:
+            raise RuntimeError(f"end_frame called before update of layers {missing} for frame "
+                               f"{self._frames_seen}")
+        if stats is not None:
+            validate_stats(stats, self.cfg.batch_size, self.device)
+        self._select(stats)
+        self._frames_seen += 1
+        self._updated = [False] * self.cfg.num_layers
+        if not self._full:
+            self._full = self._pool_full()
+
+    # ------------------------------------------------------------------ selection
+    def _select(self, stats: FrameStats | None) -> None:
+        cfg = self.cfg
+        L, B, P, D = cfg.num_layers, cfg.batch_size, cfg.num_slots, cfg.head_dim
+        G = L * B
+        new_slot = self.write_slot.reshape(G)
+        frames = self.slot_frame.view(G, P)
+        tiers = self.slot_tier.view(G, P)
+        is_new = self._slot_ids == new_slot[:, None]
+
+        frames.copy_(torch.where(is_new, self.step, frames))
+        tiers.masked_fill_(is_new, MID)
+        if cfg.keep_first:
+            tiers.masked_fill_(is_new & (self.step == 0), FIRST)
+
+        proto_new = self._prototypes()
+        protos = self.proto.view(G, P, D)
+        protos.copy_(torch.where(is_new[:, :, None], proto_new[:, None, :], protos))
+        row = ops.cosine_distance(protos, proto_new[:, None, :], backend=self.backend)[:, :, 0]
+        dist = self.dist.view(G, P, P)
+        dist.copy_(torch.where(is_new[:, :, None], row[:, None, :], dist))
+        dist.copy_(torch.where(is_new[:, None, :], row[:, :, None], dist))
+
+        promote, dropped = self.anchors.decide(stats, self.step)
+        promote = promote.repeat(L)
+        dropped = dropped.repeat(L)
+        tiers.masked_fill_(is_new & promote[:, None], ANCHOR)
+        drop_mask = (tiers == ANCHOR) & (frames == dropped[:, None]) & (dropped[:, None] >= 0)
+        drop_slot = torch.where(drop_mask.any(dim=1), masked_argbest(frames.double(), drop_mask, frames), -1)
+
+        valid = tiers == MID
+        need_evict = valid.sum(dim=1) > cfg.mid_capacity
+        newer = ((frames[:, None, :] > frames[:, :, None]) & valid[:, None, :]).sum(dim=2)
+        protected = valid & (newer < max(cfg.recent, 1))
+        evict = self.policy.evict(Candidates(
+            dist=dist, valid=valid, frame=frames, new_slot=new_slot, protected=protected,
+            layer=self._layer_ids, stream=self._stream_ids, step=self.step,
+            capacity=cfg.mid_capacity, backend=self.backend))
+        freed = torch.where(need_evict, evict, drop_slot)
+
+        is_freed = (self._slot_ids == freed[:, None]) & (freed[:, None] >= 0)
+        tiers.masked_fill_(is_freed, EMPTY)
+        frames.masked_fill_(is_freed, -1)
+        first_empty = masked_argbest(self._slot_ids.double().expand(G, P), tiers == EMPTY,
+                                     self._slot_ids.expand(G, P), largest=False)
+        self.write_slot.view(G).copy_(torch.where(freed >= 0, freed, first_empty))
+        self.step += 1
+
+    def _prototypes(self) -> torch.Tensor:
+        """Prototypes ``[L*B, D]`` of the frame just written, read from every layer's write slot."""
+        cfg = self.cfg
+        if self.backend == "triton":
+            from fvkv.kernels.segment_mean import segment_mean_slots
+
+            return segment_mean_slots(self.k_pool, self.write_slot).reshape(-1, cfg.head_dim)
+        layers = torch.arange(cfg.num_layers, device=self.device)[:, None]
+        keys = self.k_pool[layers, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
+        return ops.segment_mean(keys.flatten(0, 1), backend="torch")
+
+    def _pool_full(self) -> bool:
+        if self.cfg.num_anchors == 0:
+            # Without anchors the fill level is known on the host: one new frame per step until
+            # first frame + mid-term bank are occupied.
+            return self._frames_seen >= self.cfg.num_slots - 1
+        # Anchors fill when the data says so: read the empty count (one sync per frame, warm-up only).
+        return int((self.slot_tier[0] == EMPTY).sum()) <= self.cfg.batch_size
+
+    def _refresh_mask(self) -> None:
+        occupied = (self.slot_tier[0] != EMPTY) | (self._slot_ids == self.write_slot[0][:, None])
+        B, P, N = self.cfg.batch_size, self.cfg.num_slots, self.cfg.tokens_per_frame
+        self._mask.view(B, P, N).copy_(occupied[:, :, None].expand(B, P, N))
+
+    # ------------------------------------------------------------------ validation
+    def _check_update(self, key_states, value_states, layer_idx) -> None:
+        cfg = self.cfg
+        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int):
+            raise TypeError(f"layer_idx must be an int, got {type(layer_idx).__name__}")
+        if not 0 <= layer_idx < cfg.num_layers:
+            raise ValueError(f"layer_idx must be in [0, {cfg.num_layers}), got {layer_idx}")
+        expected = [cfg.batch_size, cfg.num_heads, cfg.tokens_per_frame, cfg.head_dim]
+        for name, value in (("key_states", key_states), ("value_states", value_states)):
+            check.tensor(name, value, ndim=4, dtypes=(cfg.dtype,), device=self.device)
+            check.shape(name, value, expected)
+        if self._updated[layer_idx]:
+            raise RuntimeError(f"update called twice for layer {layer_idx} in frame {self._frames_seen}; "
+                               "call end_frame() first")
+
+    def _check_finite_now(self) -> bool:
+        mode = self.cfg.check_finite
+        if mode == "auto":
+            return self.device.type == "cpu" or not self._full
+        return mode == "always"
+
+    # ------------------------------------------------------------------ inspection
+    def frame_ids(self, layer_idx: int) -> torch.Tensor:
+        """Stream indices of the frames layer ``layer_idx`` retains (sorted; a host sync).
+
+        Returns
+        -------
+        LongTensor[B, n]
+            n = the largest count over streams; streams that retain fewer are padded with -1 at the end.
+        """
+        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int) or \
+                not 0 <= layer_idx < self.cfg.num_layers:
+            raise ValueError(f"layer_idx must be an int in [0, {self.cfg.num_layers}), got {layer_idx!r}")
+        frames = self.slot_frame[layer_idx]
+        big = torch.iinfo(torch.long).max
+        ordered = torch.where(frames >= 0, frames, big).sort(dim=1).values
+        n = int((frames >= 0).sum(dim=1).max())
+        ordered = ordered[:, :n]
+        return torch.where(ordered == big, -1, ordered)
+
+    def tiers(self, layer_idx: int) -> dict[str, torch.Tensor]:
+        """Frames of each tier of one layer: ``{"first", "anchors", "mid"}`` -> list of LongTensor per stream."""
+        frames, tiers = self.slot_frame[layer_idx].cpu(), self.slot_tier[layer_idx].cpu()
+        out = {}
+        for name, code in (("first", FIRST), ("anchors", ANCHOR), ("mid", MID)):
+            out[name] = [frames[b][tiers[b] == code].sort().values for b in range(self.cfg.batch_size)]
+        return out
+
+    # ------------------------------------------------------------------ state
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        tensors = {name: getattr(self, name) for name in _STATE_KEYS}
+        tensors.update(self.anchors.tensors())
+        return tensors
+
+    def reset(self) -> None:
+        """Start a new stream: every slot empty, counters at zero (the pool is kept, not reallocated)."""
+        self.k_pool.zero_()
+        self.v_pool.zero_()
+        self.proto.zero_()
+        self.dist.zero_()
+        self.slot_frame.fill_(-1)
+        self.slot_tier.zero_()
+        self.write_slot.zero_()
+        self.step.zero_()
+        self.anchors.reset()
+        self._mask.zero_()
+        self._frames_seen = 0
+        self._full = False
+        self._updated = [False] * self.cfg.num_layers
+
+    def state_dict(self) -> dict:
+        """A snapshot (copies, not references) of the whole stream state.
+
+        Returns
+        -------
+        dict
+            ``config`` (plain fields), ``frames_seen``, ``full``, ``updated`` (layers already
+            updated in the current frame) and every state tensor.
+        """
+        sd = {"config": self.cfg.to_dict(), "frames_seen": self._frames_seen, "full": self._full,
+              "updated": list(self._updated)}
+        sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
+        return sd
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Resume a stream from :meth:`state_dict` (copied in place: views and graphs stay valid)."""
+        if not isinstance(state_dict, dict) or "config" not in state_dict:
+            raise ValueError("state_dict must be a dict made by FrameKVCache.state_dict()")
+        ignore = ("backend", "check_finite")
+        mine = {k: v for k, v in self.cfg.to_dict().items() if k not in ignore}
+        theirs = {k: v for k, v in state_dict["config"].items() if k not in ignore}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
+            raise ValueError(f"state_dict was made with another configuration (differs in {diff})")
+        updated = state_dict.get("updated", [])
+        if len(updated) != self.cfg.num_layers:
+            raise ValueError(f"state_dict['updated'] must list {self.cfg.num_layers} layers, got {len(updated)}")
+        tensors = self._state_tensors()
+        for name, target in tensors.items():
+            value = state_dict.get(name)
+            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
+                raise ValueError(f"state_dict[{name!r}] must be a {target.dtype} tensor of shape "
+                                 f"{list(target.shape)}")
+        for name, target in tensors.items():
+            target.copy_(state_dict[name])
+        self._frames_seen = int(state_dict["frames_seen"])
+        self._full = bool(state_dict["full"])
+        self._updated = [bool(u) for u in updated]

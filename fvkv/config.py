@@ -1,0 +1,151 @@
+"""Configuration of a :class:`fvkv.FrameKVCache` and the per-frame statistics that feed its anchor tier."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+
+from fvkv import _validate as check
+from fvkv.backend import BACKENDS
+
+POLICIES = ("kcenter", "fifo", "random", "temporal", "token_diversity")
+CHECK_FINITE = ("auto", "always", "never")
+
+
+@dataclass(frozen=True)
+class FrameKVConfig:
+    """Shapes, budget and policy of a bounded frame-level KV cache.
+
+    The pool holds ``P = keep_first + num_anchors + mid_capacity + 1`` frame slots per layer and
+    stream (the ``+ 1`` is the slot the incoming frame is written to), allocated once.
+
+    Attributes
+    ----------
+    num_layers, num_heads, head_dim, tokens_per_frame : int
+        Shape of one frame segment per layer: ``[batch_size, num_heads, tokens_per_frame, head_dim]``.
+    mid_capacity : int
+        M, frames kept by the mid-term bank of each layer.
+    num_anchors : int
+        B_A, historical anchors per stream (shared by all layers); 0 disables the anchor tier.
+    keep_first : bool
+        Keep frame 0 for the whole stream in its own slot (never a candidate).
+    recent : int
+        K newest mid-term candidates that are always kept (they seed k-center); 0 <= K <= M.
+    policy : str
+        ``"kcenter"`` (default), ``"fifo"``, ``"random"``, ``"temporal"`` for the mid-term bank, or
+        ``"token_diversity"`` (token-level retention, InfiniteVGGT's rule, for comparisons).
+    anchor_gap : int
+        G, minimum frame distance between two promoted anchors.
+    tau_conf : float
+        Reliability threshold on ``phi = q * s`` (each min-max normalised over the window).
+    tau_novel : float
+        Novelty threshold on the pose-signature cosine distance to every current anchor.
+    anchor_window : int
+        W, frames in the sliding window over which confidence and sharpness are min-max normalised.
+    batch_size : int
+        Independent streams processed together; each makes its own selections.
+    dtype : torch.dtype
+        Storage and input dtype of keys and values (inputs must already have it).
+    seed : int
+        Seed of the ``random`` policy (counter-based, so a resumed stream draws the same).
+    backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"`` (see :mod:`fvkv.backend`).
+    check_finite : str
+        ``"auto"`` checks new keys for NaN/inf while the check costs no steady-state host sync (on the
+        CPU, or on CUDA until the pool is full); ``"always"`` checks every update (a host sync);
+        ``"never"`` skips the check.
+    token_per_head : bool
+        ``token_diversity`` only: select tokens per head instead of one selection shared by heads.
+    """
+
+    num_layers: int
+    num_heads: int
+    head_dim: int
+    tokens_per_frame: int
+    mid_capacity: int = 16
+    num_anchors: int = 0
+    keep_first: bool = True
+    recent: int = 0
+    policy: str = "kcenter"
+    anchor_gap: int = 20
+    tau_conf: float = 0.25
+    tau_novel: float = 0.05
+    anchor_window: int = 32
+    batch_size: int = 1
+    dtype: torch.dtype = torch.bfloat16
+    seed: int = 0
+    backend: str = "auto"
+    check_finite: str = "auto"
+    token_per_head: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "mid_capacity",
+                     "batch_size", "anchor_gap", "anchor_window"):
+            check.positive_int(name, getattr(self, name))
+        check.positive_int("num_anchors", self.num_anchors, minimum=0)
+        check.positive_int("recent", self.recent, minimum=0)
+        check.positive_int("seed", self.seed, minimum=0)
+        if self.recent > self.mid_capacity:
+            raise ValueError(f"recent must be <= mid_capacity ({self.mid_capacity}), got {self.recent}")
+        if not isinstance(self.keep_first, bool):
+            raise TypeError(f"keep_first must be a bool, got {type(self.keep_first).__name__}")
+        if not isinstance(self.token_per_head, bool):
+            raise TypeError(f"token_per_head must be a bool, got {type(self.token_per_head).__name__}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.check_finite not in CHECK_FINITE:
+            raise ValueError(f"check_finite must be one of {CHECK_FINITE}, got {self.check_finite!r}")
+        if self.dtype not in check.FLOAT_DTYPES:
+            raise ValueError(f"dtype must be one of {check.FLOAT_DTYPES}, got {self.dtype}")
+        for name in ("tau_conf", "tau_novel"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if self.policy == "token_diversity" and self.num_anchors:
+            raise ValueError("num_anchors must be 0 with policy='token_diversity' (token-level storage "
+                             "has no frame tiers)")
+
+    @property
+    def num_slots(self) -> int:
+        """P, frame slots per layer and stream."""
+        return int(self.keep_first) + self.num_anchors + self.mid_capacity + 1
+
+    @property
+    def budget_frames(self) -> int:
+        """Frames retained after ``end_frame`` at most: first + anchors + mid-term bank."""
+        return self.num_slots - 1
+
+    def replace(self, **changes) -> FrameKVConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain-Python fields (the dtype as its name), e.g. for a state dict."""
+        out = dataclasses.asdict(self)
+        out["dtype"] = str(self.dtype).replace("torch.", "")
+        return out
+
+
+@dataclass
+class FrameStats:
+    """What the anchor tier needs to know about the frame just processed (batch of B streams).
+
+    Attributes
+    ----------
+    confidence : Tensor[B, ...]
+        Prediction confidence of the frame (e.g. StreamVGGT's ``depth_conf`` [B, H, W]); its mean
+        over everything but the batch dimension is q_i.
+    image : Tensor[B, 3, H, W] or Tensor[B, 1, H, W]
+        The frame, RGB (or grayscale) in [0, 1]; s_i is the variance of its grayscale Laplacian.
+    pose_enc : Tensor[B, >= 7]
+        Pose encoding; its first 7 numbers (translation, quaternion) form the pose signature.
+    """
+
+    confidence: torch.Tensor
+    image: torch.Tensor
+    pose_enc: torch.Tensor

@@ -1,0 +1,42 @@
+"""Synthetic frame streams for the cache tests (keys with a per-frame direction, values that name the frame)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from fvkv import FrameStats
+
+
+def frame_keys(rng: np.random.Generator, layers: int, batch: int, heads: int, tokens: int, dim: int,
+               *, dtype=torch.float32) -> list[torch.Tensor]:
+    """Keys [B, H, N, D] per layer: a random direction per frame, layer and stream, plus noise."""
+    out = []
+    for _ in range(layers):
+        mean = rng.normal(size=(batch, 1, 1, dim))
+        noise = 0.3 * rng.normal(size=(batch, heads, tokens, dim))
+        out.append(torch.from_numpy(mean + noise).to(dtype))
+    return out
+
+
+def frame_values(t: int, layers: int, batch: int, heads: int, tokens: int, dim: int,
+                 *, dtype=torch.float32) -> list[torch.Tensor]:
+    """Values whose every entry encodes (frame, layer, stream) exactly, so returned K/V can be audited."""
+    out = []
+    for l in range(layers):
+        code = torch.tensor([t + 1000 * l + 100000 * b for b in range(batch)], dtype=torch.float64)
+        out.append(code.view(batch, 1, 1, 1).expand(batch, heads, tokens, dim).to(dtype).clone())
+    return out
+
+
+def decode_frame(value: float, layer: int, stream: int) -> int:
+    return int(round(value)) - 1000 * layer - 100000 * stream
+
+
+def random_stats(rng: np.random.Generator, batch: int, *, size: int = 8) -> FrameStats:
+    """Statistics with varied confidence, sharpness and pose so the anchor tier has choices to make."""
+    conf = torch.from_numpy(rng.uniform(0.5, 3.0, size=(batch, size, size))).float()
+    blur = rng.uniform(0.0, 1.0, size=(batch, 1, 1, 1))
+    image = torch.from_numpy(rng.uniform(0, 1, size=(batch, 3, size, size)) * (0.2 + blur)).float()
+    pose = torch.from_numpy(rng.normal(size=(batch, 9))).float()
+    return FrameStats(confidence=conf, image=image, pose_enc=pose)

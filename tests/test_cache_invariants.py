@@ -1,0 +1,115 @@
+"""Invariants of FrameKVCache checked at every frame through what `update` returns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fvkv import FrameKVCache, FrameKVConfig
+from tests.streams import decode_frame, frame_keys, frame_values, random_stats
+
+L, H, N, D = 3, 2, 4, 8
+
+
+def _cache(**opts) -> FrameKVCache:
+    base = dict(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, dtype=torch.float32,
+                anchor_gap=5, tau_conf=0.1, tau_novel=0.01, anchor_window=8)
+    base.update(opts)
+    return FrameKVCache(FrameKVConfig(**base))
+
+
+def _frames_in(values: torch.Tensor, mask: torch.Tensor | None, layer: int, stream: int) -> dict[int, int]:
+    """frame -> number of attended tokens of head 0, read from the returned values."""
+    vals = values[stream, 0, :, 0]
+    if mask is not None:
+        vals = vals[mask[stream, 0, 0]]
+    frames, counts = np.unique([decode_frame(v, layer, stream) for v in vals.tolist()], return_counts=True)
+    return dict(zip(frames.tolist(), counts.tolist()))
+
+
+@pytest.mark.parametrize("opts", [
+    dict(mid_capacity=4, batch_size=1),
+    dict(mid_capacity=3, num_anchors=2, recent=1, batch_size=3),
+    dict(mid_capacity=2, num_anchors=1, keep_first=False, batch_size=2, policy="temporal"),
+])
+def test_every_retained_frame_attended_exactly_once(opts):
+    cache = _cache(**opts)
+    cfg = cache.cfg
+    B, P = cfg.batch_size, cfg.num_slots
+    rng = np.random.default_rng(0)
+    nbytes = cache.nbytes()
+    pointers = {id(t): t.data_ptr() for t in cache._state_tensors().values()}
+    views = None
+    previous = [[[] for _ in range(B)] for _ in range(L)]
+    for t in range(80):
+        keys = frame_keys(rng, L, B, H, N, D)
+        values = frame_values(t, L, B, H, N, D)
+        returned = []
+        for l in range(L):
+            k_all, v_all = cache.update(keys[l], values[l], l)
+            assert k_all.shape == v_all.shape == (B, H, P * N, D)  # static from the first frame
+            returned.append((k_all, v_all))
+            mask = cache.attn_mask()
+            for b in range(B):
+                seen = _frames_in(v_all, mask, l, b)
+                assert seen == {f: N for f in previous[l][b] + [t]}, f"frame {t} layer {l} stream {b}"
+        if views is None:
+            views = [(k.data_ptr(), v.data_ptr()) for k, v in returned]
+        assert [(k.data_ptr(), v.data_ptr()) for k, v in returned] == views  # zero-copy views of one pool
+        cache.end_frame(random_stats(rng, B))
+        for l in range(L):
+            ids = cache.frame_ids(l)
+            tiers = cache.tiers(l)
+            for b in range(B):
+                kept = [f for f in ids[b].tolist() if f >= 0]
+                previous[l][b] = kept
+                assert len(kept) <= cfg.budget_frames
+                assert len(tiers["mid"][b]) <= cfg.mid_capacity
+                assert len(tiers["anchors"][b]) <= cfg.num_anchors
+                if cfg.keep_first:
+                    assert tiers["first"][b].tolist() == [0]
+                assert len(set(kept)) == len(kept)
+        assert cache.nbytes() == nbytes
+        assert {id(t): t.data_ptr() for t in cache._state_tensors().values()} == pointers
+
+
+def test_pool_is_full_after_first_and_mid_bank_and_mask_goes_away():
+    cache = _cache(mid_capacity=3)
+    rng = np.random.default_rng(1)
+    P = cache.cfg.num_slots
+    for t in range(10):
+        keys = frame_keys(rng, L, 1, H, N, D)
+        for l in range(L):
+            cache.update(keys[l], keys[l], l)
+        mask = cache.attn_mask()
+        if t < P - 1:
+            assert mask is not None and int(mask.sum()) == (t + 1) * N
+        else:
+            assert mask is None  # every slot holds a frame from frame P-1 on
+        cache.end_frame()
+        assert cache.is_full == (t >= P - 2)
+
+
+def test_ties_keep_the_older_frame():
+    # Frames 1 and 2 have identical keys, so k-center sees an exact tie between them: the older stays.
+    rng = np.random.default_rng(3)
+    a, c, z = (torch.from_numpy(rng.normal(size=(1, 1, 2, 4))).float() for _ in range(3))
+    new = -a  # farthest from a: both copies of a tie for the first farthest-first pick
+    cache = FrameKVCache(FrameKVConfig(num_layers=1, num_heads=1, head_dim=4, tokens_per_frame=2,
+                                       mid_capacity=3, dtype=torch.float32))
+    for k in (z, a, a.clone(), c, new):
+        cache.update(k, k, 0)
+        cache.end_frame()
+    assert cache.frame_ids(0).tolist() == [[0, 1, 3, 4]]
+
+
+def test_first_frame_never_evicted_even_when_duplicated():
+    cache = _cache(mid_capacity=2)
+    key = torch.ones(1, H, N, D)
+    for _ in range(30):
+        for l in range(L):
+            cache.update(key, key, l)
+        cache.end_frame()
+    for l in range(L):
+        assert cache.frame_ids(l)[0, 0].item() == 0
