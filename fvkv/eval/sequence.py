@@ -1,0 +1,127 @@
+"""What a dataset reader returns: one :class:`Sequence` per evaluated sequence, plus shared helpers.
+
+A reader resolves file names, GT poses and depth decoding once (cheap: no image is decoded); the runner
+loads the pixels of the frames it evaluates. Frame selection is always ``all[start::stride][:max_frames]``
+(stride first, then the cap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(eq=False)
+class Sequence:
+    """One sequence of a dataset, after frame selection.
+
+    Attributes
+    ----------
+    dataset, name : str
+        e.g. ``"7scenes"``, ``"chess/seq-03"``.
+    image_paths : list[Path] [T]
+    depth_paths : list[Path] [T] or None
+    c2w : np.ndarray [T, 4, 4] or None
+        GT camera-to-world poses, OpenCV axes, metres.
+    intrinsics : np.ndarray [3, 3] or None
+        Pinhole intrinsics of the original images.
+    depth_scale : float
+        Raw depth units per metre.
+    depth_min, depth_max : float
+        Valid GT depth range (others read as 0).
+    invalid_raw : tuple[int, ...]
+        Raw depth values meaning "no measurement".
+    frame_ids : list[str] [T]
+        Identifiers of the selected frames (index or timestamp), for logs.
+    """
+
+    dataset: str
+    name: str
+    image_paths: list[Path]
+    depth_paths: list[Path] | None = None
+    c2w: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
+    depth_scale: float = 1000.0
+    depth_min: float = 0.0
+    depth_max: float = float("inf")
+    invalid_raw: tuple[int, ...] = (0,)
+    frame_ids: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+
+def select_frames(n: int, *, start: int = 0, stride: int = 1, max_frames: int | None = None) -> list[int]:
+    """Indices ``range(n)[start::stride][:max_frames]`` (stride first, then the cap)."""
+    for name, value, low in (("start", start, 0), ("stride", stride, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int)
+                                   or max_frames < 1):
+        raise ValueError(f"max_frames must be an int >= 1 or None, got {max_frames!r}")
+    return list(range(n))[start::stride][:max_frames]
+
+
+def require_file(path: Path, what: str) -> Path:
+    """Return ``path`` if it is a file; else raise FileNotFoundError naming it and what it should hold."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"expected {what} at {path} (file not found)")
+    return Path(path)
+
+
+def require_dir(path: Path, what: str) -> Path:
+    """Return ``path`` if it is a directory; else raise FileNotFoundError naming it."""
+    if not Path(path).is_dir():
+        raise FileNotFoundError(f"expected {what} directory at {path} (not found)")
+    return Path(path)
+
+
+def associate(query, reference, max_diff: float = 0.02) -> list[tuple[int, int]]:
+    """One-to-one timestamp association: pairs ``(i, j)`` with ``|query[i] - reference[j]| <= max_diff``.
+
+    Candidate pairs are accepted greedily in order of increasing time difference, each timestamp used at
+    most once (the rule of the TUM RGB-D benchmark tools). Returned sorted by ``i``.
+
+    Parameters
+    ----------
+    query, reference : array [N], array [M]
+        Timestamps in seconds; ``reference`` need not be sorted.
+    max_diff : float
+        Largest accepted difference in seconds.
+    """
+    q = np.asarray(query, dtype=np.float64)
+    r = np.asarray(reference, dtype=np.float64)
+    order = np.argsort(r)
+    r_sorted = r[order]
+    candidates = []
+    for i, t in enumerate(q):
+        # Only references inside [t - max_diff, t + max_diff] can pair with t.
+        lo = np.searchsorted(r_sorted, t - max_diff, side="left")
+        hi = np.searchsorted(r_sorted, t + max_diff, side="right")
+        for k in range(lo, hi):
+            candidates.append((abs(t - r_sorted[k]), i, int(order[k])))
+    candidates.sort()
+    used_q, used_r, pairs = set(), set(), []
+    for _, i, j in candidates:
+        if i not in used_q and j not in used_r:
+            used_q.add(i)
+            used_r.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+def read_timestamp_list(path: Path) -> list[tuple[float, str]]:
+    """Parse a TUM-style list (``timestamp filename`` per line, ``#`` comments): ``[(t, filename)]``."""
+    out = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            out.append((float(parts[0]), parts[1]))
+        except (IndexError, ValueError) as err:
+            raise ValueError(f"{path}:{lineno}: expected 'timestamp filename', got {line!r}") from err
+    return out
