@@ -118,5 +118,8 @@ def load_dataset(name: str, root, *, sequences=None, start: int | None = None, s
         seqs = [s for s in seqs if s.name in wanted or s.name.split("/")[0] in wanted]
         if not seqs:
             raise ValueError(f"no {info.title} sequence matches {wanted}")
-        return seqs
-    return reader.list_sequences(root, **kwargs)
+    else:
+        seqs = reader.list_sequences(root, **kwargs)
+    for seq in seqs:
+        seq.selection = (kwargs["start"], kwargs["stride"], kwargs["max_frames"])
+    return seqs

@@ -35,6 +35,8 @@ class Sequence:
         Raw depth values meaning "no measurement".
     frame_ids : list[str] [T]
         Identifiers of the selected frames (index or timestamp), for logs.
+    selection : (start, stride, max_frames) or None
+        The frame selection that produced this sequence (set by :func:`fvkv.eval.datasets.load_dataset`).
     """
 
     dataset: str
@@ -48,6 +50,7 @@ class Sequence:
     depth_max: float = float("inf")
     invalid_raw: tuple[int, ...] = (0,)
     frame_ids: list[str] = field(default_factory=list)
+    selection: tuple | None = None
 
     def __len__(self) -> int:
         return len(self.image_paths)

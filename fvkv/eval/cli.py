@@ -1,0 +1,177 @@
+"""``fvkv eval recon|depth|pose``: the paper's evaluation tables from the command line.
+
+Only argparse is imported here; the evaluation code (numpy, torch, open3d, opencv, the model) is
+imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+_TASK_HELP = {
+    "recon": "multi-view reconstruction on 7-Scenes and NRGBD (Acc, Comp, NC)",
+    "depth": "video depth on Bonn (Abs Rel, delta < 1.25)",
+    "pose": "camera pose on TUM-dynamics (ATE, RPE trans, RPE rot)",
+}
+_TASK_DATASETS = {"recon": ("7scenes", "nrgbd"), "depth": ("bonn",), "pose": ("tum",)}
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _common(parser: argparse.ArgumentParser, task: str) -> None:
+    data = parser.add_argument_group("data")
+    data.add_argument("--data", required=True, metavar="ROOT",
+                      help="folder holding the datasets (7scenes/, neural_rgbd/, bonn/, tum/) or, with one "
+                           "--dataset, that dataset's own folder")
+    data.add_argument("--dataset", action="append", choices=_TASK_DATASETS[task],
+                      help="evaluate only this dataset (repeatable; default: every one present)")
+    data.add_argument("--sequences", nargs="+", metavar="NAME",
+                      help="only these sequences or scenes (needs a single --dataset)")
+    data.add_argument("--start", type=_non_negative_int, help="first frame (default: the protocol's)")
+    data.add_argument("--stride", type=_positive_int, help="frame stride (default: the protocol's)")
+    data.add_argument("--max-frames", type=_positive_int, help="frame cap after the stride (default: the protocol's)")
+
+    model = parser.add_argument_group("model")
+    model.add_argument("--checkpoint", metavar="PATH", help="StreamVGGT checkpoint")
+    model.add_argument("--predictor", metavar="MODULE:NAME",
+                       help="instead of --checkpoint: a callable predictor(frames) -> per-frame dicts")
+    model.add_argument("--device", help="default: cuda:$LOCAL_RANK if available, else cpu")
+    model.add_argument("--mid-capacity", type=_positive_int, default=16, metavar="M",
+                       help="mid-term bank capacity M (default 16; the paper reports 12, 16, 24)")
+    model.add_argument("--anchors", type=_non_negative_int, metavar="B",
+                       help="historical anchors B_A (default: the cache's default)")
+    model.add_argument("--recent", type=_non_negative_int, metavar="K", help="always keep the K newest frames")
+    model.add_argument("--policy", choices=("kcenter", "fifo", "random", "temporal"),
+                       help="eviction policy (default: the cache's default, kcenter)")
+    model.add_argument("--unbounded", action="store_true",
+                       help="run unpatched StreamVGGT with its full KV cache (short sequences only)")
+
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", metavar="DIR", help=f"result folder (default: fvkv_eval/{task})")
+    out.add_argument("--label", help="name of this run's row in the tables")
+    out.add_argument("--no-progress", action="store_true", help="no per-sequence progress bars")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``fvkv eval`` with its ``recon``, ``depth`` and ``pose`` sub-commands."""
+    parser = subparsers.add_parser(
+        "eval", help="the FrameVGGT paper's evaluation protocol (recon | depth | pose)",
+        description="Stream each sequence through StreamVGGT with fvkv's bounded cache and write the paper's "
+                    "tables (CSV + markdown) with the paper's numbers beside. Under torchrun, sequences are "
+                    "sharded over ranks.")
+    tasks = parser.add_subparsers(dest="eval_task", metavar="TASK")
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+    recon = tasks.add_parser("recon", help=_TASK_HELP["recon"], description=_TASK_HELP["recon"])
+    _common(recon, "recon")
+    group = recon.add_argument_group("protocol variant")
+    group.add_argument("--depth-source", choices=("proj", "raw"), default="proj",
+                       help="7-Scenes GT depth: frame-*.depth.proj.png (default) or raw frame-*.depth.png")
+    group.add_argument("--align", choices=("median", "umeyama"), default="median",
+                       help="median z + sigma scale (default, StreamVGGT/CUT3R) or Umeyama Sim(3) first")
+    group.add_argument("--no-icp", action="store_true", help="skip the point-to-point ICP refinement")
+    group.add_argument("--crop", type=_positive_int, default=224, help="central crop evaluated (default 224)")
+    group.add_argument("--points", choices=("head", "depth"), default="head",
+                       help="point head (default) or depth head unprojected with the predicted cameras")
+    group.add_argument("--variant", choices=("standard", "long3d"), default="standard",
+                       help="standard protocol or the Long3D variant")
+    group.add_argument("--long3d-every", type=_positive_int, default=10, help="Long3D: every n-th frame")
+    group.add_argument("--long3d-pred-fraction", type=float,
+                       help="Long3D: keep this random fraction of predicted points first (paper: 0.02)")
+    recon.set_defaults(func=run_cli, eval_task="recon")
+
+    depth = tasks.add_parser("depth", help=_TASK_HELP["depth"], description=_TASK_HELP["depth"])
+    _common(depth, "depth")
+    group = depth.add_argument_group("protocol variant")
+    group.add_argument("--align", choices=("scale", "scale&shift"), default="scale",
+                       help="one scale per sequence by an L1 fit (default) or least-squares scale and shift")
+    group.add_argument("--max-depth", type=float, default=70.0, help="GT depth cap in metres (default 70)")
+    group.add_argument("--height-rounding", choices=("floor", "round"), default="floor",
+                       help="model height for 640x480: floor -> 518x378 (default, the depth loader), round -> 518x392")
+    group.add_argument("--pairing", choices=("index", "timestamp"), default="index",
+                       help="RGB-depth pairing: by list index (default, the common preparation) or timestamp")
+    depth.set_defaults(func=run_cli, eval_task="depth")
+
+    pose = tasks.add_parser("pose", help=_TASK_HELP["pose"], description=_TASK_HELP["pose"])
+    _common(pose, "pose")
+    group = pose.add_argument_group("protocol variant")
+    group.add_argument("--height-rounding", choices=("floor", "round"), default="round",
+                       help="model height for 640x480: round -> 518x392 (default, the pose loader), floor -> 518x378")
+    group.add_argument("--max-diff", type=float, default=0.02, help="RGB-GT timestamp association limit (s)")
+    pose.set_defaults(func=run_cli, eval_task="pose")
+    return parser
+
+
+def options_from_args(args):
+    """The :class:`~fvkv.eval.tasks.EvalOptions` named by parsed arguments."""
+    from fvkv.eval.tasks import EvalOptions
+
+    task = args.eval_task
+    common = {"task": task, "start": args.start, "stride": args.stride, "max_frames": args.max_frames}
+    if task == "recon":
+        return EvalOptions(**common, depth_source=args.depth_source, align=args.align, icp=not args.no_icp,
+                           crop=args.crop, points=args.points, variant=args.variant,
+                           long3d_every=args.long3d_every, long3d_pred_fraction=args.long3d_pred_fraction)
+    if task == "depth":
+        return EvalOptions(**common, depth_align=args.align, max_depth=args.max_depth,
+                           height_rounding=args.height_rounding, pairing=args.pairing)
+    return EvalOptions(**common, height_rounding=args.height_rounding, max_diff=args.max_diff)
+
+
+def cache_options_from_args(args) -> dict:
+    """Options for ``stream(..., **cache_options)``: ``{"mid_capacity": None}`` means unpatched."""
+    if args.unbounded:
+        return {"mid_capacity": None}
+    options = {"mid_capacity": args.mid_capacity}
+    for key, value in (("num_anchors", args.anchors), ("recent", args.recent), ("policy", args.policy)):
+        if value is not None:
+            options[key] = value
+    return options
+
+
+def run_cli(args) -> int:
+    """Run ``fvkv eval <task>`` for parsed arguments; returns the exit status."""
+    from fvkv.eval.datasets import load_dataset, resolve_roots
+    from fvkv.eval.predictor import load_callable, streamvggt_predictor
+    from fvkv.eval.runner import run_evaluation
+
+    task = args.eval_task
+    if (args.checkpoint is None) == (args.predictor is None):
+        raise SystemExit("fvkv eval: give exactly one of --checkpoint PATH or --predictor MODULE:NAME")
+    options = options_from_args(args)
+    roots = resolve_roots(args.data, task, args.dataset)
+    if args.sequences and len(roots) != 1:
+        raise SystemExit(f"fvkv eval: --sequences needs a single --dataset (found {', '.join(roots)})")
+    datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start, stride=args.stride,
+                                   max_frames=args.max_frames, **options.reader_options(name))
+                for name, root in roots.items()}
+    cache_options = cache_options_from_args(args)
+    if args.predictor is not None:
+        predictor = load_callable(args.predictor)
+        label = args.label or args.predictor
+    else:
+        predictor = streamvggt_predictor(args.checkpoint, device=args.device, outputs=options.outputs(),
+                                         cache_options=cache_options)
+        if args.unbounded:
+            label = args.label or "StreamVGGT (unbounded)"
+        else:
+            extras = "".join(f" {k}={v}" for k, v in cache_options.items() if k != "mid_capacity")
+            label = args.label or f"fvkv M={args.mid_capacity}{extras}"
+    mid = None if args.unbounded else args.mid_capacity
+    run_evaluation(options, datasets, predictor, args.out or f"fvkv_eval/{task}", label=label, mid_capacity=mid,
+                   progress=not args.no_progress,
+                   run_info={"data": str(args.data), "checkpoint": args.checkpoint, "predictor": args.predictor,
+                             "cache_options": cache_options if args.predictor is None else None})
+    return 0
