@@ -96,6 +96,16 @@ class FrameKVCache:
         """Whether every slot holds a frame at the next ``update`` (then ``attn_mask()`` is None)."""
         return self._full
 
+    def replayed(self, frames: int = 1) -> None:
+        """Advance the host-side frame count after ``frames`` replays of a captured frame step.
+
+        A CUDA graph replays the device work of ``update`` and ``end_frame`` but not their Python
+        bookkeeping; the device state (selections, counters) is already right.
+        """
+        if not self._full:
+            raise RuntimeError("replayed() is for frame steps captured once the pool is full")
+        self._frames_seen += frames
+
     def nbytes(self) -> int:
         """Bytes of the preallocated K/V pools (constant for the stream)."""
         return self.k_pool.nbytes + self.v_pool.nbytes

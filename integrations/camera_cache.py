@@ -1,0 +1,96 @@
+"""The camera head's bounded cache: one entry per refinement iteration, following a global layer's slots.
+
+StreamVGGT's camera head runs ``I`` refinement iterations per frame; each of its trunk blocks appends one
+key/value per iteration to its own cache, so iteration ``j`` of frame ``t`` attends to every earlier
+frame's ``I`` entries and to iterations ``0..j`` of frame ``t``. Here the entries live in a static pool
+``[T, B, H, P, I, D]`` whose slot ``s`` belongs to whatever frame occupies slot ``s`` of the followed
+global layer, so the camera head remembers exactly the frames that layer retains. A mask per iteration
+keeps the within-frame semantics: the current frame's later iterations are not visible yet.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fvkv.cache import EMPTY, FrameKVCache
+
+
+class CameraFollowerCache:
+    """Per-iteration K/V of the camera trunk blocks, slot-aligned with ``follow_layer`` of ``frames``.
+
+    Parameters
+    ----------
+    frames : FrameKVCache
+        The global layers' cache whose slots this cache follows.
+    follow_layer : int
+        The global layer whose retained frames the camera head remembers (StreamVGGT: the last one).
+    num_blocks, num_heads, head_dim, iterations : int
+    dtype : torch.dtype
+    """
+
+    def __init__(self, frames: FrameKVCache, follow_layer: int, num_blocks: int, num_heads: int, head_dim: int,
+                 iterations: int, dtype: torch.dtype):
+        self.frames = frames
+        self.follow_layer = follow_layer
+        self.iterations = iterations
+        B, P = frames.cfg.batch_size, frames.cfg.num_slots
+        device = frames.device
+        self.k_pool = torch.zeros(num_blocks, B, num_heads, P, iterations, head_dim, dtype=dtype, device=device)
+        self.v_pool = torch.zeros_like(self.k_pool)
+        self._k_views = [self.k_pool[i].view(B, num_heads, P * iterations, head_dim) for i in range(num_blocks)]
+        self._v_views = [self.v_pool[i].view(B, num_heads, P * iterations, head_dim) for i in range(num_blocks)]
+        self._rows = torch.arange(B, device=device)
+        self._slot_ids = torch.arange(P, device=device)
+        self._iter_ids = torch.arange(iterations, device=device)
+        self._masks = torch.zeros(iterations, B, 1, 1, P * iterations, dtype=torch.bool, device=device)
+        self._calls = [0] * num_blocks
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.k_pool.dtype
+
+    def nbytes(self) -> int:
+        return self.k_pool.nbytes + self.v_pool.nbytes
+
+    def begin_frame(self, iterations: int) -> None:
+        """Start the camera head of the current frame (``iterations`` refinement steps)."""
+        if iterations != self.iterations:
+            raise ValueError(f"num_iterations changed from {self.iterations} to {iterations} within a stream")
+        self._calls = [0] * len(self._calls)
+        occupied = (self.frames.slot_tier[self.follow_layer] != EMPTY) | \
+            (self._slot_ids == self.frames.write_slot[self.follow_layer][:, None])  # [B, P]
+        current = self._slot_ids == self.frames.write_slot[self.follow_layer][:, None]
+        # visible[j, b, s, i]: slot s holds a frame, and if it is the current frame, iteration i <= j.
+        later = self._iter_ids[None, :] > self._iter_ids[:, None]  # [j, i]
+        visible = occupied[None, :, :, None] & ~(current[None, :, :, None] & later[:, None, None, :])
+        B, P, I = occupied.shape[0], occupied.shape[1], self.iterations
+        self._masks.view(I, B, P, I).copy_(visible)
+
+    def update(self, block: int, key: torch.Tensor, value: torch.Tensor):
+        """Store this iteration's entry of one trunk block; return its K/V views and the mask.
+
+        Parameters
+        ----------
+        block : int
+        key, value : Tensor[B, H, 1, D]
+
+        Returns
+        -------
+        keys, values : Tensor[B, H, P*I, D]
+        mask : BoolTensor[B, 1, 1, P*I]
+        """
+        j = self._calls[block]
+        if j >= self.iterations:
+            raise RuntimeError(f"camera trunk block {block} was called more than {self.iterations} times in one "
+                               "frame")
+        self._calls[block] = j + 1
+        slots = self.frames.write_slot[self.follow_layer]
+        self.k_pool[block, :, :, :, j][self._rows, :, slots] = key[:, :, 0]
+        self.v_pool[block, :, :, :, j][self._rows, :, slots] = value[:, :, 0]
+        return self._k_views[block], self._v_views[block], self._masks[j]
+
+    def reset(self) -> None:
+        self.k_pool.zero_()
+        self.v_pool.zero_()
+        self._masks.zero_()
+        self._calls = [0] * len(self._calls)

@@ -1,0 +1,129 @@
+"""The adapter-owned frame step of a patched StreamVGGT: aggregator, camera head, heads, ``end_frame``.
+
+``Aggregator.forward`` builds its position tensors on the CPU and copies them to the GPU on every call,
+and StreamVGGT's RoPE reads ``int(positions.max())`` back from the device at every attention, so a frame
+step that goes through them can neither run free of host syncs nor be captured in a CUDA graph. The step
+here calls the model's own submodules in the aggregator's order (frame block, then global block, per
+depth), with positions computed once on the device and a RoPE whose table size is read once, so that in
+steady state a whole frame is one graph replay. Its outputs equal ``model.aggregator`` (patched) and the
+heads called the usual way; ``tests/test_streamvggt_adapter.py`` checks it.
+"""
+
+from __future__ import annotations
+
+import types
+
+import torch
+
+from fvkv.config import FrameStats
+from fvkv.integrations.streamvggt_patch import StreamVGGTHandle
+
+
+class FrameStep:
+    """One streaming step of a patched StreamVGGT for frames of a fixed size.
+
+    Parameters
+    ----------
+    model : StreamVGGT (patched)
+    handle : StreamVGGTHandle
+    image_shape : (B, 3, H, W)
+    device : torch.device
+    amp_dtype : torch.dtype or None
+        Autocast dtype of the aggregator (None: no autocast); the heads run in fp32 as in StreamVGGT.
+    heads : set of str
+        Which heads to run: ``"depth"``, ``"points"``.
+    """
+
+    def __init__(self, model, handle: StreamVGGTHandle, image_shape, device, amp_dtype, heads):
+        agg = model.aggregator
+        if list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"] or \
+                getattr(agg, "aa_block_size", 1) != 1:
+            raise ValueError("the fvkv frame step supports the aggregator layout aa_order=['frame', 'global'], "
+                             "aa_block_size=1 (StreamVGGT's)")
+        self.model, self.handle, self.device, self.amp_dtype = model, handle, torch.device(device), amp_dtype
+        self.heads = set(heads)
+        B, _, H, W = image_shape
+        self.image_hw = (H, W)
+        self.pos = None
+        if getattr(agg, "rope", None) is not None:
+            grid = agg.position_getter(B, H // agg.patch_size, W // agg.patch_size, device=self.device) + 1
+            special = torch.zeros(B, agg.patch_start_idx, 2, dtype=grid.dtype, device=self.device)
+            self.pos = torch.cat([special, grid], dim=1)
+            self._patch_rope(agg.rope, int(self.pos.max()) + 1)  # the one read-back, at set-up
+        self._camera_past = [None] * len(model.camera_head.trunk)
+        self._global_past = None
+
+    def _patch_rope(self, rope, table_size: int) -> None:
+        for name in ("_compute_frequency_components", "_apply_1d_rope"):
+            if not hasattr(rope, name):
+                raise ValueError(f"the model's RoPE has no {name}(): the fvkv frame step cannot run it without "
+                                 "a host sync")
+        if "forward" in vars(rope):  # already patched for an earlier step of this handle
+            delattr(rope, "forward")
+        static = self.pos
+
+        def forward(self, tokens, positions):
+            if positions is not static:
+                return type(self).forward(self, tokens, positions)
+            # StreamVGGT's RoPE with the table size known in advance instead of int(positions.max()) + 1.
+            cos, sin = self._compute_frequency_components(tokens.size(-1) // 2, table_size, tokens.device,
+                                                          tokens.dtype)
+            vertical, horizontal = tokens.chunk(2, dim=-1)
+            vertical = self._apply_1d_rope(vertical, positions[..., 0], cos, sin)
+            horizontal = self._apply_1d_rope(horizontal, positions[..., 1], cos, sin)
+            return torch.cat((vertical, horizontal), dim=-1)
+
+        rope.forward = types.MethodType(forward, rope)
+        self.handle._patched.append((rope, "forward"))
+
+    def new_stream(self) -> None:
+        self.handle.reset()
+        self._camera_past = [None] * len(self.model.camera_head.trunk)
+        self._global_past = None
+
+    def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
+        """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""
+        agg = self.model.aggregator
+        B, S, C_in, H, W = images.shape
+        x = ((images - agg._resnet_mean) / agg._resnet_std).reshape(B * S, C_in, H, W)
+        patches = agg.patch_embed(x)
+        if isinstance(patches, dict):
+            patches = patches["x_norm_patchtokens"]
+        which = 0 if self._global_past is None else 1  # first-frame tokens, or the others'
+        camera = agg.camera_token[:, which].expand(B, -1, -1)
+        register = agg.register_token[:, which].expand(B, -1, -1)
+        tokens = torch.cat([camera, register, patches], dim=1)
+        _, P, C = tokens.shape
+        outputs = []
+        past = self._global_past  # None at a stream's first frame: layer 0 then starts a new stream
+        for i in range(agg.depth):
+            tokens = agg.frame_blocks[i](tokens, pos=self.pos)
+            frame_tokens = tokens
+            tokens, kv = agg.global_blocks[i](tokens, pos=self.pos, past_key_values=past, use_cache=True)
+            outputs.append(torch.cat([frame_tokens, tokens], dim=-1).reshape(B, S, P, 2 * C))
+        self._global_past = kv
+        return outputs, agg.patch_start_idx
+
+    def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """image [B, 3, H, W] -> every computed output of this frame; the frame is closed (end_frame)."""
+        model = self.model
+        images = image[:, None]
+        with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                            enabled=self.amp_dtype is not None, cache_enabled=False):
+            tokens, start = self.aggregate(images)
+        out: dict[str, torch.Tensor] = {}
+        with torch.autocast(self.device.type, enabled=False):
+            poses, self._camera_past = model.camera_head(tokens, past_key_values_camera=self._camera_past,
+                                                         use_cache=True)
+            out["pose_enc"] = poses[-1][:, 0]
+            if "depth" in self.heads:
+                depth, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
+                out["depth"], out["depth_conf"] = depth[:, 0, ..., 0], conf[:, 0]
+            if "points" in self.heads:
+                points, conf = model.point_head(tokens, images=images, patch_start_idx=start)
+                out["world_points"], out["world_points_conf"] = points[:, 0], conf[:, 0]
+        stats = None
+        if "depth_conf" in out:
+            stats = FrameStats(confidence=out["depth_conf"], image=image, pose_enc=out["pose_enc"])
+        self.handle.end_frame(stats)
+        return out

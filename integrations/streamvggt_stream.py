@@ -1,0 +1,158 @@
+"""``stream(model, frames)``: per-frame StreamVGGT predictions with bounded memory, optionally as CUDA graphs."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+
+from fvkv.integrations.frames import iter_frames
+from fvkv.integrations.streamvggt_patch import apply_fvkv_to_streamvggt, patched_handle, revert_fvkv
+from fvkv.integrations.streamvggt_step import FrameStep
+
+DEFAULT_OUTPUTS = ("depth", "depth_conf", "world_points", "pose_enc")
+OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
+
+
+def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = "cuda"):
+    """Build StreamVGGT from the installed ``streamvggt`` package and load a checkpoint (strict).
+
+    Parameters
+    ----------
+    checkpoint : path or None
+        A ``torch.save``'d state dict (optionally under ``"model"``); None keeps random weights.
+    device : str or torch.device
+
+    Returns
+    -------
+    StreamVGGT, in eval mode on ``device``.
+    """
+    try:
+        from streamvggt.models.streamvggt import StreamVGGT
+    except ImportError as err:
+        raise ImportError("StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
+                          "src/) on PYTHONPATH or pip-install it; fvkv does not ship it") from err
+    model = StreamVGGT()
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+            state = state["model"]
+        model.load_state_dict(state, strict=True)
+    return model.to(device).eval()
+
+
+class _GraphedStep:
+    """Replays a captured :class:`FrameStep` once the cache's shapes are static (its pool is full)."""
+
+    def __init__(self, step: FrameStep):
+        self.step = step
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.static_image: torch.Tensor | None = None
+        self.static_out: dict[str, torch.Tensor] | None = None
+        self.eager_full_frames = 0
+
+    def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        cache = self.step.handle.cache
+        if self.graph is None and (cache is None or not cache.is_full or self.eager_full_frames < 1):
+            # Warm-up frames run eagerly (they change the attention mask), and so does the first frame
+            # with a full pool, so that every kernel the graph records has run once before capture.
+            full = cache is not None and cache.is_full
+            out = self.step(image)
+            self.eager_full_frames += int(full)
+            return out
+        if self.graph is None:
+            self.static_image = image.clone()
+            torch.cuda.synchronize()
+            self.graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(self.graph):
+                self.static_out = self.step(self.static_image)
+            # Capture records the frame without running it: the first replay processes this frame.
+        else:
+            self.static_image.copy_(image)
+            cache.replayed()
+        self.graph.replay()
+        return {k: v.clone() for k, v in self.static_out.items()}
+
+
+def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False, progress: bool = True,
+           dtype: torch.dtype | None = None, stride: int = 1, max_frames: int | None = None,
+           **cache_options) -> Iterator[dict]:
+    """Stream frames through StreamVGGT with fvkv's bounded cache; yield one result per frame.
+
+    Parameters
+    ----------
+    model : StreamVGGT
+        Patched here if it is not yet (``cache_options`` go to :func:`apply_fvkv_to_streamvggt`).
+    frames : Tensor[T, 3, H, W] | iterable of Tensor[3, H, W] or image paths | folder | video path
+        RGB in [0, 1]; files are resized as StreamVGGT expects (width 518, height a multiple of 14).
+    outputs : tuple of str
+        Which predictions to yield: ``depth`` [B, H, W], ``depth_conf`` [B, H, W], ``world_points``
+        [B, H, W, 3], ``world_points_conf`` [B, H, W], ``pose_enc`` [B, 9]. Nothing else is kept.
+    device : torch.device, optional
+        Defaults to the model's device.
+    cuda_graph : bool
+        Capture the frame step once the pool is full and replay it for every later frame.
+    progress : bool
+        Show a tqdm progress bar.
+    dtype : torch.dtype, optional
+        Autocast dtype of the aggregator (default: bf16 on CUDA, none on the CPU).
+    stride, max_frames : int
+        Frame sub-sampling (stride first, then the cap).
+
+    Yields
+    ------
+    dict
+        ``{"frame": i, <output>: tensor on the model's device, ...}``.
+
+    Notes
+    -----
+    If ``model`` is not patched yet, ``stream`` patches it and reverts it when the generator finishes or
+    is closed; patch it yourself (:func:`apply_fvkv_to_streamvggt`) to inspect ``handle.cache`` afterwards.
+    """
+    unknown = sorted(set(outputs) - set(OUTPUTS))
+    if unknown:
+        raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
+    handle = patched_handle(model)
+    patched_here = handle is None
+    if handle is None or cache_options:
+        handle = apply_fvkv_to_streamvggt(model, **cache_options)
+    try:
+        yield from _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames)
+    finally:
+        if patched_here:
+            revert_fvkv(model)  # stream() patched the model, so it leaves it as it found it
+
+
+def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames):
+    from tqdm import tqdm
+
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    if cuda_graph and device.type != "cuda":
+        raise ValueError("cuda_graph=True needs the model on a CUDA device")
+    amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
+    heads = set()
+    if {"depth", "depth_conf"} & set(outputs) or handle.options.get("num_anchors", 0):
+        heads.add("depth")  # the anchor tier needs depth confidence
+    if {"world_points", "world_points_conf"} & set(outputs):
+        heads.add("points")
+    step = None
+    bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream")
+    with torch.no_grad():
+        for i, image in enumerate(iter_frames(frames, stride=stride, max_frames=max_frames)):
+            image = image.to(device)[None]
+            if step is None:
+                step = FrameStep(model, handle, tuple(image.shape), device, amp_dtype, heads)
+                step.new_stream()
+                runner = _GraphedStep(step) if cuda_graph else step
+            elif tuple(image.shape[2:]) != step.image_hw:
+                raise ValueError(f"frame {i} has shape {list(image.shape[1:])}, the stream started with "
+                                 f"{[3, *step.image_hw]}: every frame of a stream must have one size")
+            result = runner(image)
+            bar.update(1)
+            yield {"frame": i, **{name: result[name] for name in outputs}}
+    bar.close()
+

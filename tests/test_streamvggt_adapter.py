@@ -1,0 +1,240 @@
+"""The StreamVGGT adapter on a test model that follows StreamVGGT's cache protocol exactly (CPU, in CI).
+
+`tests/test_streamvggt_real.py` runs the same checks against an installed StreamVGGT when it imports.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from fvkv.integrations.streamvggt import (
+    apply_fvkv_to_streamvggt,
+    fvkv_streamvggt,
+    patched_handle,
+    revert_fvkv,
+    stream,
+)
+from tests.fake_streamvggt import FakeStreamVGGT
+
+H_IMG, W_IMG = 28, 42
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return FakeStreamVGGT().eval()
+
+
+def _frames(n, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, H_IMG, W_IMG, generator=gen)
+
+
+def _inference(model, frames):
+    with torch.no_grad():
+        return model.inference([{"img": f[None]} for f in frames])
+
+
+def _assert_close_runs(ref, got, atol=1e-5):
+    for t, (a, b) in enumerate(zip(ref, got)):
+        for x, y in zip(a["tokens"], b["tokens"]):
+            torch.testing.assert_close(y, x, rtol=1e-5, atol=atol, msg=f"tokens differ at frame {t}")
+        torch.testing.assert_close(b["camera_pose"], a["camera_pose"], rtol=1e-5, atol=atol)
+
+
+def test_no_eviction_equals_unpatched_inference():
+    model, frames = _model(), _frames(10)
+    ref = _inference(model, frames)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=10)
+    got = _inference(model, frames)
+    _assert_close_runs(ref, got)
+    handle.end_frame()
+    assert handle.cache.frame_ids(0).tolist() == [list(range(10))]
+
+
+def test_stream_equals_unpatched_inference():
+    model, frames = _model(), _frames(9)
+    ref = _inference(model, frames)
+    got = list(stream(model, frames, mid_capacity=9, progress=False,
+                      outputs=("depth", "depth_conf", "pose_enc", "world_points")))
+    assert patched_handle(model) is None  # stream() reverts what it patched
+    assert [r["frame"] for r in got] == list(range(9))
+    for a, b in zip(ref, got):
+        torch.testing.assert_close(b["pose_enc"], a["camera_pose"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(b["depth"], a["depth"][..., 0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(b["depth_conf"], a["depth_conf"], rtol=1e-5, atol=1e-5)
+        assert b["world_points"].shape == (1, H_IMG, W_IMG, 3)
+
+
+def test_bf16_error_within_the_unpatched_models_own_bf16_error():
+    model, frames = _model(), _frames(8)
+    ref32 = _inference(model, frames)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ref16 = _inference(model, frames)
+        with fvkv_streamvggt(model, mid_capacity=8):
+            got16 = _inference(model, frames)
+
+    def err(run):
+        return max((y.float() - x).abs().max().item() for a, b in zip(ref32, run)
+                   for x, y in zip(a["tokens"], b["tokens"]))
+
+    assert err(got16) <= 1.5 * err(ref16) + 1e-3
+
+
+def _independent_qkv(attn, x, pos):
+    """The test's own computation of one frame's q, k, v (norm and RoPE on this frame alone)."""
+    B, N, _ = x.shape
+    q, k, v = attn.qkv(x).reshape(B, N, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4)
+    q, k = attn.q_norm(q), attn.k_norm(k)
+    if attn.rope is not None and pos is not None:
+        q, k = attn.rope(q, pos), attn.rope(k, pos)
+    return q, k, v
+
+
+def test_with_eviction_attention_equals_attention_over_reported_frames():
+    model, frames = _model(), _frames(14)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=3, num_anchors=1, anchor_gap=3, tau_conf=0.0,
+                                      tau_novel=0.0)
+    L = len(model.aggregator.global_blocks)
+    keys, values, checked = {}, {}, {"global": 0, "camera": 0}
+    frame = {"t": -1}
+    camera_calls = {}
+
+    def global_hook(layer):
+        def hook(module, args, kwargs, output):
+            x, pos = args[0], kwargs.get("pos")
+            if layer == 0:
+                frame["t"] += 1
+            t = frame["t"]
+            q, k, v = _independent_qkv(module, x, pos)
+            keys[layer, t], values[layer, t] = k, v
+            retained = [f for f in handle.cache.frame_ids(layer)[0].tolist() if f >= 0] + [t]
+            K = torch.cat([keys[layer, f] for f in retained], dim=2)
+            V = torch.cat([values[layer, f] for f in retained], dim=2)
+            out = F.scaled_dot_product_attention(q, K, V).transpose(1, 2).reshape(x.shape)
+            torch.testing.assert_close(output[0], module.proj(out), rtol=1e-5, atol=1e-5)
+            checked["global"] += 1
+        return hook
+
+    def camera_hook(block):
+        def hook(module, args, kwargs, output):
+            t = frame["t"]
+            j = camera_calls[block, t] = camera_calls.get((block, t), -1) + 1
+            q, k, v = _independent_qkv(module, args[0], None)
+            keys["cam", block, t, j], values["cam", block, t, j] = k, v
+            retained = [f for f in handle.cache.frame_ids(L - 1)[0].tolist() if f >= 0]
+            entries = [(f, i) for f in retained for i in range(4)] + [(t, i) for i in range(j + 1)]
+            K = torch.cat([keys["cam", block, f, i] for f, i in entries], dim=2)
+            V = torch.cat([values["cam", block, f, i] for f, i in entries], dim=2)
+            out = F.scaled_dot_product_attention(q, K, V).transpose(1, 2).reshape(args[0].shape)
+            torch.testing.assert_close(output[0], module.proj(out), rtol=1e-5, atol=1e-5)
+            checked["camera"] += 1
+        return hook
+
+    hooks = [b.attn.register_forward_hook(global_hook(l), with_kwargs=True)
+             for l, b in enumerate(model.aggregator.global_blocks)]
+    hooks += [b.attn.register_forward_hook(camera_hook(i), with_kwargs=True)
+              for i, b in enumerate(model.camera_head.trunk)]
+    results = list(stream(model, frames, progress=False, outputs=("pose_enc",)))
+    for h in hooks:
+        h.remove()
+    assert len(results) == 14
+    assert checked == {"global": 14 * L, "camera": 14 * 4 * len(model.camera_head.trunk)}
+    tiers = handle.cache.tiers(0)
+    assert len(tiers["mid"][0]) == 3 and len(tiers["anchors"][0]) == 1  # eviction and promotion happened
+    revert_fvkv(model)
+
+
+def test_frame_count_seen_by_the_aggregator_is_bounded():
+    model, frames = _model(), _frames(12)
+    apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    past = [None] * model.aggregator.depth
+    seen = []
+    with torch.no_grad():
+        for t, f in enumerate(frames):
+            _, _, past = model.aggregator(f[None, None], past_key_values=past, use_cache=True, past_frame_idx=t)
+            seen.append(past[0][0].shape[2])
+    assert seen == [4] * 12  # P = first + M + 1 slots, from the first frame on
+
+
+def test_revert_restores_outputs_bit_for_bit_and_originals():
+    model, frames = _model(), _frames(6)
+    ref = _inference(model, frames)
+    forwards = [vars(b.attn).get("forward") for b in model.aggregator.global_blocks]
+    apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    assert "forward" in vars(model.aggregator.global_blocks[0].attn)
+    revert_fvkv(model)
+    assert [vars(b.attn).get("forward") for b in model.aggregator.global_blocks] == forwards == [None] * 3
+    assert "trunk_fn" not in vars(model.camera_head)
+    back = _inference(model, frames)
+    for a, b in zip(ref, back):
+        assert all(torch.equal(x, y) for x, y in zip(a["tokens"], b["tokens"]))
+        assert torch.equal(a["camera_pose"], b["camera_pose"])
+
+
+def test_apply_twice_equals_once_and_models_do_not_share_state():
+    a, b = _model(0), _model(0)
+    frames = _frames(8)
+    ha = apply_fvkv_to_streamvggt(a, mid_capacity=2)
+    assert apply_fvkv_to_streamvggt(a, mid_capacity=2) is ha
+    with pytest.raises(ValueError, match="already patched"):
+        apply_fvkv_to_streamvggt(a, mid_capacity=3)
+    hb = apply_fvkv_to_streamvggt(b, mid_capacity=2)
+    _inference(a, frames)
+    _inference(b, frames[:3])
+    ha.end_frame()
+    hb.end_frame()
+    assert ha.cache is not hb.cache
+    assert ha.cache.frames_seen == 8 and hb.cache.frames_seen == 3
+    # a second inference call is a new stream: the cache starts again from frame 0
+    _inference(a, frames[:2])
+    ha.end_frame()
+    assert ha.cache.frame_ids(0).tolist() == [[0, 1]]
+
+
+def test_unknown_layout_and_inferred_options_raise_clearly():
+    with pytest.raises(ValueError, match="model.aggregator is missing"):
+        apply_fvkv_to_streamvggt(torch.nn.Linear(2, 2))
+    model = _model()
+    del model.camera_head.trunk
+    with pytest.raises(ValueError, match="camera_head.trunk is missing"):
+        apply_fvkv_to_streamvggt(model)
+    with pytest.raises(ValueError, match="num_heads"):
+        apply_fvkv_to_streamvggt(_model(), num_heads=4)
+    with pytest.raises(ValueError, match="mid_capacity"):
+        apply_fvkv_to_streamvggt(_model(), mid_capacity=0)
+
+
+def test_stream_reads_a_folder_and_a_video(tmp_path):
+    cv2 = pytest.importorskip("cv2", reason="opencv (the fvkv[eval] extra) reads the video")
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    pictures = (rng.uniform(0, 255, size=(4, 60, 80, 3))).astype(np.uint8)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, pic in enumerate(pictures):
+        Image.fromarray(pic).save(folder / f"{i:03d}.png")
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (80, 60))
+    for pic in pictures:
+        writer.write(cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+    writer.release()
+    model = _model()
+    for source, count in ((folder, 4), (video, 2)):
+        out = list(stream(model, source, mid_capacity=2, progress=False, outputs=("depth",), stride=2 if
+                          source == video else 1))
+        assert len(out) == count
+        assert out[0]["depth"].shape == (1, 392, 518)  # 80x60 -> width 518, height 388.5 -> 392
+
+
+def test_stream_rejects_unknown_outputs_and_mixed_sizes():
+    model = _model()
+    with pytest.raises(ValueError, match="outputs"):
+        next(stream(model, _frames(2), outputs=("normals",), progress=False))
+    mixed = [torch.rand(3, 28, 42), torch.rand(3, 42, 42)]
+    with pytest.raises(ValueError, match="one size"):
+        list(stream(model, mixed, progress=False, outputs=("pose_enc",)))
+    assert patched_handle(model) is None
