@@ -1,0 +1,68 @@
+"""`fvkv stream` end to end on a folder of images, with the protocol-faithful test model standing in."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import fvkv.integrations.streamvggt as adapter
+from fvkv.cli import main
+from fvkv.integrations.stream_cli import rotmat_to_quat_xyzw
+from tests.fake_streamvggt import FakeStreamVGGT
+
+
+@pytest.fixture
+def folder(tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "frames"
+    path.mkdir()
+    for i in range(6):
+        Image.fromarray(rng.uniform(0, 255, size=(30, 40, 3)).astype(np.uint8)).save(path / f"{i:02d}.png")
+    return path
+
+
+def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
+    torch.manual_seed(0)
+    monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: FakeStreamVGGT().eval())
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"stand-in")
+    out = tmp_path / "out"
+    assert main(["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(out), "--mid-capacity", "2",
+                 "--device", "cpu", "--cloud-every", "2", "--no-progress"]) == 0
+    assert len(list((out / "depth").glob("*.npy"))) == 6 and len(list((out / "conf").glob("*.npy"))) == 6
+    assert np.load(out / "depth" / "000005.npy").shape == (392, 518)
+    lines = (out / "poses_tum.txt").read_text().splitlines()
+    assert len(lines) == 6 and all(len(line.split()) == 8 for line in lines)
+    q = np.array([[float(x) for x in line.split()[4:]] for line in lines])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    assert (out / "points.ply").read_bytes().startswith(b"ply")
+    log = json.loads((out / "log.json").read_text())
+    assert log["frames"] == 6 and len(log["per_frame"]) == 6
+    assert len({r["cache_bytes"] for r in log["per_frame"]}) == 1
+
+
+def test_stream_cli_names_what_is_missing(tmp_path, folder, monkeypatch):
+    with pytest.raises(SystemExit, match="checkpoint not found"):
+        main(["stream", str(folder), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")])
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"x")
+    monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
+    with pytest.raises(SystemExit, match="StreamVGGT is not installed"):
+        main(["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--device", "cpu"])
+
+
+def test_rotmat_to_quat_round_trip():
+    from fvkv.eval.pose import quat_to_rotmat
+
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(20, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    R = np.stack([quat_to_rotmat(x) for x in q])
+    np.testing.assert_allclose(rotmat_to_quat_xyzw(R), q, atol=1e-9)
