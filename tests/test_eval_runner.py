@@ -382,11 +382,18 @@ def test_cli_depth_with_a_stand_in_predictor(tmp_path, capsys):
     assert float(seq_rows[0]["scale"]) == pytest.approx(0.5, rel=1e-5)
 
 
-def test_cli_requires_a_model(tmp_path):
+def test_cli_requires_a_model_and_names_missing_data(tmp_path):
     from fvkv.cli import main
 
     with pytest.raises(SystemExit, match="--checkpoint"):
         main(["eval", "pose", "--data", str(tmp_path)])
+    stand_in = ["--predictor", "tests.test_eval_runner:red_depth_predictor"]
+    with pytest.raises(SystemExit, match="rgbd_dataset_freiburg3_sitting_static"):
+        main(["eval", "pose", "--data", str(tmp_path), *stand_in])
+    with pytest.raises(SystemExit, match=r"7scenes.*neural_rgbd"):
+        main(["eval", "recon", "--data", str(tmp_path), *stand_in])
+    with pytest.raises(SystemExit, match=r"data directory .*absent"):
+        main(["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in])
 
 
 def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
@@ -429,3 +436,22 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
         assert "0.0387" in md                                 # paper, TUM ATE at M=12
     # GT poses through bf16 (8 mantissa bits, positions ~1 m): the ATE stays at bf16's resolution.
     assert float(read_csv(tmp_path / "summary.csv")[0]["value"]) < 0.01
+
+
+def test_missing_extras_name_the_eval_extra(monkeypatch):
+    from fvkv.eval._util import require_cv2, require_open3d
+
+    monkeypatch.setitem(sys.modules, "open3d", None)      # makes `import open3d` raise ImportError
+    monkeypatch.setitem(sys.modules, "cv2", None)
+    with pytest.raises(ImportError, match=r"open3d.*fvkv\[eval\]"):
+        require_open3d()
+    with pytest.raises(ImportError, match=r"opencv.*fvkv\[eval\]"):
+        require_cv2()
+
+
+def test_importing_the_cli_module_stays_light():
+    import subprocess
+
+    code = ("import sys, fvkv.eval.cli; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
+            " assert not heavy, heavy")
+    subprocess.run([sys.executable, "-c", code], check=True)

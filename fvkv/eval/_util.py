@@ -11,7 +11,7 @@ def require_open3d():
     """Import and return ``open3d``, or raise an ImportError that names the ``fvkv[eval]`` extra."""
     try:
         import open3d
-    except ImportError as err:  # pragma: no cover - depends on the environment
+    except ImportError as err:
         raise ImportError(f"this evaluation step needs open3d; {_EXTRA_HINT}") from err
     return open3d
 
@@ -20,7 +20,7 @@ def require_cv2():
     """Import and return ``cv2`` (opencv), or raise an ImportError that names the ``fvkv[eval]`` extra."""
     try:
         import cv2
-    except ImportError as err:  # pragma: no cover - depends on the environment
+    except ImportError as err:
         raise ImportError(f"this evaluation step needs opencv (cv2); {_EXTRA_HINT}") from err
     return cv2
 

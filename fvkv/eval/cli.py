@@ -151,12 +151,17 @@ def run_cli(args) -> int:
     if (args.checkpoint is None) == (args.predictor is None):
         raise SystemExit("fvkv eval: give exactly one of --checkpoint PATH or --predictor MODULE:NAME")
     options = options_from_args(args)
-    roots = resolve_roots(args.data, task, args.dataset)
-    if args.sequences and len(roots) != 1:
-        raise SystemExit(f"fvkv eval: --sequences needs a single --dataset (found {', '.join(roots)})")
-    datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start, stride=args.stride,
-                                   max_frames=args.max_frames, **options.reader_options(name))
-                for name, root in roots.items()}
+    try:
+        # Missing or malformed dataset files are the user's to fix: say which, without a traceback.
+        roots = resolve_roots(args.data, task, args.dataset)
+        if args.sequences and len(roots) != 1:
+            raise ValueError(f"--sequences needs a single --dataset (found {', '.join(roots)})")
+        datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start,
+                                       stride=args.stride, max_frames=args.max_frames,
+                                       **options.reader_options(name))
+                    for name, root in roots.items()}
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"fvkv eval {task}: {err}") from err
     cache_options = cache_options_from_args(args)
     if args.predictor is not None:
         predictor = load_callable(args.predictor)
