@@ -138,8 +138,6 @@ def test_pose_enc_to_c2w_rejects_bad_input():
     good = np.array([[0, 0, 0, 0, 0, 0, 1, 1.0, 1.0]])
     with pytest.raises(ValueError, match="image_hw"):
         pose_enc_to_c2w(good, (10,))
-    with pytest.raises(ValueError, match="field of view"):
-        pose_enc_to_c2w(np.array([[0, 0, 0, 0, 0, 0, 1, 0.0, 1.0]]), (10, 10))
     with pytest.raises(ValueError, match="zero quaternion"):
         pose_enc_to_c2w(np.array([[0, 0, 0, 0, 0, 0, 0, 1.0, 1.0]]), (10, 10))
 

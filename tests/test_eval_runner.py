@@ -403,7 +403,8 @@ def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
         calls.append(("load", str(checkpoint), str(device)))
         return "model"
 
-    def stream(model, frames, outputs=(), progress=True, **cache_options):
+    def stream(model, frames, *, outputs=(), progress=True, **cache_options):
+        assert all(f.device.type == "cpu" and tuple(f.shape) == (3, 392, 518) for f in frames)
         calls.append(("stream", model, tuple(outputs), progress, cache_options))
         for out in oracle(frames):
             yield {k: v.to(torch.bfloat16) for k, v in out.items()}
@@ -414,7 +415,9 @@ def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
 
 @pytest.mark.parametrize("extra, label, cache", [
     (["--mid-capacity", "12", "--anchors", "2"], "fvkv M=12 num_anchors=2", {"mid_capacity": 12, "num_anchors": 2}),
-    (["--unbounded"], "StreamVGGT (unbounded)", {"mid_capacity": None}),
+    # Unbounded: M = the sequence's length (6 frames), so nothing is ever evicted.
+    (["--unbounded"], "StreamVGGT (unbounded)", {"mid_capacity": 6}),
+    (["--cuda-graph"], "fvkv M=16", {"mid_capacity": 16, "cuda_graph": True}),
 ])
 def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path, monkeypatch, extra, label, cache):
     from fvkv.cli import main
@@ -430,8 +433,10 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
     assert calls[1] == ("stream", "model", ("pose_enc",), False, cache)
     md = (tmp_path / "summary.md").read_text()
     assert label in md
-    if cache["mid_capacity"] is None:
+    if "--unbounded" in extra:
         assert "no numbers for an unbounded run" in md
+    elif "--cuda-graph" in extra:
+        assert "0.0386" in md                                 # paper, TUM ATE at M=16
     else:
         assert "0.0387" in md                                 # paper, TUM ATE at M=12
     # GT poses through bf16 (8 mantissa bits, positions ~1 m): the ATE stays at bf16's resolution.
@@ -455,3 +460,29 @@ def test_importing_the_cli_module_stays_light():
     code = ("import sys, fvkv.eval.cli; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
             " assert not heavy, heavy")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_real_stream_with_the_test_model_unbounded_equals_unpatched(tum_data, tmp_path, monkeypatch):
+    """The real ``stream()`` of the adapter, with its protocol-faithful test model standing in for StreamVGGT."""
+    import fvkv.integrations.streamvggt as adapter
+    from fvkv.cli import main
+    from fvkv.eval.pose import ate, pose_enc_to_c2w
+    from tests.fake_streamvggt import FakeStreamVGGT
+
+    root, _, datasets = tum_data
+    torch.manual_seed(0)
+    model = FakeStreamVGGT().eval()
+    monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: model)
+    seq = next(s for s in datasets["tum"] if s.name == "sitting_xyz")
+    frames, gt = load_inputs(seq, EvalOptions(task="pose"))
+    with torch.no_grad():
+        poses = torch.cat([r["camera_pose"] for r in model.inference([{"img": f[None]} for f in frames])])
+    unpatched = ate(pose_enc_to_c2w(poses, (392, 518))[0], gt["c2w"])
+
+    scores = {}
+    for name, extra in (("unbounded", ["--unbounded"]), ("m2", ["--mid-capacity", "2"])):
+        assert main(["eval", "pose", "--data", str(root), "--sequences", "sitting_xyz", "--checkpoint", "w.pt",
+                     "--device", "cpu", "--out", str(tmp_path / name), "--no-progress", *extra]) == 0
+        scores[name] = float(read_csv(tmp_path / name / "sequences.csv")[0]["ate"])
+    assert scores["unbounded"] == pytest.approx(unpatched, rel=1e-6)
+    assert scores["m2"] != scores["unbounded"]                 # M = 2 < 6 frames: the cache evicted

@@ -56,7 +56,9 @@ def _common(parser: argparse.ArgumentParser, task: str) -> None:
     model.add_argument("--policy", choices=("kcenter", "fifo", "random", "temporal"),
                        help="eviction policy (default: the cache's default, kcenter)")
     model.add_argument("--unbounded", action="store_true",
-                       help="run unpatched StreamVGGT with its full KV cache (short sequences only)")
+                       help="no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
+                            "cache (short sequences only)")
+    model.add_argument("--cuda-graph", action="store_true", help="replay the frame step as a CUDA graph")
 
     out = parser.add_argument_group("output")
     out.add_argument("--out", metavar="DIR", help=f"result folder (default: fvkv_eval/{task})")
@@ -131,7 +133,7 @@ def options_from_args(args):
 
 
 def cache_options_from_args(args) -> dict:
-    """Options for ``stream(..., **cache_options)``: ``{"mid_capacity": None}`` means unpatched."""
+    """Options for ``stream(..., **cache_options)``; ``{"mid_capacity": None}`` means unbounded (M = length)."""
     if args.unbounded:
         return {"mid_capacity": None}
     options = {"mid_capacity": args.mid_capacity}
@@ -168,7 +170,8 @@ def run_cli(args) -> int:
         label = args.label or args.predictor
     else:
         predictor = streamvggt_predictor(args.checkpoint, device=args.device, outputs=options.outputs(),
-                                         cache_options=cache_options)
+                                         cache_options=cache_options,
+                                         stream_options={"cuda_graph": True} if args.cuda_graph else None)
         if args.unbounded:
             label = args.label or "StreamVGGT (unbounded)"
         else:

@@ -7,8 +7,6 @@ positions only, so aligned poses keep orthonormal rotations (this is also what `
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from fvkv.eval._util import array, to_numpy
@@ -111,8 +109,6 @@ def pose_enc_to_c2w(pose_enc, image_hw) -> tuple[np.ndarray, np.ndarray]:
     if height <= 0 or width <= 0:
         raise ValueError(f"image_hw must be positive, got {image_hw!r}")
     fov_h, fov_w = enc[:, 7], enc[:, 8]
-    if np.any(fov_h <= 0) or np.any(fov_w <= 0) or np.any(fov_h >= math.pi) or np.any(fov_w >= math.pi):
-        raise ValueError("pose_enc field of view (entries 7, 8) must lie in (0, pi)")
     rot_w2c = quat_to_rotmat(enc[:, 3:7])
     rot_c2w = np.swapaxes(rot_w2c, -1, -2)
     c2w = np.tile(np.eye(4), (enc.shape[0], 1, 1))

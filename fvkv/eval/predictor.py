@@ -10,13 +10,14 @@ import importlib
 
 
 def streamvggt_predictor(checkpoint, *, device=None, outputs=("depth", "depth_conf", "world_points", "pose_enc"),
-                         cache_options: dict | None = None):
+                         cache_options: dict | None = None, stream_options: dict | None = None):
     """A predictor ``frames -> iterator of per-frame dicts`` backed by StreamVGGT.
 
     The model is loaded once with ``load_streamvggt(checkpoint, device)``; every call streams one
-    sequence with ``stream(model, frames, outputs=outputs, progress=False, **cache_options)`` under
-    ``torch.inference_mode()`` and hands each frame's outputs back as float32 CPU tensors, so that a long
-    sequence does not accumulate predictions in GPU memory.
+    sequence with ``stream(model, frames, outputs=outputs, progress=False, **stream_options,
+    **cache_options)`` (which patches the model for that sequence and reverts it afterwards) and hands
+    each frame's outputs back as float32 CPU tensors, so that a long sequence does not accumulate
+    predictions in GPU memory. ``stream`` moves each frame to the model's device itself.
 
     Parameters
     ----------
@@ -26,8 +27,11 @@ def streamvggt_predictor(checkpoint, *, device=None, outputs=("depth", "depth_co
     outputs : tuple of str
         Prediction keys to request.
     cache_options : dict, optional
-        Passed through to ``stream`` (``mid_capacity``, ``num_anchors``, ...). ``mid_capacity=None`` asks
-        for the unpatched model (unbounded KV cache).
+        :class:`fvkv.FrameKVConfig` options for ``stream`` (``mid_capacity``, ``num_anchors``, ...).
+        ``mid_capacity=None`` means unbounded: each sequence runs with ``mid_capacity`` = its length, so
+        no frame is ever evicted, which the adapter guarantees equals the unpatched model.
+    stream_options : dict, optional
+        Other ``stream`` keywords, e.g. ``cuda_graph=True``.
     """
     import os
 
@@ -43,20 +47,15 @@ def streamvggt_predictor(checkpoint, *, device=None, outputs=("depth", "depth_co
         torch.cuda.set_device(device)
     model = load_streamvggt(checkpoint, device)
     options = dict(cache_options or {})
+    extra = dict(stream_options or {})
     keys = tuple(outputs)
 
     def predictor(frames):
-        frames = [frame.to(device, non_blocking=True) for frame in frames]
-        iterator = iter(stream(model, frames, outputs=keys, progress=False, **options))
-        while True:
-            # inference_mode around each step: the generator's body runs while next() is called.
-            with torch.inference_mode():
-                try:
-                    out = next(iterator)
-                except StopIteration:
-                    return
-                out = {key: out[key].detach().float().cpu() for key in keys if key in out}
-            yield out
+        per_sequence = dict(options)
+        if "mid_capacity" in per_sequence and per_sequence["mid_capacity"] is None:
+            per_sequence["mid_capacity"] = max(1, len(frames))
+        for out in stream(model, frames, outputs=keys, progress=False, **extra, **per_sequence):
+            yield {key: out[key].detach().float().cpu() for key in keys if key in out}
 
     return predictor
 
