@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -182,7 +183,8 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         summaries = {name: dataset_summary(options.task, [r for r in rows if r["dataset"] == name])
                      for name in datasets if any(r["dataset"] == name for r in rows)}
         info = {"task": options.task, "label": label, "mid_capacity": mid_capacity, "world_size": world,
-                "options": options.as_dict(), "variants": variants, **(run_info or {})}
+                "options": options.as_dict(), "variants": variants, "environment": _environment(),
+                **(run_info or {})}
         write_outputs(Path(out_dir), options.task, list(summaries), rows, logs, summaries, info)
         return {"datasets": summaries, "sequences": rows, "log": logs}
     finally:
@@ -224,6 +226,24 @@ def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], 
     print(summary_md, flush=True)
     print(f"[fvkv eval {task}] wrote {out_dir}/summary.md, summary.csv, sequences.md, sequences.csv, log.csv, "
           "config.json", flush=True)
+
+
+def _environment() -> dict:
+    """Versions, date and accelerator of this run, recorded in ``config.json``."""
+    import datetime
+    import platform
+
+    import torch
+
+    import fvkv
+
+    env = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+           "python": platform.python_version(), "torch": torch.__version__, "fvkv": fvkv.__version__,
+           "numpy": np.__version__, "gpu": torch.cuda.get_device_name() if torch.cuda.is_initialized() else None}
+    for name in ("open3d", "cv2"):
+        module = sys.modules.get(name)
+        env[name] = getattr(module, "__version__", None)
+    return env
 
 
 def _json_default(value):
