@@ -14,6 +14,7 @@ _EXPORTS = {
     "FrameKVCache": "fvkv.cache",
     "FrameKVConfig": "fvkv.config",
     "FrameStats": "fvkv.config",
+    "TokenKVCache": "fvkv.token_cache",
 }
 
 __all__ = [*_EXPORTS, "__version__"]

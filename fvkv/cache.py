@@ -16,10 +16,9 @@ from __future__ import annotations
 
 import torch
 
-from fvkv import _validate as check
 from fvkv import ops
-from fvkv.anchors import AnchorTier, validate_stats
-from fvkv.backend import resolve_backend
+from fvkv._pooled import PooledKVCache
+from fvkv.anchors import AnchorTier
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.policies import Candidates, make_policy
 from fvkv.reference import masked_argbest
@@ -30,7 +29,7 @@ EMPTY, FIRST, ANCHOR, MID = 0, 1, 2, 3
 _STATE_KEYS = ("k_pool", "v_pool", "proto", "dist", "slot_frame", "slot_tier", "write_slot", "step")
 
 
-class FrameKVCache:
+class FrameKVCache(PooledKVCache):
     """Bounded frame-level KV cache for the global-attention layers of a streaming transformer.
 
     Parameters
@@ -46,12 +45,9 @@ class FrameKVCache:
     """
 
     def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
-        if not isinstance(cfg, FrameKVConfig):
-            raise TypeError(f"cfg must be a FrameKVConfig, got {type(cfg).__name__}")
+        super().__init__(cfg, device)
         if cfg.policy == "token_diversity":
-            raise ValueError("policy='token_diversity' is token-level storage: use fvkv.TokenKVCache")
-        self.cfg = cfg
-        self.backend = resolve_backend(cfg.backend, device)
+            raise ValueError("policy='token_diversity' is token-level storage: use fvkv.token_cache.TokenKVCache")
         L, B, H, P = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.num_slots
         N, D = cfg.tokens_per_frame, cfg.head_dim
         self.k_pool = torch.zeros(L, B, H, P, N, D, dtype=cfg.dtype, device=device)
@@ -73,67 +69,9 @@ class FrameKVCache:
         self._rows = torch.arange(B, **i64)
         self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
-        self._frames_seen = 0
-        self._full = False
-        self._updated = [False] * L
-
-    # ------------------------------------------------------------------ container protocol
-    def __len__(self) -> int:
-        """Number of layers."""
-        return self.cfg.num_layers
-
-    def __iter__(self):
-        """``(keys, values)`` views ``[B, H, P*N, D]`` of every layer."""
-        return iter(zip(self._k_views, self._v_views))
-
-    @property
-    def frames_seen(self) -> int:
-        """Frames ended so far (host count; a replayed CUDA graph advances only the device counter)."""
-        return self._frames_seen
-
-    @property
-    def is_full(self) -> bool:
-        """Whether every slot holds a frame at the next ``update`` (then ``attn_mask()`` is None)."""
-        return self._full
-
-    def replayed(self, frames: int = 1) -> None:
-        """Advance the host-side frame count after ``frames`` replays of a captured frame step.
-
-        A CUDA graph replays the device work of ``update`` and ``end_frame`` but not their Python
-        bookkeeping; the device state (selections, counters) is already right.
-        """
-        if not self._full:
-            raise RuntimeError("replayed() is for frame steps captured once the pool is full")
-        self._frames_seen += frames
-
-    def nbytes(self) -> int:
-        """Bytes of the preallocated K/V pools (constant for the stream)."""
-        return self.k_pool.nbytes + self.v_pool.nbytes
 
     # ------------------------------------------------------------------ hot path
-    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
-        """Store frame t's keys and values of one layer; return the layer's whole K/V.
-
-        Parameters
-        ----------
-        key_states, value_states : Tensor[B, H, N, D]
-            The new frame's (post-norm, post-RoPE) keys and its values, in ``cfg.dtype``.
-        layer_idx : int
-            In ``[0, num_layers)``; each layer once per frame.
-
-        Returns
-        -------
-        keys, values : Tensor[B, H, P*N, D]
-            Views of the layer's pool: every retained frame exactly once plus this frame. Slots
-            that hold no frame yet are masked by :meth:`attn_mask`.
-        """
-        self._check_update(key_states, value_states, layer_idx)
-        if self._check_finite_now():
-            for name, value in (("key_states", key_states), ("value_states", value_states)):
-                if not bool(torch.isfinite(value).all()):
-                    raise ValueError(f"{name} of layer {layer_idx} contains NaN or inf")
-        if not self._full and not any(self._updated):
-            self._refresh_mask()
+    def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         slots = self.write_slot[layer_idx]
         if self.backend == "triton":
             from fvkv.kernels.paged import write_frame
@@ -142,38 +80,6 @@ class FrameKVCache:
         else:
             self.k_pool[layer_idx][self._rows, :, slots] = key_states
             self.v_pool[layer_idx][self._rows, :, slots] = value_states
-        self._updated[layer_idx] = True
-        return self._k_views[layer_idx], self._v_views[layer_idx]
-
-    def attn_mask(self) -> torch.Tensor | None:
-        """Mask for the K/V the last ``update`` returned: None once every slot holds a frame.
-
-        Returns
-        -------
-        None or BoolTensor[B, 1, 1, P*N]
-            True where attention may look (an SDPA boolean mask).
-        """
-        return None if self._full else self._mask
-
-    def end_frame(self, stats: FrameStats | None = None) -> None:
-        """Close frame t for every layer: promotion, then selection; free one slot per group.
-
-        Parameters
-        ----------
-        stats : FrameStats or None
-            What the anchor tier needs about this frame (ignored for promotion when None).
-        """
-        missing = [l for l, done in enumerate(self._updated) if not done]
-        if missing:
-            raise RuntimeError(f"end_frame called before update of layers {missing} for frame "
-                               f"{self._frames_seen}")
-        if stats is not None:
-            validate_stats(stats, self.cfg.batch_size, self.device)
-        self._select(stats)
-        self._frames_seen += 1
-        self._updated = [False] * self.cfg.num_layers
-        if not self._full:
-            self._full = self._pool_full()
 
     # ------------------------------------------------------------------ selection
     def _select(self, stats: FrameStats | None) -> None:
@@ -247,27 +153,6 @@ class FrameKVCache:
         B, P, N = self.cfg.batch_size, self.cfg.num_slots, self.cfg.tokens_per_frame
         self._mask.view(B, P, N).copy_(occupied[:, :, None].expand(B, P, N))
 
-    # ------------------------------------------------------------------ validation
-    def _check_update(self, key_states, value_states, layer_idx) -> None:
-        cfg = self.cfg
-        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int):
-            raise TypeError(f"layer_idx must be an int, got {type(layer_idx).__name__}")
-        if not 0 <= layer_idx < cfg.num_layers:
-            raise ValueError(f"layer_idx must be in [0, {cfg.num_layers}), got {layer_idx}")
-        expected = [cfg.batch_size, cfg.num_heads, cfg.tokens_per_frame, cfg.head_dim]
-        for name, value in (("key_states", key_states), ("value_states", value_states)):
-            check.tensor(name, value, ndim=4, dtypes=(cfg.dtype,), device=self.device)
-            check.shape(name, value, expected)
-        if self._updated[layer_idx]:
-            raise RuntimeError(f"update called twice for layer {layer_idx} in frame {self._frames_seen}; "
-                               "call end_frame() first")
-
-    def _check_finite_now(self) -> bool:
-        mode = self.cfg.check_finite
-        if mode == "auto":
-            return self.device.type == "cpu" or not self._full
-        return mode == "always"
-
     # ------------------------------------------------------------------ inspection
     def frame_ids(self, layer_idx: int) -> torch.Tensor:
         """Stream indices of the frames layer ``layer_idx`` retains (sorted; a host sync).
@@ -277,15 +162,8 @@ class FrameKVCache:
         LongTensor[B, n]
             n = the largest count over streams; streams that retain fewer are padded with -1 at the end.
         """
-        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int) or \
-                not 0 <= layer_idx < self.cfg.num_layers:
-            raise ValueError(f"layer_idx must be an int in [0, {self.cfg.num_layers}), got {layer_idx!r}")
-        frames = self.slot_frame[layer_idx]
-        big = torch.iinfo(torch.long).max
-        ordered = torch.where(frames >= 0, frames, big).sort(dim=1).values
-        n = int((frames >= 0).sum(dim=1).max())
-        ordered = ordered[:, :n]
-        return torch.where(ordered == big, -1, ordered)
+        self._check_layer(layer_idx)
+        return self._sorted_ids(self.slot_frame[layer_idx])
 
     def tiers(self, layer_idx: int) -> dict[str, torch.Tensor]:
         """Frames of each tier of one layer: ``{"first", "anchors", "mid"}`` -> list of LongTensor per stream."""
@@ -301,8 +179,7 @@ class FrameKVCache:
         tensors.update(self.anchors.tensors())
         return tensors
 
-    def reset(self) -> None:
-        """Start a new stream: every slot empty, counters at zero (the pool is kept, not reallocated)."""
+    def _clear(self) -> None:
         self.k_pool.zero_()
         self.v_pool.zero_()
         self.proto.zero_()
@@ -313,45 +190,3 @@ class FrameKVCache:
         self.step.zero_()
         self.anchors.reset()
         self._mask.zero_()
-        self._frames_seen = 0
-        self._full = False
-        self._updated = [False] * self.cfg.num_layers
-
-    def state_dict(self) -> dict:
-        """A snapshot (copies, not references) of the whole stream state.
-
-        Returns
-        -------
-        dict
-            ``config`` (plain fields), ``frames_seen``, ``full``, ``updated`` (layers already
-            updated in the current frame) and every state tensor.
-        """
-        sd = {"config": self.cfg.to_dict(), "frames_seen": self._frames_seen, "full": self._full,
-              "updated": list(self._updated)}
-        sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
-        return sd
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        """Resume a stream from :meth:`state_dict` (copied in place: views and graphs stay valid)."""
-        if not isinstance(state_dict, dict) or "config" not in state_dict:
-            raise ValueError("state_dict must be a dict made by FrameKVCache.state_dict()")
-        ignore = ("backend", "check_finite")
-        mine = {k: v for k, v in self.cfg.to_dict().items() if k not in ignore}
-        theirs = {k: v for k, v in state_dict["config"].items() if k not in ignore}
-        if mine != theirs:
-            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
-            raise ValueError(f"state_dict was made with another configuration (differs in {diff})")
-        updated = state_dict.get("updated", [])
-        if len(updated) != self.cfg.num_layers:
-            raise ValueError(f"state_dict['updated'] must list {self.cfg.num_layers} layers, got {len(updated)}")
-        tensors = self._state_tensors()
-        for name, target in tensors.items():
-            value = state_dict.get(name)
-            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
-                raise ValueError(f"state_dict[{name!r}] must be a {target.dtype} tensor of shape "
-                                 f"{list(target.shape)}")
-        for name, target in tensors.items():
-            target.copy_(state_dict[name])
-        self._frames_seen = int(state_dict["frames_seen"])
-        self._full = bool(state_dict["full"])
-        self._updated = [bool(u) for u in updated]

@@ -106,7 +106,7 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
     Yields
     ------
     dict
-        ``{"frame": i, <output>: tensor on the model's device, ...}``.
+        ``{"frame": i, "cache_bytes": K/V pool bytes (int), <output>: tensor on the model's device, ...}``.
 
     Notes
     -----
@@ -153,6 +153,6 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
                                  f"{[3, *step.image_hw]}: every frame of a stream must have one size")
             result = runner(image)
             bar.update(1)
-            yield {"frame": i, **{name: result[name] for name in outputs}}
+            yield {"frame": i, "cache_bytes": handle.cache.nbytes(), **{name: result[name] for name in outputs}}
     bar.close()
 

@@ -1,0 +1,227 @@
+"""The protocol shared by fvkv's caches: validation, frame bookkeeping and state, around a static pool.
+
+A subclass owns the pool layout and the selection: ``_write`` stores one layer's new frame,
+``_select`` runs at ``end_frame``, ``_refresh_mask`` describes which slots hold something while the
+pool fills, ``_pool_full`` says when it is full, ``_state_tensors`` lists what a state dict holds and
+``_clear`` empties it. Everything else (argument checks that leave the cache untouched, the
+update-once-per-layer rule, state dicts, reset) is here, once.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from fvkv import _validate as check
+from fvkv.anchors import validate_stats
+from fvkv.backend import resolve_backend
+from fvkv.config import FrameKVConfig, FrameStats
+
+
+class PooledKVCache:
+    """Base of :class:`fvkv.FrameKVCache` and :class:`fvkv.token_cache.TokenKVCache`."""
+
+    def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
+        if not isinstance(cfg, FrameKVConfig):
+            raise TypeError(f"cfg must be a FrameKVConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.backend = resolve_backend(cfg.backend, device)
+        self._frames_seen = 0
+        self._full = False
+        self._updated = [False] * cfg.num_layers
+        # Subclasses allocate k_pool, v_pool, _k_views, _v_views, _mask and set self.device.
+
+    # ------------------------------------------------------------------ container protocol
+    def __len__(self) -> int:
+        """Number of layers."""
+        return self.cfg.num_layers
+
+    def __iter__(self):
+        """``(keys, values)`` views of every layer's pool."""
+        return iter(zip(self._k_views, self._v_views))
+
+    @property
+    def frames_seen(self) -> int:
+        """Frames ended so far (host count; a replayed CUDA graph advances only the device counter)."""
+        return self._frames_seen
+
+    @property
+    def is_full(self) -> bool:
+        """Whether every slot holds something at the next ``update`` (then ``attn_mask()`` is None)."""
+        return self._full
+
+    def replayed(self, frames: int = 1) -> None:
+        """Advance the host-side frame count after ``frames`` replays of a captured frame step.
+
+        A CUDA graph replays the device work of ``update`` and ``end_frame`` but not their Python
+        bookkeeping; the device state (selections, counters) is already right.
+        """
+        if not self._full:
+            raise RuntimeError("replayed() is for frame steps captured once the pool is full")
+        self._frames_seen += frames
+
+    def nbytes(self) -> int:
+        """Bytes of the preallocated K/V pools (constant for the stream)."""
+        return self.k_pool.nbytes + self.v_pool.nbytes
+
+    # ------------------------------------------------------------------ hot path
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int):
+        """Store frame t's keys and values of one layer; return the layer's whole K/V.
+
+        Parameters
+        ----------
+        key_states, value_states : Tensor[B, H, N, D]
+            The new frame's (post-norm, post-RoPE) keys and its values, in ``cfg.dtype``.
+        layer_idx : int
+            In ``[0, num_layers)``; each layer once per frame.
+
+        Returns
+        -------
+        keys, values : Tensor[B, H, T, D]
+            Views of the layer's pool (T fixed for the stream): everything retained exactly once plus
+            this frame. Slots that hold nothing yet are masked by :meth:`attn_mask`.
+        """
+        self._check_update(key_states, value_states, layer_idx)
+        if self._check_finite_now():
+            for name, value in (("key_states", key_states), ("value_states", value_states)):
+                if not bool(torch.isfinite(value).all()):
+                    raise ValueError(f"{name} of layer {layer_idx} contains NaN or inf")
+        if not self._full and not any(self._updated):
+            self._refresh_mask()
+        self._write(layer_idx, key_states, value_states)
+        self._updated[layer_idx] = True
+        return self._k_views[layer_idx], self._v_views[layer_idx]
+
+    def attn_mask(self) -> torch.Tensor | None:
+        """Mask for the K/V the last ``update`` returned: None once every slot holds something.
+
+        Returns
+        -------
+        None or BoolTensor[B, 1, 1, T] (token mode with per-head selection: [B, H, 1, T])
+            True where attention may look (an SDPA boolean mask).
+        """
+        return None if self._full else self._mask
+
+    def end_frame(self, stats: FrameStats | None = None) -> None:
+        """Close frame t for every layer and free what the policy evicts.
+
+        Parameters
+        ----------
+        stats : FrameStats or None
+            What the anchor tier needs about this frame (None: not eligible for promotion).
+        """
+        missing = [l for l, done in enumerate(self._updated) if not done]
+        if missing:
+            raise RuntimeError(f"end_frame called before update of layers {missing} for frame "
+                               f"{self._frames_seen}")
+        if stats is not None:
+            validate_stats(stats, self.cfg.batch_size, self.device)
+        self._select(stats)
+        self._frames_seen += 1
+        self._updated = [False] * self.cfg.num_layers
+        if not self._full:
+            self._full = self._pool_full()
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
+        raise NotImplementedError
+
+    def _select(self, stats: FrameStats | None) -> None:
+        raise NotImplementedError
+
+    def _refresh_mask(self) -> None:
+        raise NotImplementedError
+
+    def _pool_full(self) -> bool:
+        raise NotImplementedError
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def _clear(self) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ validation
+    def _check_update(self, key_states, value_states, layer_idx) -> None:
+        cfg = self.cfg
+        self._check_layer(layer_idx)
+        expected = [cfg.batch_size, cfg.num_heads, cfg.tokens_per_frame, cfg.head_dim]
+        for name, value in (("key_states", key_states), ("value_states", value_states)):
+            check.tensor(name, value, ndim=4, dtypes=(cfg.dtype,), device=self.device)
+            check.shape(name, value, expected)
+        if self._updated[layer_idx]:
+            raise RuntimeError(f"update called twice for layer {layer_idx} in frame {self._frames_seen}; "
+                               "call end_frame() first")
+
+    def _check_layer(self, layer_idx) -> None:
+        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int):
+            raise TypeError(f"layer_idx must be an int, got {type(layer_idx).__name__}")
+        if not 0 <= layer_idx < self.cfg.num_layers:
+            raise ValueError(f"layer_idx must be in [0, {self.cfg.num_layers}), got {layer_idx}")
+
+    def _check_finite_now(self) -> bool:
+        mode = self.cfg.check_finite
+        if mode == "auto":
+            return self.device.type == "cpu" or not self._full
+        return mode == "always"
+
+    @staticmethod
+    def _sorted_ids(frames: torch.Tensor) -> torch.Tensor:
+        """Distinct non-negative ids of each row [B, ...] sorted, -1 padded to the longest row (a host sync)."""
+        frames = frames.flatten(1)
+        big = torch.iinfo(torch.long).max
+        ordered = torch.where(frames >= 0, frames, big).sort(dim=1).values
+        distinct = torch.cat([torch.ones_like(ordered[:, :1], dtype=torch.bool), ordered[:, 1:] != ordered[:, :-1]],
+                             dim=1) & (ordered != big)
+        n = int(distinct.sum(dim=1).max())
+        rows = [ordered[b][distinct[b]] for b in range(frames.shape[0])]
+        out = torch.full((frames.shape[0], n), -1, dtype=torch.long, device=frames.device)
+        for b, row in enumerate(rows):
+            out[b, :len(row)] = row
+        return out
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Start a new stream: everything empty, counters at zero (the pool is kept, not reallocated)."""
+        self._clear()
+        self._frames_seen = 0
+        self._full = False
+        self._updated = [False] * self.cfg.num_layers
+
+    def state_dict(self) -> dict:
+        """A snapshot (copies, not references) of the whole stream state.
+
+        Returns
+        -------
+        dict
+            ``config`` (plain fields), ``frames_seen``, ``full``, ``updated`` (layers already
+            updated in the current frame) and every state tensor.
+        """
+        sd = {"config": self.cfg.to_dict(), "frames_seen": self._frames_seen, "full": self._full,
+              "updated": list(self._updated)}
+        sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
+        return sd
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Resume a stream from :meth:`state_dict` (copied in place: views and graphs stay valid)."""
+        if not isinstance(state_dict, dict) or "config" not in state_dict:
+            raise ValueError(f"state_dict must be a dict made by {type(self).__name__}.state_dict()")
+        ignore = ("backend", "check_finite")
+        mine = {k: v for k, v in self.cfg.to_dict().items() if k not in ignore}
+        theirs = {k: v for k, v in state_dict["config"].items() if k not in ignore}
+        if mine != theirs:
+            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
+            raise ValueError(f"state_dict was made with another configuration (differs in {diff})")
+        updated = state_dict.get("updated", [])
+        if len(updated) != self.cfg.num_layers:
+            raise ValueError(f"state_dict['updated'] must list {self.cfg.num_layers} layers, got {len(updated)}")
+        tensors = self._state_tensors()
+        for name, target in tensors.items():
+            value = state_dict.get(name)
+            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
+                raise ValueError(f"state_dict[{name!r}] must be a {target.dtype} tensor of shape "
+                                 f"{list(target.shape)}")
+        for name, target in tensors.items():
+            target.copy_(state_dict[name])
+        self._frames_seen = int(state_dict["frames_seen"])
+        self._full = bool(state_dict["full"])
+        self._updated = [bool(u) for u in updated]
