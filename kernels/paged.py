@@ -1,0 +1,271 @@
+"""Block copies of the cache pool in Triton: paged gather, paged write, and the fused per-layer frame write.
+
+All three are bandwidth-bound copies of "blocks" (a frame's K or V) that share one tile helper,
+:func:`_copy_tile`. On the host, a block's dimensions are collapsed as far as every tensor involved
+allows, down to ``[R0, R1, W]``: ``R0 * R1`` rows of ``W`` elements with the innermost stride usually 1.
+Each program moves one tile of about 16 KiB, so loads and stores are 16-byte vectors when the strides
+allow, and a 1-D grid over (block, tile) spreads a copy over every SM. Elements are copied as raw bits
+(an integer view of the same width), so any dtype round-trips exactly, NaN payloads included.
+"""
+
+import torch
+import triton
+import triton.language as tl
+
+from fvkv.kernels._launch import (
+    INDEX_DTYPES,
+    as_bits,
+    block_geometry,
+    check_same_device,
+    check_tensor,
+    copy_tiles,
+    device_guard,
+    require,
+)
+
+
+@triton.jit
+def _copy_tile(
+    src, dst, tile, R, R1, W, tiles_w,
+    ss0, ss1, ssw, sd0, sd1, sdw,
+    load_ok, store_ok,
+    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+):
+    # Copies tile number `tile` of a block of R = R0 * R1 rows of W elements from src to dst (both
+    # already offset to the block). Rows that load_ok rules out are stored as zeros; store_ok=False
+    # stores nothing. Both are scalars, so the masks stay uniform along W and the accesses vectorise.
+    tr = tile // tiles_w
+    tw = tile % tiles_w
+    r = tr * BLOCK_R + tl.arange(0, BLOCK_R)
+    w = tw * BLOCK_W + tl.arange(0, BLOCK_W)
+    r0 = (r // R1).to(tl.int64)
+    r1 = (r % R1).to(tl.int64)
+    mask = (r < R)[:, None] & (w < W)[None, :]
+    x = tl.load(src + (r0 * ss0 + r1 * ss1)[:, None] + w[None, :] * ssw, mask=mask & load_ok, other=0)
+    tl.store(dst + (r0 * sd0 + r1 * sd1)[:, None] + w[None, :] * sdw, x, mask=mask & store_ok)
+
+
+@triton.jit
+def _paged_gather_kernel(
+    pool, table, out, S, n, t_g, t_n, s_blk, o_blk, tiles, R, R1, W, tiles_w,
+    ss0, ss1, ssw, sd0, sd1, sdw,
+    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+):
+    pid = tl.program_id(0)
+    entry = pid // tiles  # g * n + j
+    tile = pid % tiles
+    g = entry // n
+    j = entry % n
+    blk = tl.load(table + g.to(tl.int64) * t_g + j.to(tl.int64) * t_n).to(tl.int64)
+    present = (blk >= 0) & (blk < S)  # -1 (and anything out of range) gathers a zero block
+    src = pool + tl.where(present, blk, 0) * s_blk
+    dst = out + entry.to(tl.int64) * o_blk
+    _copy_tile(src, dst, tile, R, R1, W, tiles_w, ss0, ss1, ssw, sd0, sd1, sdw, present, True,
+               BLOCK_R, BLOCK_W)
+
+
+@triton.jit
+def _paged_write_kernel(
+    pool, table, src, S, n, t_g, t_n, s_blk, x_g, x_n, tiles, R, R1, W, tiles_w,
+    ss0, ss1, ssw, sd0, sd1, sdw,
+    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+):
+    pid = tl.program_id(0)
+    entry = pid // tiles
+    tile = pid % tiles
+    g = (entry // n).to(tl.int64)
+    j = (entry % n).to(tl.int64)
+    blk = tl.load(table + g * t_g + j * t_n).to(tl.int64)
+    inside = (blk >= 0) & (blk < S)  # an out-of-range slot writes nothing rather than corrupt memory
+    dst = pool + tl.where(inside, blk, 0) * s_blk
+    _copy_tile(src + g * x_g + j * x_n, dst, tile, R, R1, W, tiles_w, ss0, ss1, ssw, sd0, sd1, sdw,
+               True, inside, BLOCK_R, BLOCK_W)
+
+
+@triton.jit
+def _write_frame_kernel(
+    kpool, vpool, slots, k_new, v_new, B, P, t_b, tiles, R, R1, W, tiles_w,
+    kp_b, kp_p, vp_b, vp_p, kn_b, vn_b,
+    ks0, ks1, ksw, kd0, kd1, kdw, vs0, vs1, vsw, vd0, vd1, vdw,
+    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+):
+    # Program pid copies one tile of K (first half of the grid) or V (second half) of stream b.
+    pid = tl.program_id(0)
+    per_tensor = B * tiles
+    is_v = pid >= per_tensor
+    rest = pid % per_tensor
+    b = (rest // tiles).to(tl.int64)
+    tile = rest % tiles
+    slot = tl.load(slots + b * t_b).to(tl.int64)
+    inside = (slot >= 0) & (slot < P)
+    slot = tl.where(inside, slot, 0)
+    # Two inlined copies instead of selecting pointers and strides with tl.where: the strides stay
+    # kernel arguments, so a unit inner stride is specialised and the accesses vectorise.
+    if is_v:
+        _copy_tile(v_new + b * vn_b, vpool + b * vp_b + slot * vp_p, tile, R, R1, W, tiles_w,
+                   vs0, vs1, vsw, vd0, vd1, vdw, True, inside, BLOCK_R, BLOCK_W)
+    else:
+        _copy_tile(k_new + b * kn_b, kpool + b * kp_b + slot * kp_p, tile, R, R1, W, tiles_w,
+                   ks0, ks1, ksw, kd0, kd1, kdw, True, inside, BLOCK_R, BLOCK_W)
+
+
+def _check_table(table: torch.Tensor) -> None:
+    check_tensor("table", table, ndim=2, dtypes=INDEX_DTYPES)
+
+
+@torch.library.custom_op("fvkv::paged_gather", mutates_args=())
+def _paged_gather_op(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    G, n = table.shape
+    block = tuple(pool.shape[1:])
+    out = torch.empty((G, n, *block), dtype=pool.dtype, device=pool.device)
+    if out.numel() == 0:
+        return out
+    src, dst = as_bits(pool), as_bits(out).view(G * n, *block)
+    R0, R1, W, (s_src, s_dst) = block_geometry("pool", block, src.stride()[1:], dst.stride()[1:])
+    block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, src.element_size())
+    with device_guard(pool):
+        _paged_gather_kernel[(G * n * tiles,)](
+            src, table, dst, pool.shape[0], n, *table.stride(), src.stride(0), dst.stride(0),
+            tiles, R0 * R1, R1, W, tiles_w, *s_src, *s_dst, BLOCK_R=block_r, BLOCK_W=block_w,
+        )
+    return out
+
+
+@_paged_gather_op.register_fake
+def _(pool, table):
+    return pool.new_empty((*table.shape, *pool.shape[1:]))
+
+
+@torch.library.custom_op("fvkv::paged_write", mutates_args=("pool",))
+def _paged_write_op(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> None:
+    G, n = table.shape
+    block = tuple(pool.shape[1:])
+    if G * n == 0 or src.numel() == 0:
+        return
+    dst, x = as_bits(pool), as_bits(src)
+    R0, R1, W, (s_src, s_dst) = block_geometry("pool/src", block, x.stride()[2:], dst.stride()[1:])
+    block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, dst.element_size())
+    with device_guard(pool):
+        _paged_write_kernel[(G * n * tiles,)](
+            dst, table, x, pool.shape[0], n, *table.stride(), dst.stride(0), x.stride(0), x.stride(1),
+            tiles, R0 * R1, R1, W, tiles_w, *s_src, *s_dst, BLOCK_R=block_r, BLOCK_W=block_w,
+        )
+
+
+@_paged_write_op.register_fake
+def _(pool, table, src):
+    return None
+
+
+@torch.library.custom_op("fvkv::write_frame", mutates_args=("kpool_l", "vpool_l"))
+def _write_frame_op(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
+                    k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+    B, H, P, N, D = kpool_l.shape
+    if k_new.numel() == 0:
+        return
+    kp, vp, kn, vn = (as_bits(t) for t in (kpool_l, vpool_l, k_new, v_new))
+
+    def frame_strides(pool):  # the [H, N, D] block of one slot
+        return (pool.stride(1), pool.stride(3), pool.stride(4))
+
+    R0, R1, W, (ks, kd, vs, vd) = block_geometry(
+        "k_new/v_new/pools", (H, N, D), kn.stride()[1:], frame_strides(kp), vn.stride()[1:], frame_strides(vp)
+    )
+    block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, kp.element_size())
+    with device_guard(kpool_l):
+        _write_frame_kernel[(2 * B * tiles,)](
+            kp, vp, slots_l, kn, vn, B, P, slots_l.stride(0), tiles, R0 * R1, R1, W, tiles_w,
+            kp.stride(0), kp.stride(2), vp.stride(0), vp.stride(2), kn.stride(0), vn.stride(0),
+            *ks, *kd, *vs, *vd, BLOCK_R=block_r, BLOCK_W=block_w,
+        )
+
+
+@_write_frame_op.register_fake
+def _(kpool_l, vpool_l, slots_l, k_new, v_new):
+    return None
+
+
+def paged_gather(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """Copy pool blocks into a dense tensor by a block table; ``-1`` entries give zero blocks. One launch.
+
+    Parameters
+    ----------
+    pool : Tensor[S, *block]
+        Any dtype. A block may have any strides that collapse to at most 3 strided dimensions
+        (e.g. a permuted view ``[P, H, N, D]`` of a ``[H, P, N, D]`` pool); contiguous is fastest.
+    table : LongTensor[G, n]
+        int64 or int32 block indices on ``pool``'s device; ``-1`` (and, since indices are not checked
+        on the host, any index outside ``[0, S)``) yields a zero block.
+
+    Returns
+    -------
+    Tensor[G, n, *block]
+        Contiguous; ``out[g, j] = pool[table[g, j]]``.
+    """
+    check_tensor("pool", pool)
+    require(pool.dim() >= 1, "pool must have at least one dimension (the block index)")
+    _check_table(table)
+    check_same_device(pool=pool, table=table)
+    return _paged_gather_op(pool, table)
+
+
+def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """Write dense blocks into pool slots by a block table, in place. One launch.
+
+    Parameters
+    ----------
+    pool : Tensor[S, *block]
+        Destination, modified in place; any dtype, block strides as in :func:`paged_gather`.
+    table : LongTensor[G, n]
+        Distinct slot indices in ``[0, S)`` (int64 or int32); an index outside that range writes nothing
+        (it cannot be reported without a host sync).
+    src : Tensor[G, n, *block]
+        Same dtype as ``pool``, any strides.
+
+    Returns
+    -------
+    Tensor[S, *block]
+        ``pool`` itself, with ``pool[table[g, j]] = src[g, j]``.
+    """
+    check_tensor("pool", pool)
+    require(pool.dim() >= 1, "pool must have at least one dimension (the block index)")
+    _check_table(table)
+    check_tensor("src", src, dtypes=(pool.dtype,))
+    want = [*table.shape, *pool.shape[1:]]
+    require(list(src.shape) == want, f"src must have shape {want}, got {list(src.shape)}")
+    check_same_device(pool=pool, table=table, src=src)
+    _paged_write_op(pool, table, src)
+    return pool
+
+
+def write_frame(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
+                k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+    """Write one layer's new frame K/V into each stream's slot, K and V in one launch (the update hot path).
+
+    ``kpool_l[b, :, slots_l[b]] = k_new[b]`` and ``vpool_l[b, :, slots_l[b]] = v_new[b]`` for every
+    stream ``b``; the cost is one copy of the frame's K/V plus a launch. Checks metadata only.
+
+    Parameters
+    ----------
+    kpool_l, vpool_l : Tensor[B, H, P, N, D]
+        One layer's K and V pools (streams, heads, slots, tokens, head dim), same shape and dtype,
+        modified in place; contiguous is fastest, other strides are accepted when they collapse to at
+        most 3 strided dimensions per frame.
+    slots_l : LongTensor[B]
+        int64 or int32 slot of each stream, on the pools' device; a slot outside ``[0, P)`` writes
+        nothing (it cannot be reported without a host sync).
+    k_new, v_new : Tensor[B, H, N, D]
+        The frame's keys and values, the pools' dtype, any strides.
+    """
+    check_tensor("kpool_l", kpool_l, ndim=5)
+    check_tensor("vpool_l", vpool_l, ndim=5, dtypes=(kpool_l.dtype,))
+    require(vpool_l.shape == kpool_l.shape,
+            f"vpool_l must have the shape of kpool_l {list(kpool_l.shape)}, got {list(vpool_l.shape)}")
+    B, H, _, N, D = kpool_l.shape
+    check_tensor("slots_l", slots_l, ndim=1, dtypes=INDEX_DTYPES)
+    require(tuple(slots_l.shape) == (B,), f"slots_l must have shape [{B}], got {list(slots_l.shape)}")
+    for name, t in (("k_new", k_new), ("v_new", v_new)):
+        check_tensor(name, t, ndim=4, dtypes=(kpool_l.dtype,))
+        require(list(t.shape) == [B, H, N, D], f"{name} must have shape {[B, H, N, D]}, got {list(t.shape)}")
+    check_same_device(kpool_l=kpool_l, vpool_l=vpool_l, slots_l=slots_l, k_new=k_new, v_new=v_new)
+    _write_frame_op(kpool_l, vpool_l, slots_l, k_new, v_new)
