@@ -1,0 +1,72 @@
+"""Helpers shared by the benchmark scripts: the machine's tags (GPU, versions, date) and CSV output.
+
+Every results row carries ``gpu``, ``torch``, ``triton``, ``cuda`` and ``date`` so that numbers from
+different cards or versions are never mixed up. Importing this module touches neither CUDA nor triton.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import importlib.metadata
+import platform
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import torch
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+def gpu_name(device: int | None = None) -> str:
+    """Name of the CUDA device (``"cpu"`` without CUDA), e.g. ``"NVIDIA H100 80GB HBM3"``."""
+    if not torch.cuda.is_available():
+        return "cpu"
+    return torch.cuda.get_device_name(device)
+
+
+def package_version(name: str) -> str:
+    """Installed version of a distribution, or ``"absent"``."""
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "absent"
+
+
+def environment(device: int | None = None) -> dict[str, str]:
+    """Tags for results rows: gpu, torch, triton, cuda, python and date (ISO, local)."""
+    return {
+        "gpu": gpu_name(device),
+        "torch": torch.__version__,
+        "triton": package_version("triton"),
+        "cuda": torch.version.cuda or "none",
+        "python": platform.python_version(),
+        "date": datetime.date.today().isoformat(),
+    }
+
+
+def slug(text: str) -> str:
+    """A file-name-safe form of ``text``: ``"NVIDIA H100 80GB HBM3"`` -> ``"nvidia-h100-80gb-hbm3"``."""
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "unknown"
+
+
+def results_path(prefix: str, env: Mapping[str, str], suffix: str = ".csv", directory: Path | None = None) -> Path:
+    """``<directory>/<prefix>_<gpu>_<date><suffix>``, e.g. ``results/kernels_nvidia-h100_2026-01-31.csv``."""
+    directory = RESULTS_DIR if directory is None else Path(directory)
+    return directory / f"{prefix}_{slug(env['gpu'])}_{env['date']}{suffix}"
+
+
+def write_csv(path: Path, rows: Iterable[Mapping[str, object]]) -> Path:
+    """Write ``rows`` (dicts; the header is the union of their keys in first-seen order) to ``path``."""
+    rows = list(rows)
+    header: list[str] = []
+    for row in rows:
+        header += [key for key in row if key not in header]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=header)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
