@@ -67,6 +67,8 @@ class FrameKVCache(PooledKVCache):
         self._layer_ids = torch.arange(L, **i64).repeat_interleave(B)
         self._stream_ids = torch.arange(B, **i64).repeat(L)
         self._rows = torch.arange(B, **i64)
+        self._no_promotion = torch.zeros(B, dtype=torch.bool, device=self.device)
+        self._no_drop = torch.full((B,), -1, **i64)
         self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
 
@@ -84,6 +86,15 @@ class FrameKVCache(PooledKVCache):
     # ------------------------------------------------------------------ selection
     def _select(self, stats: FrameStats | None) -> None:
         cfg = self.cfg
+        if cfg.num_anchors:
+            promote, dropped = self.anchors.decide(stats, self.step)
+        else:
+            promote, dropped = self._no_promotion, self._no_drop
+        if self.backend == "triton":
+            from fvkv.kernels.end_frame import end_frame
+
+            end_frame(self, promote, dropped, has_anchors=cfg.num_anchors > 0)
+            return
         L, B, P, D = cfg.num_layers, cfg.batch_size, cfg.num_slots, cfg.head_dim
         G = L * B
         new_slot = self.write_slot.reshape(G)
@@ -104,7 +115,6 @@ class FrameKVCache(PooledKVCache):
         dist.copy_(torch.where(is_new[:, :, None], row[:, None, :], dist))
         dist.copy_(torch.where(is_new[:, None, :], row[:, :, None], dist))
 
-        promote, dropped = self.anchors.decide(stats, self.step)
         promote = promote.repeat(L)
         dropped = dropped.repeat(L)
         tiers.masked_fill_(is_new & promote[:, None], ANCHOR)
