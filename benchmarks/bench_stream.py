@@ -1,0 +1,297 @@
+"""End-to-end streaming benchmark: StreamVGGT (installed source, random weights) with and without fvkv.
+
+Modes (each runs in its own process so that memory readings do not mix):
+  unbounded    StreamVGGT's own cache, growing by one frame per step (until OOM or --unbounded-cap)
+  fifo         StreamVGGT's cache sliced to the last M frames after every step (torch.cat + slice)
+  nocache      the floor: each frame attends only to itself
+  fvkv-torch   fvkv adapter, torch backend (eager frame step)
+  fvkv-triton  fvkv adapter, Triton kernels (eager frame step)
+  fvkv-graph   fvkv adapter, Triton kernels, the frame step replayed as a CUDA graph once the pool is full
+  soak         the cache alone on synthetic K/V for --soak-frames frames (memory must not grow)
+  sdpa         SDPA over P*N retained keys, 24 layers, timed alone (the attention a bounded cache must pay)
+
+Usage: STREAMVGGT_SRC=.third_party/src python benchmarks/bench_stream.py --all --frames 1000
+Writes benchmarks/results/stream_<gpu>_<date>.csv (+ .json, + .png with --plot).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+
+CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000)
+ALL_MODES = ("unbounded", "fifo", "nocache", "fvkv-torch", "fvkv-triton", "fvkv-graph", "sdpa", "soak")
+
+
+def _src_on_path() -> None:
+    src = os.environ.get("STREAMVGGT_SRC", str(Path(__file__).resolve().parents[1] / ".third_party" / "src"))
+    sys.path.insert(0, src)
+
+
+def build_model(heads: bool):
+    """Aggregator + camera head (+ depth head) of StreamVGGT at full size, random weights, on the GPU."""
+    _src_on_path()
+    from streamvggt.heads.camera_head import CameraHead
+    from streamvggt.models.aggregator import Aggregator
+
+    torch.manual_seed(0)
+    model = torch.nn.Module()
+    with torch.device("cuda"):
+        model.aggregator = Aggregator()
+        model.camera_head = CameraHead(dim_in=2048)
+        if heads:
+            from streamvggt.heads.dpt_head import DPTHead
+
+            model.depth_head = DPTHead(dim_in=2048, output_dim=2, activation="exp", conf_activation="expp1")
+    return model.eval()
+
+
+def _gpu_ms_of(fn) -> float:
+    """GPU time (ms) of the kernels one call of ``fn`` launches, from the profiler."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    total = 0.0
+    for event in prof.key_averages():
+        total += getattr(event, "self_device_time_total", getattr(event, "self_cuda_time_total", 0.0))
+    return total / 1e3
+
+
+def _record(lat: list[float], mem: list[float]) -> dict:
+    at = {}
+    for c in CHECKPOINTS:
+        if c <= len(lat):
+            window = lat[max(0, c - 5):c]
+            at[c] = {"ms": round(statistics.median(window), 2), "mem_gib": round(mem[c - 1], 3)}
+    return at
+
+
+def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> dict:
+    model = build_model(heads)
+    agg, cam = model.aggregator, model.camera_head
+    img = torch.rand(1, 1, 3, 392, 518, device="cuda")
+    past, past_cam = [None] * agg.depth, [None] * cam.trunk_depth
+    lat, mem, gpu_ms, oom = [], [], None, None
+
+    def step(t):
+        nonlocal past, past_cam
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            if mode == "nocache":
+                tokens, start = agg(img)
+            else:
+                tokens, start, past = agg(img, past_key_values=past, use_cache=True, past_frame_idx=t)
+        with torch.autocast("cuda", enabled=False):
+            if mode == "nocache":
+                cam(tokens)
+            else:
+                _, past_cam = cam(tokens, past_key_values_camera=past_cam, use_cache=True)
+            if heads:
+                model.depth_head(tokens, images=img, patch_start_idx=start)
+        if mode == "fifo":
+            past = [(k[:, :, -M:], v[:, :, -M:]) for k, v in past]
+            past_cam = [(k[:, :, -4 * M:], v[:, :, -4 * M:]) for k, v in past_cam]
+
+    with torch.no_grad():
+        for t in range(frames):
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            try:
+                if t == profile_at:
+                    gpu_ms = _gpu_ms_of(lambda t=t: step(t))
+                else:
+                    step(t)
+                torch.cuda.synchronize()
+            except torch.OutOfMemoryError:
+                oom = t
+                break
+            lat.append((time.perf_counter() - t0) * 1e3)
+            mem.append(torch.cuda.memory_allocated() / 2**30)
+    return {"at": _record(lat, mem), "frames": len(lat), "oom_at": oom, "gpu_ms_steady": gpu_ms,
+            "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
+            "lat_ms": [round(x, 3) for x in lat], "mem_gib": [round(x, 4) for x in mem]}
+
+
+def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> dict:
+    from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt
+    from fvkv.integrations.streamvggt_step import FrameStep
+    from fvkv.integrations.streamvggt_stream import _GraphedStep
+
+    model = build_model(heads)
+    backend = "torch" if mode == "fvkv-torch" else "triton"
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=M, backend=backend)
+    image = torch.rand(1, 3, 392, 518, device="cuda")
+    step = FrameStep(model, handle, tuple(image.shape), torch.device("cuda"), torch.bfloat16,
+                     {"depth"} if heads else set())
+    step.new_stream()
+    runner = _GraphedStep(step) if mode == "fvkv-graph" else step
+    lat, mem, gpu_ms = [], [], None
+    peak_at_100 = None
+    with torch.no_grad():
+        for t in range(frames):
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            if t == profile_at:
+                gpu_ms = _gpu_ms_of(lambda: runner(image))
+            else:
+                runner(image)
+            torch.cuda.synchronize()
+            lat.append((time.perf_counter() - t0) * 1e3)
+            mem.append(torch.cuda.memory_allocated() / 2**30)
+            if t + 1 == 100:
+                peak_at_100 = torch.cuda.max_memory_allocated() / 2**30
+    cache = handle.cache
+    return {"at": _record(lat, mem), "frames": len(lat), "gpu_ms_steady": gpu_ms, "backend": cache.backend,
+            "cache_gib": round(cache.nbytes() / 2**30, 3),
+            "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
+            "peak_gib_at_100": None if peak_at_100 is None else round(peak_at_100, 3),
+            "frames_seen": cache.frames_seen, "retained_layer0": cache.frame_ids(0)[0].tolist(),
+            "lat_ms": [round(x, 3) for x in lat], "mem_gib": [round(x, 4) for x in mem]}
+
+
+def run_sdpa(M: int) -> dict:
+    """24 layers of SDPA of one frame's queries over P*N retained keys (bf16), timed alone."""
+    import triton
+
+    P, N, H, D, L = 1 + M + 1, 1041, 16, 64, 24
+    q = torch.randn(1, H, N, D, device="cuda", dtype=torch.bfloat16)
+    k = torch.randn(1, H, P * N, D, device="cuda", dtype=torch.bfloat16)
+    v = torch.randn_like(k)
+
+    def layers():
+        for _ in range(L):
+            torch.nn.functional.scaled_dot_product_attention(q, k, v)
+
+    ms = triton.testing.do_bench(layers, quantiles=[0.5, 0.2, 0.8])
+    return {"ms_median": ms[0], "ms_p20": ms[1], "ms_p80": ms[2], "slots": P}
+
+
+def run_soak(frames: int, M: int) -> dict:
+    """The cache alone, 24 layers at StreamVGGT shapes, synthetic K/V, Triton backend."""
+    from fvkv import FrameKVCache, FrameKVConfig
+
+    cache = FrameKVCache(FrameKVConfig(num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041,
+                                       mid_capacity=M, backend="triton"), device="cuda")
+    keys = [torch.randn(1, 16, 1041, 64, device="cuda", dtype=torch.bfloat16) for _ in range(8)]
+    mem, lat = [], []
+    t0 = time.perf_counter()
+    for t in range(frames):
+        k = keys[t % 8]
+        for l in range(24):
+            cache.update(k, k, l)
+        cache.end_frame()
+        if (t + 1) % 500 == 0:
+            torch.cuda.synchronize()
+            lat.append((time.perf_counter() - t0) * 1e3 / 500)
+            mem.append(torch.cuda.memory_allocated())
+            t0 = time.perf_counter()
+    return {"frames": frames, "mem_bytes_every_500": mem, "ms_per_frame_every_500": [round(x, 4) for x in lat],
+            "memory_constant": len(set(mem[1:])) <= 1, "cache_bytes": cache.nbytes(),
+            "frames_seen": cache.frames_seen, "retained_layer0": cache.frame_ids(0)[0].tolist()}
+
+
+def run_mode(args) -> dict:
+    torch.backends.cuda.matmul.allow_tf32 = False
+    if args.mode in ("unbounded", "fifo", "nocache"):
+        frames = min(args.frames, args.unbounded_cap) if args.mode == "unbounded" else args.frames
+        frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
+        out = run_streamvggt(args.mode, frames, args.M, args.heads, args.profile_at)
+    elif args.mode.startswith("fvkv"):
+        frames = min(args.frames, args.torch_cap) if args.mode == "fvkv-torch" else args.frames
+        out = run_fvkv(args.mode, frames, args.M, args.heads, args.profile_at)
+    elif args.mode == "sdpa":
+        out = run_sdpa(args.M)
+    else:
+        out = run_soak(args.soak_frames, args.M)
+    return {"mode": args.mode, "M": args.M, "heads": args.heads, **environment(), **out}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mode", choices=ALL_MODES)
+    p.add_argument("--all", action="store_true", help="run every mode in --modes, each in a subprocess")
+    p.add_argument("--modes", default=",".join(ALL_MODES))
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--unbounded-cap", type=int, default=150, help="frames of the unbounded mode at most")
+    p.add_argument("--fifo-cap", type=int, default=300, help="frames of the fifo and nocache modes at most")
+    p.add_argument("--torch-cap", type=int, default=300, help="frames of the fvkv torch-backend mode at most")
+    p.add_argument("--soak-frames", type=int, default=10000)
+    p.add_argument("--M", type=int, default=24)
+    p.add_argument("--heads", action="store_true", help="also run the depth head")
+    p.add_argument("--profile-at", type=int, default=60, help="frame whose GPU time the profiler reads")
+    p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
+    p.add_argument("--plot", action="store_true")
+    p.add_argument("--plot-from", type=Path, default=None, help="only re-plot a results JSON written earlier")
+    args = p.parse_args()
+    if args.plot_from is not None:
+        _plot(args.plot_from.with_suffix(".png"), json.loads(args.plot_from.read_text()))
+        return 0
+    if not args.all:
+        result = run_mode(args)
+        text = json.dumps(result)
+        if args.out:
+            args.out.write_text(text)
+        summary = {k: v for k, v in result.items() if k not in ("lat_ms", "mem_gib")}
+        print(json.dumps(summary), flush=True)
+        return 0
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    results = []
+    for mode in args.modes.split(","):
+        tmp = RESULTS_DIR / f".stream_{mode}.json"
+        cmd = [sys.executable, __file__, "--mode", mode, "--frames", str(args.frames), "--M", str(args.M),
+               "--unbounded-cap", str(args.unbounded_cap), "--fifo-cap", str(args.fifo_cap),
+               "--torch-cap", str(args.torch_cap), "--soak-frames", str(args.soak_frames),
+               "--profile-at", str(args.profile_at), "--out", str(tmp)] + (["--heads"] if args.heads else [])
+        done = subprocess.run(cmd, check=False)
+        if done.returncode == 0 and tmp.exists():
+            results.append(json.loads(tmp.read_text()))
+            tmp.unlink()
+        else:
+            results.append({"mode": mode, "error": f"exit {done.returncode}"})
+    env = next((r for r in results if "gpu" in r), environment())
+    results_path("stream", env, ".json").write_text(json.dumps(results, indent=1))
+    rows = [{"mode": r["mode"], "frame": frame, "ms": point["ms"], "mem_gib": point["mem_gib"],
+             "gpu_ms_steady": r.get("gpu_ms_steady"), "peak_gib": r.get("peak_gib"), "M": r.get("M"),
+             **{k: r.get(k) for k in ("gpu", "torch", "triton", "cuda", "date")}}
+            for r in results for frame, point in (r.get("at") or {}).items()]
+    write_csv(results_path("stream", env), rows)
+    if args.plot:
+        _plot(results_path("stream", env, ".png"), results)
+    return 0
+
+
+def _plot(path: Path, results: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(2, 1, figsize=(9, 8), constrained_layout=True)
+    for r in results:
+        if "lat_ms" in r:
+            a.plot(r["lat_ms"], lw=1, label=r["mode"])
+            b.plot(r["mem_gib"], lw=1.5, label=r["mode"])
+    a.set(yscale="log", xlabel="frame", ylabel="ms per frame (wall)",
+          title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}")
+    b.set(xlabel="frame", ylabel="GiB allocated")
+    a.legend()
+    b.legend()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
