@@ -31,6 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import environment, results_path, write_csv  # noqa: E402
 
 PROVIDERS = ("torch", "torch.compile", "triton")
+COLUMNS = ("op", "provider", "shape", "dtype", "median_us", "p20_us", "p80_us", "bytes_moved", "gbps", "copy_gbps",
+           "frac_of_copy", "first_call_s", "matches_torch", "note", "gpu", "torch", "triton", "cuda", "python",
+           "date")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -372,7 +375,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    timed = [r for r in rows if "median_us" in r]
+    timed = [r for r in rows if r.get("median_us", "") != ""]
     ops = list(dict.fromkeys(r["op"] for r in timed))
     providers = list(dict.fromkeys(r["provider"] for r in timed))
     width = 0.8 / max(1, len(providers))
@@ -384,14 +387,14 @@ def plot(rows: list[dict], path: Path) -> Path:
                 continue
             x = j + (i - (len(providers) - 1) / 2) * width
             ax.bar(x, hit[0]["median_us"], width, color=f"C{i}", label=provider if j == 0 else None)
-            if "gbps" in hit[0]:
+            if hit[0].get("gbps", "") != "":
                 ax.text(x, hit[0]["median_us"], f"{hit[0]['gbps']:.0f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(ops)), ops, rotation=20, ha="right")
     ax.set_yscale("log")
     ax.set_ylabel("median time per call (us, log)")
-    env = rows[0]
+    env = rows[0]  # the large-copy row: its gbps is the ceiling
     ax.set_title(f"fvkv kernels on {env['gpu']} (torch {env['torch']}, triton {env['triton']}, {env['date']})"
-                 "\nlabels: GB/s", fontsize=9)
+                 f"\nbar labels: GB/s; device copy ceiling {env['gbps']} GB/s", fontsize=9)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -423,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.device == "cpu":
         # Before fvkv.kernels is imported: triton decides interpreted vs compiled at @triton.jit time.
         os.environ.setdefault("TRITON_INTERPRET", "1")
-    rows = run(args)
+    rows = [{key: row.get(key, "") for key in COLUMNS} for row in run(args)]
     path = write_csv(results_path("kernels", rows[0], directory=args.out), rows)
     print(f"wrote {path}")
     if args.plot:

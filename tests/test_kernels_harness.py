@@ -56,6 +56,21 @@ def gpu_skip_reason() -> str | None:
     return None
 
 
+def interpreted_kernels_loaded() -> list[str]:
+    """Kernel modules of this process whose kernels were decorated in interpreter mode.
+
+    They stay interpreted even after ``TRITON_INTERPRET`` is unset, so GPU cases would silently run the
+    interpreter on CUDA tensors: the harness fails them instead.
+    """
+    if "triton" not in sys.modules:
+        return []
+    from triton.runtime.interpreter import InterpretedFunction
+
+    return sorted(name for name, mod in list(sys.modules.items())
+                  if name.startswith("fvkv.kernels.") and mod is not None
+                  and any(isinstance(v, InterpretedFunction) for v in vars(mod).values()))
+
+
 class Skip(Exception):
     """Raised by a case that cannot run here; the message is the reason."""
 
@@ -143,6 +158,9 @@ class CaseSet:
         reason = gpu_skip_reason()
         if reason:
             _skip(reason)
+        interpreted = interpreted_kernels_loaded()
+        assert not interpreted, (f"{interpreted} were imported in interpreter mode earlier in this process: "
+                                 "run the GPU cases in a process that never set TRITON_INTERPRET=1")
         try:
             self.gpu[name]()
         except Skip as skip:

@@ -242,7 +242,7 @@ def check_meta_only(device):
     assert paged_write(pool, table[:, :1], torch.empty(4, 1, 16, 1041, 64, dtype=torch.bfloat16, device=m)) is pool
     kpool = torch.empty(4, 16, 26, 1041, 64, dtype=torch.bfloat16, device=m)
     k_new = torch.empty(4, 16, 1041, 64, dtype=torch.bfloat16, device=m)
-    write_frame(kpool, kpool, torch.empty(4, dtype=torch.long, device=m), k_new, k_new)
+    write_frame(kpool, torch.empty_like(kpool), torch.empty(4, dtype=torch.long, device=m), k_new, k_new.clone())
 
 
 def check_no_sync_and_graph(device, B, P):
