@@ -60,7 +60,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--queries", type=int, default=16,
                    help="queries sampled from the new frame's tokens per frame (the same for every policy)")
     p.add_argument("--probe-layers", type=int, nargs="+", default=None,
-                   help="global layers to measure (default: all)")
+                   help="global layers to measure (omitted: every layer)")
     p.add_argument("--heatmap-layer", type=int, default=0, help="layer whose retention the heatmaps show")
     p.add_argument("--layers", type=int, default=2, help="layers of the simulated model")
     p.add_argument("--heads", type=int, default=4, help="attention heads of the simulated model")
