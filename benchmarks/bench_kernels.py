@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import environment, results_path, write_csv  # noqa: E402
 
-PROVIDERS = ("torch", "torch.compile", "triton")
+PROVIDERS = ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")
 COLUMNS = ("op", "provider", "shape", "dtype", "median_us", "p20_us", "p80_us", "bytes_moved", "gbps", "copy_gbps",
            "frac_of_copy", "first_call_s", "matches_torch", "note", "gpu", "torch", "triton", "cuda", "python",
            "date")
@@ -269,6 +269,43 @@ def _paged_write(s: Shapes, ctx: Context) -> OpBench:
                    "torch.compile": lambda: compiled(pool, table, src),
                    "triton": lambda: paged.paged_write(pool, table, src)},
         bytes_moved=2 * G * s.frame_bytes, comparable=False)
+
+
+@bench("end_frame")
+def _end_frame(s: Shapes, ctx: Context) -> OpBench:
+    """The whole ``FrameKVCache.end_frame`` selection of every layer (prototypes, distances, policy, slots).
+
+    Each call closes one more frame of a full pool (``_select``: the work between the host-side checks).
+    ``*-graph`` providers replay the same call captured in a CUDA graph: the GPU time without launch gaps.
+    """
+    from fvkv import FrameKVCache, FrameKVConfig
+
+    def full_cache(backend: str) -> FrameKVCache:
+        cache = FrameKVCache(FrameKVConfig(num_layers=s.layers, num_heads=s.heads, head_dim=s.head_dim,
+                                           tokens_per_frame=s.tokens, mid_capacity=s.mid, batch_size=s.batch,
+                                           dtype=s.dtype, backend=backend), device=ctx.device)
+        keys = [ctx.randn(s.batch, s.heads, s.tokens, s.head_dim, offset=True) for _ in range(4)]
+        for t in range(s.slots + 1):
+            for layer in range(s.layers):
+                cache.update(keys[(t + layer) % 4], keys[(t + layer) % 4], layer)
+            cache.end_frame()
+        return cache
+
+    caches = {name: full_cache("triton" if name.startswith("triton") else "torch")
+              for name in ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")}
+    compiled = ctx.compiled(caches["torch.compile"]._select)
+    providers = {"torch": lambda: caches["torch"]._select(None), "torch.compile": lambda: compiled(None),
+                 "triton": lambda: caches["triton"]._select(None)}
+    if ctx.device == "cuda":
+        for name in ("torch-graph", "triton-graph"):
+            caches[name]._select(None)  # warm the kernels outside capture
+            torch.cuda.synchronize()
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                caches[name]._select(None)
+            providers[name] = graph.replay
+    return OpBench(shape=f"L{s.layers} B{s.batch} M{s.mid} P{s.slots}", providers=providers,
+                   bytes_moved=s.groups * s.frame_bytes, comparable=False)
 
 
 # -- measurement --------------------------------------------------------------------------------------------

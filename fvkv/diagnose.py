@@ -445,28 +445,6 @@ def diagnose_simulated(spec, *, policies: Sequence[str] = DEFAULT_POLICIES, mid_
                           mid_capacity=mid_capacity, window=window, queries=queries, layers=layers)
 
 
-def _use_token_cache(handle) -> None:
-    """Make a StreamVGGT handle allocate a TokenKVCache for its global layers.
-
-    The adapter allocates FrameKVCache only (its camera-head cache follows frame slots); the aggregator's
-    global attention, all the diagnostics drive, needs nothing but ``update``/``attn_mask``/``end_frame``,
-    which TokenKVCache provides with the same static shape ``[B, H, P*N, D]``.
-    """
-    from fvkv.token_cache import TokenKVCache
-
-    def allocate(B, N, H, D, dtype, device):
-        cfg = FrameKVConfig(num_layers=handle.num_layers, num_heads=H, head_dim=D, tokens_per_frame=N, batch_size=B,
-                            dtype=dtype, **handle.options)
-        if handle.cache is not None and handle.cache.cfg == cfg and handle.cache.device == torch.device(device):
-            handle.reset()
-        else:
-            handle.cache = TokenKVCache(cfg, device=device)
-            handle.camera = None
-        handle.frame_open = False
-
-    handle._allocate = allocate
-
-
 def diagnose_streamvggt(model, frames, *, policies: Sequence[str] = DEFAULT_POLICIES, mid_capacity: int = 8,
                         window: int = 4, queries: int = 16, probe_layers: Sequence[int] | None = None,
                         heatmap_layer: int = 0, seed: int = 0, device: torch.device | str | None = None,
@@ -529,8 +507,6 @@ def _streamvggt_pass(model, frames, policy: str, *, mid_capacity, window, querie
 
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=mid_capacity, policy=policy,
                                       backend="torch" if policy == "token_diversity" else backend)
-    if policy == "token_diversity":
-        _use_token_cache(handle)
     probe = PolicyProbe(policy, window, layers, heatmap_layer)
     sampled: dict[int, torch.Tensor] = {}
 

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations.camera_cache import CameraFollowerCache
+from fvkv.token_cache import TokenKVCache
 
 _MARK = "_fvkv_handle"
 # FrameKVConfig fields inferred from the model and the first frame, never passed as cache options.
@@ -66,8 +67,9 @@ class StreamVGGTHandle:
 
     Attributes
     ----------
-    cache : FrameKVCache or None
-        The global layers' cache (allocated at the first frame, from its shapes and compute dtype).
+    cache : FrameKVCache or TokenKVCache or None
+        The global layers' cache (allocated at the first frame, from its shapes and compute dtype;
+        a TokenKVCache with ``policy="token_diversity"``, which bounds the aggregator only).
     camera : CameraFollowerCache or None
         The camera head's cache (allocated at the first camera-head call).
     options : dict
@@ -121,7 +123,9 @@ class StreamVGGTHandle:
         if self.cache is not None and self.cache.cfg == cfg and self.cache.device == torch.device(device):
             self.reset()
         else:
-            self.cache = FrameKVCache(cfg, device=device)
+            # token_diversity keeps tokens, not frames: the same static [B, H, P*N, D] attention input.
+            kind = TokenKVCache if cfg.policy == "token_diversity" else FrameKVCache
+            self.cache = kind(cfg, device=device)
             self.camera = None
         self.frame_open = False
 
@@ -134,6 +138,9 @@ class StreamVGGTHandle:
         self._camera_pending = True
 
     def _camera_for(self, attn, dtype: torch.dtype) -> CameraFollowerCache:
+        if isinstance(self.cache, TokenKVCache):
+            raise RuntimeError("policy='token_diversity' bounds the aggregator only: the camera head's cache "
+                               "follows frame slots, which token-level retention does not have")
         if self._camera_pending:
             iterations = self._camera_iterations
             if self.camera is None or self.camera.dtype != dtype or self.camera.iterations != iterations \

@@ -17,7 +17,7 @@ import triton.language as tl
 
 from fvkv.kernels._launch import device_guard, next_pow2
 from fvkv.kernels.kcenter import _farthest
-from fvkv.kernels.segment_mean import _TILE_ELEMS, _TILES_PER_PROGRAM, _segment_mean_kernel
+from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
 
 POLICY_CODES = {"kcenter": 0, "fifo": 1, "random": 2, "temporal": 3}
 # Tier codes, as in fvkv.cache (constexpr globals: the only kind a @triton.jit function may read).
@@ -66,14 +66,8 @@ def _end_frame_kernel(
     new = tl.load(write_slot + g).to(tl.int64)
     is_new = idx == new
 
-    # 1. The prototype: add the partials in a fixed order, mean, IEEE sqrt/div (as segment_mean).
-    acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
-    for r0 in range(0, R, BLOCK_R):
-        rows = r0 + tl.arange(0, BLOCK_R)
-        acc += tl.load(part + (g * R + rows)[:, None] * D + cols[None, :],
-                       mask=(rows < R)[:, None] & col_ok[None, :], other=0.0)
-    mean = tl.div_rn(tl.sum(acc, axis=0), count)
-    p_new = tl.div_rn(mean, tl.maximum(tl.sqrt_rn(tl.sum(mean * mean, axis=0)), 1e-12))
+    # 1. The prototype, finished from the partials exactly as segment_mean finishes it.
+    p_new = finish_prototype(part, g, D, count, R, BLOCK_R, BLOCK_D)
     # Every other slot's prototype; the new slot's row is replaced in registers (no store-then-load).
     pmask = inside[:, None] & col_ok[None, :]
     protos = tl.load(proto + (g * P + idx)[:, None] * D + cols[None, :], mask=pmask, other=0.0)
@@ -168,18 +162,10 @@ def _end_frame_op(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor,
                   dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
                   has_anchors: bool, seed: int) -> None:
     L, B, H, P, N, D = k_pool.shape
-    G = L * B
+    part = slot_partials(k_pool, write_slot)  # [L*B, R, D]: launch 1, straight out of the pool
+    G, R, _ = part.shape
     block_d = next_pow2(D)
-    block_n = min(max(1, _TILE_ELEMS // block_d), next_pow2(N))
-    rows = block_n * _TILES_PER_PROGRAM
-    n_chunks = triton.cdiv(N, rows)
-    R = H * n_chunks
-    part = torch.empty((G, R, D), dtype=torch.float32, device=k_pool.device)
     with device_guard(k_pool):
-        _segment_mean_kernel[(G, H, n_chunks)](
-            k_pool, write_slot, part, B, P, N, D, n_chunks, *k_pool.stride(), *write_slot.stride(),
-            HAS_SLOTS=True, ROWS=rows, BLOCK_N=block_n, BLOCK_D=block_d,
-        )
         _end_frame_kernel[(G,)](
             part, proto, dist, slot_frame, slot_tier, write_slot, step, promote.view(torch.uint8), dropped,
             B, float(H * N), seed,

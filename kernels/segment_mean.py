@@ -72,10 +72,17 @@ def _segment_mean_kernel(
 @triton.jit
 def _segment_mean_finalize_kernel(part, out, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr,
                                   BLOCK_D: tl.constexpr):
+    g = tl.program_id(0).to(tl.int64)
+    cols = tl.arange(0, BLOCK_D)
+    tl.store(out + g * D + cols, finish_prototype(part, g, D, count, R, BLOCK_R, BLOCK_D), mask=cols < D)
+
+
+@triton.jit
+def finish_prototype(part, g, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
+    """Prototype [BLOCK_D] of segment ``g`` from its R fp32 partials (shared with the fused end_frame)."""
     # R is a constexpr because the interpreter of triton 3.6 cannot run a loop with a runtime bound under
     # numpy >= 2.4 (it converts the bound with int() of a 1-element array); it is fixed per model anyway.
     # Adds the R partials of segment g in a fixed order (deterministic), then mean and L2 floor-normalise.
-    g = tl.program_id(0).to(tl.int64)
     cols = tl.arange(0, BLOCK_D)
     col_ok = cols < D
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
@@ -86,8 +93,7 @@ def _segment_mean_finalize_kernel(part, out, D, count, R: tl.constexpr, BLOCK_R:
     # IEEE division and square root (tl.sqrt / `/` are approximate on NVIDIA), as in the reference.
     mean = tl.div_rn(tl.sum(acc, axis=0), count)
     norm = tl.sqrt_rn(tl.sum(mean * mean, axis=0))
-    proto = tl.div_rn(mean, tl.maximum(norm, 1e-12))
-    tl.store(out + g * D + cols, proto, mask=col_ok)
+    return tl.div_rn(mean, tl.maximum(norm, 1e-12))
 
 
 def _partials(src, slots, L, B, H, P, N, D, strides, slot_strides) -> torch.Tensor:

@@ -38,7 +38,7 @@ try:
 except ImportError:  # the plain-script runner below works without it
     pytest = None
 
-MODULES = ("segment_mean", "cosine_distance", "kcenter", "paged")
+MODULES = ("segment_mean", "cosine_distance", "kcenter", "paged", "end_frame")
 _WORKER_TIMEOUT_S = 1200
 
 
