@@ -233,6 +233,7 @@ def main() -> int:
     p.add_argument("--heads", action="store_true", help="also run the depth head")
     p.add_argument("--profile-at", type=int, default=60, help="frame whose GPU time the profiler reads")
     p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
+    p.add_argument("--out-dir", type=Path, default=RESULTS_DIR, help="results directory (with --all)")
     p.add_argument("--plot", action="store_true")
     p.add_argument("--plot-from", type=Path, default=None, help="only re-plot a results JSON written earlier")
     args = p.parse_args()
@@ -247,10 +248,10 @@ def main() -> int:
         summary = {k: v for k, v in result.items() if k not in ("lat_ms", "mem_gib")}
         print(json.dumps(summary), flush=True)
         return 0
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
     results = []
     for mode in args.modes.split(","):
-        tmp = RESULTS_DIR / f".stream_{mode}.json"
+        tmp = args.out_dir / f"stream_{mode}.part.json"
         cmd = [sys.executable, __file__, "--mode", mode, "--frames", str(args.frames), "--M", str(args.M),
                "--unbounded-cap", str(args.unbounded_cap), "--fifo-cap", str(args.fifo_cap),
                "--torch-cap", str(args.torch_cap), "--soak-frames", str(args.soak_frames),
@@ -262,14 +263,14 @@ def main() -> int:
         else:
             results.append({"mode": mode, "error": f"exit {done.returncode}"})
     env = next((r for r in results if "gpu" in r), environment())
-    results_path("stream", env, ".json").write_text(json.dumps(results, indent=1))
+    results_path("stream", env, ".json", args.out_dir).write_text(json.dumps(results, indent=1))
     rows = [{"mode": r["mode"], "frame": frame, "ms": point["ms"], "mem_gib": point["mem_gib"],
              "gpu_ms_steady": r.get("gpu_ms_steady"), "peak_gib": r.get("peak_gib"), "M": r.get("M"),
              **{k: r.get(k) for k in ("gpu", "torch", "triton", "cuda", "date")}}
             for r in results for frame, point in (r.get("at") or {}).items()]
-    write_csv(results_path("stream", env), rows)
+    write_csv(results_path("stream", env, directory=args.out_dir), rows)
     if args.plot:
-        _plot(results_path("stream", env, ".png"), results)
+        _plot(results_path("stream", env, ".png", args.out_dir), results)
     return 0
 
 
