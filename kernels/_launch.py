@@ -1,5 +1,8 @@
 """Host-side helpers shared by the kernel launchers: metadata checks, device guards, layout collapsing.
 
+Kernel convention: a block mask is combined with a scalar condition as ``tl.where(flag, mask, False)``,
+never ``mask & flag``: the Triton 3.9 interpreter (CI's) rejects the broadcast result as a load/store mask.
+
 Everything here reads tensor metadata only (shape, stride, dtype, device), never tensor data, so the
 launchers stay free of host-device synchronisation and can run inside CUDA-graph capture.
 """

@@ -64,7 +64,7 @@ def _greedy_kcenter_kernel(
     tl.store(out_row, first)
     avail = avail & (idx != first)
     row_ok = (first >= 0) & (first < C)  # keeps an out-of-contract start from reading out of bounds
-    cover = tl.load(dist + g * s_dg + first * s_dr + idx * s_dc, mask=inside & row_ok, other=0.0)
+    cover = tl.load(dist + g * s_dg + first * s_dr + idx * s_dc, mask=tl.where(row_ok, inside, False), other=0.0)
     cover = cover.to(tl.float32)
     # Counters replace the reference's per-step `available.any()` / `pending.any()` reductions: every
     # pick is available (and a forced pick pending), so one decrement per pick keeps them exact.
@@ -89,7 +89,7 @@ def _greedy_kcenter_kernel(
         avail = avail & ~hit
         if HAS_FORCED:
             pending = pending & ~hit
-        row = tl.load(dist + g * s_dg + pick.to(tl.int64) * s_dr + idx * s_dc, mask=inside & has_pick,
+        row = tl.load(dist + g * s_dg + pick.to(tl.int64) * s_dr + idx * s_dc, mask=tl.where(has_pick, inside, False),
                       other=0.0)
         cover = tl.where(inside & has_pick, tl.minimum(cover, row.to(tl.float32)), cover)
         n_avail -= has_pick.to(tl.int32)

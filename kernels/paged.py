@@ -41,8 +41,8 @@ def _copy_tile(
     r0 = (r // R1).to(tl.int64)
     r1 = (r % R1).to(tl.int64)
     mask = (r < R)[:, None] & (w < W)[None, :]
-    x = tl.load(src + (r0 * ss0 + r1 * ss1)[:, None] + w[None, :] * ssw, mask=mask & load_ok, other=0)
-    tl.store(dst + (r0 * sd0 + r1 * sd1)[:, None] + w[None, :] * sdw, x, mask=mask & store_ok)
+    x = tl.load(src + (r0 * ss0 + r1 * ss1)[:, None] + w[None, :] * ssw, mask=tl.where(load_ok, mask, False), other=0)
+    tl.store(dst + (r0 * sd0 + r1 * sd1)[:, None] + w[None, :] * sdw, x, mask=tl.where(store_ok, mask, False))
 
 
 @triton.jit

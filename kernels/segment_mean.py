@@ -58,7 +58,7 @@ def _segment_mean_kernel(
     acc = tl.zeros([BLOCK_N, BLOCK_D], dtype=tl.float32)
     for i in range(0, ROWS, BLOCK_N):
         rows = c * ROWS + i + tl.arange(0, BLOCK_N)
-        mask = (rows < N)[:, None] & col_ok[None, :] & slot_ok
+        mask = tl.where(slot_ok, (rows < N)[:, None] & col_ok[None, :], False)
         ptrs = src + base + rows.to(tl.int64)[:, None] * s_n + cols[None, :] * s_d
         # Cast at once: fp32 accumulation for every input dtype (and the interpreter's numpy has no bf16).
         acc += tl.load(ptrs, mask=mask, other=0.0).to(tl.float32)
