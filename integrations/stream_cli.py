@@ -64,20 +64,6 @@ def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return np.where(q[:, 3:4] < 0, -q, q)
 
 
-def camera_to_world(pose_enc: np.ndarray) -> np.ndarray:
-    """StreamVGGT pose encodings [T, 9] (world-to-camera ``[R(q) | T]``) -> camera-to-world [T, 4, 4].
-
-    Only translation and quaternion are read: a trajectory does not depend on the field of view.
-    """
-    from fvkv.eval.pose import quat_to_rotmat
-
-    rot_c2w = np.swapaxes(quat_to_rotmat(pose_enc[:, 3:7]), -1, -2)
-    c2w = np.tile(np.eye(4), (len(pose_enc), 1, 1))
-    c2w[:, :3, :3] = rot_c2w
-    c2w[:, :3, 3] = -np.einsum("tij,tj->ti", rot_c2w, pose_enc[:, :3])
-    return c2w
-
-
 def write_tum(path: Path, timestamps, c2w: np.ndarray) -> None:
     """TUM trajectory lines ``t tx ty tz qx qy qz qw`` from camera-to-world matrices [T, 4, 4]."""
     quats = rotmat_to_quat_xyzw(c2w[:, :3, :3])
@@ -112,6 +98,7 @@ def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fvkv.eval.pose import pose_enc_to_c2w
     from fvkv.integrations.frames import iter_frames
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, load_streamvggt, stream
 
@@ -158,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
     if not poses:
         raise SystemExit(f"fvkv stream: no frames in {args.input}")
-    c2w = camera_to_world(np.stack(poses).astype(np.float64))
+    c2w, _ = pose_enc_to_c2w(np.stack(poses), tuple(current["image"].shape[1:]))
     write_tum(out / "poses_tum.txt", [i * args.stride for i in range(len(poses))], c2w)
     write_ply(out / "points.ply", np.concatenate(cloud_pts), np.concatenate(cloud_rgb))
     summary = {"frames": len(poses), "cache": handle.cache.cfg.to_dict(), "cache_bytes": handle.cache.nbytes(),

@@ -16,7 +16,7 @@ import triton
 import triton.language as tl
 
 from fvkv.kernels._launch import device_guard, next_pow2
-from fvkv.kernels.kcenter import _farthest
+from fvkv.kernels.kcenter import _farthest, masked_argbest
 from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
 
 POLICY_CODES = {"kcenter": 0, "fifo": 1, "random": 2, "temporal": 3}
@@ -32,19 +32,6 @@ def _hash32(x):
     x = (((x >> 16) ^ x) * 0x45D9F3B) & 0xFFFFFFFF
     x = (((x >> 16) ^ x) * 0x45D9F3B) & 0xFFFFFFFF
     return (x >> 16) ^ x
-
-
-@triton.jit
-def _argbest(score, mask, key, LARGEST: tl.constexpr):
-    # Index of the best masked score, equal scores to the smallest key (fvkv.reference.masked_argbest).
-    if LARGEST:
-        masked = tl.where(mask, score, float("-inf"))
-        best = tl.max(masked, axis=0)
-    else:
-        masked = tl.where(mask, score, float("inf"))
-        best = tl.min(masked, axis=0)
-    ties = mask & (masked == best)
-    return tl.argmin(tl.where(ties, key, 9223372036854775807), axis=0, tie_break_left=True)
 
 
 @triton.jit
@@ -126,22 +113,22 @@ def _end_frame_kernel(
             picked_row = tl.sum(tl.where(idx[:, None] == pick, dtile, 0.0), axis=0)
             cover = tl.where(has_pick, tl.minimum(cover, picked_row), cover)
             n_avail -= has_pick.to(tl.int32)
-        evict = _argbest(frames.to(tl.float64), avail, key, True)
+        evict = masked_argbest(frames.to(tl.float64), avail, key, True)
     elif POLICY == 1:  # fifo: the oldest evictable candidate
-        evict = _argbest(frames.to(tl.float64), evictable, key, False)
+        evict = masked_argbest(frames.to(tl.float64), evictable, key, False)
     elif POLICY == 2:  # random: counter-based hash of (seed, step, layer, stream, frame)
         h = _hash32((t * 0x9E3779B1 + seed) & 0xFFFFFFFF)
         h = _hash32(h ^ (layer & 0xFFFFFFFF))
         h = _hash32(h ^ (stream & 0xFFFFFFFF))
         score = _hash32(h ^ (frames & 0xFFFFFFFF))
-        evict = _argbest(score.to(tl.float64), evictable, key, True)
+        evict = masked_argbest(score.to(tl.float64), evictable, key, True)
     else:  # temporal: the candidate whose neighbours in time are closest (the oldest counts from 0)
         earlier = valid[None, :] & (frames[None, :] < frames[:, None])
         later = valid[None, :] & (frames[None, :] > frames[:, None])
         left = tl.max(tl.where(earlier, frames[None, :], 0), axis=1)
         right = tl.min(tl.where(later, frames[None, :], 9223372036854775807), axis=1)
         span = tl.where(right == 9223372036854775807, 9223372036854775807, right - left)
-        evict = _argbest(span.to(tl.float64), evictable, key, False)
+        evict = masked_argbest(span.to(tl.float64), evictable, key, False)
     freed = tl.where(need, evict.to(tl.int64), drop_slot)
 
     # 5. Free the evicted slot; the next frame goes there, else to the lowest empty slot.

@@ -29,13 +29,26 @@ _BIG = 2**63 - 1  # the reference's "no key" value (torch.iinfo(torch.long).max)
 
 
 @triton.jit
-def _farthest(avail, cover, key):
-    # Largest coverage among available candidates; among equal ones the smallest key, then the smallest
-    # index (argmin with tie_break_left is first-occurrence, like torch.argmin).
-    score = tl.where(avail, cover, float("-inf"))
-    best = tl.max(score, axis=0)
-    ties = avail & (score == best)
+def masked_argbest(score, mask, key, LARGEST: tl.constexpr):
+    """Index of the best masked score; equal scores go to the smallest key, then the smallest index.
+
+    The Triton twin of :func:`fvkv.reference.masked_argbest` (argmin with tie_break_left is
+    first-occurrence, like torch.argmin).
+    """
+    if LARGEST:
+        masked = tl.where(mask, score, float("-inf"))
+        best = tl.max(masked, axis=0)
+    else:
+        masked = tl.where(mask, score, float("inf"))
+        best = tl.min(masked, axis=0)
+    ties = mask & (masked == best)
     return tl.argmin(tl.where(ties, key, 9223372036854775807), axis=0, tie_break_left=True)
+
+
+@triton.jit
+def _farthest(avail, cover, key):
+    # Largest coverage among available candidates (ties: smallest key, then smallest index).
+    return masked_argbest(cover, avail, key, True)
 
 
 @triton.jit

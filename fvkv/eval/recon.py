@@ -174,6 +174,19 @@ def _cloud(o3d, pts: np.ndarray):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(pts)))
 
 
+def _register_and_score(o3d, pcd_p, pcd_g, estimation, threshold: float, max_iter: int) -> dict:
+    """Rigid ICP of the prediction onto the GT (skipped when ``estimation`` is None), normals, metrics."""
+    if estimation is not None:
+        reg = o3d.pipelines.registration
+        result = reg.registration_icp(pcd_p, pcd_g, float(threshold), np.eye(4), estimation,
+                                      reg.ICPConvergenceCriteria(max_iteration=int(max_iter)))
+        pcd_p.transform(result.transformation)
+    pcd_p.estimate_normals()
+    pcd_g.estimate_normals()
+    return cloud_metrics(np.asarray(pcd_p.points), np.asarray(pcd_g.points),
+                         np.asarray(pcd_p.normals), np.asarray(pcd_g.normals))
+
+
 def recon_metrics(pred_pts, gt_pts, *, icp: bool = True, icp_threshold: float = 0.1,
                   icp_max_iter: int = 30) -> dict:
     """Acc, Acc_med, Comp, Comp_med, NC, NC_med of a predicted cloud against the GT cloud.
@@ -202,16 +215,8 @@ def recon_metrics(pred_pts, gt_pts, *, icp: bool = True, icp_threshold: float = 
     p = points("pred_pts", pred_pts)
     g = points("gt_pts", gt_pts)
     pcd_p, pcd_g = _cloud(o3d, p), _cloud(o3d, g)
-    if icp:
-        reg = o3d.pipelines.registration
-        result = reg.registration_icp(
-            pcd_p, pcd_g, float(icp_threshold), np.eye(4), reg.TransformationEstimationPointToPoint(),
-            reg.ICPConvergenceCriteria(max_iteration=int(icp_max_iter)))
-        pcd_p.transform(result.transformation)
-    pcd_p.estimate_normals()
-    pcd_g.estimate_normals()
-    return cloud_metrics(np.asarray(pcd_p.points), np.asarray(pcd_g.points),
-                         np.asarray(pcd_p.normals), np.asarray(pcd_g.normals))
+    estimation = o3d.pipelines.registration.TransformationEstimationPointToPoint() if icp else None
+    return _register_and_score(o3d, pcd_p, pcd_g, estimation, icp_threshold, icp_max_iter)
 
 
 def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neighbors: int = 100,
@@ -263,15 +268,8 @@ def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neigh
     p *= np.linalg.norm(g, axis=1).mean() / max(np.linalg.norm(p, axis=1).mean(), 1e-12)
     pcd_p, pcd_g = _cloud(o3d, p), _cloud(o3d, g)
     pcd_g.estimate_normals()  # point-to-plane ICP needs target normals
-    reg = o3d.pipelines.registration
-    result = reg.registration_icp(
-        pcd_p, pcd_g, float(icp_threshold), np.eye(4), reg.TransformationEstimationPointToPlane(),
-        reg.ICPConvergenceCriteria(max_iteration=int(icp_max_iter)))
-    pcd_p.transform(result.transformation)
-    pcd_p.estimate_normals()
-    pcd_g.estimate_normals()
-    return cloud_metrics(np.asarray(pcd_p.points), np.asarray(pcd_g.points),
-                         np.asarray(pcd_p.normals), np.asarray(pcd_g.normals))
+    estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    return _register_and_score(o3d, pcd_p, pcd_g, estimation, icp_threshold, icp_max_iter)
 
 
 def average_recon_metrics(rows: list[dict]) -> dict:
