@@ -210,7 +210,8 @@ def run_mode(args) -> dict:
         frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
         out = run_streamvggt(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode.startswith("fvkv"):
-        frames = min(args.frames, args.torch_cap) if args.mode == "fvkv-torch" else args.frames
+        caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap}
+        frames = min(args.frames, caps.get(args.mode, args.frames))
         out = run_fvkv(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode == "sdpa":
         out = run_sdpa(args.M)
@@ -228,6 +229,7 @@ def main() -> int:
     p.add_argument("--unbounded-cap", type=int, default=150, help="frames of the unbounded mode at most")
     p.add_argument("--fifo-cap", type=int, default=300, help="frames of the fifo and nocache modes at most")
     p.add_argument("--torch-cap", type=int, default=300, help="frames of the fvkv torch-backend mode at most")
+    p.add_argument("--triton-cap", type=int, default=1000, help="frames of the eager fvkv Triton mode at most")
     p.add_argument("--soak-frames", type=int, default=10000)
     p.add_argument("--M", type=int, default=24)
     p.add_argument("--heads", action="store_true", help="also run the depth head")
@@ -254,7 +256,8 @@ def main() -> int:
         tmp = args.out_dir / f"stream_{mode}.part.json"
         cmd = [sys.executable, __file__, "--mode", mode, "--frames", str(args.frames), "--M", str(args.M),
                "--unbounded-cap", str(args.unbounded_cap), "--fifo-cap", str(args.fifo_cap),
-               "--torch-cap", str(args.torch_cap), "--soak-frames", str(args.soak_frames),
+               "--torch-cap", str(args.torch_cap), "--triton-cap", str(args.triton_cap),
+               "--soak-frames", str(args.soak_frames),
                "--profile-at", str(args.profile_at), "--out", str(tmp)] + (["--heads"] if args.heads else [])
         done = subprocess.run(cmd, check=False)
         if done.returncode == 0 and tmp.exists():
