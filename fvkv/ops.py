@@ -17,7 +17,7 @@ from fvkv.backend import resolve_backend
 
 __all__ = ["segment_mean", "cosine_distance", "greedy_kcenter", "paged_gather", "paged_write"]
 
-_INDEX_DTYPES = (torch.int64, torch.int32)
+_INDEX_DTYPES = check.INDEX_DTYPES
 
 
 def _kernel(module: str, name: str):

@@ -11,8 +11,8 @@ import contextlib
 
 import torch
 
-FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
-INDEX_DTYPES = (torch.int64, torch.int32)
+from fvkv import _validate
+from fvkv._validate import FLOAT_DTYPES, INDEX_DTYPES, require, same_device  # noqa: F401 (re-exported)
 
 #: Bytes one program of the copy kernels moves: 16 KiB is 8 in-flight 16-byte vectors per thread at
 #: 4 warps, enough to cover DRAM latency without starving occupancy.
@@ -21,30 +21,13 @@ COPY_TILE_BYTES = 16384
 _BITS = {1: torch.uint8, 2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 
-def require(condition: bool, message: str) -> None:
-    """Raise ``ValueError(message)`` unless ``condition``."""
-    if not condition:
-        raise ValueError(message)
-
-
 def check_tensor(name: str, value, *, ndim: int | None = None, dtypes=None) -> torch.Tensor:
-    """Check type, rank and dtype of a launcher argument, naming it in the error."""
-    if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
-    require(ndim is None or value.dim() == ndim,
-            f"{name} must have {ndim} dimensions, got shape {list(value.shape)}")
-    if dtypes is not None:
-        allowed = ", ".join(str(d).replace("torch.", "") for d in dtypes)
-        require(value.dtype in dtypes, f"{name} must have dtype in ({allowed}), got {value.dtype}")
-    return value
+    """Check type, rank and dtype of a launcher argument, naming it in the error (fvkv._validate.tensor)."""
+    return _validate.tensor(name, value, ndim=ndim, dtypes=dtypes)
 
 
-def check_same_device(**named) -> None:
-    """Check that the given tensors (``None`` ignored) share one device."""
-    devices = {name: t.device for name, t in named.items() if t is not None}
-    if len(set(devices.values())) > 1:
-        listed = ", ".join(f"{n} on {d}" for n, d in devices.items())
-        raise ValueError(f"tensors must be on one device: {listed}")
+#: One device check for the ops and the launchers.
+check_same_device = same_device
 
 
 def device_guard(t: torch.Tensor):
