@@ -21,16 +21,21 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,n
 python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name())"
 case "${1:-tests}" in
     tests)
+        # shellcheck disable=SC2086
         FVKV_STREAMVGGT_FULL=1 timeout "${TESTS_TIMEOUT:-360}" python3 -m pytest -q -rs -k "not test_interpreter" \
-            tests/test_kernels_*.py tests/test_cache_gpu.py tests/test_streamvggt_real.py 2>&1 | tee "$out/gpu_tests.log"
+            ${TEST_FILES:-tests/test_kernels_*.py tests/test_cache_gpu.py tests/test_streamvggt_real.py} 2>&1 \
+            | tee "$out/gpu_tests.log"
         ;;
     kernels)
-        timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_kernels.py --out "$out" 2>&1 | tee "$out/bench_kernels.log"
+        # shellcheck disable=SC2086
+        timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_kernels.py --out "$out" ${KERNEL_ARGS:-} 2>&1 \
+            | tee "$out/bench_kernels.log"
         ;;
     stream)
+        # shellcheck disable=SC2086
         timeout "${BENCH_TIMEOUT:-560}" python3 benchmarks/bench_stream.py --all --frames "${FRAMES:-1000}" \
             --modes "${MODES:-unbounded,fifo,nocache,fvkv-torch,fvkv-triton,fvkv-graph,sdpa,soak}" \
-            --out-dir "$out" 2>&1 | tee "$out/bench_stream.log"
+            --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream.log"
         ;;
     *) echo "usage: $0 tests|kernels|stream"; exit 2 ;;
 esac
