@@ -18,22 +18,25 @@ TARGET_WIDTH = 518
 PATCH = 14
 
 
-def target_size(height: int, width: int) -> tuple[int, int]:
-    """(H, W) after StreamVGGT's crop preprocessing of an image of ``height`` x ``width``."""
-    new_h = round(height * (TARGET_WIDTH / width) / PATCH) * PATCH
-    return min(new_h, TARGET_WIDTH), TARGET_WIDTH
+def _resized_height(height: int, width: int) -> int:
+    """Height after resizing to width 518 (aspect kept), rounded to a multiple of 14."""
+    return round(height * (TARGET_WIDTH / width) / PATCH) * PATCH
+
+
+def _crop_height(image: torch.Tensor) -> torch.Tensor:
+    """[3, H, W] -> centre crop of the height to 518 when taller (StreamVGGT's crop mode)."""
+    if image.shape[1] <= TARGET_WIDTH:
+        return image
+    top = (image.shape[1] - TARGET_WIDTH) // 2
+    return image[:, top:top + TARGET_WIDTH]
 
 
 def _resize_tensor(image: torch.Tensor) -> torch.Tensor:
     """[3, H, W] in [0, 1] -> StreamVGGT size (bicubic, antialiased; centre crop when taller than 518)."""
     _, h, w = image.shape
-    new_h = round(h * (TARGET_WIDTH / w) / PATCH) * PATCH
-    out = F.interpolate(image[None].float(), size=(new_h, TARGET_WIDTH), mode="bicubic", align_corners=False,
-                        antialias=True)[0].clamp(0, 1)
-    if new_h > TARGET_WIDTH:
-        top = (new_h - TARGET_WIDTH) // 2
-        out = out[:, top:top + TARGET_WIDTH]
-    return out
+    out = F.interpolate(image[None].float(), size=(_resized_height(h, w), TARGET_WIDTH), mode="bicubic",
+                        align_corners=False, antialias=True)[0].clamp(0, 1)
+    return _crop_height(out)
 
 
 def prepare_tensor(image: torch.Tensor) -> torch.Tensor:
@@ -58,14 +61,10 @@ def load_image(path: Path) -> torch.Tensor:
     with Image.open(path) as img:
         img = img.convert("RGB")
         w, h = img.size
-        new_h = round(h * (TARGET_WIDTH / w) / PATCH) * PATCH
+        new_h = _resized_height(h, w)
         img = img.resize((TARGET_WIDTH, new_h), Image.Resampling.BICUBIC)
         data = torch.frombuffer(bytearray(img.tobytes()), dtype=torch.uint8).view(new_h, TARGET_WIDTH, 3)
-    out = data.permute(2, 0, 1).float() / 255.0
-    if new_h > TARGET_WIDTH:
-        top = (new_h - TARGET_WIDTH) // 2
-        out = out[:, top:top + TARGET_WIDTH]
-    return out
+    return _crop_height(data.permute(2, 0, 1).float() / 255.0)
 
 
 def _video_frames(path: Path, stride: int) -> Iterator[torch.Tensor]:
