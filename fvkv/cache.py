@@ -142,10 +142,7 @@ class FrameKVCache(PooledKVCache):
     def _prototypes(self) -> torch.Tensor:
         """Prototypes ``[L*B, D]`` of the frame just written, read from every layer's write slot."""
         cfg = self.cfg
-        if self.backend == "triton":
-            from fvkv.kernels.segment_mean import segment_mean_slots
-
-            return segment_mean_slots(self.k_pool, self.write_slot).reshape(-1, cfg.head_dim)
+        # The Triton backend never comes here: its fused end_frame reads the prototypes from the pool itself.
         layers = torch.arange(cfg.num_layers, device=self.device)[:, None]
         keys = self.k_pool[layers, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
         return ops.segment_mean(keys.flatten(0, 1), backend="torch")
