@@ -7,6 +7,7 @@ Modes (each runs in its own process so that memory readings do not mix):
   fvkv-torch   fvkv adapter, torch backend (eager frame step)
   fvkv-triton  fvkv adapter, Triton kernels (eager frame step)
   fvkv-graph   fvkv adapter, Triton kernels, the frame step replayed as a CUDA graph once the pool is full
+  fvkv-graph-torch  the same CUDA graph over the torch backend (what the graph saves without the kernels)
   soak         the cache alone on synthetic K/V for --soak-frames frames (memory must not grow)
   sdpa         SDPA over P*N retained keys, 24 layers, timed alone (the attention a bounded cache must pay)
 
@@ -31,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
 
 CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000)
-ALL_MODES = ("unbounded", "fifo", "nocache", "fvkv-torch", "fvkv-triton", "fvkv-graph", "sdpa", "soak")
+ALL_MODES = ("unbounded", "fifo", "nocache", "fvkv-torch", "fvkv-triton", "fvkv-graph", "fvkv-graph-torch", "sdpa",
+             "soak")
 
 
 def _src_on_path() -> None:
@@ -131,13 +133,13 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
     from fvkv.integrations.streamvggt_stream import _GraphedStep
 
     model = build_model(heads)
-    backend = "torch" if mode == "fvkv-torch" else "triton"
+    backend = "torch" if mode in ("fvkv-torch", "fvkv-graph-torch") else "triton"
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=M, backend=backend)
     image = torch.rand(1, 3, 392, 518, device="cuda")
     step = FrameStep(model, handle, tuple(image.shape), torch.device("cuda"), torch.bfloat16,
                      {"depth"} if heads else set())
     step.new_stream()
-    runner = _GraphedStep(step) if mode == "fvkv-graph" else step
+    runner = _GraphedStep(step) if mode.startswith("fvkv-graph") else step
     lat, mem, gpu_ms = [], [], None
     peak_at_100 = None
     with torch.no_grad():
@@ -210,7 +212,8 @@ def run_mode(args) -> dict:
         frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
         out = run_streamvggt(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode.startswith("fvkv"):
-        caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap}
+        caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap,
+                "fvkv-graph-torch": args.graph_torch_cap}
         frames = min(args.frames, caps.get(args.mode, args.frames))
         out = run_fvkv(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode == "sdpa":
@@ -230,6 +233,7 @@ def main() -> int:
     p.add_argument("--fifo-cap", type=int, default=300, help="frames of the fifo and nocache modes at most")
     p.add_argument("--torch-cap", type=int, default=300, help="frames of the fvkv torch-backend mode at most")
     p.add_argument("--triton-cap", type=int, default=1000, help="frames of the eager fvkv Triton mode at most")
+    p.add_argument("--graph-torch-cap", type=int, default=1000, help="frames of the fvkv-graph-torch mode at most")
     p.add_argument("--soak-frames", type=int, default=10000)
     p.add_argument("--M", type=int, default=24)
     p.add_argument("--heads", action="store_true", help="also run the depth head")
@@ -237,6 +241,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR, help="results directory (with --all)")
     p.add_argument("--plot", action="store_true")
+    p.add_argument("--combine", action="store_true",
+                   help="only merge the stream_*.part.json that a killed --all run left in --out-dir")
     p.add_argument("--plot-from", type=Path, default=None, help="only re-plot a results JSON written earlier")
     args = p.parse_args()
     if args.plot_from is not None:
@@ -251,12 +257,17 @@ def main() -> int:
         print(json.dumps(summary), flush=True)
         return 0
     args.out_dir.mkdir(parents=True, exist_ok=True)
+    if args.combine:
+        parts = sorted(args.out_dir.glob("stream_*.part.json"))
+        _write_results([json.loads(p.read_text()) for p in parts], args.out_dir, args.plot)
+        return 0
     results = []
     for mode in args.modes.split(","):
         tmp = args.out_dir / f"stream_{mode}.part.json"
         cmd = [sys.executable, __file__, "--mode", mode, "--frames", str(args.frames), "--M", str(args.M),
                "--unbounded-cap", str(args.unbounded_cap), "--fifo-cap", str(args.fifo_cap),
                "--torch-cap", str(args.torch_cap), "--triton-cap", str(args.triton_cap),
+               "--graph-torch-cap", str(args.graph_torch_cap),
                "--soak-frames", str(args.soak_frames),
                "--profile-at", str(args.profile_at), "--out", str(tmp)] + (["--heads"] if args.heads else [])
         done = subprocess.run(cmd, check=False)
@@ -265,16 +276,21 @@ def main() -> int:
             tmp.unlink()
         else:
             results.append({"mode": mode, "error": f"exit {done.returncode}"})
+    _write_results(results, args.out_dir, args.plot)
+    return 0
+
+
+def _write_results(results: list[dict], out_dir: Path, plot: bool) -> None:
+    """The run's JSON (every mode, with per-frame series), CSV (checkpoint frames) and optional PNG."""
     env = next((r for r in results if "gpu" in r), environment())
-    results_path("stream", env, ".json", args.out_dir).write_text(json.dumps(results, indent=1))
+    results_path("stream", env, ".json", out_dir).write_text(json.dumps(results, indent=1))
     rows = [{"mode": r["mode"], "frame": frame, "ms": point["ms"], "mem_gib": point["mem_gib"],
              "gpu_ms_steady": r.get("gpu_ms_steady"), "peak_gib": r.get("peak_gib"), "M": r.get("M"),
              **{k: r.get(k) for k in ("gpu", "torch", "triton", "cuda", "date")}}
             for r in results for frame, point in (r.get("at") or {}).items()]
-    write_csv(results_path("stream", env, directory=args.out_dir), rows)
-    if args.plot:
-        _plot(results_path("stream", env, ".png", args.out_dir), results)
-    return 0
+    write_csv(results_path("stream", env, directory=out_dir), rows)
+    if plot:
+        _plot(results_path("stream", env, ".png", out_dir), results)
 
 
 def _plot(path: Path, results: list[dict]) -> None:
