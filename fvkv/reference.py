@@ -123,7 +123,9 @@ def greedy_kcenter(
     selection = torch.full((G, k), -1, dtype=torch.long, device=device)
     selection[:, 0] = start
     available = valid.clone()
-    available[rows, start] = False
+    # scatter_ with a Python scalar, not `available[rows, start] = False`: assigning a Python value through
+    # an index makes a CPU tensor of it first, a host-to-device copy that synchronises on CUDA.
+    available.scatter_(1, start[:, None], False)
     cover = dist[rows, start].float()
     for i in range(1, k):
         pick = masked_argbest(cover, available, tie_key)
