@@ -21,8 +21,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,n
 python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name())"
 case "${1:-tests}" in
     tests)
+        # SIGINT at the time limit: pytest then still prints the failures it has seen, with tracebacks; -v
+        # names every case, so a cut run says which ones ran.
         # shellcheck disable=SC2086
-        FVKV_STREAMVGGT_FULL=1 timeout "${TESTS_TIMEOUT:-360}" python3 -m pytest -q -rs -k "not test_interpreter" \
+        FVKV_STREAMVGGT_FULL=1 timeout --signal=INT --kill-after=30 "${TESTS_TIMEOUT:-360}" \
+            python3 -m pytest -v -rfEs --tb=short -k "not test_interpreter" \
             ${TEST_FILES:-tests/test_kernels_*.py tests/test_cache_gpu.py tests/test_streamvggt_real.py} 2>&1 \
             | tee "$out/gpu_tests.log"
         ;;
