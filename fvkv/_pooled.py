@@ -24,7 +24,7 @@ class PooledKVCache:
         if not isinstance(cfg, FrameKVConfig):
             raise TypeError(f"cfg must be a FrameKVConfig, got {type(cfg).__name__}")
         self.cfg = cfg
-        self.backend = resolve_backend(cfg.backend, device)
+        self.backend = resolve_backend(cfg.backend, device, self._triton_unsupported(cfg))
         self._frames_seen = 0
         self._full = False
         self._updated = [False] * cfg.num_layers
@@ -122,6 +122,11 @@ class PooledKVCache:
             self._full = self._pool_full()
 
     # ------------------------------------------------------------------ subclass hooks
+    @staticmethod
+    def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
+        """Why this cache's Triton path cannot take ``cfg`` (None: it can); ``"auto"`` then runs torch."""
+        return None
+
     def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         raise NotImplementedError
 

@@ -28,7 +28,7 @@ def triton_interpreting() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
-def resolve_backend(requested: str, device: torch.device | str) -> str:
+def resolve_backend(requested: str, device: torch.device | str, unsupported: str | None = None) -> str:
     """The backend that will run for tensors on ``device``.
 
     Parameters
@@ -37,6 +37,9 @@ def resolve_backend(requested: str, device: torch.device | str) -> str:
         ``"auto"``, ``"triton"`` or ``"torch"``; ``FVKV_BACKEND`` overrides it when set.
     device : torch.device or str
         Where the tensors live.
+    unsupported : str, optional
+        Why the Triton kernels cannot take these inputs (None: they can). ``"auto"`` then picks torch;
+        an explicit ``"triton"`` raises ``ValueError`` with this reason.
 
     Returns
     -------
@@ -62,5 +65,7 @@ def resolve_backend(requested: str, device: torch.device | str) -> str:
                 f"backend='triton' was requested for tensors on {device}; Triton needs CUDA tensors "
                 "(or TRITON_INTERPRET=1 to run its interpreter on the CPU)"
             )
+        if unsupported is not None:
+            raise ValueError(f"backend='triton' cannot take these inputs: {unsupported}")
         return "triton"
-    return "triton" if (triton_available() and device.type == "cuda") else "torch"
+    return "triton" if (triton_available() and device.type == "cuda" and unsupported is None) else "torch"

@@ -72,6 +72,11 @@ class FrameKVCache(PooledKVCache):
         self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
 
+    @staticmethod
+    def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
+        # The fused end_frame reduces prototypes with the segment-mean kernels, so it has their head-dim limit.
+        return ops.triton_head_dim_unsupported(cfg.head_dim)
+
     # ------------------------------------------------------------------ hot path
     def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         slots = self.write_slot[layer_idx]

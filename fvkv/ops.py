@@ -20,6 +20,17 @@ __all__ = ["segment_mean", "cosine_distance", "greedy_kcenter", "paged_gather", 
 _INDEX_DTYPES = check.INDEX_DTYPES
 
 
+#: Widest head the segment-mean kernels take: they hold a row of D fp32 accumulators per thread block.
+SEGMENT_MEAN_MAX_HEAD_DIM = 256
+
+
+def triton_head_dim_unsupported(head_dim: int) -> str | None:
+    """Why the Triton segment mean cannot take keys of this head dim (None: it can)."""
+    if head_dim > SEGMENT_MEAN_MAX_HEAD_DIM:
+        return f"head dim {head_dim} > {SEGMENT_MEAN_MAX_HEAD_DIM} (the segment-mean kernels' limit)"
+    return None
+
+
 def _kernel(module: str, name: str):
     return getattr(importlib.import_module(f"fvkv.kernels.{module}"), name)
 
@@ -32,7 +43,8 @@ def segment_mean(keys: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
     keys : Tensor[G, H, N, D]
         float32, float16 or bfloat16.
     backend : str
-        ``"auto"``, ``"triton"`` or ``"torch"``.
+        ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= 256``: ``"auto"`` runs torch for
+        wider heads, ``"triton"`` raises.
 
     Returns
     -------
@@ -41,7 +53,7 @@ def segment_mean(keys: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
     check.tensor("keys", keys, ndim=4, dtypes=check.FLOAT_DTYPES)
     if min(keys.shape) < 1:
         raise ValueError(f"keys must have no empty dimension, got shape {list(keys.shape)}")
-    if resolve_backend(backend, keys.device) == "triton":
+    if resolve_backend(backend, keys.device, triton_head_dim_unsupported(keys.shape[3])) == "triton":
         return _kernel("segment_mean", "segment_mean")(keys)
     return reference.segment_mean(keys)
 

@@ -37,6 +37,39 @@ def test_triton_on_cpu_needs_the_interpreter(monkeypatch):
     assert resolve_backend("auto", "cpu") == "torch"  # auto picks Triton for CUDA tensors only
 
 
+def test_inputs_the_kernels_cannot_take_send_auto_to_torch_and_make_triton_raise(monkeypatch):
+    import fvkv.backend
+
+    monkeypatch.delenv("FVKV_BACKEND", raising=False)
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    monkeypatch.setattr(fvkv.backend, "triton_available", lambda: True)
+    assert resolve_backend("auto", "cuda") == "triton"
+    assert resolve_backend("auto", "cuda", "head dim 512 > 256") == "torch"
+    with pytest.raises(ValueError, match="head dim 512 > 256"):
+        resolve_backend("triton", "cpu", "head dim 512 > 256")
+
+
+def test_wide_heads_leave_the_segment_mean_kernels(monkeypatch):
+    import torch
+
+    from fvkv import FrameKVCache, FrameKVConfig, ops
+
+    monkeypatch.delenv("FVKV_BACKEND", raising=False)
+    assert ops.triton_head_dim_unsupported(256) is None
+    assert "head dim 257" in ops.triton_head_dim_unsupported(257)
+    wide = FrameKVConfig(num_layers=1, num_heads=1, head_dim=320, tokens_per_frame=3, mid_capacity=2)
+    assert "head dim 320" in FrameKVCache._triton_unsupported(wide)
+    assert FrameKVCache._triton_unsupported(wide.replace(head_dim=64)) is None
+    keys = torch.randn(2, 1, 3, 320)
+    torch.testing.assert_close(ops.segment_mean(keys), ops.segment_mean(keys, backend="torch"), rtol=0, atol=0)
+    if triton_available():  # an explicit request names the limit instead of failing inside the kernel
+        monkeypatch.setenv("TRITON_INTERPRET", "1")
+        with pytest.raises(ValueError, match="head dim 320"):
+            ops.segment_mean(keys, backend="triton")
+        with pytest.raises(ValueError, match="head dim 320"):
+            FrameKVCache(wide.replace(backend="triton"))
+
+
 def test_import_fvkv_imports_neither_triton_nor_cuda():
     import subprocess
     import sys
