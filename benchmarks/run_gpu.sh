@@ -2,7 +2,9 @@
 # The GPU checks and benchmarks of one device session, run from the repository root of a GPU machine.
 #   bash benchmarks/run_gpu.sh tests    GPU tests: kernels, cache (sync-free, CUDA graph), StreamVGGT full size
 #   bash benchmarks/run_gpu.sh kernels  kernel microbenchmarks (benchmarks/bench_kernels.py)
-#   bash benchmarks/run_gpu.sh stream   end-to-end benchmark (benchmarks/bench_stream.py) and the peers' baseline
+#   bash benchmarks/run_gpu.sh stream   end-to-end benchmark (benchmarks/bench_stream.py)
+#   bash benchmarks/run_gpu.sh baseline the peers' baseline tool in the same run (BASELINE, BASELINE_MODES)
+#   bash benchmarks/run_gpu.sh all      all four in that order, each under its own time limit (one device call)
 # Needs StreamVGGT's public src/ at .third_party/src (STREAMVGGT_SRC) for the model parts, optionally
 # InfiniteVGGT's at .third_party/infinite/src, and pytest (wheels in .whl/ are installed when present).
 # Logs and results go to ${OUT:-benchmarks/results}.
@@ -19,7 +21,8 @@ export STREAMVGGT_SRC="${STREAMVGGT_SRC:-$PWD/.third_party/src}"
 export PYTHONPATH="$STREAMVGGT_SRC:${PYTHONPATH:-}"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,noheader
 python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name())"
-case "${1:-tests}" in
+run() {
+case "$1" in
     tests)
         # SIGINT at the time limit: pytest then still prints the failures it has seen, with tracebacks; -v
         # names every case, so a cut run says which ones ran.
@@ -39,6 +42,33 @@ case "${1:-tests}" in
         timeout "${BENCH_TIMEOUT:-560}" python3 benchmarks/bench_stream.py --all --frames "${FRAMES:-1000}" \
             --modes "${MODES:-unbounded,fifo,nocache,fvkv-torch,fvkv-triton,fvkv-graph,sdpa,soak}" \
             --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream.log"
+        # A run cut by the limit leaves its finished modes as part files: merge them into the CSV/JSON/PNG.
+        if compgen -G "$out/stream_*.part.json" >/dev/null; then
+            python3 benchmarks/bench_stream.py --all --combine --plot --out-dir "$out"
+        fi
         ;;
-    *) echo "usage: $0 tests|kernels|stream"; exit 2 ;;
+    baseline)
+        # The peers' figures (../shared/tools/baseline_streamvggt.py, carried to the device machine) on this card.
+        tool="${BASELINE:-.third_party/tools/baseline_streamvggt.py}"
+        if [ ! -f "$tool" ]; then echo "no baseline tool at $tool"; return 0; fi
+        export INFINITEVGGT_SRC="${INFINITEVGGT_SRC:-$PWD/.third_party/infinite/src}"
+        for mode in ${BASELINE_MODES:-fifo infinite}; do
+            timeout "${BASELINE_TIMEOUT:-120}" python3 "$tool" --mode "$mode" --frames "${BASELINE_FRAMES:-110}" \
+                --M 24 --profile_at 60 2>"$out/baseline_$mode.err" | tee "$out/baseline_$mode.jsonl"
+        done
+        ;;
+    *) echo "usage: $0 tests|kernels|stream|baseline|all"; exit 2 ;;
 esac
+}
+if [ "${1:-tests}" = all ]; then
+    # Priority order for one device call; the limits add up to about 560 s with the set-up.
+    # Tests first: the cases no GPU run has reached yet, then the rest.
+    TESTS_TIMEOUT="${TESTS_TIMEOUT:-150}" TEST_FILES="${TEST_FILES:-tests/test_cache_gpu.py tests/test_kernels_paged.py \
+tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}" run tests
+    BENCH_TIMEOUT=130 KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
+    BENCH_TIMEOUT=220 STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --soak-frames 5000}" \
+        run stream
+    BASELINE_TIMEOUT=40 run baseline
+else
+    run "${1:-tests}"
+fi
