@@ -11,7 +11,9 @@ import torch
 from fvkv import _validate as check
 from fvkv.backend import BACKENDS
 
-POLICIES = ("kcenter", "fifo", "random", "temporal", "token_diversity")
+#: Policies that retain whole frames (FrameKVCache); token_diversity retains tokens (TokenKVCache).
+FRAME_POLICIES = ("kcenter", "fifo", "random", "temporal")
+POLICIES = (*FRAME_POLICIES, "token_diversity")
 CHECK_FINITE = ("auto", "always", "never")
 
 

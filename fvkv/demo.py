@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from fvkv.cache import FrameKVCache
-from fvkv.config import FrameKVConfig
+from fvkv.config import FRAME_POLICIES, FrameKVConfig
 from fvkv.synthetic import SyntheticStream, SyntheticStreamSpec
 
 
@@ -27,9 +27,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--frames", type=int, default=800, help="stream length")
     p.add_argument("--mid-capacity", type=int, default=16, help="M, frames in the mid-term bank")
     p.add_argument("--recent", type=int, default=0, help="K newest frames always kept")
-    p.add_argument("--policy", default="kcenter", choices=["kcenter", "fifo", "random", "temporal"],
+    p.add_argument("--policy", default="kcenter", choices=FRAME_POLICIES,
                    help="mid-term policy of the main cache")
-    p.add_argument("--compare", default="fifo", choices=["kcenter", "fifo", "random", "temporal"],
+    p.add_argument("--compare", default="fifo", choices=FRAME_POLICIES,
                    help="policy of the comparison cache (same budget)")
     p.add_argument("--layers", type=int, default=4, help="layers of the simulated model")
     p.add_argument("--heads", type=int, default=4, help="attention heads")

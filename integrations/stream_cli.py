@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fvkv.config import FRAME_POLICIES
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("stream", help="run StreamVGGT with fvkv's bounded cache on a folder or video",
@@ -26,7 +28,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--mid-capacity", type=int, default=16, help="M, frames in each layer's mid-term bank")
     p.add_argument("--anchors", type=int, default=0, help="B_A, historical anchors per stream")
     p.add_argument("--recent", type=int, default=0, help="K newest frames always kept")
-    p.add_argument("--policy", default="kcenter", choices=["kcenter", "fifo", "random", "temporal"],
+    p.add_argument("--policy", default="kcenter", choices=FRAME_POLICIES,
                    help="mid-term policy")
     p.add_argument("--anchor-gap", type=int, default=20, help="G, minimum frames between anchors")
     p.add_argument("--tau-conf", type=float, default=0.25, help="anchor reliability threshold")

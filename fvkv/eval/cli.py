@@ -31,6 +31,8 @@ def _non_negative_int(text: str) -> int:
 
 
 def _common(parser: argparse.ArgumentParser, task: str) -> None:
+    from fvkv.config import FRAME_POLICIES  # torch comes with it: imported when the parser is built
+
     data = parser.add_argument_group("data")
     data.add_argument("--data", required=True, metavar="ROOT",
                       help="folder holding the datasets (7scenes/, neural_rgbd/, bonn/, tum/) or, with one "
@@ -53,7 +55,7 @@ def _common(parser: argparse.ArgumentParser, task: str) -> None:
     model.add_argument("--anchors", type=_non_negative_int, metavar="B",
                        help="historical anchors B_A (default: the cache's default)")
     model.add_argument("--recent", type=_non_negative_int, metavar="K", help="always keep the K newest frames")
-    model.add_argument("--policy", choices=("kcenter", "fifo", "random", "temporal"),
+    model.add_argument("--policy", choices=FRAME_POLICIES,
                        help="eviction policy (default: the cache's default, kcenter)")
     model.add_argument("--unbounded", action="store_true",
                        help="no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
