@@ -157,11 +157,6 @@ for dt in DTYPES:
 CASES.add_cpu("rect-C2=20-D200", check_rows, device="cpu", G=2, C=33, C2=20, D=200, dtype="fp32")
 CASES.add_cpu("duplicates-bit-equal", check_duplicates, device="cpu", G=3, C=33, D=64)
 CASES.add_cpu("strided", check_strided, device="cpu")
-CASES.add_cpu("ops-dispatch-triton", check_ops_dispatch, device="cpu", backend="triton")
-CASES.add_cpu("compile-fullgraph-aot_eager", check_compile, device="cpu", backend="aot_eager")
-CASES.add_cpu("opcheck", check_opcheck, device="cpu")
-CASES.add_cpu("meta-only", check_meta_only, device="cpu")
-CASES.add_cpu("rejects", check_rejects, device="cpu")
 
 # -- GPU cases: G = 24 layers x batch, C = M + 1 candidates ------------------------------------------------
 for B in (1, 4):
@@ -173,10 +168,9 @@ for B in (1, 4):
 CASES.add_gpu("square-C128-D256", check_square, device="cuda", G=8, C=128, D=256, dtype="fp32")
 CASES.add_gpu("duplicates-bit-equal", check_duplicates, device="cuda", G=24, C=25, D=64)
 CASES.add_gpu("strided", check_strided, device="cuda")
-CASES.add_gpu("ops-dispatch-auto", check_ops_dispatch, device="cuda", backend="auto")
-CASES.add_gpu("compile-fullgraph-inductor", check_compile, device="cuda", backend="inductor")
-CASES.add_gpu("opcheck", check_opcheck, device="cuda")
-CASES.add_gpu("rejects", check_rejects, device="cuda")
+
+CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
+                      meta_only=check_meta_only, rejects=check_rejects)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

@@ -116,6 +116,25 @@ class CaseSet:
             raise ValueError(f"duplicate GPU case {name!r}")
         self.gpu[name] = lambda: fn(**kwargs)
 
+    def add_op_contract(self, *, ops_dispatch: Callable, compile: Callable, opcheck: Callable,
+                        meta_only: Callable, rejects: Callable) -> None:
+        """Register the cases every kernel op has, on the CPU and the GPU.
+
+        ``ops_dispatch(device, backend)`` (``fvkv.ops`` picks the kernel: explicitly in the interpreter, by
+        ``"auto"`` on CUDA), ``compile(device, backend)`` (``torch.compile(fullgraph=True)``: aot_eager in
+        the interpreter, inductor on CUDA), ``opcheck(device)``, ``meta_only(device)`` (CPU only: fake
+        tensors need no device) and ``rejects(device)`` (bad input raises, naming the argument).
+        """
+        self.add_cpu("ops-dispatch-triton", ops_dispatch, device="cpu", backend="triton")
+        self.add_cpu("compile-fullgraph-aot_eager", compile, device="cpu", backend="aot_eager")
+        self.add_cpu("opcheck", opcheck, device="cpu")
+        self.add_cpu("meta-only", meta_only, device="cpu")
+        self.add_cpu("rejects", rejects, device="cpu")
+        self.add_gpu("ops-dispatch-auto", ops_dispatch, device="cuda", backend="auto")
+        self.add_gpu("compile-fullgraph-inductor", compile, device="cuda", backend="inductor")
+        self.add_gpu("opcheck", opcheck, device="cuda")
+        self.add_gpu("rejects", rejects, device="cuda")
+
     # -- CPU cases: interpreter subprocess ---------------------------------------------------------
     def cpu_results(self) -> dict[str, str | None]:
         """Outcomes of all CPU cases, computed once (in a child process unless already interpreting)."""

@@ -218,11 +218,6 @@ CASES.add_cpu("C128", check_parity, device="cpu", G=2, C=128, ks=(20,), seeds=(1
               p_forced=0.05)
 CASES.add_cpu("forced-first", check_forced_first, device="cpu")
 CASES.add_cpu("ties-to-smallest-key", check_ties_to_smallest_key, device="cpu")
-CASES.add_cpu("ops-dispatch-triton", check_ops_dispatch, device="cpu", backend="triton")
-CASES.add_cpu("compile-fullgraph-aot_eager", check_compile, device="cpu", backend="aot_eager")
-CASES.add_cpu("opcheck", check_opcheck, device="cpu")
-CASES.add_cpu("meta-only", check_meta_only, device="cpu")
-CASES.add_cpu("rejects", check_rejects, device="cpu")
 
 # -- GPU cases: G = 24 layers x batch, C = M + 1 candidates, k = M; recent-K reserve as forced ----------------
 for B in (1, 4):
@@ -239,10 +234,9 @@ CASES.add_gpu("C64-C128", check_parity, device="cuda", G=24, C=128, ks=(64, 127)
 CASES.add_gpu("C1024", check_parity, device="cuda", G=4, C=1024, ks=(40,), seeds=(3,), kind="levels")
 CASES.add_gpu("forced-first", check_forced_first, device="cuda")
 CASES.add_gpu("ties-to-smallest-key", check_ties_to_smallest_key, device="cuda")
-CASES.add_gpu("ops-dispatch-auto", check_ops_dispatch, device="cuda", backend="auto")
-CASES.add_gpu("compile-fullgraph-inductor", check_compile, device="cuda", backend="inductor")
-CASES.add_gpu("opcheck", check_opcheck, device="cuda")
-CASES.add_gpu("rejects", check_rejects, device="cuda")
+
+CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
+                      meta_only=check_meta_only, rejects=check_rejects)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

@@ -293,11 +293,6 @@ CASES.add_cpu("write_frame-fp32", check_write_frame, device="cpu", B=2, H=2, P=3
 CASES.add_cpu("write_frame-layer-views", check_write_frame_layer_views, device="cpu")
 CASES.add_cpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cpu")
 CASES.add_cpu("nan-payload", check_nan_payload, device="cpu")
-CASES.add_cpu("rejects", check_rejects, device="cpu")
-CASES.add_cpu("ops-dispatch-triton", check_ops_dispatch, device="cpu", backend="triton")
-CASES.add_cpu("compile-fullgraph-aot_eager", check_compile, device="cpu", backend="aot_eager")
-CASES.add_cpu("opcheck", check_opcheck, device="cpu")
-CASES.add_cpu("meta-only", check_meta_only, device="cpu")
 
 # -- GPU cases: StreamVGGT frames (H=16, N=1041, D=64), P = keep_first + M + 1 slots -------------------------
 for B in (1, 4):
@@ -318,10 +313,9 @@ CASES.add_gpu("write-out-of-range", check_write_out_of_range, device="cuda")
 CASES.add_gpu("write_frame-layer-views", check_write_frame_layer_views, device="cuda")
 CASES.add_gpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cuda")
 CASES.add_gpu("nan-payload", check_nan_payload, device="cuda")
-CASES.add_gpu("rejects", check_rejects, device="cuda")
-CASES.add_gpu("ops-dispatch-auto", check_ops_dispatch, device="cuda", backend="auto")
-CASES.add_gpu("compile-fullgraph-inductor", check_compile, device="cuda", backend="inductor")
-CASES.add_gpu("opcheck", check_opcheck, device="cuda")
+
+CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
+                      meta_only=check_meta_only, rejects=check_rejects)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

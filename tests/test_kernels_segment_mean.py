@@ -213,11 +213,6 @@ CASES.add_cpu("slots-int32-D64", check_slots, device="cpu", L=2, B=3, H=2, P=5, 
 CASES.add_cpu("zero-segment", check_zero_segment, device="cpu", D=48)
 CASES.add_cpu("deterministic", check_deterministic, device="cpu", G=3, H=2, N=37, D=64)
 CASES.add_cpu("slots-out-of-range-nan", check_slots_out_of_range, device="cpu")
-CASES.add_cpu("ops-dispatch-triton", check_ops_dispatch, device="cpu", backend="triton")
-CASES.add_cpu("compile-fullgraph-aot_eager", check_compile, device="cpu", backend="aot_eager")
-CASES.add_cpu("opcheck", check_opcheck, device="cpu")
-CASES.add_cpu("meta-only", check_meta_only, device="cpu")
-CASES.add_cpu("rejects", check_rejects, device="cpu")
 
 # -- GPU cases: StreamVGGT shapes (24 layers x batch, H=16, N=1041, D=64; P = keep_first + M + 1) -----------
 for B in (1, 4):
@@ -234,10 +229,9 @@ CASES.add_gpu("parity-D256-fp32", check_parity, device="cuda", G=8, H=16, N=1041
 CASES.add_gpu("zero-segment", check_zero_segment, device="cuda", D=64)
 CASES.add_gpu("deterministic", check_deterministic, device="cuda", G=24, H=16, N=1041, D=64)
 CASES.add_gpu("slots-out-of-range-nan", check_slots_out_of_range, device="cuda")
-CASES.add_gpu("ops-dispatch-auto", check_ops_dispatch, device="cuda", backend="auto")
-CASES.add_gpu("compile-fullgraph-inductor", check_compile, device="cuda", backend="inductor")
-CASES.add_gpu("opcheck", check_opcheck, device="cuda")
-CASES.add_gpu("rejects", check_rejects, device="cuda")
+
+CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
+                      meta_only=check_meta_only, rejects=check_rejects)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 
