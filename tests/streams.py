@@ -40,3 +40,14 @@ def random_stats(rng: np.random.Generator, batch: int, *, size: int = 8) -> Fram
     image = torch.from_numpy(rng.uniform(0, 1, size=(batch, 3, size, size)) * (0.2 + blur)).float()
     pose = torch.from_numpy(rng.normal(size=(batch, 9))).float()
     return FrameStats(confidence=conf, image=image, pose_enc=pose)
+
+
+def write_image_folder(path, count: int, size: tuple[int, int] = (30, 40), seed: int = 0):
+    """Write ``count`` random RGB pngs ``00.png, 01.png, ...`` of ``size`` (H, W) into a new folder ``path``."""
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    path.mkdir()
+    for i in range(count):
+        Image.fromarray(rng.uniform(0, 255, size=(*size, 3)).astype(np.uint8)).save(path / f"{i:02d}.png")
+    return path

@@ -19,6 +19,7 @@ from fvkv.diagnose import CSV_FIELDS, PolicyProbe, diagnose_simulated, diagnose_
 from fvkv.diagnostics import directional_contrast, local_mask
 from fvkv.synthetic import SyntheticStream, SyntheticStreamSpec
 from tests.fake_streamvggt import FakeStreamVGGT
+from tests.streams import write_image_folder
 
 PNG = b"\x89PNG\r\n\x1a\n"
 POLICIES = ("kcenter", "fifo", "token_diversity")
@@ -141,14 +142,7 @@ def test_diagnose_rejects_bad_options(tmp_path, argv, match):
 
 @pytest.fixture
 def folder(tmp_path):
-    from PIL import Image
-
-    rng = np.random.default_rng(0)
-    path = tmp_path / "frames"
-    path.mkdir()
-    for i in range(4):
-        Image.fromarray(rng.uniform(0, 255, size=(30, 40, 3)).astype(np.uint8)).save(path / f"{i:02d}.png")
-    return path
+    return write_image_folder(tmp_path / "frames", 4)
 
 
 def test_diagnose_names_what_is_missing_for_streamvggt(tmp_path, folder, monkeypatch):

@@ -13,18 +13,12 @@ import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
 from fvkv.integrations.stream_cli import rotmat_to_quat_xyzw
 from tests.fake_streamvggt import FakeStreamVGGT
+from tests.streams import write_image_folder
 
 
 @pytest.fixture
 def folder(tmp_path):
-    from PIL import Image
-
-    rng = np.random.default_rng(0)
-    path = tmp_path / "frames"
-    path.mkdir()
-    for i in range(6):
-        Image.fromarray(rng.uniform(0, 255, size=(30, 40, 3)).astype(np.uint8)).save(path / f"{i:02d}.png")
-    return path
+    return write_image_folder(tmp_path / "frames", 6)
 
 
 def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
