@@ -32,13 +32,18 @@ HEIGHT_ROUNDING = ("round", "floor")
 def read_rgb(path) -> np.ndarray:
     """Read an image file as ``uint8 [H, W, 3]`` RGB; FileNotFoundError names the path."""
     cv2 = require_cv2()
+    return cv2.cvtColor(_imread(path, cv2.IMREAD_COLOR, "image"), cv2.COLOR_BGR2RGB)
+
+
+def _imread(path, flags: int, kind: str) -> np.ndarray:
+    """``cv2.imread`` that names the ``kind`` file it did not find (FileNotFoundError) or decode (ValueError)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"expected image file {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"could not decode image file {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        raise FileNotFoundError(f"expected {kind} file {path}")
+    data = require_cv2().imread(str(path), flags)
+    if data is None:
+        raise ValueError(f"could not decode {kind} file {path}")
+    return data
 
 
 def read_depth_png(path, scale: float, *, min_depth: float = 0.0, max_depth: float = float("inf"),
@@ -59,13 +64,7 @@ def read_depth_png(path, scale: float, *, min_depth: float = 0.0, max_depth: flo
     -------
     np.ndarray [H, W] float32
     """
-    cv2 = require_cv2()
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"expected depth file {path}")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"could not decode depth file {path}")
+    raw = _imread(path, require_cv2().IMREAD_UNCHANGED, "depth")
     if raw.ndim != 2:
         raise ValueError(f"depth file {path} must be single-channel, got shape {list(raw.shape)}")
     depth = raw.astype(np.float32) / np.float32(scale)
