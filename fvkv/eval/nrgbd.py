@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fvkv.eval.sequence import Sequence, require_dir, require_file, select_frames
+from fvkv.eval.sequence import Sequence, require_dir, require_file, scenes_marked_by, select_frames
 
 NAME = "nrgbd"
 SCENES = ("breakfast_room", "complete_kitchen", "green_room", "grey_white_room", "kitchen",
@@ -67,10 +67,7 @@ def list_sequences(root, *, scenes=None, start: int = 0, stride: int = 2,
     """
     root = require_dir(Path(root), "NRGBD")
     if scenes is None:
-        scenes = sorted(p.name for p in root.iterdir() if (p / "poses.txt").is_file())
-        if not scenes:
-            raise FileNotFoundError(
-                f"expected NRGBD scenes at {root}/<scene>/poses.txt (scenes: {', '.join(SCENES)}); none found")
+        scenes = scenes_marked_by(root, "poses.txt", "NRGBD", SCENES)
     out = []
     for scene in scenes:
         c2w, valid = read_poses(root / scene / "poses.txt")

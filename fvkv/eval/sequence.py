@@ -81,6 +81,18 @@ def require_dir(path: Path, what: str) -> Path:
     return Path(path)
 
 
+def scenes_marked_by(root: Path, marker: str, what: str, known) -> list[str]:
+    """Sorted names of the folders under ``root`` that hold a file ``marker``; FileNotFoundError if none.
+
+    ``what`` names the dataset and ``known`` lists its scenes in the message.
+    """
+    scenes = sorted(p.name for p in root.iterdir() if (p / marker).is_file())
+    if not scenes:
+        raise FileNotFoundError(
+            f"expected {what} scenes at {root}/<scene>/{marker} (scenes: {', '.join(known)}); none found")
+    return scenes
+
+
 def associate(query, reference, max_diff: float = 0.02) -> list[tuple[int, int]]:
     """One-to-one timestamp association: pairs ``(i, j)`` with ``|query[i] - reference[j]| <= max_diff``.
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fvkv.eval._util import choice
-from fvkv.eval.sequence import Sequence, require_dir, require_file, select_frames
+from fvkv.eval.sequence import Sequence, require_dir, require_file, scenes_marked_by, select_frames
 
 NAME = "7scenes"
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
@@ -69,10 +69,7 @@ def list_sequences(root, *, depth_source: str = "proj", scenes=None, start: int 
     choice("depth_source", depth_source, tuple(DEPTH_SOURCES))
     root = require_dir(Path(root), "7-Scenes")
     if scenes is None:
-        scenes = sorted(p.name for p in root.iterdir() if (p / "TestSplit.txt").is_file())
-        if not scenes:
-            raise FileNotFoundError(
-                f"expected 7-Scenes scenes at {root}/<scene>/TestSplit.txt (scenes: {', '.join(SCENES)}); none found")
+        scenes = scenes_marked_by(root, "TestSplit.txt", "7-Scenes", SCENES)
     suffix = DEPTH_SOURCES[depth_source]
     out = []
     for scene in scenes:
