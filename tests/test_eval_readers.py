@@ -237,6 +237,9 @@ def test_nrgbd_errors_name_the_file(tmp_path):
         nrgbd.list_sequences(tmp_path)
     with pytest.raises(FileNotFoundError, match=r"poses\.txt"):
         nrgbd.list_sequences(tmp_path, scenes=["staircase"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"NRGBD scenes at .*<scene>/poses\.txt .*none found"):
+        nrgbd.list_sequences(tmp_path / "empty")
 
 
 # --- Bonn ------------------------------------------------------------------------------------------------
