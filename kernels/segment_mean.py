@@ -22,12 +22,12 @@ from fvkv.kernels._launch import (
     next_pow2,
     require,
 )
+from fvkv.ops import SEGMENT_MEAN_MAX_HEAD_DIM as _MAX_D  # one limit for the kernels and the dispatch
 
 #: Elements of one load tile: 4096 fp32 accumulators are 32 registers per thread at 4 warps.
 _TILE_ELEMS = 4096
 #: Load tiles per program: 4 tiles of 64 x 64 bf16 = 32 KiB read per program at StreamVGGT shapes.
 _TILES_PER_PROGRAM = 4
-_MAX_D = 256
 
 
 @triton.jit
