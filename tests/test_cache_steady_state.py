@@ -62,7 +62,8 @@ def test_steady_frames_run_the_same_ops_and_read_nothing_back(opts):
     assert "aten._local_scalar_dense.default" not in names  # .item(), bool(), int() of a tensor
     assert not any("nonzero" in name for name in names)  # boolean-mask indexing also reads back
     # A Python value turned into a tensor (`x[idx] = False`, torch.tensor(...)) is a host-to-device copy
-    # from pageable memory on CUDA, which synchronises: this is what made the torch path fail sync-debug.
+    # from pageable memory on CUDA, which synchronises (the likely cause of the torch path's sync-debug
+    # failures on the H100).
     assert not any("lift_fresh" in name for name in names)
     assert logs[0] == logs[1] == logs[2]
 
