@@ -64,7 +64,8 @@ class FrameKVCache(PooledKVCache):
         self.policy = make_policy(cfg.policy, cfg.seed)
         self._mask = torch.zeros(B, 1, 1, P * N, dtype=torch.bool, device=self.device)
         self._slot_ids = torch.arange(P, **i64)
-        self._layer_ids = torch.arange(L, **i64).repeat_interleave(B)
+        self._layer_col = torch.arange(L, **i64)[:, None]
+        self._layer_ids = self._layer_col.expand(L, B).reshape(L * B)
         self._stream_ids = torch.arange(B, **i64).repeat(L)
         self._rows = torch.arange(B, **i64)
         self._no_promotion = torch.zeros(B, dtype=torch.bool, device=self.device)
@@ -146,10 +147,8 @@ class FrameKVCache(PooledKVCache):
 
     def _prototypes(self) -> torch.Tensor:
         """Prototypes ``[L*B, D]`` of the frame just written, read from every layer's write slot."""
-        cfg = self.cfg
         # The Triton backend never comes here: its fused end_frame reads the prototypes from the pool itself.
-        layers = torch.arange(cfg.num_layers, device=self.device)[:, None]
-        keys = self.k_pool[layers, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
+        keys = self.k_pool[self._layer_col, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
         return ops.segment_mean(keys.flatten(0, 1), backend="torch")
 
     def _pool_full(self) -> bool:
