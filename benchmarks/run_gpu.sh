@@ -63,10 +63,12 @@ esac
 if [ "${1:-tests}" = all ]; then
     # Priority order for one device call; the limits add up to about 560 s with the set-up.
     # Tests first: the cases no GPU run has reached yet, then the rest.
-    TESTS_TIMEOUT="${TESTS_TIMEOUT:-150}" TEST_FILES="${TEST_FILES:-tests/test_cache_gpu.py tests/test_kernels_paged.py \
+    TESTS_TIMEOUT="${TESTS_TIMEOUT:-140}" TEST_FILES="${TEST_FILES:-tests/test_cache_gpu.py tests/test_kernels_paged.py \
 tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}" run tests
-    BENCH_TIMEOUT=130 KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
-    BENCH_TIMEOUT=220 STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --soak-frames 5000}" \
+    BENCH_TIMEOUT=120 KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
+    # The modes in priority order: a run cut by its limit loses the last ones.
+    BENCH_TIMEOUT=220 MODES="${MODES:-fvkv-graph,fifo,unbounded,nocache,sdpa,fvkv-triton,soak,fvkv-torch,fvkv-graph-torch}" \
+        STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --graph-torch-cap 150 --soak-frames 5000}" \
         run stream
     BASELINE_TIMEOUT=40 run baseline
 else
