@@ -271,6 +271,36 @@ def _paged_write(s: Shapes, ctx: Context) -> OpBench:
         bytes_moved=2 * G * s.frame_bytes, comparable=False)
 
 
+def _full_cache(s: Shapes, ctx: Context, backend: str):
+    """A ``FrameKVCache`` at ``s`` whose pool is full (steady state), on ``backend``."""
+    from fvkv import FrameKVCache, FrameKVConfig
+
+    cache = FrameKVCache(FrameKVConfig(num_layers=s.layers, num_heads=s.heads, head_dim=s.head_dim,
+                                       tokens_per_frame=s.tokens, mid_capacity=s.mid, batch_size=s.batch,
+                                       dtype=s.dtype, backend=backend), device=ctx.device)
+    keys = [ctx.randn(s.batch, s.heads, s.tokens, s.head_dim, offset=True) for _ in range(4)]
+    for t in range(s.slots + 1):
+        for layer in range(s.layers):
+            cache.update(keys[(t + layer) % 4], keys[(t + layer) % 4], layer)
+        cache.end_frame()
+    return cache
+
+
+@bench("update")
+def _update(s: Shapes, ctx: Context) -> OpBench:
+    """``FrameKVCache.update`` of one layer in steady state: checks, the K/V write, the returned views."""
+    k_new, v_new = (ctx.randn(s.batch, s.heads, s.tokens, s.head_dim) for _ in range(2))
+    caches = {backend: _full_cache(s, ctx, backend) for backend in ("torch", "triton")}
+
+    def update_layer0(cache):
+        cache._updated[0] = False  # a repeated frame of layer 0: the once-per-frame check would refuse it
+        return cache.update(k_new, v_new, 0)
+
+    return OpBench(shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)",
+                   providers={name: (lambda c=cache: update_layer0(c)) for name, cache in caches.items()},
+                   bytes_moved=2 * 2 * s.batch * s.frame_bytes, comparable=False)
+
+
 @bench("end_frame")
 def _end_frame(s: Shapes, ctx: Context) -> OpBench:
     """The whole ``FrameKVCache.end_frame`` selection of every layer (prototypes, distances, policy, slots).
@@ -278,20 +308,7 @@ def _end_frame(s: Shapes, ctx: Context) -> OpBench:
     Each call closes one more frame of a full pool (``_select``: the work between the host-side checks).
     ``*-graph`` providers replay the same call captured in a CUDA graph: the GPU time without launch gaps.
     """
-    from fvkv import FrameKVCache, FrameKVConfig
-
-    def full_cache(backend: str) -> FrameKVCache:
-        cache = FrameKVCache(FrameKVConfig(num_layers=s.layers, num_heads=s.heads, head_dim=s.head_dim,
-                                           tokens_per_frame=s.tokens, mid_capacity=s.mid, batch_size=s.batch,
-                                           dtype=s.dtype, backend=backend), device=ctx.device)
-        keys = [ctx.randn(s.batch, s.heads, s.tokens, s.head_dim, offset=True) for _ in range(4)]
-        for t in range(s.slots + 1):
-            for layer in range(s.layers):
-                cache.update(keys[(t + layer) % 4], keys[(t + layer) % 4], layer)
-            cache.end_frame()
-        return cache
-
-    caches = {name: full_cache("triton" if name.startswith("triton") else "torch")
+    caches = {name: _full_cache(s, ctx, "triton" if name.startswith("triton") else "torch")
               for name in ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")}
     compiled = ctx.compiled(caches["torch.compile"]._select)
     providers = {"torch": lambda: caches["torch"]._select(None), "torch.compile": lambda: compiled(None),
