@@ -50,14 +50,25 @@ class PooledKVCache:
         return self._full
 
     def replayed(self, frames: int = 1) -> None:
-        """Advance the host-side frame count after ``frames`` replays of a captured frame step.
+        """Advance the host-side bookkeeping after ``frames`` replays of a captured frame step.
 
         A CUDA graph replays the device work of ``update`` and ``end_frame`` but not their Python
-        bookkeeping; the device state (selections, counters) is already right.
+        bookkeeping; the device state (selections, counters) is already right. Once the pool is full that
+        bookkeeping is the frame count; during warm-up it is also the fill level, so a warm-up step can be
+        replayed only where the fill level follows from the frame count (``warmup_replayable``).
         """
-        if not self._full:
-            raise RuntimeError("replayed() is for frame steps captured once the pool is full")
-        self._frames_seen += frames
+        if not self._full and not self.warmup_replayable:
+            raise RuntimeError("replayed() before the pool is full needs a fill level known on the host "
+                               "(warmup_replayable); this cache's warm-up must run eagerly")
+        for _ in range(frames):
+            self._frames_seen += 1
+            if not self._full:
+                self._full = self._pool_full()
+
+    @property
+    def warmup_replayable(self) -> bool:
+        """Whether a warm-up frame step (pool not yet full) may be captured and replayed as a CUDA graph."""
+        return True
 
     def nbytes(self) -> int:
         """Bytes of the preallocated K/V pools (constant for the stream)."""
@@ -164,6 +175,8 @@ class PooledKVCache:
             raise ValueError(f"layer_idx must be in [0, {self.cfg.num_layers}), got {layer_idx}")
 
     def _check_finite_now(self) -> bool:
+        if self.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+            return False  # a graph cannot read a flag back; the eager frames before capture were checked
         mode = self.cfg.check_finite
         if mode == "auto":
             return self.device.type == "cpu" or not self._full

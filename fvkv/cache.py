@@ -151,6 +151,11 @@ class FrameKVCache(PooledKVCache):
         keys = self.k_pool[self._layer_col, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
         return ops.segment_mean(keys.flatten(0, 1), backend="torch")
 
+    @property
+    def warmup_replayable(self) -> bool:
+        """Without anchors the fill level follows from the frame count; with them it is read from the device."""
+        return self.cfg.num_anchors == 0
+
     def _pool_full(self) -> bool:
         if self.cfg.num_anchors == 0:
             # Without anchors the fill level is known on the host: one new frame per step until

@@ -58,7 +58,8 @@ class FrameKVConfig:
     check_finite : str
         ``"auto"`` checks new keys for NaN/inf while the check costs no steady-state host sync (on the
         CPU, or on CUDA until the pool is full); ``"always"`` checks every update (a host sync);
-        ``"never"`` skips the check.
+        ``"never"`` skips the check. Nothing is checked while a CUDA graph is being captured (a graph cannot
+        read a flag back), so graph replays are unchecked.
     token_per_head : bool
         ``token_diversity`` only: select tokens per head instead of one selection shared by heads.
     """

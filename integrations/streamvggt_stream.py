@@ -46,36 +46,51 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
 
 
 class _GraphedStep:
-    """Replays a captured :class:`FrameStep` once the cache's shapes are static (its pool is full)."""
+    """Replays captured :class:`FrameStep` s: one for the warm-up, one once the pool is full.
+
+    The two phases differ in shape-free ways only (warm-up attends through a mask, a full pool without
+    one), so each phase is one graph. In each phase the first frame runs eagerly, so that every kernel the
+    graph records has run once before capture; the stream's very first frame always runs eagerly (it starts
+    the stream). A warm-up that is not replayable (anchors: the fill level is read from the device) runs
+    eagerly. The warm-up graph is freed when the pool fills, so only the steady graph's memory stays.
+    """
 
     def __init__(self, step: FrameStep):
         self.step = step
+        self.phase: str | None = None  # "warmup" or "steady": the phase of the graph held now
         self.graph: torch.cuda.CUDAGraph | None = None
         self.static_image: torch.Tensor | None = None
         self.static_out: dict[str, torch.Tensor] | None = None
-        self.eager_full_frames = 0
+        self.eager_frames = {"warmup": 0, "steady": 0}
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         cache = self.step.handle.cache
-        if self.graph is None and (cache is None or not cache.is_full or self.eager_full_frames < 1):
-            # Warm-up frames run eagerly (they change the attention mask), and so does the first frame
-            # with a full pool, so that every kernel the graph records has run once before capture.
-            full = cache is not None and cache.is_full
-            out = self.step(image)
-            self.eager_full_frames += int(full)
-            return out
+        if cache is None or cache.frames_seen == 0:
+            return self.step(image)
+        phase = "steady" if cache.is_full else "warmup"
+        if phase != self.phase:
+            self._drop_graph()
         if self.graph is None:
+            if self.eager_frames[phase] < 1 or (phase == "warmup" and not cache.warmup_replayable):
+                self.eager_frames[phase] += 1
+                return self.step(image)
             self.static_image = image.clone()
             torch.cuda.synchronize()
-            self.graph = torch.cuda.CUDAGraph()
+            self.graph, self.phase = torch.cuda.CUDAGraph(), phase
             with torch.cuda.graph(self.graph):
                 self.static_out = self.step(self.static_image)
-            # Capture records the frame without running it: the first replay processes this frame.
+            # Capture records the frame and runs its Python bookkeeping without running its kernels:
+            # the first replay processes this frame.
         else:
             self.static_image.copy_(image)
             cache.replayed()
         self.graph.replay()
         return {k: v.clone() for k, v in self.static_out.items()}
+
+    def _drop_graph(self) -> None:
+        if self.graph is not None:
+            torch.cuda.synchronize()
+        self.graph = self.static_out = self.static_image = self.phase = None
 
 
 def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False, progress: bool = True,
@@ -95,7 +110,9 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
     device : torch.device, optional
         Defaults to the model's device.
     cuda_graph : bool
-        Capture the frame step once the pool is full and replay it for every later frame.
+        Capture the frame step as CUDA graphs (one for the warm-up, one once the pool is full) and replay
+        them; the first frame and the first frame of each phase run eagerly, and so does the warm-up
+        with anchors (see :class:`_GraphedStep`).
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional

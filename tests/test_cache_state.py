@@ -74,3 +74,22 @@ def test_state_dict_is_a_snapshot():
     _step(cache, *stream[1])
     assert sd["frames_seen"] == 1 and int(sd["step"]) == 1
     assert not torch.equal(sd["slot_frame"], cache.slot_frame)
+
+
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_replayed_advances_the_host_bookkeeping_as_end_frame_does(num_anchors):
+    """A replayed graph runs no Python: ``replayed()`` must leave frames_seen and is_full as end_frame would."""
+    cfg = _cfg(num_anchors=num_anchors, recent=1 if num_anchors else 0)
+    ran, replayed = FrameKVCache(cfg), FrameKVCache(cfg)
+    assert ran.warmup_replayable == replayed.warmup_replayable == (num_anchors == 0)
+    if num_anchors:  # the anchors' fill level lives on the device: a warm-up replay cannot be booked
+        before = replayed.state_dict()
+        with pytest.raises(RuntimeError, match="warmup_replayable"):
+            replayed.replayed()
+        assert _state_equal(before, replayed.state_dict())
+        return
+    for keys, values, stats in _inputs(8):
+        _step(ran, keys, values, stats)
+        replayed.replayed()
+        assert (replayed.frames_seen, replayed.is_full) == (ran.frames_seen, ran.is_full)
+    assert ran.is_full

@@ -238,3 +238,32 @@ def test_stream_rejects_unknown_outputs_and_mixed_sizes():
     with pytest.raises(ValueError, match="one size"):
         list(stream(model, mixed, progress=False, outputs=("pose_enc",)))
     assert patched_handle(model) is None
+
+
+def _stream_with_ids(model, handle, frames, **kwargs):
+    """stream()'s outputs plus the frames the last global layer retains after each frame."""
+    results = []
+    for out in stream(model, frames, progress=False, outputs=("pose_enc", "depth", "depth_conf"), **kwargs):
+        results.append({**out, "ids": handle.cache.frame_ids(len(model.aggregator.global_blocks) - 1)})
+    return results
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device (CPU sibling: "
+                    "test_cuda_graph_needs_a_cuda_device and test_cache_state's replayed() bookkeeping)")
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors):
+    model, frames = _model().cuda(), _frames(16).cuda()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=4, num_anchors=num_anchors)
+    eager = _stream_with_ids(model, handle, frames)
+    graphed = _stream_with_ids(model, handle, frames, cuda_graph=True)
+    for t, (a, b) in enumerate(zip(eager, graphed, strict=True)):
+        assert torch.equal(a["ids"], b["ids"]), f"frame {t}"
+        for key in ("pose_enc", "depth", "depth_conf"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=f"{key} differs at frame {t}")
+    assert handle.cache.frames_seen == 16 and eager[-1]["ids"].shape[1] < 16  # evicted, and counted right
+    revert_fvkv(model)
+
+
+def test_cuda_graph_needs_a_cuda_device():
+    with pytest.raises(ValueError, match="CUDA device"):
+        next(stream(_model(), _frames(2), cuda_graph=True, progress=False, outputs=("pose_enc",)))
