@@ -175,7 +175,7 @@ class PooledKVCache:
             raise ValueError(f"layer_idx must be in [0, {self.cfg.num_layers}), got {layer_idx}")
 
     def _check_finite_now(self) -> bool:
-        if self.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        if self.device.type == "cuda" and torch.cuda.is_available() and torch.cuda.is_current_stream_capturing():
             return False  # a graph cannot read a flag back; the eager frames before capture were checked
         mode = self.cfg.check_finite
         if mode == "auto":
