@@ -63,7 +63,8 @@ esac
 if [ "${1:-tests}" = all ]; then
     # Priority order for one device call; the limits add up to about 560 s with the set-up.
     # Tests first: the cases no GPU run has reached yet, then the rest.
-    TESTS_TIMEOUT="${TESTS_TIMEOUT:-140}" TEST_FILES="${TEST_FILES:-tests/test_cache_gpu.py tests/test_kernels_paged.py \
+    TESTS_TIMEOUT="${TESTS_TIMEOUT:-140}" TEST_FILES="${TEST_FILES:-tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction \
+tests/test_cache_gpu.py tests/test_kernels_paged.py \
 tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}" run tests
     BENCH_TIMEOUT=120 KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
     # The modes in priority order: a run cut by its limit loses the last ones.
