@@ -273,10 +273,12 @@ def main() -> int:
         done = subprocess.run(cmd, check=False)
         if done.returncode == 0 and tmp.exists():
             results.append(json.loads(tmp.read_text()))
-            tmp.unlink()
         else:
             results.append({"mode": mode, "error": f"exit {done.returncode}"})
     _write_results(results, args.out_dir, args.plot)
+    # The part files stay until the results are written: a run killed before then keeps them for --combine.
+    for part in args.out_dir.glob("stream_*.part.json"):
+        part.unlink()
     return 0
 
 
