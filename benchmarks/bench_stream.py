@@ -264,12 +264,7 @@ def main() -> int:
     results = []
     for mode in args.modes.split(","):
         tmp = args.out_dir / f"stream_{mode}.part.json"
-        cmd = [sys.executable, __file__, "--mode", mode, "--frames", str(args.frames), "--M", str(args.M),
-               "--unbounded-cap", str(args.unbounded_cap), "--fifo-cap", str(args.fifo_cap),
-               "--torch-cap", str(args.torch_cap), "--triton-cap", str(args.triton_cap),
-               "--graph-torch-cap", str(args.graph_torch_cap),
-               "--soak-frames", str(args.soak_frames),
-               "--profile-at", str(args.profile_at), "--out", str(tmp)] + (["--heads"] if args.heads else [])
+        cmd = _child_command(args, mode, tmp)
         done = subprocess.run(cmd, check=False)
         if done.returncode == 0 and tmp.exists():
             results.append(json.loads(tmp.read_text()))
@@ -280,6 +275,18 @@ def main() -> int:
     for part in args.out_dir.glob("stream_*.part.json"):
         part.unlink()
     return 0
+
+
+def _child_command(args, mode: str, out: Path) -> list[str]:
+    """The command line of one mode's subprocess: this run's options, less those of --all itself."""
+    own = {"all", "modes", "out_dir", "plot", "combine", "plot_from", "mode", "out"}
+    cmd = [sys.executable, __file__, "--mode", mode, "--out", str(out)]
+    for key, value in vars(args).items():
+        if key in own or value is None or value is False:
+            continue
+        flag = "--" + key.replace("_", "-")
+        cmd += [flag] if value is True else [flag, str(value)]
+    return cmd
 
 
 def _write_results(results: list[dict], out_dir: Path, plot: bool) -> None:
