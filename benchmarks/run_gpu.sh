@@ -61,19 +61,20 @@ case "$1" in
 esac
 }
 if [ "${1:-tests}" = all ]; then
-    # Priority order for one device call; the limits add up to about 590 s with the set-up.
+    # Priority order for one device call; the limits add up to about 590 s with the set-up (each part's
+    # limit can be set: TESTS_TIMEOUT, KERNELS_TIMEOUT, STREAM_TIMEOUT, BASELINE_TIMEOUT).
     # Tests first: the cases no GPU run has reached yet, then the rest.
     TESTS_TIMEOUT="${TESTS_TIMEOUT:-130}" TEST_FILES="${TEST_FILES:-tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction \
 tests/test_cache_gpu.py tests/test_kernels_paged.py \
 tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}" run tests
-    BENCH_TIMEOUT=110 KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
+    BENCH_TIMEOUT="${KERNELS_TIMEOUT:-110}" KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
     # The modes in priority order: a run cut by its limit loses the last ones.
     # fvkv-graph runs FRAMES (2000: the peak-memory target); the other modes stop at their caps.
-    BENCH_TIMEOUT=260 FRAMES="${FRAMES:-2000}" \
+    BENCH_TIMEOUT="${STREAM_TIMEOUT:-260}" FRAMES="${FRAMES:-2000}" \
         MODES="${MODES:-fvkv-graph,fifo,unbounded,nocache,sdpa,soak,fvkv-triton,fvkv-torch,fvkv-graph-torch}" \
         STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --graph-torch-cap 150 --soak-frames 5000}" \
         run stream
-    BASELINE_TIMEOUT=35 run baseline
+    BASELINE_TIMEOUT="${BASELINE_TIMEOUT:-35}" run baseline
 else
     run "${1:-tests}"
 fi
