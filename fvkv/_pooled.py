@@ -61,9 +61,7 @@ class PooledKVCache:
             raise RuntimeError("replayed() before the pool is full needs a fill level known on the host "
                                "(warmup_replayable); this cache's warm-up must run eagerly")
         for _ in range(frames):
-            self._frames_seen += 1
-            if not self._full:
-                self._full = self._pool_full()
+            self._close_frame_on_host()
 
     @property
     def warmup_replayable(self) -> bool:
@@ -127,6 +125,10 @@ class PooledKVCache:
         if stats is not None:
             validate_stats(stats, self.cfg.batch_size, self.device)
         self._select(stats)
+        self._close_frame_on_host()
+
+    def _close_frame_on_host(self) -> None:
+        """The host-side part of closing a frame: end_frame's bookkeeping, and all a graph replay lacks."""
         self._frames_seen += 1
         self._updated = [False] * self.cfg.num_layers
         if not self._full:
