@@ -61,7 +61,7 @@ class _GraphedStep:
         self.graph: torch.cuda.CUDAGraph | None = None
         self.static_image: torch.Tensor | None = None
         self.static_out: dict[str, torch.Tensor] | None = None
-        self.eager_frames = {"warmup": 0, "steady": 0}
+        self.warmed: set[str] = set()  # phases whose kernels have run eagerly
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         cache = self.step.handle.cache
@@ -71,8 +71,8 @@ class _GraphedStep:
         if phase != self.phase:
             self._drop_graph()
         if self.graph is None:
-            if self.eager_frames[phase] < 1 or (phase == "warmup" and not cache.warmup_replayable):
-                self.eager_frames[phase] += 1
+            if phase not in self.warmed or (phase == "warmup" and not cache.warmup_replayable):
+                self.warmed.add(phase)
                 return self.step(image)
             self.static_image = image.clone()
             torch.cuda.synchronize()
