@@ -73,7 +73,7 @@ def stream_table(results: list[dict]) -> list[str]:
             continue
         cells = []
         for f in FRAMES:
-            p = r["at"].get(str(f)) or r["at"].get(f)
+            p = _point(r, f)
             cells.append(f"{p['ms']:.1f} / {p['mem_gib']:.2f}" if p else "")
         gpu = r.get("gpu_ms_steady")
         out.append(f"| {r['mode']}{' (OOM at ' + str(r['oom_at']) + ')' if r.get('oom_at') else ''} | "
@@ -81,8 +81,14 @@ def stream_table(results: list[dict]) -> list[str]:
     return out
 
 
+def _point(r: dict, f: int) -> dict | None:
+    """The checkpoint entry of frame ``f`` (JSON keys are strings, in-memory results ints), or None."""
+    at = r.get("at") or {}
+    return at.get(str(f)) or at.get(f)
+
+
 def _at(r: dict, f: int):
-    p = (r.get("at") or {}).get(str(f)) or (r.get("at") or {}).get(f)
+    p = _point(r, f)
     return None if p is None else p["ms"]
 
 
