@@ -5,6 +5,9 @@
 #   bash benchmarks/run_gpu.sh stream   end-to-end benchmark (benchmarks/bench_stream.py)
 #   bash benchmarks/run_gpu.sh baseline the peers' baseline tool in the same run (BASELINE, BASELINE_MODES)
 #   bash benchmarks/run_gpu.sh all      all four in that order, each under its own time limit (one device call)
+#   bash benchmarks/run_gpu.sh quick    the headline checks in about 4 minutes, for a call with little device time
+#                                       left: the CUDA-graph and sync-free tests, end_frame/paged/update timings
+#                                       without torch.compile, and the stream modes the targets compare
 # Needs StreamVGGT's public src/ at .third_party/src (STREAMVGGT_SRC) for the model parts, optionally
 # InfiniteVGGT's at .third_party/infinite/src, and pytest (wheels in .whl/ are installed when present).
 # Logs and results go to ${OUT:-benchmarks/results}.
@@ -57,7 +60,7 @@ case "$1" in
                 --M 24 --profile_at 60 2>"$out/baseline_$mode.err" | tee "$out/baseline_$mode.jsonl"
         done
         ;;
-    *) echo "usage: $0 tests|kernels|stream|baseline|all"; exit 2 ;;
+    *) echo "usage: $0 tests|kernels|stream|baseline|all|quick"; exit 2 ;;
 esac
 }
 if [ "${1:-tests}" = all ]; then
@@ -75,6 +78,15 @@ tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_k
         STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --graph-torch-cap 150 --soak-frames 5000}" \
         run stream
     BASELINE_TIMEOUT="${BASELINE_TIMEOUT:-35}" run baseline
+elif [ "${1:-tests}" = quick ]; then
+    # The parts a target or a never-run GPU case depends on, most telling first; no baseline tool, no compile.
+    TESTS_TIMEOUT="${TESTS_TIMEOUT:-60}" TEST_FILES="${TEST_FILES:-tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction \
+tests/test_cache_gpu.py}" run tests
+    BENCH_TIMEOUT="${KERNELS_TIMEOUT:-45}" \
+        KERNEL_ARGS="${KERNEL_ARGS:---ops end_frame,paged_gather,update --providers torch,triton,torch-graph,triton-graph --plot}" \
+        run kernels
+    BENCH_TIMEOUT="${STREAM_TIMEOUT:-130}" FRAMES="${FRAMES:-1000}" MODES="${MODES:-fvkv-graph,fifo,nocache,unbounded}" \
+        STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 101 --fifo-cap 101}" run stream
 else
     run "${1:-tests}"
 fi

@@ -1,0 +1,55 @@
+"""The GPU session script names only tests, stream modes, ops and providers that exist.
+
+A renamed test or mode would otherwise only surface on a GPU machine, as a lost part of a scarce device call.
+"""
+
+import ast
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "run_gpu.sh"
+
+
+def _tuple_constant(path: Path, name: str) -> set[str]:
+    """The strings of a module-level ``NAME = (...)`` or ``{...}`` literal, read without importing the module."""
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == name for t in node.targets):
+            return set(ast.literal_eval(node.value))
+    raise AssertionError(f"{name} not found in {path}")
+
+
+def _bench_names(path: Path) -> set[str]:
+    """The op names bench_kernels registers with ``@bench("name")``."""
+    return set(re.findall(r'^@bench\("([^"]+)"\)', path.read_text(), re.M))
+
+
+def test_script_parses():
+    done = subprocess.run(["bash", "-n", str(SCRIPT)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+def test_every_named_test_exists():
+    text = SCRIPT.read_text()
+    named = re.findall(r"(tests/[\w/]+\.py)(?:::(\w+))?", text)
+    assert named, "the script names no test files"
+    for file, function in named:
+        path = ROOT / file
+        assert path.is_file(), file
+        if function:
+            assert re.search(rf"^def {function}\(", path.read_text(), re.M), f"{file}::{function}"
+
+
+def test_every_named_mode_op_and_provider_exists():
+    text = SCRIPT.read_text()
+    modes = _tuple_constant(ROOT / "benchmarks" / "bench_stream.py", "ALL_MODES")
+    providers = _tuple_constant(ROOT / "benchmarks" / "bench_kernels.py", "PROVIDERS")
+    ops = _bench_names(ROOT / "benchmarks" / "bench_kernels.py")
+    assert ops, "no @bench registrations found"
+    for listed in re.findall(r'MODES:-([\w,-]+)\}', text):
+        assert set(listed.split(",")) <= modes, listed
+    for listed in re.findall(r"--ops ([\w,]+)", text):
+        assert set(listed.split(",")) <= ops, listed
+    for listed in re.findall(r"--providers ([\w.,-]+)", text):
+        assert set(listed.split(",")) <= providers, listed
