@@ -248,6 +248,10 @@ def main() -> int:
     if args.plot_from is not None:
         _plot(args.plot_from.with_suffix(".png"), json.loads(args.plot_from.read_text()))
         return 0
+    if not args.combine and not torch.cuda.is_available():
+        # Every mode runs StreamVGGT at 518x392 in bf16 and reads CUDA memory and profiler time.
+        p.error("the stream benchmark needs a CUDA device (torch.cuda.is_available() is False); "
+                "--combine and --plot-from work without one")
     if not args.all:
         result = run_mode(args)
         text = json.dumps(result)
@@ -316,8 +320,9 @@ def _plot(path: Path, results: list[dict]) -> None:
     a.set(yscale="log", xlabel="frame", ylabel="ms per frame (wall)",
           title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}")
     b.set(xlabel="frame", ylabel="GiB allocated")
-    a.legend()
-    b.legend()
+    if any("lat_ms" in r for r in results):  # a run whose every mode failed has nothing to label
+        a.legend()
+        b.legend()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
