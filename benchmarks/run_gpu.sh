@@ -63,30 +63,37 @@ case "$1" in
     *) echo "usage: $0 tests|kernels|stream|baseline|all|quick"; exit 2 ;;
 esac
 }
-if [ "${1:-tests}" = all ]; then
-    # Priority order for one device call; the limits add up to about 590 s with the set-up (each part's
-    # limit can be set: TESTS_TIMEOUT, KERNELS_TIMEOUT, STREAM_TIMEOUT, BASELINE_TIMEOUT).
-    # Tests first: the cases no GPU run has reached yet, then the rest.
-    TESTS_TIMEOUT="${TESTS_TIMEOUT:-130}" TEST_FILES="${TEST_FILES:-tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction \
-tests/test_cache_gpu.py tests/test_kernels_paged.py \
-tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}" run tests
-    BENCH_TIMEOUT="${KERNELS_TIMEOUT:-110}" KERNEL_ARGS="${KERNEL_ARGS:---plot --budget-s 40}" run kernels
-    # The modes in priority order: a run cut by its limit loses the last ones.
-    # fvkv-graph runs FRAMES (2000: the peak-memory target); the other modes stop at their caps.
-    BENCH_TIMEOUT="${STREAM_TIMEOUT:-260}" FRAMES="${FRAMES:-2000}" \
-        MODES="${MODES:-fvkv-graph,fifo,unbounded,nocache,sdpa,soak,fvkv-triton,fvkv-torch,fvkv-graph-torch}" \
-        STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --graph-torch-cap 150 --soak-frames 5000}" \
-        run stream
-    BASELINE_TIMEOUT="${BASELINE_TIMEOUT:-35}" run baseline
-elif [ "${1:-tests}" = quick ]; then
-    # The parts a target or a never-run GPU case depends on, most telling first; no baseline tool, no compile.
-    TESTS_TIMEOUT="${TESTS_TIMEOUT:-60}" TEST_FILES="${TEST_FILES:-tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction \
-tests/test_cache_gpu.py}" run tests
-    BENCH_TIMEOUT="${KERNELS_TIMEOUT:-45}" \
-        KERNEL_ARGS="${KERNEL_ARGS:---ops end_frame,paged_gather,update --providers torch,triton,torch-graph,triton-graph --plot}" \
-        run kernels
-    BENCH_TIMEOUT="${STREAM_TIMEOUT:-130}" FRAMES="${FRAMES:-1000}" MODES="${MODES:-fvkv-graph,fifo,nocache,unbounded}" \
-        STREAM_ARGS="${STREAM_ARGS:---plot --unbounded-cap 101 --fifo-cap 101}" run stream
-else
-    run "${1:-tests}"
-fi
+# "all" and "quick" are one device call's sequence (tests, kernels, stream; the baseline too for "all") with
+# their own defaults; each is overridden by the variable of the same name set in the environment.
+graph_test=tests/test_streamvggt_adapter.py::test_cuda_graph_stream_equals_eager_through_warmup_and_eviction
+case "${1:-tests}" in
+    all)
+        # Priority order; the limits add up to about 590 s with the set-up.
+        # Tests first: the cases no GPU run has reached yet, then the rest.
+        : "${TESTS_TIMEOUT:=130}" "${TEST_FILES:=$graph_test tests/test_cache_gpu.py tests/test_kernels_paged.py \
+tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_kernels_segment_mean.py}"
+        : "${KERNELS_TIMEOUT:=110}" "${KERNEL_ARGS:=--plot --budget-s 40}"
+        # The modes in priority order: a run cut by its limit loses the last ones.
+        # fvkv-graph runs FRAMES (2000: the peak-memory target); the other modes stop at their caps.
+        : "${STREAM_TIMEOUT:=260}" "${FRAMES:=2000}" \
+            "${MODES:=fvkv-graph,fifo,unbounded,nocache,sdpa,soak,fvkv-triton,fvkv-torch,fvkv-graph-torch}" \
+            "${STREAM_ARGS:=--plot --unbounded-cap 105 --fifo-cap 110 --triton-cap 150 --torch-cap 40 --graph-torch-cap 150 --soak-frames 5000}"
+        : "${BASELINE_TIMEOUT:=35}"
+        ;;
+    quick)
+        # The parts a target or a never-run GPU case depends on, most telling first; no baseline tool, no compile.
+        : "${TESTS_TIMEOUT:=60}" "${TEST_FILES:=$graph_test tests/test_cache_gpu.py}"
+        : "${KERNELS_TIMEOUT:=45}" \
+            "${KERNEL_ARGS:=--ops end_frame,paged_gather,update --providers torch,triton,torch-graph,triton-graph --plot}"
+        : "${STREAM_TIMEOUT:=130}" "${FRAMES:=1000}" "${MODES:=fvkv-graph,fifo,nocache,unbounded}" \
+            "${STREAM_ARGS:=--plot --unbounded-cap 101 --fifo-cap 101}"
+        ;;
+    *)
+        run "${1:-tests}"
+        exit
+        ;;
+esac
+run tests
+BENCH_TIMEOUT="$KERNELS_TIMEOUT" run kernels
+BENCH_TIMEOUT="$STREAM_TIMEOUT" run stream
+if [ "$1" = all ]; then run baseline; fi
