@@ -85,7 +85,7 @@ tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_k
         : "${TESTS_TIMEOUT:=60}" "${TEST_FILES:=$graph_test tests/test_cache_gpu.py}"
         : "${KERNELS_TIMEOUT:=45}" \
             "${KERNEL_ARGS:=--ops end_frame,paged_gather,update --providers torch,triton,torch-graph,triton-graph --plot}"
-        : "${STREAM_TIMEOUT:=130}" "${FRAMES:=1000}" "${MODES:=fvkv-graph,fifo,nocache,unbounded}" \
+        : "${STREAM_TIMEOUT:=130}" "${FRAMES:=1000}" "${MODES:=fvkv-graph,fifo,nocache,sdpa,unbounded}" \
             "${STREAM_ARGS:=--plot --unbounded-cap 101 --fifo-cap 101}"
         ;;
     *)
