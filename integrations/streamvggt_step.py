@@ -42,6 +42,12 @@ class FrameStep:
                              "aa_block_size=1 (StreamVGGT's)")
         self.model, self.handle, self.device, self.amp_dtype = model, handle, torch.device(device), amp_dtype
         self.heads = set(heads)
+        # StreamVGGT makes these buffers with the legacy FloatTensor constructor, which ignores a default
+        # device (a model built under `with torch.device("cuda")` keeps them on the CPU), and moves them to
+        # the images' device at every call. One copy at set-up does the same without a per-frame transfer,
+        # which a CUDA graph could not capture.
+        self.resnet_mean = agg._resnet_mean.to(self.device, copy=True)
+        self.resnet_std = agg._resnet_std.to(self.device, copy=True)
         B, _, H, W = image_shape
         self.image_hw = (H, W)
         self.pos = None
@@ -85,7 +91,7 @@ class FrameStep:
         """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""
         agg = self.model.aggregator
         B, S, C_in, H, W = images.shape
-        x = ((images - agg._resnet_mean) / agg._resnet_std).reshape(B * S, C_in, H, W)
+        x = ((images - self.resnet_mean) / self.resnet_std).reshape(B * S, C_in, H, W)
         patches = agg.patch_embed(x)
         if isinstance(patches, dict):
             patches = patches["x_norm_patchtokens"]

@@ -139,13 +139,18 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, embed_dim))
         self.register_token = nn.Parameter(torch.randn(1, 2, num_register_tokens, embed_dim))
         self.patch_start_idx = 1 + num_register_tokens
-        self.register_buffer("_resnet_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_resnet_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1), persistent=False)
+        # As StreamVGGT: the legacy constructor, which puts the buffers on the CPU whatever the default device
+        # (the forward moves them to the images' device).
+        self.register_buffer("_resnet_mean", torch.FloatTensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("_resnet_std", torch.FloatTensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1),
+                             persistent=False)
 
     def forward(self, images, past_key_values=None, use_cache=False, past_frame_idx=0):
         B, S, _, H, W = images.shape
         frames_so_far = past_key_values[0][0].shape[2] + 1 if (use_cache and past_key_values[0] is not None) else S
-        x = ((images - self._resnet_mean) / self._resnet_std).reshape(B * S, 3, H, W)
+        x = ((images - self._resnet_mean.to(images.device)) / self._resnet_std.to(images.device)).reshape(
+            B * S, 3, H, W)
         patches = self.patch_embed(x)
         if use_cache:
             cam = _special_tokens(self.camera_token, B, frames_so_far)[-1:]

@@ -264,6 +264,41 @@ def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors)
     revert_fvkv(model)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (CPU sibling: "
+                    "test_frame_step_reads_the_normalisation_constants_once)")
+def test_cuda_graph_stream_of_a_model_built_on_the_gpu():
+    # Built under a default CUDA device, as bench_stream does: StreamVGGT's normalisation buffers stay on the CPU.
+    torch.manual_seed(0)
+    with torch.device("cuda"):
+        model = FakeStreamVGGT().eval()
+    assert model.aggregator._resnet_mean.device.type == "cpu"
+    frames = _frames(8).cuda()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=4)
+    eager = _stream_with_ids(model, handle, frames)
+    graphed = _stream_with_ids(model, handle, frames, cuda_graph=True)
+    for t, (a, b) in enumerate(zip(eager, graphed, strict=True)):
+        assert torch.equal(a["ids"], b["ids"]), f"frame {t}"
+        torch.testing.assert_close(b["pose_enc"], a["pose_enc"], rtol=1e-4, atol=1e-5, msg=f"frame {t}")
+    revert_fvkv(model)
+
+
+def test_frame_step_reads_the_normalisation_constants_once():
+    """The step copies the aggregator's mean/std to its device at set-up, not per frame (graph-capturable)."""
+    model, frames = _model(), _frames(5)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    expected = [out["pose_enc"] for out in stream(model, frames, progress=False, outputs=("pose_enc",))]
+    agg = model.aggregator
+    got = []
+    for t, out in enumerate(stream(model, frames, progress=False, outputs=("pose_enc",))):
+        got.append(out["pose_enc"])
+        if t == 0:  # the step is built: later frames must not read the model's buffers again
+            agg._resnet_mean.fill_(float("nan"))
+    for t, (a, b) in enumerate(zip(expected, got, strict=True)):
+        torch.testing.assert_close(b, a, rtol=0, atol=0, msg=f"frame {t}")
+    handle.reset()
+    revert_fvkv(model)
+
+
 def test_cuda_graph_needs_a_cuda_device():
     with pytest.raises(ValueError, match="CUDA device"):
         next(stream(_model(), _frames(2), cuda_graph=True, progress=False, outputs=("pose_enc",)))
