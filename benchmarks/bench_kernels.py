@@ -296,8 +296,17 @@ def _update(s: Shapes, ctx: Context) -> OpBench:
         cache._updated[0] = False  # a repeated frame of layer 0: the once-per-frame check would refuse it
         return cache.update(k_new, v_new, 0)
 
-    return OpBench(shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)",
-                   providers={name: (lambda c=cache: update_layer0(c)) for name, cache in caches.items()},
+    providers = {name: (lambda c=cache: update_layer0(c)) for name, cache in caches.items()}
+    if ctx.device == "cuda":  # the write's GPU time without the host's checks and launch gaps
+        for backend, cache in caches.items():
+            update_layer0(cache)  # warm the kernels outside capture
+            torch.cuda.synchronize()
+            graph = torch.cuda.CUDAGraph()
+            cache._updated[0] = False
+            with torch.cuda.graph(graph):
+                cache.update(k_new, v_new, 0)
+            providers[f"{backend}-graph"] = graph.replay
+    return OpBench(shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)", providers=providers,
                    bytes_moved=2 * 2 * s.batch * s.frame_bytes, comparable=False)
 
 

@@ -42,19 +42,27 @@ def kernel_targets(rows: list[dict]) -> dict:
     checks = {}
     ef = med.get(("end_frame", "triton"))
     if ef:
-        checks["end_frame_triton_us"] = {"value": ef, "target": "<= 60", "met": ef <= 60}
+        # Eager: one call's time between events, host launch gaps included (not the GPU time when host-bound).
+        checks["end_frame_triton_us"] = {"value": ef, "target": "(eager, launch gaps included)"}
         for other, need in (("torch", 10), ("torch.compile", 2)):
             if med.get(("end_frame", other)):
                 ratio = med[("end_frame", other)] / ef
                 checks[f"end_frame_speedup_vs_{other}"] = {"value": round(ratio, 2), "target": f">= {need}",
                                                           "met": ratio >= need}
-    if med.get(("end_frame", "triton-graph")):
-        checks["end_frame_triton_graph_us"] = {"value": med[("end_frame", "triton-graph")], "target": "(GPU only)"}
-    up = t.get(("update", "triton"))
-    if up and _num(up.get("copy_gbps")):
-        copy_us = float(up["bytes_moved"]) / (float(up["copy_gbps"]) * 1e9) * 1e6
-        checks["update_triton_us_vs_copy_us"] = {"value": [med[("update", "triton")], round(copy_us, 2)],
-                                                 "target": "copy + launch latency"}
+    efg = med.get(("end_frame", "triton-graph"))
+    if efg:  # the target's "GPU time": the same call replayed as a CUDA graph, kernels back to back
+        checks["end_frame_triton_gpu_us"] = {"value": efg, "target": "<= 60", "met": efg <= 60}
+        if med.get(("end_frame", "torch-graph")):
+            ratio = med[("end_frame", "torch-graph")] / efg
+            checks["end_frame_gpu_speedup_vs_torch"] = {"value": round(ratio, 2), "target": ">= 10",
+                                                        "met": ratio >= 10}
+    for provider in ("triton", "triton-graph"):
+        up = t.get(("update", provider))
+        if up and _num(up.get("copy_gbps")):
+            copy_us = float(up["bytes_moved"]) / (float(up["copy_gbps"]) * 1e9) * 1e6
+            name = "update_triton_us_vs_copy_us" + ("" if provider == "triton" else "_graph")
+            checks[name] = {"value": [med[("update", provider)], round(copy_us, 2)],
+                            "target": "copy + launch latency"}
     pg = t.get(("paged_gather", "triton"))
     if pg and _num(pg.get("frac_of_copy")):
         checks["paged_gather_frac_of_copy"] = {"value": float(pg["frac_of_copy"]), "target": ">= 0.8",

@@ -36,7 +36,11 @@ def test_kernel_targets_compare_against_the_same_runs_rows():
             {"op": "end_frame", "provider": "torch", "median_us": "900"},
             {"op": "end_frame", "provider": "torch.compile", "median_us": "100"},
             {"op": "end_frame", "provider": "triton", "median_us": "75"},
+            {"op": "end_frame", "provider": "torch-graph", "median_us": "500"},
+            {"op": "end_frame", "provider": "triton-graph", "median_us": "61"},
             {"op": "paged_gather", "provider": "triton", "median_us": "50", "frac_of_copy": "0.85"}]
     t = summarize.kernel_targets(rows)
-    assert t["end_frame_triton_us"]["met"] is False and t["end_frame_speedup_vs_torch"]["met"] is True
+    # The 60 us GPU-time target is judged on the graph replay (no launch gaps), not on the eager call.
+    assert "met" not in t["end_frame_triton_us"] and t["end_frame_triton_gpu_us"]["met"] is False
+    assert t["end_frame_speedup_vs_torch"]["met"] is True and t["end_frame_gpu_speedup_vs_torch"]["met"] is False
     assert t["end_frame_speedup_vs_torch.compile"]["met"] is False and t["paged_gather_frac_of_copy"]["met"]
