@@ -72,6 +72,7 @@ class FrameKVCache(PooledKVCache):
         self._no_drop = torch.full((B,), -1, **i64)
         self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
+        self._writers = None  # per-layer Triton frame writers (kernels.paged.FrameWriter), made when first needed
 
     @staticmethod
     def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
@@ -80,12 +81,15 @@ class FrameKVCache(PooledKVCache):
 
     # ------------------------------------------------------------------ hot path
     def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
-        slots = self.write_slot[layer_idx]
         if self.backend == "triton":
-            from fvkv.kernels.paged import write_frame
+            if self._writers is None:  # built at the first write: constructing a cache does not import triton
+                from fvkv.kernels.paged import FrameWriter
 
-            write_frame(self.k_pool[layer_idx], self.v_pool[layer_idx], slots, key_states, value_states)
+                self._writers = [FrameWriter(self.k_pool[l], self.v_pool[l], self.write_slot[l])
+                                 for l in range(self.cfg.num_layers)]
+            self._writers[layer_idx](key_states, value_states)
         else:
+            slots = self.write_slot[layer_idx]
             self.k_pool[layer_idx][self._rows, :, slots] = key_states
             self.v_pool[layer_idx][self._rows, :, slots] = value_states
 

@@ -157,12 +157,9 @@ def _(pool, table, src):
     return None
 
 
-@torch.library.custom_op("fvkv::write_frame", mutates_args=("kpool_l", "vpool_l"))
-def _write_frame_op(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
-                    k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+def _write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new):
+    """One write_frame launch worked out from metadata only: (grid, pool bit views, scalar args, constants)."""
     B, H, P, N, D = kpool_l.shape
-    if k_new.numel() == 0:
-        return
     kp, vp, kn, vn = (as_bits(t) for t in (kpool_l, vpool_l, k_new, v_new))
 
     def frame_strides(pool):  # the [H, N, D] block of one slot
@@ -172,12 +169,24 @@ def _write_frame_op(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch
         "k_new/v_new/pools", (H, N, D), kn.stride()[1:], frame_strides(kp), vn.stride()[1:], frame_strides(vp)
     )
     block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, kp.element_size())
-    with device_guard(kpool_l):
-        _write_frame_kernel[(2 * B * tiles,)](
-            kp, vp, slots_l, kn, vn, B, P, slots_l.stride(0), tiles, R0 * R1, R1, W, tiles_w,
-            kp.stride(0), kp.stride(2), vp.stride(0), vp.stride(2), kn.stride(0), vn.stride(0),
-            *ks, *kd, *vs, *vd, BLOCK_R=block_r, BLOCK_W=block_w,
-        )
+    scalars = (B, P, slots_l.stride(0), tiles, R0 * R1, R1, W, tiles_w,
+               kp.stride(0), kp.stride(2), vp.stride(0), vp.stride(2), kn.stride(0), vn.stride(0),
+               *ks, *kd, *vs, *vd)
+    return (2 * B * tiles,), kp, vp, scalars, {"BLOCK_R": block_r, "BLOCK_W": block_w}
+
+
+def _launch_write_frame(plan, slots_l, k_new, v_new) -> None:
+    grid, kp, vp, scalars, constants = plan
+    with device_guard(kp):
+        _write_frame_kernel[grid](kp, vp, slots_l, as_bits(k_new), as_bits(v_new), *scalars, **constants)
+
+
+@torch.library.custom_op("fvkv::write_frame", mutates_args=("kpool_l", "vpool_l"))
+def _write_frame_op(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
+                    k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+    if k_new.numel() == 0:
+        return
+    _launch_write_frame(_write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new), slots_l, k_new, v_new)
 
 
 @_write_frame_op.register_fake
@@ -269,3 +278,38 @@ def write_frame(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Ten
         require(list(t.shape) == [B, H, N, D], f"{name} must have shape {[B, H, N, D]}, got {list(t.shape)}")
     check_same_device(kpool_l=kpool_l, vpool_l=vpool_l, slots_l=slots_l, k_new=k_new, v_new=v_new)
     _write_frame_op(kpool_l, vpool_l, slots_l, k_new, v_new)
+
+
+class FrameWriter:
+    """:func:`write_frame` into one layer's fixed pools and slot row, for the cache's eager hot path.
+
+    The launch depends on metadata only (the pools', which never change, and the new K/V's strides), so it
+    is worked out once and again only when those strides change; the kernel is then launched directly. Why:
+    on an H100 the eager Triton ``update`` took 79 us against 23 us for the torch path, for an 8 us copy,
+    and on a CPU the host code around the launch (checks, custom-op dispatch, geometry) took about 100 us
+    per call through :func:`write_frame` and about 7 us here. Under ``torch.compile`` the call goes through
+    the registered op, which the compiler traces. The caller has validated the inputs (``update`` does).
+
+    Parameters
+    ----------
+    kpool_l, vpool_l : Tensor[B, H, P, N, D]
+        One layer's pools, as for :func:`write_frame`.
+    slots_l : LongTensor[B]
+        The layer's write-slot row, updated in place by the cache (read on the device at each launch).
+    """
+
+    def __init__(self, kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor):
+        self.kpool_l, self.vpool_l, self.slots_l = kpool_l, vpool_l, slots_l
+        self._strides = None
+        self._plan = None
+
+    def __call__(self, k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+        """Write k_new, v_new [B, H, N, D] (the pools' dtype and device) into each stream's slot."""
+        if torch.compiler.is_compiling() or k_new.numel() == 0:
+            _write_frame_op(self.kpool_l, self.vpool_l, self.slots_l, k_new, v_new)
+            return
+        strides = (k_new.stride(), v_new.stride())
+        if strides != self._strides:
+            self._plan = _write_frame_plan(self.kpool_l, self.vpool_l, self.slots_l, k_new, v_new)
+            self._strides = strides
+        _launch_write_frame(self._plan, self.slots_l, k_new, v_new)

@@ -275,6 +275,31 @@ def check_no_sync_and_graph(device, B, P):
         assert torch.equal(kpool, want_k) and torch.equal(vpool, want_v)
 
 
+def check_frame_writer(device):
+    """FrameWriter (the cache's hot path) equals write_frame as the slot row changes in place and the new
+    K/V's layout changes between calls (its launch plan is redone only then)."""
+    from fvkv.kernels.paged import FrameWriter
+
+    gen = torch.Generator().manual_seed(3)
+    L, B, H, P, N, D = 2, 2, 3, 5, 37, 48
+    kpool = _rand((L, B, H, P, N, D), torch.bfloat16, gen).to(device)
+    vpool = _rand((L, B, H, P, N, D), torch.bfloat16, gen).to(device)
+    slots = torch.zeros(L, B, dtype=torch.long, device=device)
+    writers = [FrameWriter(kpool[l], vpool[l], slots[l]) for l in range(L)]
+    want_k, want_v = kpool.clone(), vpool.clone()
+    for step, qkv_layout in enumerate((False, False, True, True, False)):
+        slots.copy_(torch.randint(0, P, (L, B), generator=gen))  # in place, as end_frame does
+        for layer in range(L):
+            if qkv_layout:
+                qkv = _rand((B, N, 3, H, D), torch.bfloat16, gen).to(device)
+                k_new, v_new = qkv[:, :, 1].transpose(1, 2), qkv[:, :, 2].transpose(1, 2)
+            else:
+                k_new, v_new = (_rand((B, H, N, D), torch.bfloat16, gen).to(device) for _ in range(2))
+            writers[layer](k_new, v_new)
+            _write_frame_reference(want_k[layer], want_v[layer], slots[layer], k_new, v_new)
+        assert torch.equal(kpool, want_k) and torch.equal(vpool, want_v), f"step {step}"
+
+
 # -- CPU cases -------------------------------------------------------------------------------------------
 for dt in DTYPES:
     CASES.add_cpu(f"gather-{dt}", check_gather, device="cpu", S=9, block=(3, 37, 48), G=4, n=5, dtype=dt)
@@ -292,6 +317,7 @@ CASES.add_cpu("write_frame-qkv-layout-int32-slots", check_write_frame, device="c
 CASES.add_cpu("write_frame-fp32", check_write_frame, device="cpu", B=2, H=2, P=3, N=37, D=64, dtype="fp32")
 CASES.add_cpu("write_frame-layer-views", check_write_frame_layer_views, device="cpu")
 CASES.add_cpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cpu")
+CASES.add_cpu("frame-writer", check_frame_writer, device="cpu")
 CASES.add_cpu("nan-payload", check_nan_payload, device="cpu")
 
 # -- GPU cases: StreamVGGT frames (H=16, N=1041, D=64), P = keep_first + M + 1 slots -------------------------
@@ -312,6 +338,7 @@ CASES.add_gpu("write-permuted-strided-src", check_write, device="cuda", S=26, bl
 CASES.add_gpu("write-out-of-range", check_write_out_of_range, device="cuda")
 CASES.add_gpu("write_frame-layer-views", check_write_frame_layer_views, device="cuda")
 CASES.add_gpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cuda")
+CASES.add_gpu("frame-writer", check_frame_writer, device="cuda")
 CASES.add_gpu("nan-payload", check_nan_payload, device="cuda")
 
 CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
