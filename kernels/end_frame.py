@@ -142,12 +142,11 @@ def _end_frame_kernel(
     tl.store(write_slot + g, tl.where(freed >= 0, freed, first_empty))
 
 
-@torch.library.custom_op("fvkv::end_frame", mutates_args=("proto", "dist", "slot_frame", "slot_tier",
-                                                           "write_slot", "step"))
-def _end_frame_op(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
-                  slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
-                  dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
-                  has_anchors: bool, seed: int) -> None:
+def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
+                      slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
+                      dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
+                      has_anchors: bool, seed: int) -> None:
+    """The launches of :func:`end_frame` (the registered op's body, also called directly when eager)."""
     L, B, H, P, N, D = k_pool.shape
     part = slot_partials(k_pool, write_slot)  # [L*B, R, D]: launch 1, straight out of the pool
     G, R, _ = part.shape
@@ -162,6 +161,16 @@ def _end_frame_op(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor,
             num_warps=4,
         )
     step.add_(1)
+
+
+@torch.library.custom_op("fvkv::end_frame", mutates_args=("proto", "dist", "slot_frame", "slot_tier",
+                                                           "write_slot", "step"))
+def _end_frame_op(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
+                  slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
+                  dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
+                  has_anchors: bool, seed: int) -> None:
+    _end_frame_launch(k_pool, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped,
+                      mid_capacity, recent, keep_first, policy, has_anchors, seed)
 
 
 @_end_frame_op.register_fake
@@ -185,6 +194,9 @@ def end_frame(cache, promote: torch.Tensor, dropped: torch.Tensor, has_anchors: 
     has_anchors : bool
     """
     cfg = cache.cfg
-    _end_frame_op(cache.k_pool, cache.proto, cache.dist, cache.slot_frame, cache.slot_tier, cache.write_slot,
-                  cache.step, promote, dropped, cfg.mid_capacity, cfg.recent, cfg.keep_first,
-                  POLICY_CODES[cfg.policy], has_anchors, cfg.seed)
+    # Eager calls skip the custom-op dispatcher: with these 15 arguments it took about 190 of 215 us of host
+    # time per call on a CPU (kernels stubbed out). The compiler needs the registered op to trace the call.
+    run = _end_frame_op if torch.compiler.is_compiling() else _end_frame_launch
+    run(cache.k_pool, cache.proto, cache.dist, cache.slot_frame, cache.slot_tier, cache.write_slot, cache.step,
+        promote, dropped, cfg.mid_capacity, cfg.recent, cfg.keep_first, POLICY_CODES[cfg.policy], has_anchors,
+        cfg.seed)
