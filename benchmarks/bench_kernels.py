@@ -299,13 +299,7 @@ def _update(s: Shapes, ctx: Context) -> OpBench:
     providers = {name: (lambda c=cache: update_layer0(c)) for name, cache in caches.items()}
     if ctx.device == "cuda":  # the write's GPU time without the host's checks and launch gaps
         for backend, cache in caches.items():
-            update_layer0(cache)  # warm the kernels outside capture
-            torch.cuda.synchronize()
-            graph = torch.cuda.CUDAGraph()
-            cache._updated[0] = False
-            with torch.cuda.graph(graph):
-                cache.update(k_new, v_new, 0)
-            providers[f"{backend}-graph"] = graph.replay
+            providers[f"{backend}-graph"] = _graph_replay(lambda c=cache: update_layer0(c))
     return OpBench(shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)", providers=providers,
                    bytes_moved=2 * 2 * s.batch * s.frame_bytes, comparable=False)
 
@@ -324,14 +318,19 @@ def _end_frame(s: Shapes, ctx: Context) -> OpBench:
                  "triton": lambda: caches["triton"]._select(None)}
     if ctx.device == "cuda":
         for name in ("torch-graph", "triton-graph"):
-            caches[name]._select(None)  # warm the kernels outside capture
-            torch.cuda.synchronize()
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
-                caches[name]._select(None)
-            providers[name] = graph.replay
+            providers[name] = _graph_replay(lambda c=caches[name]: c._select(None))
     return OpBench(shape=f"L{s.layers} B{s.batch} M{s.mid} P{s.slots}", providers=providers,
                    bytes_moved=s.groups * s.frame_bytes, comparable=False)
+
+
+def _graph_replay(fn: Callable[[], object]) -> Callable[[], None]:
+    """``fn`` captured in a CUDA graph (after one eager call, so its kernels are compiled); returns the replay."""
+    fn()
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        fn()
+    return graph.replay
 
 
 # -- measurement --------------------------------------------------------------------------------------------
