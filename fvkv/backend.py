@@ -8,7 +8,6 @@ Triton kernels run on CPU tensors (this is how CI tests them).
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import os
 
@@ -17,10 +16,17 @@ import torch
 BACKENDS = ("auto", "triton", "torch")
 
 
-@functools.lru_cache(maxsize=1)
+# A module global rather than functools.lru_cache: torch.compile (torch 2.11) traces through lru_cache and
+# refuses importlib's find_spec, while a global that an eager call has set reads as a constant under it.
+_triton_found: bool | None = None
+
+
 def triton_available() -> bool:
-    """Whether ``triton`` can be imported (checked without importing it)."""
-    return importlib.util.find_spec("triton") is not None
+    """Whether ``triton`` can be imported (checked once per process, without importing it)."""
+    global _triton_found
+    if _triton_found is None:
+        _triton_found = importlib.util.find_spec("triton") is not None
+    return _triton_found
 
 
 def triton_interpreting() -> bool:
@@ -53,14 +59,13 @@ def resolve_backend(requested: str, device: torch.device | str, unsupported: str
         requested = env
     if requested not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {requested!r}")
-    device = torch.device(device)
-    can_run = triton_available() and (device.type == "cuda" or triton_interpreting())
     if requested == "torch":
         return "torch"
+    device = torch.device(device)
     if requested == "triton":
         if not triton_available():
             raise RuntimeError("backend='triton' was requested but triton is not installed")
-        if not can_run:
+        if not (device.type == "cuda" or triton_interpreting()):
             raise RuntimeError(
                 f"backend='triton' was requested for tensors on {device}; Triton needs CUDA tensors "
                 "(or TRITON_INTERPRET=1 to run its interpreter on the CPU)"
@@ -68,4 +73,4 @@ def resolve_backend(requested: str, device: torch.device | str, unsupported: str
         if unsupported is not None:
             raise ValueError(f"backend='triton' cannot take these inputs: {unsupported}")
         return "triton"
-    return "triton" if (triton_available() and device.type == "cuda" and unsupported is None) else "torch"
+    return "triton" if (device.type == "cuda" and unsupported is None and triton_available()) else "torch"

@@ -37,6 +37,19 @@ def test_triton_on_cpu_needs_the_interpreter(monkeypatch):
     assert resolve_backend("auto", "cpu") == "torch"  # auto picks Triton for CUDA tensors only
 
 
+def test_torch_requests_and_cpu_tensors_never_look_for_triton(monkeypatch):
+    # torch.compile (torch 2.11) cannot trace the importlib lookup, and ops resolve inside compiled code.
+    import fvkv.backend
+
+    def looked():
+        raise AssertionError("triton_available() was called")
+
+    monkeypatch.delenv("FVKV_BACKEND", raising=False)
+    monkeypatch.setattr(fvkv.backend, "triton_available", looked)
+    assert resolve_backend("torch", "cuda") == "torch"
+    assert resolve_backend("auto", "cpu") == "torch"
+
+
 def test_inputs_the_kernels_cannot_take_send_auto_to_torch_and_make_triton_raise(monkeypatch):
     import fvkv.backend
 

@@ -76,3 +76,28 @@ def test_check_finite_auto_reads_back_only_while_filling_on_cuda_like_devices():
     assert cache._check_finite_now()
     cache._full = True
     assert not cache._check_finite_now()
+
+
+def test_compiled_selection_equals_eager_once_full():
+    """The end-of-frame selection traces as one graph (what the benchmark's torch.compile provider times)."""
+    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, batch_size=2,
+                        dtype=torch.float32, check_finite="never", backend="torch")
+    eager, compiled = FrameKVCache(cfg), FrameKVCache(cfg)
+    rng = np.random.default_rng(1)
+    select = torch.compile(compiled._select, backend="eager", fullgraph=True, dynamic=False)
+    for frame in range(12):
+        keys = frame_keys(rng, L, 2, H, N, D)
+        for cache in (eager, compiled):
+            for l in range(L):
+                cache.update(keys[l], keys[l], l)
+        if not eager.is_full:
+            eager.end_frame()
+            compiled.end_frame()
+            continue
+        eager._select(None)
+        select(None)  # end_frame minus its host-side checks, as the benchmark calls it
+        for cache in (eager, compiled):
+            cache._close_frame_on_host()
+        assert torch.equal(eager.slot_frame, compiled.slot_frame), frame
+        assert torch.equal(eager.write_slot, compiled.write_slot), frame
+        torch.testing.assert_close(eager.proto, compiled.proto, rtol=0, atol=0)
