@@ -165,8 +165,13 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
 
 
 def run_sdpa(M: int) -> dict:
-    """24 layers of SDPA of one frame's queries over P*N retained keys (bf16), timed alone."""
+    """24 layers of SDPA of one frame's queries over P*N retained keys (bf16), timed alone.
+
+    ``ms_*`` is PyTorch's default choice (what the patched model runs); ``by_backend`` times each SDPA
+    backend that takes these inputs, eagerly and as a CUDA-graph replay (None: it refused them).
+    """
     import triton
+    from torch.nn.attention import SDPBackend, sdpa_kernel
 
     P, N, H, D, L = 1 + M + 1, 1041, 16, 64, 24
     q = torch.randn(1, H, N, D, device="cuda", dtype=torch.bfloat16)
@@ -178,7 +183,20 @@ def run_sdpa(M: int) -> dict:
             torch.nn.functional.scaled_dot_product_attention(q, k, v)
 
     ms = triton.testing.do_bench(layers, quantiles=[0.5, 0.2, 0.8])
-    return {"ms_median": ms[0], "ms_p20": ms[1], "ms_p80": ms[2], "slots": P}
+    by_backend = {}
+    for backend in (SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.CUDNN_ATTENTION):
+        try:
+            with sdpa_kernel([backend]):
+                layers()
+                eager = triton.testing.do_bench(layers, quantiles=[0.5])
+                graph = torch.cuda.CUDAGraph()
+                with torch.cuda.graph(graph):
+                    layers()
+            replay = triton.testing.do_bench(graph.replay, quantiles=[0.5])
+            by_backend[backend.name] = {"eager_ms": eager, "graph_ms": replay}
+        except RuntimeError as err:  # a backend that cannot take these inputs (or capture) says why
+            by_backend[backend.name] = {"error": str(err).splitlines()[0][:200]}
+    return {"ms_median": ms[0], "ms_p20": ms[1], "ms_p80": ms[2], "slots": P, "by_backend": by_backend}
 
 
 def run_soak(frames: int, M: int) -> dict:

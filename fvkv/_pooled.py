@@ -9,6 +9,8 @@ update-once-per-layer rule, state dicts, reset) is here, once.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from fvkv import _validate as check
@@ -245,3 +247,33 @@ class PooledKVCache:
         self._frames_seen = int(state_dict["frames_seen"])
         self._full = bool(state_dict["full"])
         self._updated = [bool(u) for u in updated]
+
+    @contextlib.contextmanager
+    def rehearsal(self, *, full: bool | None = None):
+        """Frame steps run inside are undone on exit: to run a phase's kernels once, or capture it, ahead.
+
+        Everything the steps change is restored (selection state, counters, mask, host bookkeeping)
+        except the K/V they wrote, and those went to the slots the next real frame writes first: a
+        frame is always written to a slot that holds nothing retained. The stream then goes on as if
+        the rehearsed steps had not happened.
+
+        Parameters
+        ----------
+        full : bool, optional
+            Run the steps as if the pool were full (True: the steady program, attending to every slot
+            without a mask) or filling (False); None keeps the current phase.
+        """
+        pools = {"k_pool", "v_pool"}
+        saved = {name: t.clone() for name, t in self._state_tensors().items() if name not in pools}
+        mask = self._mask.clone()
+        host = (self._frames_seen, self._full, list(self._updated))
+        if full is not None:
+            self._full = full
+        try:
+            yield self
+        finally:
+            for name, t in self._state_tensors().items():
+                if name not in pools:
+                    t.copy_(saved[name])
+            self._mask.copy_(mask)
+            self._frames_seen, self._full, self._updated = host

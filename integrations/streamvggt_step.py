@@ -11,6 +11,7 @@ heads called the usual way; ``tests/test_streamvggt_adapter.py`` checks it.
 
 from __future__ import annotations
 
+import contextlib
 import types
 
 import torch
@@ -86,6 +87,27 @@ class FrameStep:
         self.handle.reset()
         self._camera_past = [None] * len(self.model.camera_head.trunk)
         self._global_past = None
+
+    @contextlib.contextmanager
+    def rehearsal(self, *, full: bool | None = None):
+        """Steps run inside are undone on exit (see :meth:`fvkv.FrameKVCache.rehearsal`); ``full`` picks the phase.
+
+        Besides the cache's state this restores the step's and the handle's (the pasts handed from frame
+        to frame, the open-frame flags); the camera cache rebuilds its masks at every frame and writes to
+        the global cache's write slot. A stream that rehearses both phases after its first frame
+        continues exactly as one that does not.
+        """
+        handle = self.handle
+        if handle.cache is None:
+            raise RuntimeError("rehearsal() needs a started stream: run the first frame first")
+        host = (self._global_past, list(self._camera_past), handle.frame_open, handle._camera_pending,
+                handle._camera_iterations)
+        try:
+            with handle.cache.rehearsal(full=full):
+                yield self
+        finally:
+            (self._global_past, self._camera_past, handle.frame_open, handle._camera_pending,
+             handle._camera_iterations) = host
 
     def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
         """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""

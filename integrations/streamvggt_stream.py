@@ -46,51 +46,54 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
 
 
 class _GraphedStep:
-    """Replays captured :class:`FrameStep` s: one for the warm-up, one once the pool is full.
+    """Replays captured :class:`FrameStep` s: one graph for the warm-up, one once the pool is full.
 
     The two phases differ in shape-free ways only (warm-up attends through a mask, a full pool without
-    one), so each phase is one graph. In each phase the first frame runs eagerly, so that every kernel the
-    graph records has run once before capture; the stream's very first frame always runs eagerly (it starts
-    the stream). A warm-up that is not replayable (anchors: the fill level is read from the device) runs
-    eagerly. The warm-up graph is freed when the pool fills, so only the steady graph's memory stays.
+    one), so each phase is one graph. Both are made at the stream's first frame, which runs eagerly: after
+    it, each phase is rehearsed (:meth:`FrameStep.rehearsal`) once eagerly, so that every kernel the graph
+    records has run, then captured, and the rehearsals are undone. Every later frame is then one replay,
+    with no eager frame or capture in the stream's middle. A warm-up that is not replayable (anchors: the
+    fill level is read from the device) runs eagerly. The graphs share one memory pool (they never run
+    at the same time), and the warm-up graph is freed when the pool fills.
     """
 
     def __init__(self, step: FrameStep):
         self.step = step
-        self.phase: str | None = None  # "warmup" or "steady": the phase of the graph held now
-        self.graph: torch.cuda.CUDAGraph | None = None
+        self.graphs: dict[str, tuple[torch.cuda.CUDAGraph, dict[str, torch.Tensor]]] = {}
         self.static_image: torch.Tensor | None = None
-        self.static_out: dict[str, torch.Tensor] | None = None
-        self.warmed: set[str] = set()  # phases whose kernels have run eagerly
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         cache = self.step.handle.cache
         if cache is None or cache.frames_seen == 0:
-            return self.step(image)
+            out = self.step(image)
+            self._capture_ahead(image)
+            return out
         phase = "steady" if cache.is_full else "warmup"
-        if phase != self.phase:
-            self._drop_graph()
-        if self.graph is None:
-            if phase not in self.warmed or (phase == "warmup" and not cache.warmup_replayable):
-                self.warmed.add(phase)
-                return self.step(image)
-            self.static_image = image.clone()
-            torch.cuda.synchronize()
-            self.graph, self.phase = torch.cuda.CUDAGraph(), phase
-            with torch.cuda.graph(self.graph):
-                self.static_out = self.step(self.static_image)
-            # Capture records the frame and runs its Python bookkeeping without running its kernels:
-            # the first replay processes this frame.
-        else:
-            self.static_image.copy_(image)
-            cache.replayed()
-        self.graph.replay()
-        return {k: v.clone() for k, v in self.static_out.items()}
+        if phase == "steady" and "warmup" in self.graphs:
+            torch.cuda.synchronize()  # its last replay must be done before its memory is given back
+            del self.graphs["warmup"]
+        if phase not in self.graphs:
+            return self.step(image)
+        graph, static_out = self.graphs[phase]
+        self.static_image.copy_(image)
+        graph.replay()
+        cache.replayed()
+        return {k: v.clone() for k, v in static_out.items()}
 
-    def _drop_graph(self) -> None:
-        if self.graph is not None:
+    def _capture_ahead(self, image: torch.Tensor) -> None:
+        cache = self.step.handle.cache
+        self.static_image = image.clone()
+        pool = torch.cuda.graph_pool_handle()
+        phases = [] if cache.is_full else ["warmup"] if cache.warmup_replayable else []
+        for phase in phases + ["steady"]:  # captured in the order they replay (their memory is shared)
+            full = phase == "steady"
+            with self.step.rehearsal(full=full):
+                self.step(self.static_image)
             torch.cuda.synchronize()
-        self.graph = self.static_out = self.static_image = self.phase = None
+            graph = torch.cuda.CUDAGraph()
+            with self.step.rehearsal(full=full), torch.cuda.graph(graph, pool=pool):
+                # Capture records the step and runs its Python bookkeeping without running its kernels.
+                self.graphs[phase] = (graph, self.step(self.static_image))
 
 
 def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False, progress: bool = True,
@@ -111,8 +114,9 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
         Defaults to the model's device.
     cuda_graph : bool
         Capture the frame step as CUDA graphs (one for the warm-up, one once the pool is full) and replay
-        them; the first frame and the first frame of each phase run eagerly, and so does the warm-up
-        with anchors (see :class:`_GraphedStep`).
+        them; both are captured during the first frame, which runs eagerly, so every later frame is a
+        replay, except the warm-up with anchors, which runs eagerly (see :class:`_GraphedStep`). Replayed
+        frames are not checked for NaN or inf (a check reads a value back); the first frame is.
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional

@@ -93,3 +93,24 @@ def test_replayed_advances_the_host_bookkeeping_as_end_frame_does(num_anchors):
         replayed.replayed()
         assert (replayed.frames_seen, replayed.is_full) == (ran.frames_seen, ran.is_full)
     assert ran.is_full
+
+
+@pytest.mark.parametrize("opts", [dict(), dict(num_anchors=0), dict(policy="token_diversity", num_anchors=0, recent=0)])
+def test_rehearsed_frames_are_undone(opts):
+    """Steps inside rehearsal() (either phase) leave no trace: the stream equals one without them."""
+    from fvkv.token_cache import TokenKVCache
+
+    kind = TokenKVCache if opts.get("policy") == "token_diversity" else FrameKVCache
+    stream, extra = _inputs(24), _inputs(3, seed=7)
+    plain, rehearsed = kind(_cfg(**opts)), kind(_cfg(**opts))
+    for t, frame in enumerate(stream):
+        (kv_a, ids_a), (kv_b, ids_b) = _step(plain, *frame), _step(rehearsed, *frame)
+        for (ka, va), (kb, vb) in zip(kv_a, kv_b):
+            assert torch.equal(ka, kb) and torch.equal(va, vb), f"K/V differ at frame {t}"
+        assert all(torch.equal(a, b) for a, b in zip(ids_a, ids_b)), f"selections differ at frame {t}"
+        if t in (0, 5, 15):
+            for full, other in zip((None, False, True), extra):
+                with rehearsed.rehearsal(full=full):
+                    _step(rehearsed, *other)
+                assert rehearsed.frames_seen == t + 1 and rehearsed.is_full == plain.is_full
+    assert plain.is_full and plain.frames_seen == rehearsed.frames_seen == 24

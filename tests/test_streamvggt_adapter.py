@@ -299,6 +299,52 @@ def test_frame_step_reads_the_normalisation_constants_once():
     revert_fvkv(model)
 
 
+def _run_step(model, handle, frames, rehearse_after=()):
+    """FrameStep outputs and the last layer's retained ids per frame; after frames in ``rehearse_after``
+    both phases' steps run inside rehearsals (what the CUDA-graph runner does after the first frame)."""
+    from fvkv.integrations.streamvggt_step import FrameStep
+
+    step = FrameStep(model, handle, (1, *frames.shape[1:]), torch.device("cpu"), None, {"depth"})
+    step.new_stream()
+    results = []
+    with torch.no_grad():
+        for t, image in enumerate(frames):
+            out = step(image[None])
+            results.append({**out, "ids": handle.cache.frame_ids(len(model.aggregator.global_blocks) - 1)})
+            if t in rehearse_after:
+                for full in (False, True):
+                    with step.rehearsal(full=full):
+                        step(frames[(t + 3) % len(frames)][None])  # another image: its K/V must not leak
+    return results
+
+
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_rehearsed_steps_leave_the_stream_unchanged(num_anchors):
+    """CPU sibling of the CUDA-graph test: the runner rehearses both phases after frame 0 to capture them."""
+    model, frames = _model(), _frames(14)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=4, num_anchors=num_anchors)
+    plain = _run_step(model, handle, frames)
+    rehearsed = _run_step(model, handle, frames, rehearse_after=(0, 3, 9))
+    assert handle.cache.frames_seen == 14 and plain[-1]["ids"].shape[1] < 14
+    for t, (a, b) in enumerate(zip(plain, rehearsed, strict=True)):
+        assert torch.equal(a["ids"], b["ids"]), f"frame {t}"
+        for key in ("pose_enc", "depth", "depth_conf"):
+            torch.testing.assert_close(b[key], a[key], rtol=0, atol=0, msg=f"{key} differs at frame {t}")
+    revert_fvkv(model)
+
+
+def test_rehearsal_needs_a_started_stream():
+    from fvkv.integrations.streamvggt_step import FrameStep
+
+    model = _model()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    step = FrameStep(model, handle, (1, 3, H_IMG, W_IMG), torch.device("cpu"), None, set())
+    with pytest.raises(RuntimeError, match="first frame"):
+        with step.rehearsal():
+            pass
+    revert_fvkv(model)
+
+
 def test_cuda_graph_needs_a_cuda_device():
     with pytest.raises(ValueError, match="CUDA device"):
         next(stream(_model(), _frames(2), cuda_graph=True, progress=False, outputs=("pose_enc",)))
