@@ -116,7 +116,9 @@ def stream_targets(results: list[dict]) -> dict:
         steady = lat[full_at + 5:]
         if len(steady) >= 10:
             med = statistics.median(steady)
-            warm = lat[1:full_at]
+            # The warm-up and the first frames of the full pool, where a runner switching phase (a capture,
+            # an eager frame) would show: every frame before the steady window except the first.
+            warm = lat[1:full_at + 5]
             checks[f"{mode}_warmup_over_steady"] = {
                 "value": {"max": round(max(warm) / med, 2), "median": round(statistics.median(warm) / med, 2)},
                 "target": "<= 1.5", "met": max(warm) / med <= 1.5}

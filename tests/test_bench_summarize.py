@@ -31,6 +31,14 @@ def test_stream_targets_read_the_ratios_from_the_results():
     assert "fifo" in "\n".join(summarize.stream_table(results))
 
 
+def test_warmup_check_includes_the_phase_switch_into_the_full_pool():
+    run = _fvkv("fvkv-graph", 30.0, 40.0)
+    run["lat_ms"][25] = 120.0  # the first frame of the full pool (M = 24), e.g. a capture
+    t = summarize.stream_targets([run])
+    assert t["fvkv-graph_warmup_over_steady"]["value"]["max"] == 4.0
+    assert not t["fvkv-graph_warmup_over_steady"]["met"]
+
+
 def test_kernel_targets_compare_against_the_same_runs_rows():
     rows = [{"op": "copy", "provider": "torch", "gbps": "2000"},
             {"op": "end_frame", "provider": "torch", "median_us": "900"},
