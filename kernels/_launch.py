@@ -30,6 +30,18 @@ def check_tensor(name: str, value, *, ndim: int | None = None, dtypes=None) -> t
 check_same_device = same_device
 
 
+def eager_or_registered(op, launch, like: torch.Tensor):
+    """The registered custom ``op``, or its body ``launch`` for a plain eager call on tensors like ``like``.
+
+    Eager calls skip the dispatcher: calling a custom op costs tens of microseconds of host time (about
+    190 of 215 us for ``end_frame``'s 15 arguments on a CPU, kernels stubbed out), often more than its
+    kernel takes on the GPU. ``torch.compile`` needs the op to trace the call, and meta or fake tensors
+    (a tensor subclass) need it for its fake implementation.
+    """
+    plain = type(like) is torch.Tensor and like.device.type != "meta"
+    return launch if plain and not torch.compiler.is_compiling() else op
+
+
 def device_guard(t: torch.Tensor):
     """Make ``t``'s GPU current while launching (Triton launches on the current device)."""
     return torch.cuda.device(t.device) if t.is_cuda else contextlib.nullcontext()

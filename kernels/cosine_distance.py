@@ -19,6 +19,7 @@ from fvkv.kernels._launch import (
     check_same_device,
     check_tensor,
     device_guard,
+    eager_or_registered,
     next_pow2,
     require,
 )
@@ -53,8 +54,7 @@ def _cosine_distance_kernel(
     tl.store(dst, 1.0 - acc, mask=(i < C)[:, None] & (j < C2)[None, :])
 
 
-@torch.library.custom_op("fvkv::cosine_distance", mutates_args=())
-def _cosine_distance_op(a: torch.Tensor, b: Optional[torch.Tensor]) -> torch.Tensor:  # noqa: UP045
+def _cosine_distance_launch(a: torch.Tensor, b: Optional[torch.Tensor]) -> torch.Tensor:  # noqa: UP045
     b = a if b is None else b
     G, C, D = a.shape
     C2 = b.shape[1]
@@ -71,6 +71,9 @@ def _cosine_distance_op(a: torch.Tensor, b: Optional[torch.Tensor]) -> torch.Ten
             D=D, BLOCK_I=block_i, BLOCK_J=block_j, BLOCK_K=block_k,
         )
     return out
+
+
+_cosine_distance_op = torch.library.custom_op("fvkv::cosine_distance", _cosine_distance_launch, mutates_args=())
 
 
 @_cosine_distance_op.register_fake
@@ -100,4 +103,4 @@ def cosine_distance(a: torch.Tensor, b: Optional[torch.Tensor] = None) -> torch.
         check_same_device(a=a, b=b)
         require(b.shape[0] == a.shape[0] and b.shape[2] == a.shape[2],
                 f"b must have shape [{a.shape[0]}, *, {a.shape[2]}], got {list(b.shape)}")
-    return _cosine_distance_op(a, b)
+    return eager_or_registered(_cosine_distance_op, _cosine_distance_launch, a)(a, b)

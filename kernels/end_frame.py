@@ -15,7 +15,7 @@ import torch
 import triton
 import triton.language as tl
 
-from fvkv.kernels._launch import device_guard, next_pow2
+from fvkv.kernels._launch import device_guard, eager_or_registered, next_pow2
 from fvkv.kernels.kcenter import _farthest, masked_argbest
 from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
 
@@ -194,9 +194,7 @@ def end_frame(cache, promote: torch.Tensor, dropped: torch.Tensor, has_anchors: 
     has_anchors : bool
     """
     cfg = cache.cfg
-    # Eager calls skip the custom-op dispatcher: with these 15 arguments it took about 190 of 215 us of host
-    # time per call on a CPU (kernels stubbed out). The compiler needs the registered op to trace the call.
-    run = _end_frame_op if torch.compiler.is_compiling() else _end_frame_launch
+    run = eager_or_registered(_end_frame_op, _end_frame_launch, cache.k_pool)
     run(cache.k_pool, cache.proto, cache.dist, cache.slot_frame, cache.slot_tier, cache.write_slot, cache.step,
         promote, dropped, cfg.mid_capacity, cfg.recent, cfg.keep_first, POLICY_CODES[cfg.policy], has_anchors,
         cfg.seed)

@@ -20,6 +20,7 @@ from fvkv.kernels._launch import (
     check_same_device,
     check_tensor,
     device_guard,
+    eager_or_registered,
     next_pow2,
     require,
 )
@@ -112,8 +113,7 @@ def _greedy_kcenter_kernel(
         tl.store(out_row + pos, tl.full([BLOCK_K], -1, tl.int64), mask=pos < K)
 
 
-@torch.library.custom_op("fvkv::greedy_kcenter", mutates_args=())
-def _greedy_kcenter_op(
+def _greedy_kcenter_launch(
     dist: torch.Tensor,
     k: int,
     start: torch.Tensor,
@@ -147,6 +147,9 @@ def _greedy_kcenter_op(
             num_warps=1 if C <= 128 else 4,
         )
     return out
+
+
+_greedy_kcenter_op = torch.library.custom_op("fvkv::greedy_kcenter", _greedy_kcenter_launch, mutates_args=())
 
 
 @_greedy_kcenter_op.register_fake
@@ -204,4 +207,4 @@ def greedy_kcenter(
             check_tensor(name, value, ndim=2, dtypes=dtypes)
             require(tuple(value.shape) == (G, C), f"{name} must have shape [{G}, {C}], got {list(value.shape)}")
     check_same_device(dist=dist, start=start, valid=valid, tie_key=tie_key, forced=forced)
-    return _greedy_kcenter_op(dist, k, start, valid, tie_key, forced)
+    return eager_or_registered(_greedy_kcenter_op, _greedy_kcenter_launch, dist)(dist, k, start, valid, tie_key, forced)

@@ -20,6 +20,7 @@ from fvkv.kernels._launch import (
     check_tensor,
     copy_tiles,
     device_guard,
+    eager_or_registered,
     require,
 )
 
@@ -113,8 +114,7 @@ def _check_table(table: torch.Tensor) -> None:
     check_tensor("table", table, ndim=2, dtypes=INDEX_DTYPES)
 
 
-@torch.library.custom_op("fvkv::paged_gather", mutates_args=())
-def _paged_gather_op(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+def _paged_gather_launch(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     G, n = table.shape
     block = tuple(pool.shape[1:])
     out = torch.empty((G, n, *block), dtype=pool.dtype, device=pool.device)
@@ -131,13 +131,15 @@ def _paged_gather_op(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     return out
 
 
+_paged_gather_op = torch.library.custom_op("fvkv::paged_gather", _paged_gather_launch, mutates_args=())
+
+
 @_paged_gather_op.register_fake
 def _(pool, table):
     return pool.new_empty((*table.shape, *pool.shape[1:]))
 
 
-@torch.library.custom_op("fvkv::paged_write", mutates_args=("pool",))
-def _paged_write_op(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> None:
+def _paged_write_launch(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> None:
     G, n = table.shape
     block = tuple(pool.shape[1:])
     if G * n == 0 or src.numel() == 0:
@@ -150,6 +152,9 @@ def _paged_write_op(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) 
             dst, table, x, pool.shape[0], n, *table.stride(), dst.stride(0), x.stride(0), x.stride(1),
             tiles, R0 * R1, R1, W, tiles_w, *s_src, *s_dst, BLOCK_R=block_r, BLOCK_W=block_w,
         )
+
+
+_paged_write_op = torch.library.custom_op("fvkv::paged_write", _paged_write_launch, mutates_args=("pool",))
 
 
 @_paged_write_op.register_fake
@@ -175,18 +180,21 @@ def _write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new):
     return (2 * B * tiles,), kp, vp, scalars, {"BLOCK_R": block_r, "BLOCK_W": block_w}
 
 
-def _launch_write_frame(plan, slots_l, k_new, v_new) -> None:
+def _launch_write_frame_plan(plan, slots_l, k_new, v_new) -> None:
     grid, kp, vp, scalars, constants = plan
     with device_guard(kp):
         _write_frame_kernel[grid](kp, vp, slots_l, as_bits(k_new), as_bits(v_new), *scalars, **constants)
 
 
-@torch.library.custom_op("fvkv::write_frame", mutates_args=("kpool_l", "vpool_l"))
-def _write_frame_op(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
-                    k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+def _write_frame_launch(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
+                        k_new: torch.Tensor, v_new: torch.Tensor) -> None:
     if k_new.numel() == 0:
         return
-    _launch_write_frame(_write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new), slots_l, k_new, v_new)
+    _launch_write_frame_plan(_write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new), slots_l, k_new, v_new)
+
+
+_write_frame_op = torch.library.custom_op("fvkv::write_frame", _write_frame_launch,
+                                          mutates_args=("kpool_l", "vpool_l"))
 
 
 @_write_frame_op.register_fake
@@ -215,7 +223,7 @@ def paged_gather(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     require(pool.dim() >= 1, "pool must have at least one dimension (the block index)")
     _check_table(table)
     check_same_device(pool=pool, table=table)
-    return _paged_gather_op(pool, table)
+    return eager_or_registered(_paged_gather_op, _paged_gather_launch, pool)(pool, table)
 
 
 def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
@@ -243,7 +251,7 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> t
     want = [*table.shape, *pool.shape[1:]]
     require(list(src.shape) == want, f"src must have shape {want}, got {list(src.shape)}")
     check_same_device(pool=pool, table=table, src=src)
-    _paged_write_op(pool, table, src)
+    eager_or_registered(_paged_write_op, _paged_write_launch, pool)(pool, table, src)
     return pool
 
 
@@ -277,7 +285,7 @@ def write_frame(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Ten
         check_tensor(name, t, ndim=4, dtypes=(kpool_l.dtype,))
         require(list(t.shape) == [B, H, N, D], f"{name} must have shape {[B, H, N, D]}, got {list(t.shape)}")
     check_same_device(kpool_l=kpool_l, vpool_l=vpool_l, slots_l=slots_l, k_new=k_new, v_new=v_new)
-    _write_frame_op(kpool_l, vpool_l, slots_l, k_new, v_new)
+    eager_or_registered(_write_frame_op, _write_frame_launch, kpool_l)(kpool_l, vpool_l, slots_l, k_new, v_new)
 
 
 class FrameWriter:
@@ -312,4 +320,4 @@ class FrameWriter:
         if strides != self._strides:
             self._plan = _write_frame_plan(self.kpool_l, self.vpool_l, self.slots_l, k_new, v_new)
             self._strides = strides
-        _launch_write_frame(self._plan, self.slots_l, k_new, v_new)
+        _launch_write_frame_plan(self._plan, self.slots_l, k_new, v_new)

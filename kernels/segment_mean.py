@@ -19,6 +19,7 @@ from fvkv.kernels._launch import (
     check_same_device,
     check_tensor,
     device_guard,
+    eager_or_registered,
     next_pow2,
     require,
 )
@@ -145,8 +146,7 @@ def _finalize(part: torch.Tensor, count: int) -> torch.Tensor:
     return out
 
 
-@torch.library.custom_op("fvkv::segment_mean", mutates_args=())
-def _segment_mean_op(keys: torch.Tensor) -> torch.Tensor:
+def _segment_mean_launch(keys: torch.Tensor) -> torch.Tensor:
     G, H, N, D = keys.shape
     s = keys.stride()
     # A plain [G, H, N, D] tensor is a pool with one stream and one slot: L = G, B = P = 1.
@@ -154,15 +154,21 @@ def _segment_mean_op(keys: torch.Tensor) -> torch.Tensor:
     return _finalize(part, H * N)
 
 
+_segment_mean_op = torch.library.custom_op("fvkv::segment_mean", _segment_mean_launch, mutates_args=())
+
+
 @_segment_mean_op.register_fake
 def _(keys):
     return keys.new_empty((keys.shape[0], keys.shape[3]), dtype=torch.float32)
 
 
-@torch.library.custom_op("fvkv::segment_mean_slots", mutates_args=())
-def _segment_mean_slots_op(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+def _segment_mean_slots_launch(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
     L, B, H, _, N, D = pool.shape
     return _finalize(slot_partials(pool, slots), H * N).view(L, B, D)
+
+
+_segment_mean_slots_op = torch.library.custom_op("fvkv::segment_mean_slots", _segment_mean_slots_launch,
+                                                 mutates_args=())
 
 
 @_segment_mean_slots_op.register_fake
@@ -191,7 +197,7 @@ def segment_mean(keys: torch.Tensor) -> torch.Tensor:
     check_tensor("keys", keys, ndim=4, dtypes=FLOAT_DTYPES)
     require(min(keys.shape) >= 1, f"keys must have no empty dimension, got shape {list(keys.shape)}")
     require(keys.shape[3] <= _MAX_D, f"keys: head dim must be <= {_MAX_D}, got {keys.shape[3]}")
-    return _segment_mean_op(keys)
+    return eager_or_registered(_segment_mean_op, _segment_mean_launch, keys)(keys)
 
 
 def segment_mean_slots(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
@@ -223,4 +229,4 @@ def segment_mean_slots(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
     require(tuple(slots.shape) == tuple(pool.shape[:2]),
             f"slots must have shape {list(pool.shape[:2])} (layers, streams), got {list(slots.shape)}")
     check_same_device(pool=pool, slots=slots)
-    return _segment_mean_slots_op(pool, slots)
+    return eager_or_registered(_segment_mean_slots_op, _segment_mean_slots_launch, pool)(pool, slots)
