@@ -196,6 +196,9 @@ def run_sdpa(M: int) -> dict:
             by_backend[backend.name] = {"eager_ms": eager, "graph_ms": replay}
         except RuntimeError as err:  # a backend that cannot take these inputs (or capture) says why
             by_backend[backend.name] = {"error": str(err).splitlines()[0][:200]}
+            # A failed capture leaves its side stream current: later backends must run on the default one.
+            torch.cuda.set_stream(torch.cuda.default_stream())
+            torch.cuda.synchronize()
     return {"ms_median": ms[0], "ms_p20": ms[1], "ms_p80": ms[2], "slots": P, "by_backend": by_backend}
 
 

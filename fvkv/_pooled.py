@@ -262,7 +262,15 @@ class PooledKVCache:
         full : bool, optional
             Run the steps as if the pool were full (True: the steady program, attending to every slot
             without a mask) or filling (False); None keeps the current phase.
+
+        Raises
+        ------
+        RuntimeError
+            Inside an open frame (some layer updated since the last ``end_frame``).
         """
+        if any(self._updated):
+            raise RuntimeError("rehearsal() inside an open frame: the rehearsed steps would overwrite the K/V "
+                               "this frame has written; call it between frames (after end_frame)")
         pools = {"k_pool", "v_pool"}
         saved = {name: t.clone() for name, t in self._state_tensors().items() if name not in pools}
         mask = self._mask.clone()

@@ -100,6 +100,8 @@ class FrameStep:
         handle = self.handle
         if handle.cache is None:
             raise RuntimeError("rehearsal() needs a started stream: run the first frame first")
+        if handle.frame_open:
+            raise RuntimeError("rehearsal() inside an open frame: close it first (handle.end_frame)")
         host = (self._global_past, list(self._camera_past), handle.frame_open, handle._camera_pending,
                 handle._camera_iterations)
         try:

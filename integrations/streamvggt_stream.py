@@ -54,7 +54,8 @@ class _GraphedStep:
     records has run, then captured, and the rehearsals are undone. Every later frame is then one replay,
     with no eager frame or capture in the stream's middle. A warm-up that is not replayable (anchors: the
     fill level is read from the device) runs eagerly. The graphs share one memory pool (they never run
-    at the same time), and the warm-up graph is freed when the pool fills.
+    at the same time) and both live as long as the runner: freeing the warm-up graph would give back
+    only its outputs, and destroying a graph may release the cuBLAS workspace the other one records.
     """
 
     def __init__(self, step: FrameStep):
@@ -69,9 +70,6 @@ class _GraphedStep:
             self._capture_ahead(image)
             return out
         phase = "steady" if cache.is_full else "warmup"
-        if phase == "steady" and "warmup" in self.graphs:
-            torch.cuda.synchronize()  # its last replay must be done before its memory is given back
-            del self.graphs["warmup"]
         if phase not in self.graphs:
             return self.step(image)
         graph, static_out = self.graphs[phase]

@@ -114,3 +114,14 @@ def test_rehearsed_frames_are_undone(opts):
                     _step(rehearsed, *other)
                 assert rehearsed.frames_seen == t + 1 and rehearsed.is_full == plain.is_full
     assert plain.is_full and plain.frames_seen == rehearsed.frames_seen == 24
+
+
+def test_rehearsal_refuses_an_open_frame_and_leaves_it_alone():
+    cache = FrameKVCache(_cfg(num_anchors=0))
+    keys, values, stats = _inputs(1)[0]
+    cache.update(keys[0], values[0], 0)
+    before = cache.state_dict()
+    with pytest.raises(RuntimeError, match="open frame"):
+        with cache.rehearsal():
+            pass
+    assert _state_equal(before, cache.state_dict())

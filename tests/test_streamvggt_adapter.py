@@ -333,13 +333,20 @@ def test_rehearsed_steps_leave_the_stream_unchanged(num_anchors):
     revert_fvkv(model)
 
 
-def test_rehearsal_needs_a_started_stream():
+def test_rehearsal_needs_a_started_stream_and_a_closed_frame():
     from fvkv.integrations.streamvggt_step import FrameStep
 
     model = _model()
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
     step = FrameStep(model, handle, (1, 3, H_IMG, W_IMG), torch.device("cpu"), None, set())
     with pytest.raises(RuntimeError, match="first frame"):
+        with step.rehearsal():
+            pass
+    step.new_stream()
+    with torch.no_grad():
+        step(_frames(1)[0][None])
+    handle.frame_open = True  # as between a frame's global layers and its end_frame
+    with pytest.raises(RuntimeError, match="open frame"):
         with step.rehearsal():
             pass
     revert_fvkv(model)
