@@ -82,8 +82,8 @@ class _GraphedStep:
         cache = self.step.handle.cache
         self.static_image = image.clone()
         pool = torch.cuda.graph_pool_handle()
-        phases = [] if cache.is_full else ["warmup"] if cache.warmup_replayable else []
-        for phase in phases + ["steady"]:  # captured in the order they replay (their memory is shared)
+        phases = (["warmup"] if cache.warmup_replayable and not cache.is_full else []) + ["steady"]
+        for phase in phases:  # captured in the order they replay (their memory is shared)
             full = phase == "steady"
             with self.step.rehearsal(full=full):
                 self.step(self.static_image)

@@ -163,14 +163,9 @@ def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Ten
     step.add_(1)
 
 
-@torch.library.custom_op("fvkv::end_frame", mutates_args=("proto", "dist", "slot_frame", "slot_tier",
-                                                           "write_slot", "step"))
-def _end_frame_op(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
-                  slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
-                  dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
-                  has_anchors: bool, seed: int) -> None:
-    _end_frame_launch(k_pool, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped,
-                      mid_capacity, recent, keep_first, policy, has_anchors, seed)
+_end_frame_op = torch.library.custom_op("fvkv::end_frame", _end_frame_launch,
+                                        mutates_args=("proto", "dist", "slot_frame", "slot_tier", "write_slot",
+                                                      "step"))
 
 
 @_end_frame_op.register_fake
