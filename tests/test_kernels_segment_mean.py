@@ -21,9 +21,10 @@ DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 
 
 def _keys(shape, dtype, device, seed):
-    gen = torch.Generator().manual_seed(seed)
-    offset = torch.randn(shape[-1], generator=gen)
-    return (torch.randn(shape, generator=gen) + offset).to(dtype).to(device)
+    # Drawn on the device itself: the GPU cases' pools hold up to 2.7 G values, which a host takes minutes to draw.
+    gen = torch.Generator(device=device).manual_seed(seed)
+    offset = torch.randn(shape[-1], generator=gen, device=device)
+    return (torch.randn(shape, generator=gen, device=device) + offset).to(dtype)
 
 
 def _slot_pool(L, B, H, P, N, D, dtype, device, seed):
