@@ -73,11 +73,16 @@ def _gpu_ms_of(fn) -> float:
     return total / 1e3
 
 
-def _record(lat: list[float], mem: list[float]) -> dict:
+def _record(lat: list[float], mem: list[float], profiled: int) -> dict:
+    """Median wall ms of the five frames up to each checkpoint, and memory there.
+
+    ``profiled`` (0-based) is the frame run under the profiler, whose start-up costs seconds: it is left
+    out of every window, so a checkpoint's latency is a plain frame's.
+    """
     at = {}
     for c in CHECKPOINTS:
         if c <= len(lat):
-            window = lat[max(0, c - 5):c]
+            window = [x for i, x in enumerate(lat[:c]) if i >= c - 5 and i != profiled] or lat[c - 1:c]
             at[c] = {"ms": round(statistics.median(window), 2), "mem_gib": round(mem[c - 1], 3)}
     return at
 
@@ -122,7 +127,8 @@ def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int)
                 break
             lat.append((time.perf_counter() - t0) * 1e3)
             mem.append(torch.cuda.memory_allocated() / 2**30)
-    return {"at": _record(lat, mem), "frames": len(lat), "oom_at": oom, "gpu_ms_steady": gpu_ms,
+    return {"at": _record(lat, mem, profile_at), "frames": len(lat), "oom_at": oom, "gpu_ms_steady": gpu_ms,
+            "profiled_frame": profile_at + 1,
             "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
             "lat_ms": [round(x, 3) for x in lat], "mem_gib": [round(x, 4) for x in mem]}
 
@@ -156,7 +162,8 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
             if t + 1 == 100:
                 peak_at_100 = torch.cuda.max_memory_allocated() / 2**30
     cache = handle.cache
-    return {"at": _record(lat, mem), "frames": len(lat), "gpu_ms_steady": gpu_ms, "backend": cache.backend,
+    return {"at": _record(lat, mem, profile_at), "frames": len(lat), "gpu_ms_steady": gpu_ms,
+            "profiled_frame": profile_at + 1, "backend": cache.backend,
             "cache_gib": round(cache.nbytes() / 2**30, 3),
             "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
             "peak_gib_at_100": None if peak_at_100 is None else round(peak_at_100, 3),
@@ -334,12 +341,19 @@ def _plot(path: Path, results: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(2, 1, figsize=(9, 8), constrained_layout=True)
+    profiled = set()
     for r in results:
         if "lat_ms" in r:
-            a.plot(r["lat_ms"], lw=1, label=r["mode"])
-            b.plot(r["mem_gib"], lw=1.5, label=r["mode"])
+            frames = range(1, len(r["lat_ms"]) + 1)
+            # The profiled frame's wall time is the profiler's start-up, not the stream's: not drawn.
+            lat = [float("nan") if f == r.get("profiled_frame") else x for f, x in zip(frames, r["lat_ms"])]
+            profiled.add(r.get("profiled_frame"))
+            a.plot(frames, lat, lw=1, label=r["mode"])
+            b.plot(frames, r["mem_gib"], lw=1.5, label=r["mode"])
+    skipped = ", ".join(str(f) for f in sorted(profiled - {None}))
     a.set(yscale="log", xlabel="frame", ylabel="ms per frame (wall)",
-          title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}")
+          title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}"
+                + (f" (frame {skipped}: profiled, not drawn)" if skipped else ""))
     b.set(xlabel="frame", ylabel="GiB allocated")
     if any("lat_ms" in r for r in results):  # a run whose every mode failed has nothing to label
         a.legend()

@@ -110,15 +110,17 @@ def stream_targets(results: list[dict]) -> dict:
         if not r or "lat_ms" not in r:
             continue
         lat, mem = r["lat_ms"], r["mem_gib"]
+        # The profiled frame's wall time is the profiler's start-up, not a frame's latency: left out.
+        skip = (r.get("profiled_frame") or 0) - 1
         if _at(r, 1000) and _at(r, 100):
             ratio = _at(r, 1000) / _at(r, 100)
             checks[f"{mode}_f1000_over_f100"] = {"value": round(ratio, 3), "target": "<= 1.05", "met": ratio <= 1.05}
-        steady = lat[full_at + 5:]
+        steady = [x for i, x in enumerate(lat) if i >= full_at + 5 and i != skip]
         if len(steady) >= 10:
             med = statistics.median(steady)
             # The warm-up and the first frames of the full pool, where a runner switching phase (a capture,
             # an eager frame) would show: every frame before the steady window except the first.
-            warm = lat[1:full_at + 5]
+            warm = [x for i, x in enumerate(lat) if 1 <= i < full_at + 5 and i != skip]
             checks[f"{mode}_warmup_over_steady"] = {
                 "value": {"max": round(max(warm) / med, 2), "median": round(statistics.median(warm) / med, 2)},
                 "target": "<= 1.5", "met": max(warm) / med <= 1.5}

@@ -52,3 +52,24 @@ def test_kernel_targets_compare_against_the_same_runs_rows():
     assert "met" not in t["end_frame_triton_us"] and t["end_frame_triton_gpu_us"]["met"] is False
     assert t["end_frame_speedup_vs_torch"]["met"] is True and t["end_frame_gpu_speedup_vs_torch"]["met"] is False
     assert t["end_frame_speedup_vs_torch.compile"]["met"] is False and t["paged_gather_frac_of_copy"]["met"]
+
+
+def test_the_profiled_frame_is_left_out_of_the_warmup_and_steady_windows():
+    run = _fvkv("fvkv-graph", 30.0, 40.0)
+    run["lat_ms"][10] = 7000.0  # frame 11 ran under the profiler: its start-up is not the stream's latency
+    run["profiled_frame"] = 11
+    assert summarize.stream_targets([run])["fvkv-graph_warmup_over_steady"]["value"]["max"] == round(40 / 30, 2)
+    del run["profiled_frame"]  # an unmarked slow frame still counts
+    assert not summarize.stream_targets([run])["fvkv-graph_warmup_over_steady"]["met"]
+
+
+def test_checkpoint_latency_leaves_out_the_profiled_frame():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_stream
+
+    lat = [30.0] * 120
+    lat[98] = 9000.0  # frame 99 profiled, inside frame 100's window
+    at = bench_stream._record(lat, [1.0] * 120, profiled=98)
+    assert at[100]["ms"] == 30.0
+    lat[97] = lat[96] = lat[95] = 500.0  # three slow plain frames of four: they show
+    assert bench_stream._record(lat, [1.0] * 120, profiled=98)[100]["ms"] == 500.0
