@@ -271,17 +271,15 @@ class PooledKVCache:
         if any(self._updated):
             raise RuntimeError("rehearsal() inside an open frame: the rehearsed steps would overwrite the K/V "
                                "this frame has written; call it between frames (after end_frame)")
-        pools = {"k_pool", "v_pool"}
-        saved = {name: t.clone() for name, t in self._state_tensors().items() if name not in pools}
-        mask = self._mask.clone()
+        kept = {name: t for name, t in self._state_tensors().items() if name not in ("k_pool", "v_pool")}
+        kept["_mask"] = self._mask
+        saved = {name: t.clone() for name, t in kept.items()}
         host = (self._frames_seen, self._full, list(self._updated))
         if full is not None:
             self._full = full
         try:
             yield self
         finally:
-            for name, t in self._state_tensors().items():
-                if name not in pools:
-                    t.copy_(saved[name])
-            self._mask.copy_(mask)
+            for name, t in kept.items():
+                t.copy_(saved[name])
             self._frames_seen, self._full, self._updated = host
