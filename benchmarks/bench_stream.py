@@ -82,7 +82,8 @@ def _record(lat: list[float], mem: list[float], profiled: int) -> dict:
     at = {}
     for c in CHECKPOINTS:
         if c <= len(lat):
-            window = [x for i, x in enumerate(lat[:c]) if i >= c - 5 and i != profiled] or lat[c - 1:c]
+            first = max(0, c - 5)
+            window = [x for i, x in enumerate(lat[first:c], first) if i != profiled] or lat[c - 1:c]
             at[c] = {"ms": round(statistics.median(window), 2), "mem_gib": round(mem[c - 1], 3)}
     return at
 
