@@ -14,6 +14,7 @@ _EXPORTS = {
     "FrameKVCache": "fvkv.cache",
     "FrameKVConfig": "fvkv.config",
     "FrameStats": "fvkv.config",
+    "RetentionOptions": "fvkv.options",
     "TokenKVCache": "fvkv.token_cache",
 }
 

@@ -138,7 +138,7 @@ class FrameKVCache(PooledKVCache):
         evict = self.policy.evict(Candidates(
             dist=dist, valid=valid, frame=frames, new_slot=new_slot, protected=protected,
             layer=self._layer_ids, stream=self._stream_ids, step=self.step,
-            capacity=cfg.mid_capacity, backend=self.backend))
+            capacity=cfg.mid_capacity))
         freed = torch.where(need_evict, evict, drop_slot)
 
         is_freed = (self._slot_ids == freed[:, None]) & (freed[:, None] >= 0)

@@ -1,20 +1,22 @@
-"""Configuration of a :class:`fvkv.FrameKVCache` and the per-frame statistics that feed its anchor tier."""
+"""Configuration of a :class:`fvkv.FrameKVCache` and the per-frame statistics that feed its anchor tier.
+
+A :class:`FrameKVConfig` is the model's shapes plus the user's :class:`fvkv.options.RetentionOptions`; its
+flat keyword arguments are the public contract, and the retention fields are validated by the options
+class (one validation for both).
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 
 import torch
 
 from fvkv import _validate as check
-from fvkv.backend import BACKENDS
+from fvkv.options import RetentionOptions, retention_fields
+from fvkv.policies import FRAME_POLICIES, POLICIES  # noqa: F401 (re-exported: the names the CLIs offer)
 
-#: Policies that retain whole frames (FrameKVCache); token_diversity retains tokens (TokenKVCache).
-FRAME_POLICIES = ("kcenter", "fifo", "random", "temporal")
-POLICIES = (*FRAME_POLICIES, "token_diversity")
-CHECK_FINITE = ("auto", "always", "never")
+_SHAPE_FIELDS = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_size")
 
 
 @dataclass(frozen=True)
@@ -85,33 +87,26 @@ class FrameKVConfig:
     token_per_head: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "mid_capacity",
-                     "batch_size", "anchor_gap", "anchor_window"):
+        for name in _SHAPE_FIELDS:
             check.positive_int(name, getattr(self, name))
-        check.positive_int("num_anchors", self.num_anchors, minimum=0)
-        check.positive_int("recent", self.recent, minimum=0)
-        check.positive_int("seed", self.seed, minimum=0)
-        if self.recent > self.mid_capacity:
-            raise ValueError(f"recent must be <= mid_capacity ({self.mid_capacity}), got {self.recent}")
-        if not isinstance(self.keep_first, bool):
-            raise TypeError(f"keep_first must be a bool, got {type(self.keep_first).__name__}")
-        if not isinstance(self.token_per_head, bool):
-            raise TypeError(f"token_per_head must be a bool, got {type(self.token_per_head).__name__}")
-        if self.policy not in POLICIES:
-            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.check_finite not in CHECK_FINITE:
-            raise ValueError(f"check_finite must be one of {CHECK_FINITE}, got {self.check_finite!r}")
         if self.dtype not in check.FLOAT_DTYPES:
             raise ValueError(f"dtype must be one of {check.FLOAT_DTYPES}, got {self.dtype}")
-        for name in ("tau_conf", "tau_novel"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        if self.policy == "token_diversity" and (self.num_anchors or self.recent):
-            raise ValueError("num_anchors and recent must be 0 with policy='token_diversity' (token-level "
-                             "storage has no frame tiers)")
+        RetentionOptions(**{name: getattr(self, name) for name in retention_fields()})  # validates them all
+
+    @classmethod
+    def from_retention(cls, retention: RetentionOptions, *, num_layers: int, num_heads: int, head_dim: int,
+                       tokens_per_frame: int, batch_size: int = 1,
+                       dtype: torch.dtype = torch.bfloat16) -> FrameKVConfig:
+        """The model's shapes with a user's retention options (resolved: not unbounded)."""
+        if not isinstance(retention, RetentionOptions):
+            raise TypeError(f"retention must be a RetentionOptions, got {type(retention).__name__}")
+        return cls(num_layers=num_layers, num_heads=num_heads, head_dim=head_dim, tokens_per_frame=tokens_per_frame,
+                   batch_size=batch_size, dtype=dtype, **retention.cache_fields())
+
+    @property
+    def retention(self) -> RetentionOptions:
+        """The retention part of this configuration (a new, validated object)."""
+        return RetentionOptions(**{name: getattr(self, name) for name in retention_fields()})
 
     @property
     def num_slots(self) -> int:

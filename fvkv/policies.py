@@ -1,9 +1,10 @@
-"""Mid-term bank policies: which candidate frame leaves the bank when it holds M + 1.
+"""Mid-term bank policies: which candidate frame leaves the bank when it holds M + 1, and their registry.
 
 Each policy is a small dataclass with one method, ``evict(candidates) -> slot``, batched over
-G = layers x streams groups and free of host synchronisation. The candidates of a group are the
-frames of its mid-term bank plus the frame just written; the newest frame and the ``recent`` newest
-candidates are never evicted by any policy.
+G = layers x streams groups and free of host synchronisation, registered under its ``name`` with the
+``kernel_code`` of its branch in the fused Triton ``end_frame`` (:class:`fvkv._spec.PolicyCode`). The
+candidates of a group are the frames of its mid-term bank plus the frame just written; the newest frame
+and the ``recent`` newest candidates are never evicted by any policy. ``docs/design.md`` says how to add one.
 """
 
 from __future__ import annotations
@@ -13,12 +14,20 @@ from dataclasses import dataclass
 
 import torch
 
-from fvkv import ops
+from fvkv import reference
+from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, PolicyCode
 from fvkv.reference import masked_argbest
 
-_MASK32 = 0xFFFFFFFF
-_HASH_MUL = 0x45D9F3B
-_GOLDEN = 0x9E3779B1
+
+_REGISTRY: dict[str, type] = {}
+
+
+def register(cls):
+    """Class decorator: make a :class:`MidPolicy` subclass available as ``policy=cls.name``."""
+    if not cls.name or cls.name in _REGISTRY:
+        raise ValueError(f"policy name {cls.name!r} is empty or registered twice")
+    _REGISTRY[cls.name] = cls
+    return cls
 
 
 @dataclass
@@ -43,8 +52,6 @@ class Candidates:
         Stream index of the frame just written.
     capacity : int
         M, candidates kept.
-    backend : str
-        Backend for the ops the policy calls.
     """
 
     dist: torch.Tensor
@@ -56,7 +63,6 @@ class Candidates:
     stream: torch.Tensor
     step: torch.Tensor
     capacity: int
-    backend: str = "torch"
 
     @property
     def evictable(self) -> torch.Tensor:
@@ -66,13 +72,22 @@ class Candidates:
 class MidPolicy(ABC):
     """Chooses the slot to evict from each group that holds more than ``capacity`` candidates."""
 
+    #: The name users pass as ``policy=``.
     name: str = ""
+    #: Branch of the fused Triton ``end_frame`` that runs the same rule.
+    kernel_code: PolicyCode
+
+    @classmethod
+    def from_options(cls, seed: int) -> MidPolicy:
+        """The policy for a cache with this seed (only seeded policies use it)."""
+        return cls()
 
     @abstractmethod
     def evict(self, c: Candidates) -> torch.Tensor:
         """Slot to evict per group, LongTensor[G] (meaningful where ``valid`` counts M + 1)."""
 
 
+@register
 @dataclass
 class KCenterPolicy(MidPolicy):
     """Greedy farthest-first k-center in cosine distance, started from the newest frame.
@@ -82,21 +97,24 @@ class KCenterPolicy(MidPolicy):
     """
 
     name = "kcenter"
+    kernel_code = PolicyCode.KCENTER
 
     def evict(self, c: Candidates) -> torch.Tensor:
         forced = c.protected & (torch.arange(c.valid.shape[1], device=c.valid.device) != c.new_slot[:, None])
-        chosen = ops.greedy_kcenter(c.dist, c.capacity, c.new_slot, c.valid, c.frame, forced,
-                                    backend=c.backend)
+        # The Triton backend never comes here: its fused end_frame runs the same rule in registers.
+        chosen = reference.greedy_kcenter(c.dist, c.capacity, c.new_slot, c.valid, c.frame, forced)
         kept = torch.zeros_like(c.valid)
         kept.scatter_(1, chosen.clamp_min(0), chosen >= 0)
         return masked_argbest(c.frame.float(), c.valid & ~kept, c.frame)
 
 
+@register
 @dataclass
 class FifoPolicy(MidPolicy):
     """Recent-only window: evict the oldest candidate."""
 
     name = "fifo"
+    kernel_code = PolicyCode.FIFO
 
     def evict(self, c: Candidates) -> torch.Tensor:
         return masked_argbest(c.frame.float(), c.evictable, c.frame, largest=False)
@@ -104,8 +122,8 @@ class FifoPolicy(MidPolicy):
 
 def hash32(x: torch.Tensor) -> torch.Tensor:
     """A 32-bit integer mix (int64 tensors holding values in [0, 2^32)); exact on every device."""
-    x = (((x >> 16) ^ x) * _HASH_MUL) & _MASK32
-    x = (((x >> 16) ^ x) * _HASH_MUL) & _MASK32
+    x = (((x >> 16) ^ x) * HASH_MUL) & HASH_MASK32
+    x = (((x >> 16) ^ x) * HASH_MUL) & HASH_MASK32
     return (x >> 16) ^ x
 
 
@@ -126,24 +144,31 @@ def random_scores(seed: int, step: torch.Tensor, layer: torch.Tensor, stream: to
     -------
     LongTensor[G, P] in [0, 2^32)
     """
-    h = hash32((step * _GOLDEN + seed) & _MASK32)
-    h = hash32(h ^ (layer & _MASK32))
-    h = hash32(h ^ (stream & _MASK32))
-    return hash32(h[:, None] ^ (frame & _MASK32))
+    h = hash32((step * HASH_GOLDEN + seed) & HASH_MASK32)
+    h = hash32(h ^ (layer & HASH_MASK32))
+    h = hash32(h ^ (stream & HASH_MASK32))
+    return hash32(h[:, None] ^ (frame & HASH_MASK32))
 
 
+@register
 @dataclass
 class RandomPolicy(MidPolicy):
     """Evict a uniformly drawn candidate (seeded, counter-based: the same draw after a resume)."""
 
     seed: int = 0
     name = "random"
+    kernel_code = PolicyCode.RANDOM
+
+    @classmethod
+    def from_options(cls, seed: int) -> RandomPolicy:
+        return cls(seed=seed)
 
     def evict(self, c: Candidates) -> torch.Tensor:
         score = random_scores(self.seed, c.step, c.layer, c.stream, c.frame)
         return masked_argbest(score.double(), c.evictable, c.frame)
 
 
+@register
 @dataclass
 class TemporalPolicy(MidPolicy):
     """Evict the candidate whose removal leaves the most even temporal spacing.
@@ -153,6 +178,7 @@ class TemporalPolicy(MidPolicy):
     """
 
     name = "temporal"
+    kernel_code = PolicyCode.TEMPORAL
 
     def evict(self, c: Candidates) -> torch.Tensor:
         big = torch.iinfo(torch.long).max
@@ -166,10 +192,22 @@ class TemporalPolicy(MidPolicy):
 
 
 def make_policy(name: str, seed: int = 0) -> MidPolicy:
-    """The policy called ``name`` (``kcenter``, ``fifo``, ``random`` or ``temporal``)."""
-    policies = {"kcenter": KCenterPolicy, "fifo": FifoPolicy, "temporal": TemporalPolicy}
-    if name == "random":
-        return RandomPolicy(seed=seed)
-    if name not in policies:
-        raise ValueError(f"policy must be one of {sorted([*policies, 'random'])}, got {name!r}")
-    return policies[name]()
+    """The frame-level policy registered as ``name`` (one of :data:`FRAME_POLICIES`)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"policy must be one of {FRAME_POLICIES}, got {name!r}")
+    return _REGISTRY[name].from_options(seed)
+
+
+def policy_class(name: str) -> type[MidPolicy]:
+    """The registered class of the frame-level policy ``name``."""
+    if name not in _REGISTRY:
+        raise ValueError(f"policy must be one of {FRAME_POLICIES}, got {name!r}")
+    return _REGISTRY[name]
+
+
+#: Frame-level policies (FrameKVCache), in registration order.
+FRAME_POLICIES = tuple(_REGISTRY)
+#: Token-level policies (fvkv.token_cache.TokenKVCache): InfiniteVGGT's key-diversity rule.
+TOKEN_POLICIES = ("token_diversity",)
+#: Every name ``policy=`` accepts.
+POLICIES = (*FRAME_POLICIES, *TOKEN_POLICIES)
