@@ -2,15 +2,17 @@
 
 Each op is one function registered with ``@bench("name")`` that builds its inputs and returns an
 :class:`OpBench`: one zero-argument callable per provider, the bytes one call must move (for the
-bandwidth-bound ops) and whether the outputs can be cross-checked. Adding an op or a provider (e.g. the
-whole ``end_frame`` of :class:`fvkv.FrameKVCache`) is one more such function.
+bandwidth-bound ops) and whether the outputs can be cross-checked. Adding an op or a provider is one more
+such function. Every callable goes through public entry points only: the kernels' launchers, the
+references, :class:`fvkv.FrameKVCache`'s ``update`` (with ``restart_frame``), and
+:class:`fvkv.cache.FrameSelector`, the selection step ``end_frame`` runs after its host-side checks.
 
 Timing is ``triton.testing.do_bench`` (L2 flushed between runs; median and 20/80 % quantiles). GB/s is
 bytes moved / median time; the ceiling is a device-to-device ``copy_`` moving the same number of bytes,
 measured in the same run, plus one large copy. Rows go to
 ``benchmarks/results/kernels_<gpu>_<date>.csv`` tagged with GPU, torch, triton, CUDA and date;
 ``--plot`` also writes a PNG next to it. Unattended run: ``python benchmarks/bench_kernels.py --plot``
-(under 3 minutes on an H100; ``--budget-s`` caps the torch.compile warm-ups, which dominate).
+(``--budget-s`` caps the torch.compile warm-ups, which dominate its run time).
 
 ``--device cpu --small`` is a smoke test of the script itself (Triton interpreter, wall-clock timer).
 """
@@ -293,7 +295,7 @@ def _update(s: Shapes, ctx: Context) -> OpBench:
     caches = {backend: _full_cache(s, ctx, backend) for backend in ("torch", "triton")}
 
     def update_layer0(cache):
-        cache._updated[0] = False  # a repeated frame of layer 0: the once-per-frame check would refuse it
+        cache.restart_frame()  # layer 0 again in the same frame (host-only): update refuses a second call
         return cache.update(k_new, v_new, 0)
 
     providers = {name: (lambda c=cache: update_layer0(c)) for name, cache in caches.items()}
@@ -308,17 +310,28 @@ def _update(s: Shapes, ctx: Context) -> OpBench:
 def _end_frame(s: Shapes, ctx: Context) -> OpBench:
     """The whole ``FrameKVCache.end_frame`` selection of every layer (prototypes, distances, policy, slots).
 
-    Each call closes one more frame of a full pool (``_select``: the work between the host-side checks).
-    ``*-graph`` providers replay the same call captured in a CUDA graph: the GPU time without launch gaps.
+    Each call runs a :class:`fvkv.cache.FrameSelector` (what ``end_frame`` runs between its host-side
+    checks) on the K pool of a full cache and a copy of its selection state, closing one more frame: the
+    pool is only read, and each provider has its own copy of the state. ``*-graph`` providers replay the
+    same call captured in a CUDA graph: the GPU time without launch gaps.
     """
-    caches = {name: _full_cache(s, ctx, "triton" if name.startswith("triton") else "torch")
-              for name in ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")}
-    compiled = ctx.compiled(caches["torch.compile"]._select)
-    providers = {"torch": lambda: caches["torch"]._select(None), "torch.compile": lambda: compiled(None),
-                 "triton": lambda: caches["triton"]._select(None)}
+    from fvkv.cache import FrameSelector
+
+    caches = {backend: _full_cache(s, ctx, backend) for backend in ("torch", "triton")}
+    promote = torch.zeros(s.batch, dtype=torch.bool, device=ctx.device)  # no anchors: nothing is promoted
+    dropped = torch.full((s.batch,), -1, dtype=torch.long, device=ctx.device)
+
+    def step(backend: str, compile: bool = False) -> Callable[[], None]:
+        cache = caches[backend]
+        select = FrameSelector(cache.cfg, cache.device, backend)
+        run = ctx.compiled(select.__call__) if compile else select
+        state, k_pool = cache.selection_state.clone(), cache.k_pool
+        return lambda: run(k_pool, state, promote, dropped)
+
+    providers = {"torch": step("torch"), "torch.compile": step("torch", compile=True), "triton": step("triton")}
     if ctx.device == "cuda":
-        for name in ("torch-graph", "triton-graph"):
-            providers[name] = _graph_replay(lambda c=caches[name]: c._select(None))
+        for backend in ("torch", "triton"):
+            providers[f"{backend}-graph"] = _graph_replay(step(backend))
     return OpBench(shape=f"L{s.layers} B{s.batch} M{s.mid} P{s.slots}", providers=providers,
                    bytes_moved=s.groups * s.frame_bytes, comparable=False)
 

@@ -5,6 +5,10 @@ A subclass owns the pool layout and the selection: ``_write`` stores one layer's
 pool fills, ``_pool_full`` says when it is full, ``_state_tensors`` lists what a state dict holds and
 ``_clear`` empties it. Everything else (argument checks that leave the cache untouched, the
 update-once-per-layer rule, state dicts, reset) is here, once.
+
+The state tensors are private (``_k_pool``, ``_v_pool``, the subclass's selection tensors); what code outside
+the cache may read is exposed through read-only accessors (the pools as :attr:`PooledKVCache.k_pool` and
+:attr:`PooledKVCache.v_pool`, ``token_frames`` on both caches, the slot accessors of ``FrameKVCache``).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ class PooledKVCache:
         self._frames_seen = 0
         self._full = False
         self._updated = [False] * cfg.num_layers
-        # Subclasses allocate k_pool, v_pool, _k_views, _v_views, _mask and set self.device.
+        # Subclasses allocate _k_pool, _v_pool, _k_views, _v_views, _mask and set self.device.
 
     # ------------------------------------------------------------------ container protocol
     def __len__(self) -> int:
@@ -40,6 +44,20 @@ class PooledKVCache:
     def __iter__(self):
         """``(keys, values)`` views of every layer's pool."""
         return iter(zip(self._k_views, self._v_views))
+
+    @property
+    def k_pool(self) -> torch.Tensor:
+        """The K pool of every layer (a live tensor: read it, do not write it).
+
+        ``[L, B, H, P, N, D]`` for ``FrameKVCache`` (P frame slots of N tokens), ``[L, B, H, T, D]`` for
+        ``TokenKVCache`` (T token slots). Layer ``l``'s ``update`` returns a view of ``k_pool[l]``.
+        """
+        return self._k_pool
+
+    @property
+    def v_pool(self) -> torch.Tensor:
+        """The V pool, shaped as :attr:`k_pool` (a live tensor: read it, do not write it)."""
+        return self._v_pool
 
     @property
     def frames_seen(self) -> int:
@@ -128,6 +146,15 @@ class PooledKVCache:
             validate_stats(stats, self.cfg.batch_size, self.device)
         self._select(stats)
         self._close_frame_on_host()
+
+    def restart_frame(self) -> None:
+        """Start the current frame over: every layer may be updated again before ``end_frame``.
+
+        The frame keeps its slots, so a layer updated again overwrites what its earlier update of this frame
+        wrote there; retained frames, the selection state and the frame count are untouched. For a caller
+        that recomputes a frame (or times ``update`` of one layer repeatedly). Host-only: no device work.
+        """
+        self._updated = [False] * self.cfg.num_layers
 
     def _close_frame_on_host(self) -> None:
         """The host-side part of closing a frame: end_frame's bookkeeping, and all a graph replay lacks."""

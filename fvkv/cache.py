@@ -6,27 +6,145 @@ layer's pool as a view ``[B, H, P*N, D]``: attention order over keys does not ma
 compacted and nothing is concatenated, gathered or recomputed. The attention length is ``P*N`` from the
 first frame on; until every slot holds a frame, :meth:`FrameKVCache.attn_mask` masks the empty ones.
 
-Selection. ``end_frame`` registers the frame in every layer, computes all layers' prototypes and
-distance rows at once, lets the anchor tier decide promotion, then applies the mid-term policy; each
-group (layer x stream) frees at most one slot, which the next frame is written to. All of this reads
-and writes small device tensors only, so after the pool is full a frame step performs no host sync.
+Selection. ``end_frame`` lets the anchor tier decide promotion, then runs a :class:`FrameSelector`: it
+registers the frame in every layer, computes all layers' prototypes and distance rows at once and applies
+the mid-term policy; each group (layer x stream) frees at most one slot, which the next frame is written
+to. The selection state is one :class:`fvkv._selection.SelectionState` of small device tensors, so after
+the pool is full a frame step performs no host sync. On the Triton path the whole step is the fused
+``fvkv.kernels.end_frame`` kernel; on the torch path it is the batched tensor code below, which calls the
+references of :mod:`fvkv.ops` directly (the cache produces their inputs itself).
 """
 
 from __future__ import annotations
 
 import torch
 
-from fvkv import ops
+from fvkv import reference
 from fvkv._pooled import PooledKVCache
+from fvkv._selection import SelectionRule, SelectionState
+from fvkv._spec import Tier, head_dim_unsupported
 from fvkv.anchors import AnchorTier
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.policies import Candidates, make_policy
+from fvkv.policies import FRAME_POLICIES, Candidates, MidPolicy, make_policy, policy_class
 from fvkv.reference import masked_argbest
 
-# Tier of each slot (int8 codes in ``slot_tier``).
-EMPTY, FIRST, ANCHOR, MID = 0, 1, 2, 3
+# Tier codes as plain ints (tensor fills and comparisons take Python scalars).
+_EMPTY, _FIRST, _ANCHOR, _MID = int(Tier.EMPTY), int(Tier.FIRST), int(Tier.ANCHOR), int(Tier.MID)
 
-_STATE_KEYS = ("k_pool", "v_pool", "proto", "dist", "slot_frame", "slot_tier", "write_slot", "step")
+
+def kernel_code_of(policy: str):
+    """The ``fvkv._spec.PolicyCode`` of the fused Triton end_frame's branch for ``policy``, or None if it has none."""
+    return getattr(policy_class(policy), "kernel_code", None)
+
+
+class FrameSelector:
+    """The selection step of every layer and stream: what ``FrameKVCache.end_frame`` runs after its checks.
+
+    It registers the frame just written in every layer, computes its prototype and distance row, applies the
+    anchor tier's decision and the mid-term policy, frees the evicted slot and picks the next write slot, all
+    in place on a :class:`fvkv._selection.SelectionState`. No host synchronisation; the same device work
+    every frame once the pool is full (capturable in a CUDA graph, traceable by ``torch.compile``).
+
+    Parameters
+    ----------
+    cfg : FrameKVConfig
+    device : torch.device or str
+    backend : str
+        ``"torch"`` (batched tensor code) or ``"triton"`` (the fused ``fvkv.kernels.end_frame`` kernel), as
+        resolved (see :func:`fvkv.backend.resolve_backend`).
+
+    Raises
+    ------
+    ValueError
+        ``backend="triton"`` for a policy without a branch in the fused kernel (its ``kernel_code`` is None).
+    """
+
+    def __init__(self, cfg: FrameKVConfig, device: torch.device | str, backend: str):
+        if backend not in ("torch", "triton"):
+            raise ValueError(f"backend must be 'torch' or 'triton' (resolved), got {backend!r}")
+        code = kernel_code_of(cfg.policy)
+        if backend == "triton" and code is None:
+            raise ValueError(f"policy {cfg.policy!r} has no branch in the fused Triton end_frame; use backend='torch'")
+        self.cfg = cfg
+        self.backend = backend
+        #: The scalars of the step (the kernel's compile-time constants).
+        self.rule: SelectionRule = SelectionRule.for_config(cfg, code)
+        #: The mid-term policy of the torch path.
+        self.policy: MidPolicy = make_policy(cfg.policy, cfg.seed)
+        L, B, P = cfg.num_layers, cfg.batch_size, cfg.num_slots
+        i64 = dict(dtype=torch.long, device=device)
+        self._slot_ids = torch.arange(P, **i64)
+        self._layer_col = torch.arange(L, **i64)[:, None]
+        self._layer_ids = self._layer_col.expand(L, B).reshape(L * B)
+        self._stream_ids = torch.arange(B, **i64).repeat(L)
+        self._rows = torch.arange(B, **i64)
+
+    def __call__(self, k_pool: torch.Tensor, state: SelectionState, promote: torch.Tensor,
+                 dropped: torch.Tensor) -> None:
+        """Close the frame just written to ``k_pool`` at ``state.write_slot``; ``state`` is updated in place.
+
+        Parameters
+        ----------
+        k_pool : Tensor[L, B, H, P, N, D]
+            The K pool (read only).
+        state : SelectionState
+            Of shape ``(L, B, P, D)``.
+        promote : BoolTensor[B]
+            Whether the frame becomes a historical anchor (the anchor tier's decision; all False without anchors).
+        dropped : LongTensor[B]
+            The historical anchor that leaves the tier per stream, -1 for none.
+        """
+        if self.backend == "triton":
+            from fvkv.kernels.end_frame import end_frame
+
+            end_frame(k_pool, state, self.rule, promote, dropped)
+            return
+        rule = self.rule
+        L, B, P, D = state.shape
+        G = L * B
+        new_slot = state.write_slot.reshape(G)
+        frames = state.slot_frame.view(G, P)
+        tiers = state.slot_tier.view(G, P)
+        step = state.step
+        is_new = self._slot_ids == new_slot[:, None]
+
+        frames.copy_(torch.where(is_new, step, frames))
+        tiers.masked_fill_(is_new, _MID)
+        if rule.keep_first:
+            tiers.masked_fill_(is_new & (step == 0), _FIRST)
+
+        keys = k_pool[self._layer_col, self._rows[None, :], :, state.write_slot]  # [L, B, H, N, D]
+        proto_new = reference.segment_mean(keys.flatten(0, 1))
+        protos = state.proto.view(G, P, D)
+        protos.copy_(torch.where(is_new[:, :, None], proto_new[:, None, :], protos))
+        row = reference.cosine_distance(protos, proto_new[:, None, :])[:, :, 0]
+        dist = state.dist.view(G, P, P)
+        dist.copy_(torch.where(is_new[:, :, None], row[:, None, :], dist))
+        dist.copy_(torch.where(is_new[:, None, :], row[:, :, None], dist))
+
+        promote = promote.repeat(L)
+        dropped = dropped.repeat(L)
+        tiers.masked_fill_(is_new & promote[:, None], _ANCHOR)
+        drop_mask = (tiers == _ANCHOR) & (frames == dropped[:, None]) & (dropped[:, None] >= 0)
+        drop_slot = torch.where(drop_mask.any(dim=1), masked_argbest(frames.double(), drop_mask, frames), -1)
+
+        valid = tiers == _MID
+        need_evict = valid.sum(dim=1) > rule.mid_capacity
+        newer = ((frames[:, None, :] > frames[:, :, None]) & valid[:, None, :]).sum(dim=2)
+        protected = valid & (newer < rule.reserve)  # fvkv._spec.protected_newest: the newest and `recent` newest
+        evict = self.policy.evict(Candidates(
+            dist=dist, valid=valid, frame=frames, new_slot=new_slot, protected=protected,
+            layer=self._layer_ids, stream=self._stream_ids, step=step,
+            capacity=rule.mid_capacity))
+        freed = torch.where(need_evict, evict, drop_slot)
+
+        is_freed = (self._slot_ids == freed[:, None]) & (freed[:, None] >= 0)
+        tiers.masked_fill_(is_freed, _EMPTY)
+        frames.masked_fill_(is_freed, -1)
+        first_empty = masked_argbest(self._slot_ids.double().expand(G, P), tiers == _EMPTY,
+                                     self._slot_ids.expand(G, P), largest=False)
+        state.write_slot.view(G).copy_(torch.where(freed >= 0, freed, first_empty))
+        step += 1
 
 
 class FrameKVCache(PooledKVCache):
@@ -42,42 +160,42 @@ class FrameKVCache(PooledKVCache):
     -----
     Use per frame: ``k_all, v_all = cache.update(k_new, v_new, l)`` for every layer ``l`` (any order),
     attend with ``attn_mask=cache.attn_mask()``, then ``cache.end_frame(stats_or_None)``.
+
+    The selection state is read through accessors that return live views of the cache's tensors (do not
+    write them): :meth:`slot_frames`, :meth:`slot_tiers`, :meth:`write_slots`, :attr:`selection_state`,
+    :attr:`k_pool`, :attr:`v_pool`; :meth:`slot_occupied` and :meth:`token_frames` compute new tensors
+    from them. None reads a value back to the host.
     """
 
     def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
+        if isinstance(cfg, FrameKVConfig) and cfg.policy not in FRAME_POLICIES:
+            raise ValueError(f"policy={cfg.policy!r} is token-level storage: use fvkv.token_cache.TokenKVCache")
         super().__init__(cfg, device)
-        if cfg.policy == "token_diversity":
-            raise ValueError("policy='token_diversity' is token-level storage: use fvkv.token_cache.TokenKVCache")
         L, B, H, P = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.num_slots
         N, D = cfg.tokens_per_frame, cfg.head_dim
-        self.k_pool = torch.zeros(L, B, H, P, N, D, dtype=cfg.dtype, device=device)
-        self.v_pool = torch.zeros_like(self.k_pool)
-        self.device = self.k_pool.device
-        i64 = dict(dtype=torch.long, device=self.device)
-        self.proto = torch.zeros(L, B, P, D, dtype=torch.float32, device=self.device)
-        self.dist = torch.zeros(L, B, P, P, dtype=torch.float32, device=self.device)
-        self.slot_frame = torch.full((L, B, P), -1, **i64)
-        self.slot_tier = torch.zeros(L, B, P, dtype=torch.int8, device=self.device)
-        self.write_slot = torch.zeros(L, B, **i64)
-        self.step = torch.zeros((), **i64)
-        self.anchors = AnchorTier(cfg, self.device)
-        self.policy = make_policy(cfg.policy, cfg.seed)
+        self._k_pool = torch.zeros(L, B, H, P, N, D, dtype=cfg.dtype, device=device)
+        self._v_pool = torch.zeros_like(self._k_pool)
+        self.device = self._k_pool.device
+        self._state = SelectionState.empty(L, B, P, D, self.device)
+        self._anchors = AnchorTier(cfg, self.device)
+        self._selector = FrameSelector(cfg, self.device, self.backend)
         self._mask = torch.zeros(B, 1, 1, P * N, dtype=torch.bool, device=self.device)
-        self._slot_ids = torch.arange(P, **i64)
-        self._layer_col = torch.arange(L, **i64)[:, None]
-        self._layer_ids = self._layer_col.expand(L, B).reshape(L * B)
-        self._stream_ids = torch.arange(B, **i64).repeat(L)
-        self._rows = torch.arange(B, **i64)
+        self._slot_ids = torch.arange(P, dtype=torch.long, device=self.device)
+        self._rows = torch.arange(B, dtype=torch.long, device=self.device)
         self._no_promotion = torch.zeros(B, dtype=torch.bool, device=self.device)
-        self._no_drop = torch.full((B,), -1, **i64)
-        self._k_views = [self.k_pool[l].view(B, H, P * N, D) for l in range(L)]
-        self._v_views = [self.v_pool[l].view(B, H, P * N, D) for l in range(L)]
+        self._no_drop = torch.full((B,), -1, dtype=torch.long, device=self.device)
+        self._k_views = [self._k_pool[l].view(B, H, P * N, D) for l in range(L)]
+        self._v_views = [self._v_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._writers = None  # per-layer Triton frame writers (kernels.paged.FrameWriter), made when first needed
 
     @staticmethod
     def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
-        # The fused end_frame reduces prototypes with the segment-mean kernels, so it has their head-dim limit.
-        return ops.triton_head_dim_unsupported(cfg.head_dim)
+        # The fused end_frame reduces prototypes with the segment-mean kernels, so it has their head-dim limit,
+        # and it runs the policy in one of its branches, so the policy needs one.
+        reason = head_dim_unsupported(cfg.head_dim)
+        if reason is None and cfg.policy in FRAME_POLICIES and kernel_code_of(cfg.policy) is None:
+            reason = f"policy {cfg.policy!r} has no branch in the fused Triton end_frame (its kernel_code is None)"
+        return reason
 
     # ------------------------------------------------------------------ hot path
     def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
@@ -85,75 +203,21 @@ class FrameKVCache(PooledKVCache):
             if self._writers is None:  # built at the first write: constructing a cache does not import triton
                 from fvkv.kernels.paged import FrameWriter
 
-                self._writers = [FrameWriter(self.k_pool[l], self.v_pool[l], self.write_slot[l])
+                self._writers = [FrameWriter(self._k_pool[l], self._v_pool[l], self._state.write_slot[l])
                                  for l in range(self.cfg.num_layers)]
             self._writers[layer_idx](key_states, value_states)
         else:
-            slots = self.write_slot[layer_idx]
-            self.k_pool[layer_idx][self._rows, :, slots] = key_states
-            self.v_pool[layer_idx][self._rows, :, slots] = value_states
+            slots = self._state.write_slot[layer_idx]
+            self._k_pool[layer_idx][self._rows, :, slots] = key_states
+            self._v_pool[layer_idx][self._rows, :, slots] = value_states
 
     # ------------------------------------------------------------------ selection
     def _select(self, stats: FrameStats | None) -> None:
-        cfg = self.cfg
-        if cfg.num_anchors:
-            promote, dropped = self.anchors.decide(stats, self.step)
+        if self.cfg.num_anchors:
+            promote, dropped = self._anchors.decide(stats, self._state.step)
         else:
             promote, dropped = self._no_promotion, self._no_drop
-        if self.backend == "triton":
-            from fvkv.kernels.end_frame import end_frame
-
-            end_frame(self, promote, dropped, has_anchors=cfg.num_anchors > 0)
-            return
-        L, B, P, D = cfg.num_layers, cfg.batch_size, cfg.num_slots, cfg.head_dim
-        G = L * B
-        new_slot = self.write_slot.reshape(G)
-        frames = self.slot_frame.view(G, P)
-        tiers = self.slot_tier.view(G, P)
-        is_new = self._slot_ids == new_slot[:, None]
-
-        frames.copy_(torch.where(is_new, self.step, frames))
-        tiers.masked_fill_(is_new, MID)
-        if cfg.keep_first:
-            tiers.masked_fill_(is_new & (self.step == 0), FIRST)
-
-        proto_new = self._prototypes()
-        protos = self.proto.view(G, P, D)
-        protos.copy_(torch.where(is_new[:, :, None], proto_new[:, None, :], protos))
-        row = ops.cosine_distance(protos, proto_new[:, None, :], backend=self.backend)[:, :, 0]
-        dist = self.dist.view(G, P, P)
-        dist.copy_(torch.where(is_new[:, :, None], row[:, None, :], dist))
-        dist.copy_(torch.where(is_new[:, None, :], row[:, :, None], dist))
-
-        promote = promote.repeat(L)
-        dropped = dropped.repeat(L)
-        tiers.masked_fill_(is_new & promote[:, None], ANCHOR)
-        drop_mask = (tiers == ANCHOR) & (frames == dropped[:, None]) & (dropped[:, None] >= 0)
-        drop_slot = torch.where(drop_mask.any(dim=1), masked_argbest(frames.double(), drop_mask, frames), -1)
-
-        valid = tiers == MID
-        need_evict = valid.sum(dim=1) > cfg.mid_capacity
-        newer = ((frames[:, None, :] > frames[:, :, None]) & valid[:, None, :]).sum(dim=2)
-        protected = valid & (newer < max(cfg.recent, 1))
-        evict = self.policy.evict(Candidates(
-            dist=dist, valid=valid, frame=frames, new_slot=new_slot, protected=protected,
-            layer=self._layer_ids, stream=self._stream_ids, step=self.step,
-            capacity=cfg.mid_capacity))
-        freed = torch.where(need_evict, evict, drop_slot)
-
-        is_freed = (self._slot_ids == freed[:, None]) & (freed[:, None] >= 0)
-        tiers.masked_fill_(is_freed, EMPTY)
-        frames.masked_fill_(is_freed, -1)
-        first_empty = masked_argbest(self._slot_ids.double().expand(G, P), tiers == EMPTY,
-                                     self._slot_ids.expand(G, P), largest=False)
-        self.write_slot.view(G).copy_(torch.where(freed >= 0, freed, first_empty))
-        self.step += 1
-
-    def _prototypes(self) -> torch.Tensor:
-        """Prototypes ``[L*B, D]`` of the frame just written, read from every layer's write slot."""
-        # The Triton backend never comes here: its fused end_frame reads the prototypes from the pool itself.
-        keys = self.k_pool[self._layer_col, self._rows[None, :], :, self.write_slot]  # [L, B, H, N, D]
-        return ops.segment_mean(keys.flatten(0, 1), backend="torch")
+        self._selector(self._k_pool, self._state, promote, dropped)
 
     @property
     def warmup_replayable(self) -> bool:
@@ -166,14 +230,76 @@ class FrameKVCache(PooledKVCache):
             # first frame + mid-term bank are occupied.
             return self._frames_seen >= self.cfg.num_slots - 1
         # Anchors fill when the data says so: read the empty count (one sync per frame, warm-up only).
-        return int((self.slot_tier[0] == EMPTY).sum()) <= self.cfg.batch_size
+        return int((self._state.slot_tier[0] == _EMPTY).sum()) <= self.cfg.batch_size
 
     def _refresh_mask(self) -> None:
-        occupied = (self.slot_tier[0] != EMPTY) | (self._slot_ids == self.write_slot[0][:, None])
         B, P, N = self.cfg.batch_size, self.cfg.num_slots, self.cfg.tokens_per_frame
-        self._mask.view(B, P, N).copy_(occupied[:, :, None].expand(B, P, N))
+        self._mask.view(B, P, N).copy_(self.slot_occupied(0)[:, :, None].expand(B, P, N))
 
     # ------------------------------------------------------------------ inspection
+    @property
+    def selection_state(self) -> SelectionState:
+        """The selection state of every layer and stream (live tensors: read them, do not write them)."""
+        return self._state
+
+    def slot_frames(self, layer_idx: int) -> torch.Tensor:
+        """Stream index of the frame in each slot of one layer (a live view: do not write).
+
+        Returns
+        -------
+        LongTensor[B, P]
+            -1 for an empty slot. After ``end_frame`` the slot the next frame goes to reads -1.
+        """
+        self._check_layer(layer_idx)
+        return self._state.slot_frame[layer_idx]
+
+    def slot_tiers(self, layer_idx: int) -> torch.Tensor:
+        """:class:`fvkv._spec.Tier` code of each slot of one layer (a live view: do not write).
+
+        Returns
+        -------
+        Int8Tensor[B, P]
+        """
+        self._check_layer(layer_idx)
+        return self._state.slot_tier[layer_idx]
+
+    def write_slots(self, layer_idx: int) -> torch.Tensor:
+        """The slot of each stream that the next ``update`` of layer ``layer_idx`` writes (a live view: do not write).
+
+        Returns
+        -------
+        LongTensor[B]
+            Between ``update`` and ``end_frame``: the slot the current frame was written to.
+        """
+        self._check_layer(layer_idx)
+        return self._state.write_slot[layer_idx]
+
+    def slot_occupied(self, layer_idx: int) -> torch.Tensor:
+        """Slots of one layer that attention may look at: retained frames and the current/next frame's slot.
+
+        Returns
+        -------
+        BoolTensor[B, P]
+            A new tensor (computed on the device, no host sync); what :meth:`attn_mask` is built from.
+        """
+        self._check_layer(layer_idx)
+        state = self._state
+        return (state.slot_tier[layer_idx] != _EMPTY) | (self._slot_ids == state.write_slot[layer_idx][:, None])
+
+    def token_frames(self, layer_idx: int) -> torch.Tensor:
+        """Frame index of every key token of one layer's pool view (the ``T = P*N`` keys ``update`` returns).
+
+        Returns
+        -------
+        LongTensor[B, 1, T]
+            A new tensor: each slot's :meth:`slot_frames` entry repeated N times, -1 for empty slots (one
+            selection shared by all heads, hence the 1, as ``TokenKVCache.token_frames`` without per-head
+            selection).
+        """
+        frames = self.slot_frames(layer_idx)
+        B, P, N = self.cfg.batch_size, self.cfg.num_slots, self.cfg.tokens_per_frame
+        return frames[:, None, :, None].expand(B, 1, P, N).reshape(B, 1, P * N)
+
     def frame_ids(self, layer_idx: int) -> torch.Tensor:
         """Stream indices of the frames layer ``layer_idx`` retains (sorted; a host sync).
 
@@ -182,31 +308,25 @@ class FrameKVCache(PooledKVCache):
         LongTensor[B, n]
             n = the largest count over streams; streams that retain fewer are padded with -1 at the end.
         """
-        self._check_layer(layer_idx)
-        return self._sorted_ids(self.slot_frame[layer_idx])
+        return self._sorted_ids(self.slot_frames(layer_idx))
 
     def tiers(self, layer_idx: int) -> dict[str, torch.Tensor]:
         """Frames of each tier of one layer: ``{"first", "anchors", "mid"}`` -> list of LongTensor per stream."""
-        frames, tiers = self.slot_frame[layer_idx].cpu(), self.slot_tier[layer_idx].cpu()
+        frames, tiers = self.slot_frames(layer_idx).cpu(), self.slot_tiers(layer_idx).cpu()
         out = {}
-        for name, code in (("first", FIRST), ("anchors", ANCHOR), ("mid", MID)):
+        for name, code in (("first", _FIRST), ("anchors", _ANCHOR), ("mid", _MID)):
             out[name] = [frames[b][tiers[b] == code].sort().values for b in range(self.cfg.batch_size)]
         return out
 
     # ------------------------------------------------------------------ state
     def _state_tensors(self) -> dict[str, torch.Tensor]:
-        tensors = {name: getattr(self, name) for name in _STATE_KEYS}
-        tensors.update(self.anchors.tensors())
+        tensors = {"k_pool": self._k_pool, "v_pool": self._v_pool, **self._state.tensors()}
+        tensors.update(self._anchors.tensors())
         return tensors
 
     def _clear(self) -> None:
-        self.k_pool.zero_()
-        self.v_pool.zero_()
-        self.proto.zero_()
-        self.dist.zero_()
-        self.slot_frame.fill_(-1)
-        self.slot_tier.zero_()
-        self.write_slot.zero_()
-        self.step.zero_()
-        self.anchors.reset()
+        self._k_pool.zero_()
+        self._v_pool.zero_()
+        self._state.clear()
+        self._anchors.reset()
         self._mask.zero_()

@@ -18,7 +18,6 @@ from fvkv import reference
 from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, PolicyCode
 from fvkv.reference import masked_argbest
 
-
 _REGISTRY: dict[str, type] = {}
 
 

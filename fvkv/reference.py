@@ -1,8 +1,9 @@
-"""Pure-torch reference of the four fvkv ops: the oracle for every kernel test and the CPU path.
+"""Pure-torch reference of the fvkv ops: the oracle for every kernel test and the CPU path.
 
 Every function here runs on any device, accumulates in fp32 and performs no host-device
-synchronisation, so the torch backend of :class:`fvkv.FrameKVCache` can use them on the hot path.
-Inputs are assumed validated by :mod:`fvkv.ops`.
+synchronisation, so the torch backend of :class:`fvkv.FrameKVCache` calls them on the hot path
+(directly: it produces their inputs itself). Inputs are assumed validated by :mod:`fvkv.ops`, which
+documents each op.
 """
 
 from __future__ import annotations
@@ -180,3 +181,32 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> t
     """
     pool[table.reshape(-1)] = src.reshape(-1, *pool.shape[1:])
     return pool
+
+
+def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
+                   tokens_per_slot: int, scale: float | None = None) -> torch.Tensor:
+    """Attention of queries over the valid slots of a K/V pool: SDPA with the matching key mask.
+
+    Parameters
+    ----------
+    q : Tensor[B, H, Nq, D]
+    k, v : Tensor[B, H, P*N, D]
+        A view of the pool: keys ``p*N .. p*N + N - 1`` belong to slot ``p``; ``q``'s dtype.
+    slot_valid : BoolTensor[B, P]
+        False: an empty slot, never attended.
+    tokens_per_slot : int
+        N.
+    scale : float, optional
+        Softmax scale, default ``1 / sqrt(D)``.
+
+    Returns
+    -------
+    Tensor[B, H, Nq, D]
+        ``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)`` with
+        ``mask[b, 0, 0, p*N:(p+1)*N] = slot_valid[b, p]``, in ``q``'s dtype; zeros for a batch row
+        without any valid slot (whatever the SDPA backend would give).
+    """
+    mask = slot_valid.repeat_interleave(tokens_per_slot, dim=1)[:, None, None, :]
+    out = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)
+    return torch.where(slot_valid.any(dim=1)[:, None, None, None], out, torch.zeros((), dtype=out.dtype,
+                                                                                     device=out.device))

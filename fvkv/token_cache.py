@@ -17,7 +17,9 @@ import torch.nn.functional as F
 from fvkv._pooled import PooledKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 
-_STATE_KEYS = ("k_pool", "v_pool", "slot_frame", "slot_token", "write_idx", "step")
+#: State-dict key -> attribute of each state tensor.
+_STATE_KEYS = {"k_pool": "_k_pool", "v_pool": "_v_pool", "slot_frame": "_slot_frame", "slot_token": "_slot_token",
+               "write_idx": "_write_idx", "step": "_step"}
 
 
 class TokenKVCache(PooledKVCache):
@@ -38,32 +40,32 @@ class TokenKVCache(PooledKVCache):
         T = cfg.num_slots * N
         S = H if cfg.token_per_head else 1  # selections per layer and stream
         self.num_tokens = T
-        self.k_pool = torch.zeros(L, B, H, T, D, dtype=cfg.dtype, device=device)
-        self.v_pool = torch.zeros_like(self.k_pool)
-        self.device = self.k_pool.device
+        self._k_pool = torch.zeros(L, B, H, T, D, dtype=cfg.dtype, device=device)
+        self._v_pool = torch.zeros_like(self._k_pool)
+        self.device = self._k_pool.device
         i64 = dict(dtype=torch.long, device=self.device)
-        self.slot_frame = torch.full((L, B, S, T), -1, **i64)
-        self.slot_token = torch.full((L, B, S, T), -1, **i64)
-        self.write_idx = torch.arange(N, **i64).expand(L, B, S, N).clone()
-        self.step = torch.zeros((), **i64)
+        self._slot_frame = torch.full((L, B, S, T), -1, **i64)
+        self._slot_token = torch.full((L, B, S, T), -1, **i64)
+        self._write_idx = torch.arange(N, **i64).expand(L, B, S, N).clone()
+        self._step = torch.zeros((), **i64)
         self._slot_ids = torch.arange(T, **i64)
         self._token_ids = torch.arange(N, **i64)
         self._mask = torch.zeros(B, S, 1, T, dtype=torch.bool, device=self.device)
-        self._k_views = [self.k_pool[l] for l in range(L)]
-        self._v_views = [self.v_pool[l] for l in range(L)]
+        self._k_views = [self._k_pool[l] for l in range(L)]
+        self._v_views = [self._v_pool[l] for l in range(L)]
 
     def _write(self, layer_idx: int, key_states: torch.Tensor, value_states: torch.Tensor) -> None:
         H, D = self.cfg.num_heads, self.cfg.head_dim
-        idx = self.write_idx[layer_idx].expand(-1, H, -1)[..., None].expand(-1, -1, -1, D)  # [B, H, N, D]
-        self.k_pool[layer_idx].scatter_(2, idx, key_states)
-        self.v_pool[layer_idx].scatter_(2, idx, value_states)
+        idx = self._write_idx[layer_idx].expand(-1, H, -1)[..., None].expand(-1, -1, -1, D)  # [B, H, N, D]
+        self._k_pool[layer_idx].scatter_(2, idx, key_states)
+        self._v_pool[layer_idx].scatter_(2, idx, value_states)
 
     def _select(self, stats: FrameStats | None) -> None:
         cfg = self.cfg
         L, T = cfg.num_layers, self.num_tokens
-        self.slot_frame.scatter_(3, self.write_idx, self.step.expand_as(self.write_idx))
-        self.slot_token.scatter_(3, self.write_idx, self._token_ids.expand_as(self.write_idx))
-        frames = self.slot_frame
+        self._slot_frame.scatter_(3, self._write_idx, self._step.expand_as(self._write_idx))
+        self._slot_token.scatter_(3, self._write_idx, self._token_ids.expand_as(self._write_idx))
+        frames = self._slot_frame
         candidate = frames >= 0
         if cfg.keep_first:
             candidate &= frames != 0
@@ -77,19 +79,19 @@ class TokenKVCache(PooledKVCache):
         rank = torch.empty_like(order).scatter_(3, order, self._slot_ids.expand_as(order))
         evict = candidate & (rank >= cfg.mid_capacity * cfg.tokens_per_frame)
         frames.masked_fill_(evict, -1)
-        self.slot_token.masked_fill_(evict, -1)
+        self._slot_token.masked_fill_(evict, -1)
 
         # The next frame goes to the lowest free slots (exactly N are free in steady state).
         free_first = (frames >= 0).to(torch.int8).argsort(dim=3, stable=True)
-        self.write_idx.copy_(free_first[..., : cfg.tokens_per_frame])
-        self.step += 1
+        self._write_idx.copy_(free_first[..., : cfg.tokens_per_frame])
+        self._step += 1
 
     def _scores(self, layer: int, candidate: torch.Tensor) -> torch.Tensor:
         """Cosine of each normalised key to the normalised mean candidate key: [B, 1 or H, T].
 
         One layer at a time, so the fp32 copy of the keys is one layer's, not the whole pool's.
         """
-        unit = F.normalize(self.k_pool[layer].float(), dim=-1)  # [B, H, T, D]
+        unit = F.normalize(self._k_pool[layer].float(), dim=-1)  # [B, H, T, D]
         weights = candidate.expand_as(unit[..., 0]).to(unit.dtype)
         mean = (unit * weights[..., None]).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)
         score = (unit * F.normalize(mean, dim=-1)[:, :, None, :]).sum(dim=-1)
@@ -97,37 +99,44 @@ class TokenKVCache(PooledKVCache):
 
     def _refresh_mask(self) -> None:
         # Every layer fills the same slots until the pool is full (nothing is evicted before).
-        occupied = self.slot_frame[0] >= 0
-        occupied.scatter_(2, self.write_idx[0], True)
+        occupied = self._slot_frame[0] >= 0
+        occupied.scatter_(2, self._write_idx[0], True)
         self._mask.copy_(occupied[:, :, None, :])
 
     def _pool_full(self) -> bool:
         return self._frames_seen >= self.cfg.num_slots - 1
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
-        return {name: getattr(self, name) for name in _STATE_KEYS}
+        return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
 
     def _clear(self) -> None:
-        self.k_pool.zero_()
-        self.v_pool.zero_()
-        self.slot_frame.fill_(-1)
-        self.slot_token.fill_(-1)
-        self.write_idx.copy_(self._token_ids.expand_as(self.write_idx))
-        self.step.zero_()
+        self._k_pool.zero_()
+        self._v_pool.zero_()
+        self._slot_frame.fill_(-1)
+        self._slot_token.fill_(-1)
+        self._write_idx.copy_(self._token_ids.expand_as(self._write_idx))
+        self._step.zero_()
         self._mask.zero_()
 
     # ------------------------------------------------------------------ inspection
     def token_frames(self, layer_idx: int) -> torch.Tensor:
-        """Frame index of the token in every slot of one layer, LongTensor[B, 1 or H, T] (-1: empty)."""
+        """Frame index of the token in every slot of one layer's pool view (the T keys ``update`` returns).
+
+        Returns
+        -------
+        LongTensor[B, S, T]
+            A new tensor (a copy, no host sync); -1 for an empty slot. S = H with ``token_per_head=True``
+            (one selection per head), else 1 (shared by the heads), as in ``FrameKVCache.token_frames``.
+        """
         self._check_layer(layer_idx)
-        return self.slot_frame[layer_idx].clone()
+        return self._slot_frame[layer_idx].clone()
 
     def retained_tokens(self, layer_idx: int) -> torch.Tensor:
-        """(frame, token index) of every slot, LongTensor[B, 1 or H, T, 2] (-1: empty)."""
+        """(frame, token index) of every slot, LongTensor[B, 1 or H, T, 2] (a new tensor; -1: empty)."""
         self._check_layer(layer_idx)
-        return torch.stack([self.slot_frame[layer_idx], self.slot_token[layer_idx]], dim=-1)
+        return torch.stack([self._slot_frame[layer_idx], self._slot_token[layer_idx]], dim=-1)
 
     def frame_ids(self, layer_idx: int) -> torch.Tensor:
         """Frames with at least one retained token in layer ``layer_idx``: LongTensor[B, n], -1 padded."""
         self._check_layer(layer_idx)
-        return self._sorted_ids(self.slot_frame[layer_idx])
+        return self._sorted_ids(self._slot_frame[layer_idx])

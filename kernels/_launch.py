@@ -1,5 +1,9 @@
 """Host-side helpers shared by the kernel launchers: metadata checks, device guards, layout collapsing.
 
+The launchers are trusted: :mod:`fvkv.ops` validates every argument of a public op once, and the launchers
+check only what keeps a kernel inside its tensors (ranks and sizes that address memory, devices, layouts
+and strides the kernel assumes, the size limits of what one program holds in registers).
+
 Kernel convention: a block mask is combined with a scalar condition as ``tl.where(flag, mask, False)``,
 never ``mask & flag``: the Triton 3.9 interpreter (CI's) rejects the broadcast result as a load/store mask.
 
@@ -33,10 +37,10 @@ check_same_device = same_device
 def eager_or_registered(op, launch, like: torch.Tensor):
     """The registered custom ``op``, or its body ``launch`` for a plain eager call on tensors like ``like``.
 
-    Eager calls skip the dispatcher: calling a custom op costs tens of microseconds of host time (about
-    190 of 215 us for ``end_frame``'s 15 arguments on a CPU, kernels stubbed out), often more than its
-    kernel takes on the GPU. ``torch.compile`` needs the op to trace the call, and meta or fake tensors
-    (a tensor subclass) need it for its fake implementation.
+    Eager calls skip the dispatcher: calling a custom op costs host time that grows with its argument count
+    (most of an eager ``end_frame``'s host time, with its 15 arguments), often more than its kernel takes on
+    the GPU. ``torch.compile`` needs the op to trace the call, and meta or fake tensors (a tensor subclass)
+    need it for its fake implementation.
     """
     plain = type(like) is torch.Tensor and like.device.type != "meta"
     return launch if plain and not torch.compiler.is_compiling() else op

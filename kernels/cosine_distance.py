@@ -15,7 +15,6 @@ import triton
 import triton.language as tl
 
 from fvkv.kernels._launch import (
-    FLOAT_DTYPES,
     check_same_device,
     check_tensor,
     device_guard,
@@ -83,23 +82,14 @@ def _(a, b):
 
 
 def cosine_distance(a: torch.Tensor, b: Optional[torch.Tensor] = None) -> torch.Tensor:  # noqa: UP045
-    """Cosine distance ``1 - <a_i, b_j>`` of (normalised) prototypes, in IEEE fp32. One launch.
+    """The Triton launcher of :func:`fvkv.ops.cosine_distance` (documented and validated there). One launch.
 
-    Parameters
-    ----------
-    a : Tensor[G, C, D]
-        float32, float16 or bfloat16 (converted exactly to fp32), any strides.
-    b : Tensor[G, C2, D], optional
-        Defaults to ``a`` (the square, exactly symmetric matrix); ``C2 = 1`` is the row form
-        (the new frame against the bank).
-
-    Returns
-    -------
-    Tensor[G, C, C2], float32
+    ``a [G, C, D]``, ``b [G, C2, D]`` (default ``a``) -> ``[G, C, C2]`` float32. Checks only what keeps the
+    kernel in bounds (ranks, ``b``'s G and D, one device), from metadata: no host synchronisation.
     """
-    check_tensor("a", a, ndim=3, dtypes=FLOAT_DTYPES)
+    check_tensor("a", a, ndim=3)
     if b is not None:
-        check_tensor("b", b, ndim=3, dtypes=FLOAT_DTYPES)
+        check_tensor("b", b, ndim=3)
         check_same_device(a=a, b=b)
         require(b.shape[0] == a.shape[0] and b.shape[2] == a.shape[2],
                 f"b must have shape [{a.shape[0]}, *, {a.shape[2]}], got {list(b.shape)}")

@@ -7,6 +7,11 @@ column of the distance matrix, register the frame's tier, apply the anchor tier'
 mid-term policy (k-center farthest-first, FIFO, counter-based random or temporal spacing), free the
 evicted slot and pick the slot the next frame goes to. Selections are bit-identical to the torch path
 given the same distances; the only float difference is the summation order of the prototype and row.
+
+The kernel reads every code and constant of the selection contract from :mod:`fvkv._spec` (tier and policy
+codes, the hash of the ``random`` policy) and takes the cache's state as a
+:class:`fvkv._selection.SelectionState` and its scalars as a :class:`fvkv._selection.SelectionRule`: it
+imports neither the cache nor :mod:`fvkv.ops`.
 """
 
 from __future__ import annotations
@@ -15,22 +20,36 @@ import torch
 import triton
 import triton.language as tl
 
-from fvkv.kernels._launch import device_guard, eager_or_registered, next_pow2
+from fvkv._selection import SelectionRule, SelectionState
+from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, SEGMENT_MEAN_MAX_HEAD_DIM, PolicyCode, Tier
+from fvkv.kernels._launch import check_same_device, check_tensor, device_guard, eager_or_registered, next_pow2, require
 from fvkv.kernels.kcenter import _farthest, masked_argbest
 from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
 
-POLICY_CODES = {"kcenter": 0, "fifo": 1, "random": 2, "temporal": 3}
-# Tier codes, as in fvkv.cache (constexpr globals: the only kind a @triton.jit function may read).
-_EMPTY = tl.constexpr(0)
-_FIRST = tl.constexpr(1)
-_ANCHOR = tl.constexpr(2)
-_MID = tl.constexpr(3)
+# The contract's codes and constants as constexpr globals (the only globals a @triton.jit function may read).
+_EMPTY = tl.constexpr(int(Tier.EMPTY))
+_FIRST = tl.constexpr(int(Tier.FIRST))
+_ANCHOR = tl.constexpr(int(Tier.ANCHOR))
+_MID = tl.constexpr(int(Tier.MID))
+_KCENTER = tl.constexpr(int(PolicyCode.KCENTER))
+_FIFO = tl.constexpr(int(PolicyCode.FIFO))
+_RANDOM = tl.constexpr(int(PolicyCode.RANDOM))
+_TEMPORAL = tl.constexpr(int(PolicyCode.TEMPORAL))
+_MASK32 = tl.constexpr(HASH_MASK32)
+_MUL = tl.constexpr(HASH_MUL)
+_GOLDEN = tl.constexpr(HASH_GOLDEN)
+_NO_KEY = tl.constexpr(2**63 - 1)  # the torch path's "no key" value (torch.iinfo(torch.long).max)
+
+#: Policy codes (``fvkv._spec.PolicyCode`` values) this kernel has a branch for (listed, not derived from the
+#: enum: a code added to ``_spec`` before its branch here must be refused, not run the last branch).
+KERNEL_POLICIES = frozenset(int(code) for code in (PolicyCode.KCENTER, PolicyCode.FIFO, PolicyCode.RANDOM,
+                                                   PolicyCode.TEMPORAL))
 
 
 @triton.jit
 def _hash32(x):
-    x = (((x >> 16) ^ x) * 0x45D9F3B) & 0xFFFFFFFF
-    x = (((x >> 16) ^ x) * 0x45D9F3B) & 0xFFFFFFFF
+    x = (((x >> 16) ^ x) * _MUL) & _MASK32
+    x = (((x >> 16) ^ x) * _MUL) & _MASK32
     return (x >> 16) ^ x
 
 
@@ -89,12 +108,12 @@ def _end_frame_kernel(
 
     # 4. The mid-term policy, over the candidates of this group.
     valid = inside & (tiers == _MID)
-    key = tl.where(valid, frames, 9223372036854775807)
+    key = tl.where(valid, frames, _NO_KEY)
     need = tl.sum(valid.to(tl.int32), axis=0) > M
     newer = tl.sum(((frames[None, :] > frames[:, None]) & valid[None, :]).to(tl.int32), axis=1)
-    protected = valid & (newer < RESERVE)  # the newest frame and the `recent` newest candidates
+    protected = valid & (newer < RESERVE)  # fvkv._spec.protected_newest: the newest frame and `recent` newest
     evictable = valid & ~protected
-    if POLICY == 0:  # k-center: farthest-first from the new frame, the recent reserve forced first
+    if POLICY == _KCENTER:  # k-center: farthest-first from the new frame, the recent reserve forced first
         avail = valid & ~is_new
         pending = protected & ~is_new
         cover = row
@@ -102,7 +121,7 @@ def _end_frame_kernel(
         n_pending = tl.sum(pending.to(tl.int32), axis=0)
         for _ in range(1, M):
             if n_pending > 0:
-                pick = tl.argmin(tl.where(pending, key, 9223372036854775807), axis=0, tie_break_left=True)
+                pick = tl.argmin(tl.where(pending, key, _NO_KEY), axis=0, tie_break_left=True)
                 n_pending -= 1
             else:
                 pick = _farthest(avail, cover, key)
@@ -114,20 +133,21 @@ def _end_frame_kernel(
             cover = tl.where(has_pick, tl.minimum(cover, picked_row), cover)
             n_avail -= has_pick.to(tl.int32)
         evict = masked_argbest(frames.to(tl.float64), avail, key, True)
-    elif POLICY == 1:  # fifo: the oldest evictable candidate
+    elif POLICY == _FIFO:  # fifo: the oldest evictable candidate
         evict = masked_argbest(frames.to(tl.float64), evictable, key, False)
-    elif POLICY == 2:  # random: counter-based hash of (seed, step, layer, stream, frame)
-        h = _hash32((t * 0x9E3779B1 + seed) & 0xFFFFFFFF)
-        h = _hash32(h ^ (layer & 0xFFFFFFFF))
-        h = _hash32(h ^ (stream & 0xFFFFFFFF))
-        score = _hash32(h ^ (frames & 0xFFFFFFFF))
+    elif POLICY == _RANDOM:  # random: counter-based hash of (seed, step, layer, stream, frame)
+        h = _hash32((t * _GOLDEN + seed) & _MASK32)
+        h = _hash32(h ^ (layer & _MASK32))
+        h = _hash32(h ^ (stream & _MASK32))
+        score = _hash32(h ^ (frames & _MASK32))
         evict = masked_argbest(score.to(tl.float64), evictable, key, True)
     else:  # temporal: the candidate whose neighbours in time are closest (the oldest counts from 0)
+        tl.static_assert(POLICY == _TEMPORAL, "no branch for this policy code")  # a new policy goes above
         earlier = valid[None, :] & (frames[None, :] < frames[:, None])
         later = valid[None, :] & (frames[None, :] > frames[:, None])
         left = tl.max(tl.where(earlier, frames[None, :], 0), axis=1)
-        right = tl.min(tl.where(later, frames[None, :], 9223372036854775807), axis=1)
-        span = tl.where(right == 9223372036854775807, 9223372036854775807, right - left)
+        right = tl.min(tl.where(later, frames[None, :], _NO_KEY), axis=1)
+        span = tl.where(right == _NO_KEY, _NO_KEY, right - left)
         evict = masked_argbest(span.to(tl.float64), evictable, key, False)
     freed = tl.where(need, evict.to(tl.int64), drop_slot)
 
@@ -144,7 +164,7 @@ def _end_frame_kernel(
 
 def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
                       slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
-                      dropped: torch.Tensor, mid_capacity: int, recent: int, keep_first: bool, policy: int,
+                      dropped: torch.Tensor, mid_capacity: int, reserve: int, keep_first: bool, policy: int,
                       has_anchors: bool, seed: int) -> None:
     """The launches of :func:`end_frame` (the registered op's body, also called directly when eager)."""
     L, B, H, P, N, D = k_pool.shape
@@ -155,7 +175,7 @@ def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Ten
         _end_frame_kernel[(G,)](
             part, proto, dist, slot_frame, slot_tier, write_slot, step, promote.view(torch.uint8), dropped,
             B, float(H * N), seed,
-            P=P, D=D, R=R, M=mid_capacity, RESERVE=max(recent, 1), KEEP_FIRST=keep_first, POLICY=policy,
+            P=P, D=D, R=R, M=mid_capacity, RESERVE=reserve, KEEP_FIRST=keep_first, POLICY=policy,
             HAS_ANCHORS=has_anchors, BLOCK_P=next_pow2(P), BLOCK_D=block_d,
             BLOCK_R=min(next_pow2(R), max(1, _TILE_ELEMS // block_d)),
             num_warps=4,
@@ -169,27 +189,54 @@ _end_frame_op = torch.library.custom_op("fvkv::end_frame", _end_frame_launch,
 
 
 @_end_frame_op.register_fake
-def _(k_pool, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped, mid_capacity, recent,
+def _(k_pool, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped, mid_capacity, reserve,
       keep_first, policy, has_anchors, seed):
     return None
 
 
-def end_frame(cache, promote: torch.Tensor, dropped: torch.Tensor, has_anchors: bool) -> None:
-    """Run ``cache``'s selection step for every layer and stream: three launches in all.
+def end_frame(k_pool: torch.Tensor, state: SelectionState, rule: SelectionRule, promote: torch.Tensor,
+              dropped: torch.Tensor) -> None:
+    """One selection step of every layer and stream (``FrameKVCache.end_frame`` on the Triton path): three launches.
+
+    Reads the new frame's keys out of ``k_pool`` at ``state.write_slot``, then updates ``state`` in place:
+    prototype, distance row and column, the frame's tier, the anchor decision, the mid-term policy, the
+    freed slot and the next write slot; ``state.step`` advances by one. Checks metadata only (no host
+    synchronisation): what keeps the kernels inside their tensors (shapes, devices, layout, the head-dim
+    limit), not the values, which the cache produces.
 
     Parameters
     ----------
-    cache : fvkv.FrameKVCache
-        Its state tensors are updated in place (``proto``, ``dist``, ``slot_frame``, ``slot_tier``,
-        ``write_slot``, ``step``).
+    k_pool : Tensor[L, B, H, P, N, D]
+        The K pool (layers, streams, heads, slots, tokens, head dim); float32/float16/bfloat16, any
+        strides; ``D <= fvkv._spec.SEGMENT_MEAN_MAX_HEAD_DIM``.
+    state : SelectionState
+        Of shape ``(L, B, P, D)``, on ``k_pool``'s device.
+    rule : SelectionRule
+        ``rule.policy_code`` must be one of :data:`KERNEL_POLICIES`.
     promote : BoolTensor[B]
-        The anchor tier's decision for the frame (ignored unless ``has_anchors``).
+        The anchor tier's decision for the frame (read only if ``rule.has_anchors``).
     dropped : LongTensor[B]
-        The historical anchor that leaves the tier per stream (-1: none).
-    has_anchors : bool
+        The historical anchor that leaves the tier per stream, -1 for none (read only if ``rule.has_anchors``).
     """
-    cfg = cache.cfg
-    run = eager_or_registered(_end_frame_op, _end_frame_launch, cache.k_pool)
-    run(cache.k_pool, cache.proto, cache.dist, cache.slot_frame, cache.slot_tier, cache.write_slot, cache.step,
-        promote, dropped, cfg.mid_capacity, cfg.recent, cfg.keep_first, POLICY_CODES[cfg.policy], has_anchors,
-        cfg.seed)
+    check_tensor("k_pool", k_pool, ndim=6)
+    if not isinstance(state, SelectionState):
+        raise TypeError(f"state must be a SelectionState, got {type(state).__name__}")
+    if not isinstance(rule, SelectionRule):
+        raise TypeError(f"rule must be a SelectionRule, got {type(rule).__name__}")
+    L, B, _, P, _, D = k_pool.shape
+    require(state.shape == (L, B, P, D),
+            f"state must have shape (L, B, P, D) = {(L, B, P, D)} of k_pool {list(k_pool.shape)}, got {state.shape}")
+    require(D <= SEGMENT_MEAN_MAX_HEAD_DIM, f"k_pool: head dim must be <= {SEGMENT_MEAN_MAX_HEAD_DIM}, got {D}")
+    # An unknown code would silently run the last branch: the cache sends such policies to the torch path.
+    require(rule.policy_code is not None and int(rule.policy_code) in KERNEL_POLICIES,
+            f"rule.policy_code must be one of {sorted(KERNEL_POLICIES)} (a branch of the fused end_frame kernel), "
+            f"got {rule.policy_code!r}")
+    check_tensor("promote", promote, ndim=1, dtypes=(torch.bool,))
+    check_tensor("dropped", dropped, ndim=1, dtypes=(torch.int64,))
+    for name, t in (("promote", promote), ("dropped", dropped)):
+        require(t.shape[0] == B and t.is_contiguous(), f"{name} must be a contiguous [{B}] tensor, got {list(t.shape)}")
+    check_same_device(k_pool=k_pool, state=state.proto, promote=promote, dropped=dropped)
+    run = eager_or_registered(_end_frame_op, _end_frame_launch, k_pool)
+    run(k_pool, state.proto, state.dist, state.slot_frame, state.slot_tier, state.write_slot, state.step,
+        promote, dropped, rule.mid_capacity, rule.reserve, rule.keep_first, int(rule.policy_code), rule.has_anchors,
+        rule.seed)

@@ -14,9 +14,8 @@ import torch
 import triton
 import triton.language as tl
 
+from fvkv._spec import KCENTER_MAX_CANDIDATES as _MAX_C
 from fvkv.kernels._launch import (
-    FLOAT_DTYPES,
-    INDEX_DTYPES,
     check_same_device,
     check_tensor,
     device_guard,
@@ -25,7 +24,6 @@ from fvkv.kernels._launch import (
     require,
 )
 
-_MAX_C = 1024
 _BIG = 2**63 - 1  # the reference's "no key" value (torch.iinfo(torch.long).max)
 
 
@@ -165,43 +163,23 @@ def greedy_kcenter(
     tie_key: Optional[torch.Tensor] = None,  # noqa: UP045
     forced: Optional[torch.Tensor] = None,  # noqa: UP045
 ) -> torch.Tensor:
-    """Greedy farthest-first k-center, one program per group, one launch for all groups.
+    """The Triton launcher of :func:`fvkv.ops.greedy_kcenter` (documented and validated there). One launch.
 
-    Bit-identical to :func:`fvkv.reference.greedy_kcenter` (ties: smallest ``tie_key``, then smallest
-    index; ``forced`` first in ascending key order; ``-1`` past the last valid candidate) for finite
-    distances and keys below ``2**63 - 1``. Checks metadata only: no host synchronisation.
-
-    Parameters
-    ----------
-    dist : Tensor[G, C, C], float
-        Candidate distances (row ``dist[g, i]`` is ``d(i, .)``); float32/float16/bfloat16, any strides;
-        ``C <= 1024`` (one program holds a group's candidates in registers).
-    k : int
-        Number to select, >= 1 (a compile-time constant of the kernel: fixed for a stream).
-    start : LongTensor[G]
-        First selection of each group (int64 or int32); must index a valid candidate.
-    valid : BoolTensor[G, C], optional
-        Selectable candidates (default: all).
-    tie_key : LongTensor[G, C], optional
-        int64 or int32; smallest wins among equal coverage (default: the index).
-    forced : BoolTensor[G, C], optional
-        Valid candidates selected right after ``start`` (the recent-K reserve).
-
-    Returns
-    -------
-    LongTensor[G, k]
-        Selection order, ``[:, 0] == start``, ``-1`` where fewer than ``k`` candidates are valid.
+    One program per group holds its ``C`` candidates in registers; selections are bit-identical to
+    :func:`fvkv.reference.greedy_kcenter`. Checks only what keeps the kernel in bounds, from metadata (no
+    host synchronisation): ranks and shapes, ``1 <= C <= fvkv._spec.KCENTER_MAX_CANDIDATES``, ``k >= 1``
+    (the output row it writes), byte-sized ``valid``/``forced`` (read as bytes), one device.
     """
-    check_tensor("dist", dist, ndim=3, dtypes=FLOAT_DTYPES)
+    check_tensor("dist", dist, ndim=3)
     G, C, C2 = dist.shape
     require(C == C2, f"dist must be square in its last two dimensions, got {list(dist.shape)}")
     require(1 <= C <= _MAX_C, f"dist: the number of candidates must be in [1, {_MAX_C}], got {C}")
     if isinstance(k, bool) or not isinstance(k, int):
         raise TypeError(f"k must be an int, got {type(k).__name__}")
     require(k >= 1, f"k must be >= 1, got {k}")
-    check_tensor("start", start, ndim=1, dtypes=INDEX_DTYPES)
+    check_tensor("start", start, ndim=1)
     require(tuple(start.shape) == (G,), f"start must have shape [{G}], got {list(start.shape)}")
-    for name, value, dtypes in (("valid", valid, (torch.bool,)), ("tie_key", tie_key, INDEX_DTYPES),
+    for name, value, dtypes in (("valid", valid, (torch.bool,)), ("tie_key", tie_key, None),
                                 ("forced", forced, (torch.bool,))):
         if value is not None:
             check_tensor(name, value, ndim=2, dtypes=dtypes)

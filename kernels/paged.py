@@ -111,7 +111,7 @@ def _write_frame_kernel(
 
 
 def _check_table(table: torch.Tensor) -> None:
-    check_tensor("table", table, ndim=2, dtypes=INDEX_DTYPES)
+    check_tensor("table", table, ndim=2)  # any index dtype: the kernels bound-check every entry they load
 
 
 def _paged_gather_launch(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
@@ -203,21 +203,11 @@ def _(kpool_l, vpool_l, slots_l, k_new, v_new):
 
 
 def paged_gather(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """Copy pool blocks into a dense tensor by a block table; ``-1`` entries give zero blocks. One launch.
+    """The Triton launcher of :func:`fvkv.ops.paged_gather` (documented and validated there). One launch.
 
-    Parameters
-    ----------
-    pool : Tensor[S, *block]
-        Any dtype. A block may have any strides that collapse to at most 3 strided dimensions
-        (e.g. a permuted view ``[P, H, N, D]`` of a ``[H, P, N, D]`` pool); contiguous is fastest.
-    table : LongTensor[G, n]
-        int64 or int32 block indices on ``pool``'s device; ``-1`` (and, since indices are not checked
-        on the host, any index outside ``[0, S)``) yields a zero block.
-
-    Returns
-    -------
-    Tensor[G, n, *block]
-        Contiguous; ``out[g, j] = pool[table[g, j]]``.
+    ``pool [S, *block]``, ``table [G, n]`` -> ``[G, n, *block]``; an entry outside ``[0, S)`` (``-1``
+    included) gathers a zero block. Checks only what keeps the copy in bounds (ranks, a block layout of at
+    most 3 strided dimensions, one device), from metadata: no host synchronisation.
     """
     check_tensor("pool", pool)
     require(pool.dim() >= 1, "pool must have at least one dimension (the block index)")
@@ -227,27 +217,16 @@ def paged_gather(pool: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
 
 
 def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
-    """Write dense blocks into pool slots by a block table, in place. One launch.
+    """The Triton launcher of :func:`fvkv.ops.paged_write` (documented and validated there). One launch.
 
-    Parameters
-    ----------
-    pool : Tensor[S, *block]
-        Destination, modified in place; any dtype, block strides as in :func:`paged_gather`.
-    table : LongTensor[G, n]
-        Distinct slot indices in ``[0, S)`` (int64 or int32); an index outside that range writes nothing
-        (it cannot be reported without a host sync).
-    src : Tensor[G, n, *block]
-        Same dtype as ``pool``, any strides.
-
-    Returns
-    -------
-    Tensor[S, *block]
-        ``pool`` itself, with ``pool[table[g, j]] = src[g, j]``.
+    ``pool[table[g, j]] = src[g, j]`` in place, returns ``pool``; an entry outside ``[0, S)`` writes nothing.
+    Checks only what keeps the copy in bounds (ranks, ``src``'s shape, block layouts, one device), from
+    metadata: no host synchronisation.
     """
     check_tensor("pool", pool)
     require(pool.dim() >= 1, "pool must have at least one dimension (the block index)")
     _check_table(table)
-    check_tensor("src", src, dtypes=(pool.dtype,))
+    check_tensor("src", src)
     want = [*table.shape, *pool.shape[1:]]
     require(list(src.shape) == want, f"src must have shape {want}, got {list(src.shape)}")
     check_same_device(pool=pool, table=table, src=src)
@@ -293,10 +272,11 @@ class FrameWriter:
 
     The launch depends on metadata only (the pools', which never change, and the new K/V's strides), so it
     is worked out once and again only when those strides change; the kernel is then launched directly. Why:
-    on an H100 the eager Triton ``update`` took 79 us against 23 us for the torch path, for an 8 us copy,
-    and on a CPU the host code around the launch (checks, custom-op dispatch, geometry) took about 100 us
-    per call through :func:`write_frame` and about 7 us here. Under ``torch.compile`` the call goes through
-    the registered op, which the compiler traces. The caller has validated the inputs (``update`` does).
+    the host code around a launch through :func:`write_frame` (checks, custom-op dispatch, geometry) costs
+    many times the copy itself at a frame's size, which made the eager Triton ``update`` slower than the
+    torch path's indexed assignment; planned once, it is a small fraction of that. Under ``torch.compile``
+    the call goes through the registered op, which the compiler traces. The caller has validated the inputs
+    (``update`` does).
 
     Parameters
     ----------

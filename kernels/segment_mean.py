@@ -13,6 +13,7 @@ import torch
 import triton
 import triton.language as tl
 
+from fvkv._spec import SEGMENT_MEAN_MAX_HEAD_DIM as _MAX_D  # one limit for the kernels and the dispatch
 from fvkv.kernels._launch import (
     FLOAT_DTYPES,
     INDEX_DTYPES,
@@ -23,7 +24,6 @@ from fvkv.kernels._launch import (
     next_pow2,
     require,
 )
-from fvkv.ops import SEGMENT_MEAN_MAX_HEAD_DIM as _MAX_D  # one limit for the kernels and the dispatch
 
 #: Elements of one load tile: 4096 fp32 accumulators are 32 registers per thread at 4 warps.
 _TILE_ELEMS = 4096
@@ -178,23 +178,13 @@ def _(pool, slots):
 
 
 def segment_mean(keys: torch.Tensor) -> torch.Tensor:
-    """Prototype of each segment: mean key over heads and tokens, L2-normalised (floor 1e-12).
+    """The Triton launcher of :func:`fvkv.ops.segment_mean` (documented and validated there): ``keys [G, H, N, D]``.
 
     Two launches (partial sums over a ``(G, H, chunks)`` grid, then a per-segment finalize); no atomics,
-    so the result is deterministic. Checks metadata only: no host synchronisation.
-
-    Parameters
-    ----------
-    keys : Tensor[G, H, N, D]
-        float32, float16 or bfloat16, any strides, on CUDA (or CPU with ``TRITON_INTERPRET=1``);
-        ``D <= 256``.
-
-    Returns
-    -------
-    Tensor[G, D], float32
-        ``v / max(|v|, 1e-12)``, ``v = mean_{h, n} keys[g, h, n]``, accumulated in fp32.
+    so the result is deterministic. Checks only what keeps the kernels in bounds (rank, no empty
+    dimension, the head-dim limit), from metadata: no host synchronisation.
     """
-    check_tensor("keys", keys, ndim=4, dtypes=FLOAT_DTYPES)
+    check_tensor("keys", keys, ndim=4)
     require(min(keys.shape) >= 1, f"keys must have no empty dimension, got shape {list(keys.shape)}")
     require(keys.shape[3] <= _MAX_D, f"keys: head dim must be <= {_MAX_D}, got {keys.shape[3]}")
     return eager_or_registered(_segment_mean_op, _segment_mean_launch, keys)(keys)

@@ -1,7 +1,10 @@
-"""A plain-Python oracle of the FrameVGGT retention algorithm, written from DESIGN.md alone.
+"""A plain-Python oracle of the FrameVGGT retention algorithm, written from docs/design.md alone.
 
-It shares no code with fvkv: prototypes and distances are computed with numpy (float32), the
-selection with Python lists, frame by frame, stream by stream, layer by layer.
+It shares no code with fvkv's selection: prototypes and distances are computed with numpy (float32), the
+selection with Python lists, frame by frame, stream by stream, layer by layer. Only the contract's
+constants come from :mod:`fvkv._spec` (the ``random`` policy's hash constants and the newest-frame
+reserve, the tier codes a slot table stores), so that a constant is never copied: the algorithm around
+them is this file's own.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ import math
 
 import numpy as np
 
-MASK32 = 0xFFFFFFFF
+from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, Tier, protected_newest
 
 
 def prototype(keys: np.ndarray) -> np.ndarray:
@@ -27,7 +30,7 @@ def kcenter_keep(cands: list[int], protos: dict[int, np.ndarray], newest: int, c
                  recent: int) -> list[int]:
     """Greedy farthest-first from the newest frame (recent newest frames seed it); ties -> older."""
     by_age = sorted(cands, reverse=True)
-    seeds = [newest] + sorted(f for f in by_age[:max(recent, 1)] if f != newest)
+    seeds = [newest] + sorted(f for f in by_age[:protected_newest(recent)] if f != newest)
     chosen = list(seeds)
     cover = {c: min(distance(protos[c], protos[q]) for q in chosen) for c in cands if c not in chosen}
     while len(chosen) < capacity and cover:
@@ -41,13 +44,13 @@ def kcenter_keep(cands: list[int], protos: dict[int, np.ndarray], newest: int, c
 
 
 def _mix(x: int) -> int:
-    x = (((x >> 16) ^ x) * 0x45D9F3B) & MASK32
-    x = (((x >> 16) ^ x) * 0x45D9F3B) & MASK32
+    x = (((x >> 16) ^ x) * HASH_MUL) & HASH_MASK32
+    x = (((x >> 16) ^ x) * HASH_MUL) & HASH_MASK32
     return (x >> 16) ^ x
 
 
 def random_score(seed: int, step: int, layer: int, stream: int, frame: int) -> int:
-    h = _mix((step * 0x9E3779B1 + seed) & MASK32)
+    h = _mix((step * HASH_GOLDEN + seed) & HASH_MASK32)
     h = _mix(h ^ layer)
     h = _mix(h ^ stream)
     return _mix(h ^ frame)
@@ -111,7 +114,7 @@ class Oracle:
     # -- mid-term policies
     def _evict(self, l: int, b: int, cands: list[int]) -> int:
         newest = self.t
-        protected = set(sorted(cands, reverse=True)[:max(self.K, 1)])
+        protected = set(sorted(cands, reverse=True)[:protected_newest(self.K)])
         evictable = [c for c in cands if c not in protected]
         if self.policy == "kcenter":
             kept = kcenter_keep(cands, self.protos[l][b], newest, self.M, self.K)
@@ -166,3 +169,11 @@ class Oracle:
     def tiers(self, l: int, b: int) -> dict[str, list[int]]:
         return {"first": [0] if (self.keep_first and self.t > 0) else [],
                 "anchors": sorted(self.anchors[b]), "mid": sorted(self.mid[l][b])}
+
+    def tier_codes(self, l: int, b: int) -> dict[int, int]:
+        """Retained frame -> the ``Tier`` code its slot must carry."""
+        tiers = self.tiers(l, b)
+        codes = {f: int(Tier.MID) for f in tiers["mid"]}
+        codes.update({f: int(Tier.ANCHOR) for f in tiers["anchors"]})
+        codes.update({f: int(Tier.FIRST) for f in tiers["first"]})
+        return codes

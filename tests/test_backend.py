@@ -66,10 +66,11 @@ def test_wide_heads_leave_the_segment_mean_kernels(monkeypatch):
     import torch
 
     from fvkv import FrameKVCache, FrameKVConfig, ops
+    from fvkv._spec import head_dim_unsupported
 
     monkeypatch.delenv("FVKV_BACKEND", raising=False)
-    assert ops.triton_head_dim_unsupported(256) is None
-    assert "head dim 257" in ops.triton_head_dim_unsupported(257)
+    assert head_dim_unsupported(256) is None
+    assert "head dim 257" in head_dim_unsupported(257)
     wide = FrameKVConfig(num_layers=1, num_heads=1, head_dim=320, tokens_per_frame=3, mid_capacity=2)
     assert "head dim 320" in FrameKVCache._triton_unsupported(wide)
     assert FrameKVCache._triton_unsupported(wide.replace(head_dim=64)) is None
@@ -92,3 +93,29 @@ def test_import_fvkv_imports_neither_triton_nor_cuda():
             "assert not torch.cuda.is_initialized(), 'cuda initialised'; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_a_policy_without_a_kernel_branch_runs_torch_under_auto_and_makes_triton_name_it(monkeypatch):
+    import fvkv.backend
+    import fvkv.cache
+    from fvkv import FrameKVCache, FrameKVConfig
+    from fvkv.cache import FrameSelector
+    from fvkv.policies import FifoPolicy, policy_class
+
+    class NoKernelBranch(FifoPolicy):
+        kernel_code = None
+
+    monkeypatch.delenv("FVKV_BACKEND", raising=False)
+    monkeypatch.setattr(fvkv.cache, "policy_class",
+                        lambda name: NoKernelBranch if name == "fifo" else policy_class(name))
+    cfg = FrameKVConfig(num_layers=1, num_heads=1, head_dim=8, tokens_per_frame=3, mid_capacity=2, policy="fifo")
+    assert "policy 'fifo'" in FrameKVCache._triton_unsupported(cfg)
+    assert FrameKVCache._triton_unsupported(cfg.replace(policy="kcenter")) is None
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    monkeypatch.setattr(fvkv.backend, "triton_available", lambda: True)
+    assert resolve_backend("auto", "cuda", FrameKVCache._triton_unsupported(cfg)) == "torch"
+    with pytest.raises(ValueError, match="policy 'fifo'"):
+        FrameKVCache(cfg.replace(backend="triton"))
+    with pytest.raises(ValueError, match="policy 'fifo'"):
+        FrameSelector(cfg, "cpu", "triton")
+    assert FrameKVCache(cfg).backend == "torch"

@@ -92,7 +92,8 @@ def test_cuda_graph_replay_equals_eager_for_100_frames(backend, M):
         for l in (0, 11, 23):
             assert torch.equal(graphed.frame_ids(l), eager.frame_ids(l)), f"frame {t} layer {l}"
     assert graphed.frames_seen == eager.frames_seen
-    assert torch.equal(graphed.slot_frame, eager.slot_frame) and torch.equal(graphed.k_pool, eager.k_pool)
+    assert torch.equal(graphed.selection_state.slot_frame, eager.selection_state.slot_frame)
+    assert torch.equal(graphed.k_pool, eager.k_pool)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

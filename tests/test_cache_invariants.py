@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from fvkv import FrameKVCache, FrameKVConfig
+from fvkv._spec import Tier
 from tests.streams import decode_frame, frame_keys, frame_values, random_stats
 
 L, H, N, D = 3, 2, 4, 8
@@ -113,3 +114,40 @@ def test_first_frame_never_evicted_even_when_duplicated():
         cache.end_frame()
     for l in range(L):
         assert cache.frame_ids(l)[0, 0].item() == 0
+
+
+def test_slot_accessors_describe_the_pool_view_update_returns():
+    cache = _cache(mid_capacity=3, num_anchors=1, recent=1, batch_size=2)
+    cfg = cache.cfg
+    B, P = cfg.batch_size, cfg.num_slots
+    rng = np.random.default_rng(5)
+    live = [(cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
+            for l in range(L)]
+    for t in range(20):
+        keys, values = frame_keys(rng, L, B, H, N, D), frame_values(t, L, B, H, N, D)
+        for l in range(L):
+            _, v_all = cache.update(keys[l], values[l], l)
+            frames, tiers, slot = cache.slot_frames(l), cache.slot_tiers(l), cache.write_slots(l)
+            assert frames.shape == tiers.shape == (B, P) and slot.shape == (B,)
+            assert frames.dtype == slot.dtype == torch.long and tiers.dtype == torch.int8
+            occupied = cache.slot_occupied(l)
+            assert torch.equal(occupied, (tiers != Tier.EMPTY) | (torch.arange(P) == slot[:, None]))
+            mask = cache.attn_mask()
+            if mask is not None:  # built from the same slots (layer 0's; every layer fills alike)
+                assert torch.equal(mask[:, 0, 0], cache.slot_occupied(0).repeat_interleave(N, dim=1))
+            token_frames = cache.token_frames(l)
+            assert token_frames.shape == (B, 1, P * N)
+            assert torch.equal(token_frames[:, 0], frames.repeat_interleave(N, dim=1))
+            for b in range(B):
+                written = v_all[b, 0, int(slot[b]) * N:(int(slot[b]) + 1) * N, 0]
+                assert {decode_frame(v, l, b) for v in written.tolist()} == {t}  # this frame's slot
+                held = [(f, decode_frame(v_all[b, 0, p * N, 0].item(), l, b)) for p, f in enumerate(frames[b].tolist())
+                        if f >= 0 and p != int(slot[b])]
+                assert all(f == g for f, g in held), held  # every registered slot holds its frame's K/V
+        cache.end_frame(random_stats(rng, B))
+        for l in range(L):
+            kept = sorted(f for f in cache.slot_frames(l).flatten().tolist() if f >= 0)
+            assert kept == sorted(f for f in cache.frame_ids(l).flatten().tolist() if f >= 0)
+    assert live == [(cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
+                    for l in range(L)]  # live views of one static state
+    assert cache.selection_state.slot_frame.data_ptr() == live[0][0]

@@ -1,4 +1,4 @@
-"""The cache's selections equal a plain-Python oracle of DESIGN.md's algorithm over long streams."""
+"""The cache's selections equal a plain-Python oracle of docs/design.md's algorithm over long streams."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from fvkv import FrameKVCache, FrameKVConfig
+from fvkv._spec import Tier
 from tests.oracle import Oracle
 from tests.streams import frame_keys, random_stats
 
@@ -42,6 +43,14 @@ def _run(policy: str, M: int, recent: int, anchors: int, batch: int, *, keep_fir
                 row = [f for f in got[b].tolist() if f >= 0]
                 assert row == want, f"frame {t} layer {l} stream {b}: cache {row} != oracle {want}"
                 assert tiers["anchors"][b].tolist() == oracle.tiers(l, b)["anchors"]
+                slots = zip(cache.slot_frames(l)[b].tolist(), cache.slot_tiers(l)[b].tolist())
+                codes = {}
+                for f, code in slots:
+                    if f >= 0:
+                        codes[f] = code
+                    else:
+                        assert code == Tier.EMPTY, f"frame {t} layer {l} stream {b}: an empty slot of tier {code}"
+                assert codes == oracle.tier_codes(l, b), f"frame {t} layer {l} stream {b}: slot tiers {codes}"
         promotions = sum(len(a) for a in oracle.anchors)
     if anchors:
         assert promotions > 0, "the stream never promoted an anchor: the test would not exercise the tier"

@@ -73,7 +73,7 @@ def test_state_dict_is_a_snapshot():
     sd = cache.state_dict()
     _step(cache, *stream[1])
     assert sd["frames_seen"] == 1 and int(sd["step"]) == 1
-    assert not torch.equal(sd["slot_frame"], cache.slot_frame)
+    assert not torch.equal(sd["slot_frame"], cache.selection_state.slot_frame)
 
 
 @pytest.mark.parametrize("num_anchors", [0, 2])

@@ -14,6 +14,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
 from fvkv import FrameKVCache, FrameKVConfig
+from fvkv.cache import FrameSelector
 from tests.streams import frame_keys, random_stats
 
 L, H, N, D = 3, 2, 5, 8
@@ -62,8 +63,7 @@ def test_steady_frames_run_the_same_ops_and_read_nothing_back(opts):
     assert "aten._local_scalar_dense.default" not in names  # .item(), bool(), int() of a tensor
     assert not any("nonzero" in name for name in names)  # boolean-mask indexing also reads back
     # A Python value turned into a tensor (`x[idx] = False`, torch.tensor(...)) is a host-to-device copy
-    # from pageable memory on CUDA, which synchronises (the likely cause of the torch path's sync-debug
-    # failures on the H100).
+    # from pageable memory on CUDA, which synchronises (and fails the GPU tests' sync-debug mode).
     assert not any("lift_fresh" in name for name in names)
     assert logs[0] == logs[1] == logs[2]
 
@@ -82,22 +82,26 @@ def test_compiled_selection_equals_eager_once_full():
     """The end-of-frame selection traces as one graph (what the benchmark's torch.compile provider times)."""
     cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, batch_size=2,
                         dtype=torch.float32, check_finite="never", backend="torch")
-    eager, compiled = FrameKVCache(cfg), FrameKVCache(cfg)
+    eager = FrameKVCache(cfg)
     rng = np.random.default_rng(1)
-    select = torch.compile(compiled._select, backend="eager", fullgraph=True, dynamic=False)
+    # end_frame minus its host-side checks, as the benchmark calls it, on a copy of the cache's state
+    select = torch.compile(FrameSelector(cfg, "cpu", "torch").__call__, backend="eager", fullgraph=True,
+                           dynamic=False)
+    promote, dropped = torch.zeros(2, dtype=torch.bool), torch.full((2,), -1)
+    compiled = None
     for frame in range(12):
         keys = frame_keys(rng, L, 2, H, N, D)
-        for cache in (eager, compiled):
-            for l in range(L):
-                cache.update(keys[l], keys[l], l)
-        if not eager.is_full:
-            eager.end_frame()
-            compiled.end_frame()
+        for l in range(L):
+            eager.update(keys[l], keys[l], l)
+        if compiled is None and eager.is_full:
+            compiled = eager.selection_state.clone()
+        if compiled is not None:  # reads the frame eager.update just wrote, at the same write slots
+            select(eager.k_pool, compiled, promote, dropped)
+        eager.end_frame()
+        if compiled is None:
             continue
-        eager._select(None)
-        select(None)  # end_frame minus its host-side checks, as the benchmark calls it
-        for cache in (eager, compiled):
-            cache._close_frame_on_host()
-        assert torch.equal(eager.slot_frame, compiled.slot_frame), frame
-        assert torch.equal(eager.write_slot, compiled.write_slot), frame
-        torch.testing.assert_close(eager.proto, compiled.proto, rtol=0, atol=0)
+        state = eager.selection_state
+        assert torch.equal(state.slot_frame, compiled.slot_frame), frame
+        assert torch.equal(state.write_slot, compiled.write_slot), frame
+        torch.testing.assert_close(state.proto, compiled.proto, rtol=0, atol=0)
+    assert compiled is not None

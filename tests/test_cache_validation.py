@@ -127,3 +127,26 @@ def test_load_state_dict_rejects_other_config(cache):
     with pytest.raises(ValueError, match="mid_capacity"):
         other.load_state_dict(cache.state_dict())
     assert _state_equal(before, other.state_dict())
+
+
+def test_selection_state_rejects_tensors_that_do_not_fit():
+    """What the fused kernel indexes as contiguous arrays of one shape: checked when the state is built."""
+    import dataclasses
+
+    from fvkv._selection import SelectionState
+
+    state = SelectionState.empty(2, 3, 4, 8)
+    assert state.shape == (2, 3, 4, 8)
+    assert set(state.tensors()) == {"proto", "dist", "slot_frame", "slot_tier", "write_slot", "step"}
+    for name, value in (("dist", torch.zeros(2, 3, 4, 5)), ("slot_tier", torch.zeros(2, 3, 4, dtype=torch.long)),
+                        ("write_slot", torch.zeros(2, 3, 2, dtype=torch.long)[..., 0]),
+                        ("step", torch.zeros((), dtype=torch.long, device="meta"))):
+        with pytest.raises(ValueError, match=name):
+            dataclasses.replace(state, **{name: value})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.proto = torch.zeros(2, 3, 4, 8)
+    copy = state.clone()
+    copy.slot_frame.fill_(7)
+    assert int(state.slot_frame.max()) == -1  # an independent copy
+    copy.clear()
+    assert all(torch.equal(a, b) for a, b in zip(copy.tensors().values(), state.tensors().values()))

@@ -116,14 +116,19 @@ def check_meta_only(device):
 
 
 def check_rejects(device):
+    """Bad input raises naming the argument: the launcher for what would leave its tensors, ops for the rest."""
+    from functools import partial
+
+    from fvkv import ops
     from fvkv.kernels.cosine_distance import cosine_distance
 
+    via_ops = partial(ops.cosine_distance, backend="triton")  # ops validates dtypes before it dispatches
     a = torch.zeros(2, 3, 8, device=device)
-    for args, match in (((torch.zeros(3, 8, device=device),), "3 dimensions"),
-                        ((a, torch.zeros(2, 3, 4, device=device)), "b must have shape"),
-                        ((a.long(),), "dtype")):
+    for fn, args, match in ((cosine_distance, (torch.zeros(3, 8, device=device),), "3 dimensions"),
+                            (cosine_distance, (a, torch.zeros(2, 3, 4, device=device)), "b must have shape"),
+                            (via_ops, (a.long(),), "dtype")):
         try:
-            cosine_distance(*args)
+            fn(*args)
         except ValueError as err:
             assert match in str(err)
         else:

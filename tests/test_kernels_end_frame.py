@@ -78,6 +78,69 @@ def check_launches(device):
     assert len(kernels) <= 4, [e.name for e in kernels]
 
 
+def check_launcher_on_a_bare_state(device, L, B, H, N, D, M, frames, **opts):
+    """The launcher takes tensors, not a cache: a SelectionState and a K pool, stepped beside the torch path."""
+    from fvkv import FrameKVConfig
+    from fvkv._selection import SelectionState
+    from fvkv.cache import FrameSelector
+    from fvkv.kernels.end_frame import end_frame
+
+    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=M, batch_size=B,
+                        dtype=torch.float32, **opts)
+    P = cfg.num_slots
+    torch_step = FrameSelector(cfg, device, "torch")
+    states = [SelectionState.empty(L, B, P, D, device) for _ in range(2)]
+    k_pool = torch.zeros(L, B, H, P, N, D, device=device)
+    promote = torch.zeros(B, dtype=torch.bool, device=device)
+    dropped = torch.full((B,), -1, device=device)
+    gen = torch.Generator().manual_seed(1)
+    rows = torch.arange(B, device=device)
+    for t in range(frames):
+        keys = (torch.randn(L, B, 1, 1, D, generator=gen) + 0.3 * torch.randn(L, B, H, N, D, generator=gen)).to(device)
+        for l in range(L):  # the torch path's write, into the slots both states agree on
+            k_pool[l][rows, :, states[0].write_slot[l]] = keys[l]
+        torch_step(k_pool, states[0], promote, dropped)
+        end_frame(k_pool, states[1], torch_step.rule, promote, dropped)
+        for name, want in states[0].tensors().items():
+            got = states[1].tensors()[name]
+            if want.dtype == torch.float32:
+                torch.testing.assert_close(got, want, rtol=0, atol=1e-5, msg=f"frame {t}: {name}")
+            else:
+                assert torch.equal(got, want), f"frame {t}: {name} {got.tolist()} != {want.tolist()}"
+
+
+def check_launcher_rejects(device):
+    """The launcher checks what keeps it inside its tensors, and refuses a policy it has no branch for."""
+    import dataclasses
+
+    from fvkv import FrameKVConfig
+    from fvkv._selection import SelectionRule, SelectionState
+    from fvkv.kernels.end_frame import end_frame
+
+    cfg = FrameKVConfig(num_layers=2, num_heads=1, head_dim=8, tokens_per_frame=3, mid_capacity=2, batch_size=2)
+    rule = SelectionRule.for_config(cfg, 0)
+    state = SelectionState.empty(2, 2, cfg.num_slots, 8, device)
+    k_pool = torch.zeros(2, 2, 1, cfg.num_slots, 3, 8, device=device)
+    promote = torch.zeros(2, dtype=torch.bool, device=device)
+    dropped = torch.full((2,), -1, device=device)
+    cases = ((lambda: end_frame(k_pool[:, :1], state, rule, promote[:1], dropped[:1]), "state must have shape"),
+             (lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=None), promote, dropped),
+              "policy_code"),
+             (lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=99), promote, dropped),
+              "policy_code"),
+             (lambda: end_frame(k_pool, state, rule, promote.long(), dropped), "promote"),
+             (lambda: end_frame(k_pool, state, rule, promote, dropped[:1]), "dropped"),
+             (lambda: end_frame(k_pool[0], state, rule, promote, dropped), "k_pool"))
+    for fn, match in cases:
+        try:
+            fn()
+        except ValueError as err:
+            assert match in str(err), f"{err!r} does not mention {match!r}"
+        else:
+            raise AssertionError(f"expected a ValueError mentioning {match!r}")
+    assert int(state.step) == 0 and int(state.slot_frame.max()) == -1  # nothing ran
+
+
 POLICIES = [dict(policy="kcenter"), dict(policy="kcenter", recent=2), dict(policy="fifo"),
             dict(policy="random", seed=5), dict(policy="temporal"), dict(policy="kcenter", keep_first=False),
             dict(policy="kcenter", num_anchors=2, anchor_gap=3, tau_conf=0.1, tau_novel=0.01)]
@@ -85,6 +148,12 @@ for i, opts in enumerate(POLICIES):
     name = "-".join(f"{k}={v}" for k, v in opts.items())
     CASES.add_cpu(f"parity-{name}", check_stream_parity, device="cpu", L=2, H=2, N=5, D=8, M=3, B=2,
                   frames=14 if i else 20, **opts)
+CASES.add_cpu("launcher-bare-state", check_launcher_on_a_bare_state, device="cpu", L=2, H=2, N=5, D=8, M=3, B=2,
+              frames=12, recent=1)
+CASES.add_cpu("launcher-bare-state-temporal", check_launcher_on_a_bare_state, device="cpu", L=1, H=1, N=3, D=8, M=3,
+              B=3, frames=10, policy="temporal", keep_first=False)
+CASES.add_cpu("launcher-rejects", check_launcher_rejects, device="cpu")
+CASES.add_gpu("launcher-rejects", check_launcher_rejects, device="cuda")
 CASES.add_cpu("parity-odd-shapes", check_stream_parity, device="cpu", L=3, H=1, N=37, D=48, M=4, B=1, frames=10)
 for B in (1, 4):
     for M in (12, 16, 24):

@@ -154,20 +154,27 @@ def check_meta_only(device):
 
 
 def check_rejects(device):
+    """Bad input raises naming the argument: the launcher for what would leave its tensors, ops for the rest."""
+    from functools import partial
+
+    from fvkv import ops
     from fvkv.kernels.kcenter import greedy_kcenter
 
+    via_ops = partial(ops.greedy_kcenter, backend="triton")  # ops validates dtypes before it dispatches
     dist = torch.zeros(2, 4, 4, device=device)
     start = torch.zeros(2, dtype=torch.long, device=device)
-    cases = (((torch.zeros(2, 4, 3, device=device), 2, start), ValueError, "square"),
-             ((dist, 0, start), ValueError, "k must be >= 1"),
-             ((dist, 2.0, start), TypeError, "k must be an int"),
-             ((dist, 2, start[:1]), ValueError, "start must have shape"),
-             ((dist, 2, start.float()), ValueError, "dtype"),
-             ((dist, 2, start, torch.ones(2, 3, dtype=torch.bool, device=device)), ValueError, "valid must"),
-             ((dist, 2, start, None, torch.zeros(2, 4, device=device)), ValueError, "tie_key"))
-    for args, error, match in cases:
+    cases = ((greedy_kcenter, (torch.zeros(2, 4, 3, device=device), 2, start), ValueError, "square"),
+             (greedy_kcenter, (torch.zeros(2, 1025, 1025, device=device), 2, start), ValueError, "candidates"),
+             (greedy_kcenter, (dist, 0, start), ValueError, "k must be >= 1"),
+             (greedy_kcenter, (dist, 2.0, start), TypeError, "k must be an int"),
+             (greedy_kcenter, (dist, 2, start[:1]), ValueError, "start must have shape"),
+             (via_ops, (dist, 2, start.float()), ValueError, "dtype"),
+             (greedy_kcenter, (dist, 2, start, torch.ones(2, 3, dtype=torch.bool, device=device)), ValueError,
+              "valid must"),
+             (via_ops, (dist, 2, start, None, torch.zeros(2, 4, device=device)), ValueError, "tie_key"))
+    for fn, args, error, match in cases:
         try:
-            greedy_kcenter(*args)
+            fn(*args)
         except error as err:
             assert match in str(err), f"{err!r} does not mention {match!r}"
         else:

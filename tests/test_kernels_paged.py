@@ -154,6 +154,8 @@ def check_nan_payload(device):
 
 
 def check_rejects(device):
+    """Bad input raises naming the argument: the launcher for what would leave its tensors, ops for the rest."""
+    from fvkv import ops
     from fvkv.kernels.paged import paged_gather, paged_write, write_frame
 
     pool = torch.zeros(4, 2, 3, device=device)
@@ -163,10 +165,11 @@ def check_rejects(device):
     kpool = torch.zeros(1, 2, 3, 5, 8, device=device)
     k_new = torch.zeros(1, 2, 5, 8, device=device)
     slots = torch.zeros(1, dtype=torch.long, device=device)
-    cases = ((lambda: paged_gather(pool, table.float()), "dtype"),
+    cases = ((lambda: ops.paged_gather(pool, table.float(), backend="triton"), "dtype"),
              (lambda: paged_gather(pool, table[0]), "2 dimensions"),
              (lambda: paged_gather(four_strided, table), "strided dimensions"),
-             (lambda: paged_write(pool, table, torch.zeros(1, 2, 2, 3, device=device).half()), "dtype"),
+             (lambda: ops.paged_write(pool, table, torch.zeros(1, 2, 2, 3, device=device).half(), backend="triton"),
+              "dtype"),
              (lambda: paged_write(pool, table, torch.zeros(1, 3, 2, 3, device=device)), "src must have shape"),
              (lambda: write_frame(kpool, kpool[..., :4], slots, k_new, k_new), "vpool_l must have the shape"),
              (lambda: write_frame(kpool, kpool, slots[:0], k_new, k_new), "slots_l must have shape"),

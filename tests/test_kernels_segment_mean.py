@@ -152,13 +152,18 @@ def check_meta_only(device):
 
 
 def check_rejects(device):
+    """Bad input raises naming the argument: the launcher for what would leave its tensors, ops for the rest."""
+    from functools import partial
+
+    from fvkv import ops
     from fvkv.kernels.segment_mean import segment_mean, segment_mean_slots
 
-    for bad, match in ((torch.zeros(2, 3, 4, device=device), "4 dimensions"),
-                       (torch.zeros(2, 1, 3, 4, dtype=torch.int32, device=device), "dtype"),
-                       (torch.zeros(2, 1, 3, 300, device=device), "head dim"),
-                       (torch.zeros(2, 0, 3, 4, device=device), "empty")):
-        _expect_value_error(lambda b=bad: segment_mean(b), match)
+    via_ops = partial(ops.segment_mean, backend="triton")  # ops validates dtypes before it dispatches
+    for fn, bad, match in ((segment_mean, torch.zeros(2, 3, 4, device=device), "4 dimensions"),
+                           (via_ops, torch.zeros(2, 1, 3, 4, dtype=torch.int32, device=device), "dtype"),
+                           (segment_mean, torch.zeros(2, 1, 3, 300, device=device), "head dim"),
+                           (segment_mean, torch.zeros(2, 0, 3, 4, device=device), "empty")):
+        _expect_value_error(lambda f=fn, b=bad: f(b), match)
     pool = torch.zeros(2, 1, 1, 3, 4, 8, device=device)
     _expect_value_error(lambda: segment_mean_slots(pool, torch.zeros(2, 2, dtype=torch.long, device=device)),
                         "slots must have shape")
