@@ -137,7 +137,7 @@ def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int)
 def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> dict:
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt
     from fvkv.integrations.streamvggt_step import FrameStep
-    from fvkv.integrations.streamvggt_stream import _GraphedStep
+    from fvkv.integrations.streamvggt_stream import GraphedFrameStep
 
     model = build_model(heads)
     backend = "torch" if mode in ("fvkv-torch", "fvkv-graph-torch") else "triton"
@@ -146,7 +146,7 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
     step = FrameStep(model, handle, tuple(image.shape), torch.device("cuda"), torch.bfloat16,
                      {"depth"} if heads else set())
     step.new_stream()
-    runner = _GraphedStep(step) if mode.startswith("fvkv-graph") else step
+    runner = GraphedFrameStep(step) if mode.startswith("fvkv-graph") else step
     lat, mem, gpu_ms = [], [], None
     peak_at_100 = None
     with torch.no_grad():

@@ -6,13 +6,16 @@ frame's ``I`` entries and to iterations ``0..j`` of frame ``t``. Here the entrie
 ``[T, B, H, P, I, D]`` whose slot ``s`` belongs to whatever frame occupies slot ``s`` of the followed
 global layer, so the camera head remembers exactly the frames that layer retains. A mask per iteration
 keeps the within-frame semantics: the current frame's later iterations are not visible yet.
+
+The followed cache is read through its public accessors only (``slot_occupied``, ``write_slots``: live
+device tensors), so following it costs no host sync and stays capturable in a CUDA graph.
 """
 
 from __future__ import annotations
 
 import torch
 
-from fvkv.cache import EMPTY, FrameKVCache
+from fvkv.cache import FrameKVCache
 
 
 class CameraFollowerCache:
@@ -57,9 +60,8 @@ class CameraFollowerCache:
         if iterations != self.iterations:
             raise ValueError(f"num_iterations changed from {self.iterations} to {iterations} within a stream")
         self._calls = [0] * len(self._calls)
-        occupied = (self.frames.slot_tier[self.follow_layer] != EMPTY) | \
-            (self._slot_ids == self.frames.write_slot[self.follow_layer][:, None])  # [B, P]
-        current = self._slot_ids == self.frames.write_slot[self.follow_layer][:, None]
+        occupied = self.frames.slot_occupied(self.follow_layer)  # [B, P]: retained, or this frame's slot
+        current = self._slot_ids == self.frames.write_slots(self.follow_layer)[:, None]  # [B, P]
         # visible[j, b, s, i]: slot s holds a frame, and if it is the current frame, iteration i <= j.
         later = self._iter_ids[None, :] > self._iter_ids[:, None]  # [j, i]
         visible = occupied[None, :, :, None] & ~(current[None, :, :, None] & later[:, None, None, :])
@@ -84,7 +86,7 @@ class CameraFollowerCache:
             raise RuntimeError(f"camera trunk block {block} was called more than {self.iterations} times in one "
                                "frame")
         self._calls[block] = j + 1
-        slots = self.frames.write_slot[self.follow_layer]
+        slots = self.frames.write_slots(self.follow_layer)  # [B]: where this frame is written
         self.k_pool[block, :, :, :, j][self._rows, :, slots] = key[:, :, 0]
         self.v_pool[block, :, :, :, j][self._rows, :, slots] = value[:, :, 0]
         return self._k_views[block], self._v_views[block], self._masks[j]

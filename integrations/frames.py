@@ -6,6 +6,7 @@ preprocessing: bicubic resize to width 518, centre-crop the height to 518 if it 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -125,3 +126,39 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
         if max_frames is not None and count >= max_frames:
             return
         yield frame
+
+
+def count_frames(source, *, stride: int = 1, max_frames: int | None = None) -> int | None:
+    """How many frames :func:`iter_frames` yields for ``source``, when that is known without reading it.
+
+    Known for a frame tensor, a sized iterable (list, tuple), a folder of images and one image file;
+    unknown (None) for a video and for an unsized iterable, unless ``max_frames`` bounds it (then
+    ``max_frames`` is returned: at most that many frames come).
+
+    Parameters
+    ----------
+    source, stride, max_frames
+        As for :func:`iter_frames`.
+
+    Returns
+    -------
+    int or None
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    total: int | None = None
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if path.is_dir():
+            total = sum(1 for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        elif path.suffix.lower() in IMAGE_SUFFIXES:
+            total = 1
+            stride = 1  # one image is one frame whatever the stride
+    elif isinstance(source, torch.Tensor) and source.dim() == 4:
+        total = source.shape[0]
+    elif hasattr(source, "__len__") and not isinstance(source, torch.Tensor):
+        total = len(source)
+    if total is None:
+        return max_frames
+    count = math.ceil(total / stride)
+    return count if max_frames is None else min(count, max_frames)

@@ -2,21 +2,26 @@
 
 Public names (imported as ``fvkv.integrations.streamvggt``):
 
-- :func:`apply_fvkv_to_streamvggt`, :func:`revert_fvkv`, :func:`fvkv_streamvggt` (context manager) and
-  :class:`StreamVGGTHandle` — see :mod:`fvkv.integrations.streamvggt_patch`;
+- :func:`apply_fvkv_to_streamvggt`, :func:`revert_fvkv`, :func:`fvkv_streamvggt` (context manager),
+  :func:`patched_handle` and :class:`StreamVGGTHandle` (``handle.retention``, ``handle.cache``,
+  ``handle.register_attention_hook``) — see :mod:`fvkv.integrations.streamvggt_patch`;
+- :func:`new_frame_qkv`: one frame's post-norm, post-RoPE q, k, v, as the patched attention computes them;
 - :func:`stream` and :func:`load_streamvggt` — see :mod:`fvkv.integrations.streamvggt_stream`.
 
-StreamVGGT itself (CC BY-NC-SA) is never part of fvkv; it is imported inside functions only.
+Options are a :class:`fvkv.RetentionOptions` plus keyword overrides of its fields. ``docs/streamvggt.md``
+describes the host model's cache protocol the adapter patches. StreamVGGT itself (CC BY-NC-SA) is never
+part of fvkv; it is imported inside functions only.
 """
 
 from fvkv.integrations.streamvggt_patch import (
     StreamVGGTHandle,
     apply_fvkv_to_streamvggt,
     fvkv_streamvggt,
+    new_frame_qkv,
     patched_handle,
     revert_fvkv,
 )
 from fvkv.integrations.streamvggt_stream import DEFAULT_OUTPUTS, load_streamvggt, stream
 
-__all__ = ["StreamVGGTHandle", "apply_fvkv_to_streamvggt", "fvkv_streamvggt", "patched_handle", "revert_fvkv",
-           "stream", "load_streamvggt", "DEFAULT_OUTPUTS"]
+__all__ = ["StreamVGGTHandle", "apply_fvkv_to_streamvggt", "fvkv_streamvggt", "new_frame_qkv", "patched_handle",
+           "revert_fvkv", "stream", "load_streamvggt", "DEFAULT_OUTPUTS"]

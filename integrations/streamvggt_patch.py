@@ -1,40 +1,48 @@
 """Patching an installed StreamVGGT model so its global attention and camera head use fvkv's bounded cache.
 
-``apply_fvkv_to_streamvggt(model, **cache_options)`` replaces, on the model's own module instances, the
-``forward`` of every global-attention ``attn`` and of the camera trunk's ``attn`` (and wraps the camera
-head's ``trunk_fn``). The originals stay on the classes: ``revert_fvkv(model)`` deletes the instance
-attributes and the model is bit-for-bit what it was. Code that drives the model with StreamVGGT's own
+``apply_fvkv_to_streamvggt(model, retention, **overrides)`` replaces, on the model's own module instances,
+the ``forward`` of every global-attention ``attn`` and of the camera trunk's ``attn`` (and wraps the camera
+head's ``trunk_fn``). The originals stay on the classes: ``revert_fvkv(model)`` puts back what each instance
+had and the model is bit-for-bit what it was. Code that drives the model with StreamVGGT's own
 ``past_key_values`` convention (``model.inference``, or ``model.aggregator`` / ``model.camera_head``
 called with ``use_cache=True``) keeps working and is bounded:
 
-- a cached global layer computes q/k/v of the new frame only, applies ``q_norm``/``k_norm`` and RoPE to it,
-  stores post-RoPE keys in the compute dtype through ``FrameKVCache.update`` and runs SDPA on the returned
-  view; the ``past_key_values`` entry it returns is a ``[B, H, P, N, D]`` view of the pool, so the
-  aggregator's frame count (``shape[2] + 1``) picks the right camera/register tokens and stays constant;
+- a cached global layer computes q/k/v of the new frame only (:func:`new_frame_qkv`), stores post-RoPE keys
+  in the compute dtype through ``FrameKVCache.update`` and runs SDPA on the returned view; the
+  ``past_key_values`` entry it returns is a ``[B, H, P, N, D]`` view of the pool, so the aggregator's frame
+  count (``shape[2] + 1``) picks the right camera/register tokens and stays constant;
 - ``past_key_values[i] is None`` (the first frame of a stream) resets the cache;
 - a frame is closed (``end_frame``) by ``handle.end_frame(stats)`` or, lazily, when the next frame starts;
 - the camera head's cache keeps one entry per refinement iteration of the frames the last global layer
   retains (:mod:`fvkv.integrations.camera_cache`).
 
-StreamVGGT is licensed CC BY-NC-SA: fvkv contains none of it and imports it only inside functions.
+``docs/streamvggt.md`` describes the host model's cache protocol this relies on. StreamVGGT is licensed
+CC BY-NC-SA: fvkv contains none of it and imports it only inside functions.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import types
+from collections.abc import Callable, Iterator
 
 import torch
 import torch.nn.functional as F
+from torch.utils.hooks import RemovableHandle
 
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations.camera_cache import CameraFollowerCache
+from fvkv.options import RetentionOptions, resolve_retention
 from fvkv.token_cache import TokenKVCache
 
 _MARK = "_fvkv_handle"
-# FrameKVConfig fields inferred from the model and the first frame, never passed as cache options.
+# FrameKVConfig fields inferred from the model and the first frame, never passed as options.
 _INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_size", "dtype")
+_MISSING = object()  # "the instance had no such attribute": revert deletes instead of restoring
+
+AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
 
 
 def _check_layout(model) -> None:
@@ -62,32 +70,58 @@ def _check_layout(model) -> None:
                 raise ValueError(f"not a StreamVGGT layout: {where} block attention has no '{attr}'")
 
 
+def resolve_adapter_retention(retention: RetentionOptions | None, overrides: dict) -> RetentionOptions:
+    """``retention`` with keyword ``overrides`` applied, as the StreamVGGT adapter takes them.
+
+    Package-internal (``apply_fvkv_to_streamvggt`` and ``stream`` share it): the shapes inferred from the
+    model (``num_heads``, ``dtype``, ...) raise ``ValueError`` naming them, ``mid_capacity=None`` raises with a
+    pointer to :meth:`RetentionOptions.unbounded`, unknown names raise ``TypeError``. The result may be
+    unbounded.
+    """
+    bad = sorted(set(overrides) & set(_INFERRED))
+    if bad:
+        raise ValueError(f"options {bad} are inferred from the model and the first frame; do not pass them")
+    if "mid_capacity" in overrides and overrides["mid_capacity"] is None:
+        raise ValueError("mid_capacity=None is not a capacity: for 'keep every frame' pass "
+                         "retention=RetentionOptions.unbounded() (stream() resolves it to the stream's length)")
+    return resolve_retention(retention, **overrides)
+
+
 class StreamVGGTHandle:
     """What :func:`apply_fvkv_to_streamvggt` returns: the caches and the frame protocol of a patched model.
 
     Attributes
     ----------
+    model : StreamVGGT
+        The patched model.
+    retention : RetentionOptions
+        The retention the model was patched with (bounded: a concrete capacity).
     cache : FrameKVCache or TokenKVCache or None
         The global layers' cache (allocated at the first frame, from its shapes and compute dtype;
         a TokenKVCache with ``policy="token_diversity"``, which bounds the aggregator only).
     camera : CameraFollowerCache or None
         The camera head's cache (allocated at the first camera-head call).
-    options : dict
-        The cache options given to ``apply``.
+    num_layers : int
+        Global attention layers of the aggregator.
+    frame_open : bool
+        True between a frame's first global layer and its :meth:`end_frame`.
     """
 
-    def __init__(self, model, options: dict):
+    def __init__(self, model, retention: RetentionOptions):
+        if retention.is_unbounded:
+            raise ValueError("retention must be bounded here: call retention.for_length(frames) first")
         self.model = model
-        self.options = dict(options)
-        self.cache: FrameKVCache | None = None
+        self.retention = retention
+        self.cache: FrameKVCache | TokenKVCache | None = None
         self.camera: CameraFollowerCache | None = None
         self.num_layers = len(model.aggregator.global_blocks)
         self.frame_open = False
         self._camera_iterations = 0
         self._camera_pending = False
-        self._patched: list[tuple[object, str]] = []
-        # Validate the options now (with placeholder shapes) so a typo fails at apply time.
-        FrameKVConfig(num_layers=1, num_heads=1, head_dim=1, tokens_per_frame=1, **self.options)
+        # (id(module), name) -> (module, name, what the instance had, or _MISSING), in patching order.
+        self._originals: dict[tuple[int, str], tuple[object, str, object]] = {}
+        # An OrderedDict because RemovableHandle keeps a weak reference to it (a plain dict has none).
+        self._attention_hooks: collections.OrderedDict[int, AttentionHook] = collections.OrderedDict()
 
     # -- frame protocol
     def reset(self) -> None:
@@ -104,8 +138,94 @@ class StreamVGGTHandle:
             self.cache.end_frame(stats)
             self.frame_open = False
 
+    @contextlib.contextmanager
+    def rehearsal(self, *, full: bool | None = None) -> Iterator[StreamVGGTHandle]:
+        """Frames run inside are undone on exit: the cache's state (:meth:`fvkv.FrameKVCache.rehearsal`) and
+        the handle's frame bookkeeping (the open-frame flag, the camera head's pending iteration count).
+
+        Parameters
+        ----------
+        full : bool, optional
+            Rehearse the steady phase (True) or the warm-up (False); default: the cache's current phase.
+
+        Raises
+        ------
+        RuntimeError
+            Before the first frame of a stream (no cache yet), or while a frame is open.
+        """
+        if self.cache is None:
+            raise RuntimeError("rehearsal() needs a started stream: run the first frame first")
+        if self.frame_open:
+            raise RuntimeError("rehearsal() inside an open frame: close it first (handle.end_frame)")
+        saved = (self.frame_open, self._camera_pending, self._camera_iterations)
+        try:
+            with self.cache.rehearsal(full=full):
+                yield self
+        finally:
+            self.frame_open, self._camera_pending, self._camera_iterations = saved
+
+    # -- extension points
+    def register_attention_hook(self, fn: AttentionHook) -> RemovableHandle:
+        """Call ``fn`` in every cached global layer, right after ``cache.update``, before SDPA.
+
+        Parameters
+        ----------
+        fn : callable ``fn(layer, q, k_all, v_all, mask) -> None``
+            ``layer`` (int) is the global layer index; ``q`` Tensor[B, H, N, D] the new frame's post-norm,
+            post-RoPE queries, the very tensor SDPA gets; ``k_all``, ``v_all`` Tensor[B, H, T, D] the views
+            ``cache.update`` returned (a live view of the pool: do not write, copy what you keep);
+            ``mask`` the ``cache.attn_mask()`` SDPA gets (None or bool [B, 1, 1, T], True = attend).
+            Called once per global layer per frame, in layer order, on the cached path only (not for
+            ``use_cache=False`` calls, not for the camera trunk).
+
+        Returns
+        -------
+        torch.utils.hooks.RemovableHandle
+            ``.remove()`` unregisters ``fn``.
+
+        Notes
+        -----
+        With no hook registered the patched attention does no extra work, so a frame step stays
+        capturable as a CUDA graph. A hook is Python, which a graph replay would skip: while one is
+        registered, ``stream(..., cuda_graph=True)`` runs its frames eagerly.
+        """
+        if not callable(fn):
+            raise TypeError(f"fn must be callable, got {type(fn).__name__}")
+        hook = RemovableHandle(self._attention_hooks)
+        self._attention_hooks[hook.id] = fn
+        return hook
+
+    @property
+    def has_attention_hooks(self) -> bool:
+        """Whether an attention hook is registered (:meth:`register_attention_hook`)."""
+        return bool(self._attention_hooks)
+
+    def patch_method(self, module, name: str, function) -> None:
+        """Bind ``function`` as ``module.<name>`` on this instance only; :func:`revert_fvkv` undoes it.
+
+        For package code that patches more of the model than the adapter does (the frame step's RoPE):
+        the first patch of ``(module, name)`` records what the instance had (usually nothing, the method
+        then comes from the class), and revert puts exactly that back. Patching the same pair again
+        replaces the function and keeps the first record.
+        """
+        key = (id(module), name)
+        if key not in self._originals:
+            self._originals[key] = (module, name, vars(module).get(name, _MISSING))
+        setattr(module, name, types.MethodType(function, module))
+
+    def _restore_originals(self) -> None:
+        """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
+        for module, name, original in reversed(list(self._originals.values())):
+            if original is _MISSING:
+                if name in vars(module):
+                    delattr(module, name)
+            else:
+                setattr(module, name, original)
+        self._originals.clear()
+
+    # -- called by the patched forwards of this module
     def _begin_layer(self, layer: int, x: torch.Tensor, value_dtype: torch.dtype, num_heads: int, head_dim: int,
-                     new_stream: bool) -> FrameKVCache:
+                     new_stream: bool) -> FrameKVCache | TokenKVCache:
         if layer == 0:
             B, N = x.shape[0], x.shape[1]
             if new_stream or self.cache is None:
@@ -118,8 +238,8 @@ class StreamVGGTHandle:
         return self.cache
 
     def _allocate(self, B: int, N: int, H: int, D: int, dtype: torch.dtype, device: torch.device) -> None:
-        cfg = FrameKVConfig(num_layers=self.num_layers, num_heads=H, head_dim=D, tokens_per_frame=N, batch_size=B,
-                            dtype=dtype, **self.options)
+        cfg = FrameKVConfig.from_retention(self.retention, num_layers=self.num_layers, num_heads=H, head_dim=D,
+                                           tokens_per_frame=N, batch_size=B, dtype=dtype)
         if self.cache is not None and self.cache.cfg == cfg and self.cache.device == torch.device(device):
             self.reset()
         else:
@@ -128,6 +248,10 @@ class StreamVGGTHandle:
             self.cache = kind(cfg, device=device)
             self.camera = None
         self.frame_open = False
+
+    def _run_attention_hooks(self, layer: int, q, k_all, v_all, mask) -> None:
+        for fn in list(self._attention_hooks.values()):
+            fn(layer, q, k_all, v_all, mask)
 
     def _camera_begin(self, iterations: int) -> None:
         """The camera head starts this frame's ``iterations`` refinement steps."""
@@ -154,8 +278,32 @@ class StreamVGGTHandle:
         return self.camera
 
 
-def _new_frame_attention(attn, x: torch.Tensor, pos):
-    """q, k, v of the new frame with q_norm/k_norm and RoPE applied to it alone; k in the compute dtype."""
+def new_frame_qkv(attn, x: torch.Tensor, pos: torch.Tensor | None):
+    """q, k, v of one frame's tokens, with ``q_norm``/``k_norm`` and RoPE applied to this frame alone.
+
+    What the patched attention computes before ``cache.update``: StreamVGGT normalises and rotates the
+    whole concatenated cache at every step; positions are the same for every frame, so doing it once per
+    frame on the new tokens gives the same keys.
+
+    Parameters
+    ----------
+    attn : StreamVGGT ``Attention``
+        A block's attention module (``qkv``, ``num_heads``, ``head_dim``, ``q_norm``, ``k_norm``, optional
+        ``rope``).
+    x : Tensor[B, N, C]
+        The frame's tokens as the attention module receives them (after the block's ``norm1``).
+    pos : LongTensor[B, N, 2] or None
+        The tokens' (y, x) positions; None (or a module without ``rope``) skips RoPE.
+
+    Returns
+    -------
+    q : Tensor[B, H, N, D]
+        Post-norm, post-RoPE queries (the dtype ``q_norm`` returns: fp32 under bf16 autocast).
+    k : Tensor[B, H, N, D]
+        Post-norm, post-RoPE keys in ``v``'s dtype.
+    v : Tensor[B, H, N, D]
+        Values, in the compute dtype.
+    """
     B, N, _ = x.shape
     q, k, v = attn.qkv(x).reshape(B, N, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
     q, k = attn.q_norm(q), attn.k_norm(k)
@@ -180,10 +328,13 @@ def _global_forward(handle: StreamVGGTHandle, layer: int):
             return type(self).forward(self, x, pos=pos, attn_mask=attn_mask, past_key_values=past_key_values,
                                       use_cache=use_cache)
         B, N, _ = x.shape
-        q, k, v = _new_frame_attention(self, x, pos)
+        q, k, v = new_frame_qkv(self, x, pos)
         cache = handle._begin_layer(layer, x, v.dtype, self.num_heads, self.head_dim, past_key_values is None)
         k_all, v_all = cache.update(k, v, layer)
-        out = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=cache.attn_mask())
+        mask = cache.attn_mask()
+        if handle.has_attention_hooks:  # a Python check only: nothing is recorded when no hook is registered
+            handle._run_attention_hooks(layer, q, k_all, v_all, mask)
+        out = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
         P = cache.cfg.num_slots
         view = (k_all.view(B, self.num_heads, P, N, self.head_dim), v_all.view(B, self.num_heads, P, N, self.head_dim))
         return _finish(self, out, B, N), view
@@ -199,7 +350,7 @@ def _camera_forward(handle: StreamVGGTHandle, block: int):
         B, N, _ = x.shape
         if N != 1:
             raise ValueError(f"the cached camera head expects one pose token per frame, got {N}")
-        q, k, v = _new_frame_attention(self, x, pos)
+        q, k, v = new_frame_qkv(self, x, pos)
         k_all, v_all, mask = handle._camera_for(self, v.dtype).update(block, k, v)
         out = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
         H, D = self.num_heads, self.head_dim
@@ -220,44 +371,50 @@ def _trunk_fn(handle: StreamVGGTHandle, head):
     return trunk_fn
 
 
-def _set(handle: StreamVGGTHandle, module, name: str, function) -> None:
-    setattr(module, name, types.MethodType(function, module))
-    handle._patched.append((module, name))
-
-
-def apply_fvkv_to_streamvggt(model, **cache_options) -> StreamVGGTHandle:
+def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, **overrides) -> StreamVGGTHandle:
     """Patch ``model`` (a StreamVGGT) in place to use a bounded frame-level cache.
 
     Parameters
     ----------
     model : StreamVGGT
         Anything laid out like StreamVGGT: ``aggregator.global_blocks[i].attn`` and ``camera_head.trunk``.
-    **cache_options
-        :class:`fvkv.FrameKVConfig` fields other than the shapes, batch size and dtype (inferred from the
-        model and the first frame): ``mid_capacity``, ``num_anchors``, ``policy``, ``recent``, ``backend``, ...
+    retention : RetentionOptions, optional
+        Budget and policy (default ``RetentionOptions()``: M = 16, k-center). It must be bounded: the pool
+        is allocated at the first frame, before the stream's length is known, so
+        ``RetentionOptions.unbounded()`` raises ``ValueError`` here; pass ``retention.for_length(n)`` for
+        a stream of ``n`` frames, or hand the unbounded options to :func:`stream`, which resolves them
+        from the frames' length.
+    **overrides
+        :class:`fvkv.RetentionOptions` fields applied on top of ``retention`` (``mid_capacity=16,
+        num_anchors=4``, ``policy``, ``recent``, ``backend``, ...). The shapes, batch size and dtype are
+        inferred from the model and the first frame: passing them raises ``ValueError``; an unknown name
+        raises ``TypeError``.
 
     Returns
     -------
     StreamVGGTHandle
-        ``handle.cache`` is the global layers' cache once the first frame has run. Applying again with the
-        same options returns the same handle; other options raise (revert first).
+        ``handle.cache`` is the global layers' cache once the first frame has run. Applying again with equal
+        options (compared as ``RetentionOptions``) returns the same handle; other options raise ``ValueError``
+        (revert first).
     """
+    options = resolve_adapter_retention(retention, overrides)
+    if options.is_unbounded:
+        raise ValueError("retention is unbounded, but the adapter allocates its pool at the first frame, before "
+                         "the stream's length is known: pass retention.for_length(n) for a stream of n frames, "
+                         "or call stream(model, frames, retention=...) with frames whose length is known")
     existing = getattr(model, _MARK, None)
     if existing is not None:
-        if existing.options != cache_options:
-            raise ValueError(f"model is already patched with {existing.options}; call revert_fvkv(model) before "
-                             f"patching it with {cache_options}")
+        if existing.retention != options:
+            raise ValueError(f"model is already patched with {existing.retention}; call revert_fvkv(model) "
+                             f"before patching it with {options}")
         return existing
-    bad = sorted(set(cache_options) & set(_INFERRED))
-    if bad:
-        raise ValueError(f"cache options {bad} are inferred from the model and the first frame; do not pass them")
     _check_layout(model)
-    handle = StreamVGGTHandle(model, cache_options)
+    handle = StreamVGGTHandle(model, options)
     for layer, block in enumerate(model.aggregator.global_blocks):
-        _set(handle, block.attn, "forward", _global_forward(handle, layer))
+        handle.patch_method(block.attn, "forward", _global_forward(handle, layer))
     for idx, block in enumerate(model.camera_head.trunk):
-        _set(handle, block.attn, "forward", _camera_forward(handle, idx))
-    _set(handle, model.camera_head, "trunk_fn", _trunk_fn(handle, model.camera_head))
+        handle.patch_method(block.attn, "forward", _camera_forward(handle, idx))
+    handle.patch_method(model.camera_head, "trunk_fn", _trunk_fn(handle, model.camera_head))
     setattr(model, _MARK, handle)
     return handle
 
@@ -267,17 +424,17 @@ def revert_fvkv(model) -> None:
     handle = getattr(model, _MARK, None)
     if handle is None:
         return
-    for module, name in reversed(handle._patched):
-        if name in vars(module):
-            delattr(module, name)
-    handle._patched.clear()
+    handle._restore_originals()
     delattr(model, _MARK)
 
 
 @contextlib.contextmanager
-def fvkv_streamvggt(model, **cache_options):
-    """``with fvkv_streamvggt(model, mid_capacity=16) as handle: ...`` patches for the block, then reverts."""
-    handle = apply_fvkv_to_streamvggt(model, **cache_options)
+def fvkv_streamvggt(model, retention: RetentionOptions | None = None, **overrides) -> Iterator[StreamVGGTHandle]:
+    """``with fvkv_streamvggt(model, mid_capacity=16) as handle: ...`` patches for the block, then reverts.
+
+    ``retention`` and ``overrides`` as in :func:`apply_fvkv_to_streamvggt`.
+    """
+    handle = apply_fvkv_to_streamvggt(model, retention, **overrides)
     try:
         yield handle
     finally:

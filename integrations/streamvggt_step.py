@@ -12,7 +12,6 @@ heads called the usual way; ``tests/test_streamvggt_adapter.py`` checks it.
 from __future__ import annotations
 
 import contextlib
-import types
 
 import torch
 
@@ -65,8 +64,6 @@ class FrameStep:
             if not hasattr(rope, name):
                 raise ValueError(f"the model's RoPE has no {name}(): the fvkv frame step cannot run it without "
                                  "a host sync")
-        if "forward" in vars(rope):  # already patched for an earlier step of this handle
-            delattr(rope, "forward")
         static = self.pos
 
         def forward(self, tokens, positions):
@@ -80,8 +77,9 @@ class FrameStep:
             horizontal = self._apply_1d_rope(horizontal, positions[..., 1], cos, sin)
             return torch.cat((vertical, horizontal), dim=-1)
 
-        rope.forward = types.MethodType(forward, rope)
-        self.handle._patched.append((rope, "forward"))
+        # On the instance, recorded by the handle: revert_fvkv undoes it with the adapter's own patches, and a
+        # later step of the same handle replaces it.
+        self.handle.patch_method(rope, "forward", forward)
 
     def new_stream(self) -> None:
         self.handle.reset()
@@ -90,26 +88,24 @@ class FrameStep:
 
     @contextlib.contextmanager
     def rehearsal(self, *, full: bool | None = None):
-        """Steps run inside are undone on exit (see :meth:`fvkv.FrameKVCache.rehearsal`); ``full`` picks the phase.
+        """Steps run inside are undone on exit (see :meth:`StreamVGGTHandle.rehearsal`); ``full`` picks the phase.
 
-        Besides the cache's state this restores the step's and the handle's (the pasts handed from frame
-        to frame, the open-frame flags); the camera cache rebuilds its masks at every frame and writes to
-        the global cache's write slot. A stream that rehearses both phases after its first frame
+        Besides the cache's state and the handle's frame bookkeeping this restores the step's own (the
+        pasts handed from frame to frame); the camera cache rebuilds its masks at every frame and writes
+        to the global cache's write slot. A stream that rehearses both phases after its first frame
         continues exactly as one that does not.
+
+        Raises
+        ------
+        RuntimeError
+            Before the stream's first frame, or while a frame is open.
         """
-        handle = self.handle
-        if handle.cache is None:
-            raise RuntimeError("rehearsal() needs a started stream: run the first frame first")
-        if handle.frame_open:
-            raise RuntimeError("rehearsal() inside an open frame: close it first (handle.end_frame)")
-        host = (self._global_past, list(self._camera_past), handle.frame_open, handle._camera_pending,
-                handle._camera_iterations)
-        try:
-            with handle.cache.rehearsal(full=full):
+        saved = (self._global_past, list(self._camera_past))
+        with self.handle.rehearsal(full=full):
+            try:
                 yield self
-        finally:
-            (self._global_past, self._camera_past, handle.frame_open, handle._camera_pending,
-             handle._camera_iterations) = host
+            finally:
+                self._global_past, self._camera_past = saved
 
     def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
         """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""

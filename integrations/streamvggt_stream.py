@@ -7,9 +7,15 @@ from pathlib import Path
 
 import torch
 
-from fvkv.integrations.frames import iter_frames
-from fvkv.integrations.streamvggt_patch import apply_fvkv_to_streamvggt, patched_handle, revert_fvkv
+from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.streamvggt_patch import (
+    apply_fvkv_to_streamvggt,
+    patched_handle,
+    resolve_adapter_retention,
+    revert_fvkv,
+)
 from fvkv.integrations.streamvggt_step import FrameStep
+from fvkv.options import RetentionOptions
 
 DEFAULT_OUTPUTS = ("depth", "depth_conf", "world_points", "pose_enc")
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
@@ -45,8 +51,11 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
     return model.to(device).eval()
 
 
-class _GraphedStep:
+class GraphedFrameStep:
     """Replays captured :class:`FrameStep` s: one graph for the warm-up, one once the pool is full.
+
+    What ``stream(..., cuda_graph=True)`` runs; ``GraphedFrameStep(step)(image)`` is called like ``step(image)``
+    (``image`` [B, 3, H, W] on a CUDA device) and returns the same outputs.
 
     The two phases differ in shape-free ways only (warm-up attends through a mask, a full pool without
     one), so each phase is one graph. Both are made at the stream's first frame, which runs eagerly: after
@@ -56,6 +65,14 @@ class _GraphedStep:
     fill level is read from the device) runs eagerly. The graphs share one memory pool (they never run
     at the same time) and both live as long as the runner: freeing the warm-up graph would give back
     only its outputs, and destroying a graph may release the cuBLAS workspace the other one records.
+
+    While an attention hook is registered (:meth:`StreamVGGTHandle.register_attention_hook`) frames run
+    eagerly, and a stream that starts with one is not captured: a hook is Python, which a replay skips.
+
+    Parameters
+    ----------
+    step : FrameStep
+        The eager step (its handle's cache is allocated at the first frame).
     """
 
     def __init__(self, step: FrameStep):
@@ -64,7 +81,10 @@ class _GraphedStep:
         self.static_image: torch.Tensor | None = None
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        cache = self.step.handle.cache
+        handle = self.step.handle
+        if handle.has_attention_hooks:
+            return self.step(image)
+        cache = handle.cache
         if cache is None or cache.frames_seen == 0:
             out = self.step(image)
             self._capture_ahead(image)
@@ -94,15 +114,18 @@ class _GraphedStep:
                 self.graphs[phase] = (graph, self.step(self.static_image))
 
 
+
+
 def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False, progress: bool = True,
            dtype: torch.dtype | None = None, stride: int = 1, max_frames: int | None = None,
-           **cache_options) -> Iterator[dict]:
+           retention: RetentionOptions | None = None, **overrides) -> Iterator[dict]:
     """Stream frames through StreamVGGT with fvkv's bounded cache; yield one result per frame.
 
     Parameters
     ----------
     model : StreamVGGT
-        Patched here if it is not yet (``cache_options`` go to :func:`apply_fvkv_to_streamvggt`).
+        Patched here if it is not yet (with ``retention`` and ``overrides``, see
+        :func:`apply_fvkv_to_streamvggt`); if it is, the options given must equal the patch's (or be absent).
     frames : Tensor[T, 3, H, W] | iterable of Tensor[3, H, W] or image paths | folder | video path
         RGB in [0, 1]; files are resized as StreamVGGT expects (width 518, height a multiple of 14).
     outputs : tuple of str
@@ -113,7 +136,7 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
     cuda_graph : bool
         Capture the frame step as CUDA graphs (one for the warm-up, one once the pool is full) and replay
         them; both are captured during the first frame, which runs eagerly, so every later frame is a
-        replay, except the warm-up with anchors, which runs eagerly (see :class:`_GraphedStep`). Replayed
+        replay, except the warm-up with anchors, which runs eagerly (see :class:`GraphedFrameStep`). Replayed
         frames are not checked for NaN or inf (a check reads a value back); the first frame is.
     progress : bool
         Show a tqdm progress bar.
@@ -121,6 +144,14 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
         Autocast dtype of the aggregator (default: bf16 on CUDA, none on the CPU).
     stride, max_frames : int
         Frame sub-sampling (stride first, then the cap).
+    retention : RetentionOptions, optional
+        Budget and policy (default ``RetentionOptions()``). ``RetentionOptions.unbounded()`` keeps every
+        frame: it is resolved here with :meth:`RetentionOptions.for_length` to the number of frames the
+        stream yields (:func:`fvkv.integrations.frames.count_frames`: known for tensors, lists, folders
+        and images; for a video or an unsized iterable ``max_frames`` is used as the bound) and raises
+        ``ValueError`` when that number is unknown.
+    **overrides
+        :class:`fvkv.RetentionOptions` fields on top of ``retention`` (``mid_capacity=16, num_anchors=4``, ...).
 
     Yields
     ------
@@ -137,8 +168,15 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
         raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
     handle = patched_handle(model)
     patched_here = handle is None
-    if handle is None or cache_options:
-        handle = apply_fvkv_to_streamvggt(model, **cache_options)
+    if handle is None or retention is not None or overrides:
+        options = resolve_adapter_retention(retention, overrides)
+        if options.is_unbounded:
+            length = count_frames(frames, stride=stride, max_frames=max_frames)
+            if length is None:
+                raise ValueError("retention is unbounded but the length of frames is unknown (a video or an "
+                                 "iterator): pass max_frames, or retention.for_length(n)")
+            options = options.for_length(max(length, 1))
+        handle = apply_fvkv_to_streamvggt(model, options)
     try:
         yield from _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames)
     finally:
@@ -154,7 +192,7 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
     amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
     heads = set()
-    if {"depth", "depth_conf"} & set(outputs) or handle.options.get("num_anchors", 0):
+    if {"depth", "depth_conf"} & set(outputs) or handle.retention.num_anchors:
         heads.add("depth")  # the anchor tier needs depth confidence
     if {"world_points", "world_points_conf"} & set(outputs):
         heads.add("points")
@@ -166,7 +204,7 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
             if step is None:
                 step = FrameStep(model, handle, tuple(image.shape), device, amp_dtype, heads)
                 step.new_stream()
-                runner = _GraphedStep(step) if cuda_graph else step
+                runner = GraphedFrameStep(step) if cuda_graph else step
             elif tuple(image.shape[2:]) != step.image_hw:
                 raise ValueError(f"frame {i} has shape {list(image.shape[1:])}, the stream started with "
                                  f"{[3, *step.image_hw]}: every frame of a stream must have one size")

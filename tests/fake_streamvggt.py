@@ -1,6 +1,6 @@
 """A small model that follows StreamVGGT's cache protocol exactly, written for fvkv's tests.
 
-It is written from the protocol described in ``shared/PEERS.md`` (it contains none of StreamVGGT's
+It is written from the protocol described in ``docs/streamvggt.md`` (it contains none of StreamVGGT's
 code): the attention of a cached block concatenates RAW keys and values as ``[B, H, F, N, D]`` on dim 2,
 flattens them, then applies ``k_norm`` and 2-D RoPE (positions repeated per frame) to the whole cache;
 the aggregator alternates frame and global blocks and derives the frame count from

@@ -10,9 +10,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from fvkv import RetentionOptions
+from fvkv.integrations.frames import count_frames
 from fvkv.integrations.streamvggt import (
     apply_fvkv_to_streamvggt,
     fvkv_streamvggt,
+    new_frame_qkv,
     patched_handle,
     revert_fvkv,
     stream,
@@ -264,6 +267,26 @@ def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors)
     revert_fvkv(model)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device (CPU sibling: "
+                    "test_attention_hook_sees_what_sdpa_gets_once_per_global_layer_per_frame)")
+def test_cuda_graph_stream_with_an_attention_hook_runs_eagerly_and_calls_it():
+    model, frames = _model().cuda(), _frames(8).cuda()
+    L = len(model.aggregator.global_blocks)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=4)
+    eager = _stream_with_ids(model, handle, frames)
+    layers = []
+    hook = handle.register_attention_hook(lambda layer, *_: layers.append(layer))
+    hooked = _stream_with_ids(model, handle, frames, cuda_graph=True)
+    hook.remove()
+    assert layers == list(range(L)) * 8  # every frame's every global layer: no replay skipped the hook
+    graphed = _stream_with_ids(model, handle, frames, cuda_graph=True)  # no hook: captured and replayed again
+    for t, (a, b, c) in enumerate(zip(eager, hooked, graphed, strict=True)):
+        assert torch.equal(a["ids"], b["ids"]) and torch.equal(a["ids"], c["ids"]), f"frame {t}"
+        torch.testing.assert_close(b["pose_enc"], a["pose_enc"], rtol=1e-4, atol=1e-5, msg=f"frame {t}")
+        torch.testing.assert_close(c["pose_enc"], a["pose_enc"], rtol=1e-4, atol=1e-5, msg=f"frame {t}")
+    revert_fvkv(model)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (CPU sibling: "
                     "test_frame_step_reads_the_normalisation_constants_once)")
 def test_cuda_graph_stream_of_a_model_built_on_the_gpu():
@@ -355,3 +378,173 @@ def test_rehearsal_needs_a_started_stream_and_a_closed_frame():
 def test_cuda_graph_needs_a_cuda_device():
     with pytest.raises(ValueError, match="CUDA device"):
         next(stream(_model(), _frames(2), cuda_graph=True, progress=False, outputs=("pose_enc",)))
+
+
+# ------------------------------------------------------------------------------------------ typed options
+def test_retention_options_and_keyword_overrides_are_one_choice():
+    model = _model()
+    handle = apply_fvkv_to_streamvggt(model, RetentionOptions(mid_capacity=2, num_anchors=1))
+    assert handle.retention == RetentionOptions(mid_capacity=2, num_anchors=1)
+    # the same choice spelled as keyword overrides (the old calls) is the same patch
+    assert apply_fvkv_to_streamvggt(model, mid_capacity=2, num_anchors=1) is handle
+    assert apply_fvkv_to_streamvggt(model, RetentionOptions(mid_capacity=5), mid_capacity=2, num_anchors=1) is handle
+    with pytest.raises(ValueError, match="already patched"):
+        apply_fvkv_to_streamvggt(model, RetentionOptions(mid_capacity=2))
+    _inference(model, _frames(6))
+    handle.end_frame()
+    assert handle.cache.cfg.retention == handle.retention and handle.cache.cfg.num_slots == 1 + 1 + 2 + 1
+    revert_fvkv(model)
+    assert apply_fvkv_to_streamvggt(model).retention == RetentionOptions()  # defaults: M = 16
+    revert_fvkv(model)
+
+
+def test_unbounded_and_unknown_options_raise_clearly():
+    model = _model()
+    with pytest.raises(ValueError, match="for_length"):
+        apply_fvkv_to_streamvggt(model, RetentionOptions.unbounded())
+    with pytest.raises(ValueError, match="unbounded"):
+        apply_fvkv_to_streamvggt(model, mid_capacity=None)
+    with pytest.raises(TypeError, match="mid_capacty"):
+        apply_fvkv_to_streamvggt(model, mid_capacty=4)
+    with pytest.raises(TypeError, match="retention"):
+        apply_fvkv_to_streamvggt(model, {"mid_capacity": 4})
+    with pytest.raises(ValueError, match="dtype"):
+        apply_fvkv_to_streamvggt(model, RetentionOptions(), dtype=torch.float32)
+    assert patched_handle(model) is None
+    # a stream whose length is unknown cannot resolve "keep everything"
+    with pytest.raises(ValueError, match="length"):
+        next(stream(model, iter(_frames(3)), retention=RetentionOptions.unbounded(), progress=False,
+                    outputs=("pose_enc",)))
+    assert patched_handle(model) is None
+
+
+def test_unbounded_stream_keeps_every_frame_and_equals_unpatched_inference():
+    model, frames = _model(), _frames(7)
+    ref = _inference(model, frames)
+    capacities = []
+    got = []
+    for out in stream(model, frames, retention=RetentionOptions.unbounded(), progress=False,
+                      outputs=("pose_enc", "depth")):
+        capacities.append(patched_handle(model).retention.mid_capacity)
+        got.append(out)
+    assert capacities == [7] * 7 and patched_handle(model) is None
+    for a, b in zip(ref, got, strict=True):
+        torch.testing.assert_close(b["pose_enc"], a["camera_pose"], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(b["depth"], a["depth"][..., 0], rtol=1e-5, atol=1e-5)
+    # an iterator of unknown length is bounded by max_frames; stride and max_frames count as iter_frames does
+    lengths = []
+    for _ in stream(model, iter(frames), retention=RetentionOptions.unbounded(), max_frames=3, progress=False,
+                    outputs=("pose_enc",)):
+        lengths.append(patched_handle(model).retention.mid_capacity)
+    assert lengths == [3, 3, 3]
+
+
+def test_count_frames_matches_iter_frames(tmp_path):
+    from PIL import Image
+
+    from fvkv.integrations.frames import iter_frames
+
+    for i in range(5):
+        Image.fromarray(np.zeros((28, 42, 3), dtype=np.uint8)).save(tmp_path / f"{i}.png")
+    (tmp_path / "notes.txt").write_text("not a frame")
+    sources = [_frames(7), list(_frames(7)), tmp_path, tmp_path / "0.png"]
+    for source in sources:
+        for stride, max_frames in ((1, None), (2, None), (3, 2), (1, 100)):
+            expected = sum(1 for _ in iter_frames(source, stride=stride, max_frames=max_frames))
+            assert count_frames(source, stride=stride, max_frames=max_frames) == expected, (source, stride)
+    assert count_frames(iter(_frames(3))) is None and count_frames(iter(_frames(3)), max_frames=2) == 2
+    assert count_frames(tmp_path / "clip.mp4") is None
+
+
+# --------------------------------------------------------------------------------------- attention hook
+def test_attention_hook_sees_what_sdpa_gets_once_per_global_layer_per_frame(monkeypatch):
+    import types
+
+    import fvkv.integrations.streamvggt_patch as patch
+
+    sdpa_calls = []
+
+    def recording_sdpa(q, k, v, attn_mask=None):
+        sdpa_calls.append((q, k, v, attn_mask))
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+
+    monkeypatch.setattr(patch, "F", types.SimpleNamespace(scaled_dot_product_attention=recording_sdpa))
+    model, frames = _model(), _frames(6)
+    L = len(model.aggregator.global_blocks)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    seen, other = [], []
+    hook = handle.register_attention_hook(lambda *args: seen.append(args))
+    second = handle.register_attention_hook(lambda layer, *_: other.append(layer))
+    assert handle.has_attention_hooks
+    for run in ("inference", "stream"):  # StreamVGGT's own loop, then the adapter's frame step
+        seen.clear(), sdpa_calls.clear()
+        if run == "inference":
+            _inference(model, frames)
+            handle.end_frame()
+        else:
+            list(stream(model, frames, progress=False, outputs=("pose_enc",)))
+        assert [args[0] for args in seen] == list(range(L)) * len(frames), run
+        cache = handle.cache
+        P, N = cache.cfg.num_slots, cache.cfg.tokens_per_frame
+        for layer, q, k_all, v_all, mask in seen:
+            # the very tensors SDPA got (the global layer's call, not a copy)
+            assert any(q is a and k_all is b and v_all is c and mask is d for a, b, c, d in sdpa_calls)
+            assert q.shape == (1, cache.cfg.num_heads, N, cache.cfg.head_dim)
+            # k_all / v_all are the pool views of that layer
+            assert k_all.shape == (1, cache.cfg.num_heads, P * N, cache.cfg.head_dim)
+            assert k_all.data_ptr() == cache.k_pool[layer].data_ptr()
+            assert v_all.data_ptr() == cache.v_pool[layer].data_ptr()
+        masks = [args[4] for args in seen]
+        assert masks[0] is not None and masks[-1] is None  # warm-up masks the empty slots; a full pool does not
+    # the q the hook sees is the new frame's post-norm, post-RoPE query: the test's own computation, and
+    # new_frame_qkv's (the public function diagnostics use outside the hook)
+    inputs = {}
+
+    def keep_inputs(module, args, kwargs):
+        inputs["x"], inputs["pos"] = args[0], kwargs["pos"]
+
+    layer0 = model.aggregator.global_blocks[0].attn
+    pre = layer0.register_forward_pre_hook(keep_inputs, with_kwargs=True)
+    seen.clear()
+    _inference(model, frames[:1])
+    pre.remove()
+    q_test, k_test, v_test = _independent_qkv(layer0, inputs["x"], inputs["pos"])
+    q, k, v = new_frame_qkv(layer0, inputs["x"], inputs["pos"])
+    for got, want in ((seen[0][1], q_test), (q, q_test), (k, k_test), (v, v_test)):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    hook.remove()
+    other.clear(), seen.clear()
+    _inference(model, frames[:2])
+    assert seen == [] and other == list(range(L)) * 2  # remove() stops that hook only
+    second.remove()
+    assert not handle.has_attention_hooks
+    handle.end_frame()
+    revert_fvkv(model)
+
+
+def test_attention_hook_must_be_callable_and_dies_with_the_handle():
+    model = _model()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    with pytest.raises(TypeError, match="fn"):
+        handle.register_attention_hook("not a function")
+    calls = []
+    handle.register_attention_hook(lambda *args: calls.append(args[0]))
+    revert_fvkv(model)
+    _inference(model, _frames(2))  # the reverted model runs StreamVGGT's own attention: no hook call
+    assert calls == []
+
+
+def test_revert_undoes_the_frame_steps_rope_patch_and_restores_instance_attributes():
+    model = _model()
+    rope = model.aggregator.rope
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    list(stream(model, _frames(3), progress=False, outputs=("pose_enc",)))
+    list(stream(model, _frames(3), progress=False, outputs=("pose_enc",)))  # a second step re-patches it
+    assert "forward" in vars(rope)
+    marker = object()
+    head = model.camera_head
+    head.custom = marker
+    handle.patch_method(head, "custom", lambda self: None)
+    assert head.custom is not marker
+    revert_fvkv(model)
+    assert "forward" not in vars(rope) and head.custom is marker
