@@ -37,19 +37,124 @@ def plot_demo(path: Path, rows: list[dict], timeline: list[list[int]], policy: s
     plt.close(fig)
 
 
+_STYLES = ("-", "--", "-.", ":")
+
+
+def _rolling_mean(values: list, width: int) -> list:
+    """Centred moving average over ``width`` points (shorter at the ends), NaN-free input assumed."""
+    half = width // 2
+    out = []
+    for i in range(len(values)):
+        window = values[max(0, i - half): i + half + 1]
+        out.append(sum(window) / len(window))
+    return out
+
+
 def plot_policy_series(path: Path, series: dict[str, tuple[list, list]], title: str, ylabel: str,
-                       dashed: dict[str, tuple[list, list]] | None = None, dashed_label: str = "") -> None:
-    """One line per policy over stream frames (``series[policy] = (frames, values)``); optional dashed
-    companions in the same colour (e.g. each policy's bound), labelled ``"<policy> <dashed_label>"``."""
+                       dashed: dict[str, tuple[list, list]] | None = None, dashed_label: str = "",
+                       reference: str | None = None, smooth: int = 15) -> None:
+    """One line per policy over stream frames (``series[policy] = (frames, values)``).
+
+    Optional companions (``dashed``, drawn dotted) in the same colour (e.g. each policy's bound), labelled
+    ``"<policy> <dashed_label>"``. With ``reference`` (one of the policies), a second panel shows every other
+    policy's difference to it, frame by frame (thin) and as a ``smooth``-frame moving average (bold), on an
+    axis of its own: lines that lie on top of each other in the first panel separate there.
+    """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
+    if reference is not None and reference not in series:
+        raise ValueError(f"reference {reference!r} is not among the plotted policies {list(series)}")
+    rows = 2 if reference is not None and len(series) > 1 else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(9, 4 if rows == 1 else 7), constrained_layout=True, squeeze=False,
+                             sharex=True, gridspec_kw={"height_ratios": [3, 2][:rows]})
+    ax = axes[0, 0]
     for i, (policy, (xs, ys)) in enumerate(series.items()):
         color = f"C{i}"
-        ax.plot(xs, ys, lw=1.3, color=color, label=policy)
+        # With companions the policies are solid and their companions dotted; without, the styles alternate
+        # so that lines lying on top of each other stay distinguishable.
+        ax.plot(xs, ys, lw=1.3, color=color, ls="-" if dashed else _STYLES[i % len(_STYLES)], label=policy)
         if dashed and policy in dashed:
-            ax.plot(*dashed[policy], lw=1, ls="--", color=color, label=f"{policy} {dashed_label}".strip())
-    ax.set(title=title, xlabel="stream frame", ylabel=ylabel)
-    ax.legend()
+            ax.plot(*dashed[policy], lw=1.2, ls=":", color=color, label=f"{policy} {dashed_label}".strip())
+    ax.set(title=title, xlabel="" if rows > 1 else "stream frame", ylabel=ylabel)
+    ax.legend(fontsize="small", ncol=2 if dashed else 1)
+    if rows > 1:
+        diff_ax = axes[1, 0]
+        ref_x, ref_y = series[reference]
+        ref = dict(zip(ref_x, ref_y))
+        diff_ax.axhline(0.0, color="k", lw=1, label=f"{reference} (reference)")
+        for i, (policy, (xs, ys)) in enumerate(series.items()):
+            if policy == reference:
+                continue
+            pairs = [(x, y - ref[x]) for x, y in zip(xs, ys) if x in ref and y == y and ref[x] == ref[x]]
+            if not pairs:
+                continue
+            dx, dy = zip(*pairs)
+            diff_ax.plot(dx, dy, lw=0.6, color=f"C{i}", alpha=0.35)
+            diff_ax.plot(dx, _rolling_mean(list(dy), smooth), lw=1.8, color=f"C{i}",
+                         label=f"{policy} - {reference} ({smooth}-frame mean)")
+        diff_ax.set(xlabel="stream frame", ylabel=f"difference to {reference}",
+                    title=f"difference to {reference}, frame by frame (thin) and smoothed (bold)")
+        diff_ax.legend(fontsize="small")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_drift(path: Path, panels: list[tuple], *, styles: dict[str, tuple[str, str]] | None = None,
+               log: bool = True, floor: float = 0.0, suptitle: str = "") -> None:
+    """Drift curves over stream frames: one panel per measure, one line per policy variant.
+
+    Parameters
+    ----------
+    path : Path
+    panels : list of (title, ylabel, series) or (title, ylabel, series, xlabel)
+        ``series[name] = (xs, values)``; NaN values are skipped; ``xlabel`` defaults to "stream frame".
+    styles : dict name -> (colour, line style), optional
+        E.g. a policy and its ``+anchors`` variant in one colour, solid and dashed.
+    log : bool
+        Log y axis (errors of different policies span decades, so overlapping lines separate). Zeros (no
+        eviction yet) cannot be drawn on it and are left out; a panel with no positive value is linear.
+    floor : float
+        With ``log``, values below it are left out too (e.g. fp32 rounding before the first eviction).
+    suptitle : str
+        Wrapped to the figure's width.
+    """
+    import textwrap
+
+    plt = _pyplot()
+    cols = 1 if len(panels) == 1 else 2
+    rows = (len(panels) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(9 if cols == 1 else 13, 4 * rows), constrained_layout=True,
+                             squeeze=False)
+    markers = "os^vDP*Xh<>"
+    for k, (title, ylabel, series, *rest) in enumerate(panels):
+        ax = axes[k // cols, k % cols]
+        positive = False
+        for i, (name, (xs, ys)) in enumerate(series.items()):
+            color, ls = (styles or {}).get(name, (f"C{i}", _STYLES[i % len(_STYLES)]))
+            keep = [(x, y) for x, y in zip(xs, ys) if y == y and (not log or (y > 0 and y >= floor))]
+            if not keep:
+                if any(y == y for y in ys):  # listed, so that a missing line reads as "zero", not "absent"
+                    below = f"< {floor:g}" if log and floor > 0 else "0"
+                    ax.plot([], [], lw=1.4, color=color, ls=ls, label=f"{name} ({below} at every frame)")
+                continue
+            positive = True
+            px, py = zip(*keep)
+            every = max(1, len(px) // 12)
+            ax.plot(px, py, lw=1.4, color=color, ls=ls, marker=markers[i % len(markers)], markersize=4,
+                    markevery=every, label=name)
+        if log and positive:
+            ax.set_yscale("log")
+        ax.set(title=title, xlabel=rest[0] if rest else "stream frame", ylabel=ylabel)
+        ax.grid(True, which="major", alpha=0.3)
+        if positive:
+            ax.legend(fontsize="small")
+        else:
+            below = f"below {floor:g}" if log and floor > 0 else "zero"
+            ax.text(0.5, 0.5, f"{below} at every frame (nothing evicted)", ha="center", va="center",
+                    transform=ax.transAxes)
+    for k in range(len(panels), rows * cols):
+        axes[k // cols, k % cols].axis("off")
+    if suptitle:
+        fig.suptitle(textwrap.fill(suptitle, 100 if cols == 1 else 150), fontsize="medium")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -1,4 +1,4 @@
-"""fvkv.diagnostics against hand-computed values, brute-force definitions, the paper's bound and the two-group model."""
+"""fvkv.diagnostics against hand-computed values, the paper's formulas written out, its bound, the two-group model."""
 
 from __future__ import annotations
 
@@ -38,18 +38,130 @@ def _clustered_keys(gen, n_frames, per_frame, d, spread):
 
 
 # ---------------------------------------------------------------------------------------------- contrast
-def test_directional_contrast_hand_values():
-    # R = {2 e0, e0}: one direction after normalisation, A_R = 1. N = {e0, e1}: mean (1/2, 1/2), A_N = 1/2.
-    keys = torch.stack([2 * E[0], E[0], E[0], E[1]])
+def _paper_terms(keys, local, frames):
+    """The paper's A_R, A_N and bound written out key by key (fp64, no shared code with fvkv)."""
+    k = keys.double()
+    r = [i for i in range(k.shape[0]) if bool(local[i])]
+    n = [j for j in range(k.shape[0]) if not bool(local[j])]
+    m_r = sum(k[i] / k[i].norm() for i in r) / len(r)
+    mu_r = m_r / m_r.norm()
+    cos = [float(k[i] @ mu_r / k[i].norm()) for i in range(k.shape[0])]
+    a_r = sum(cos[i] for i in r) / len(r)
+    a_n = sum(cos[j] for j in n) / len(n)
+    weighted = 0.0
+    for t in sorted({int(frames[i]) for i in r}):
+        s_t = [k[i] / k[i].norm() for i in r if int(frames[i]) == t]
+        mean_t = sum(s_t) / len(s_t)
+        sigma2 = sum(float((u - mean_t).pow(2).sum()) for u in s_t) / len(s_t)
+        weighted += len(s_t) / len(r) * sigma2
+    return a_r, a_n, 1.0 - 0.5 * weighted - a_n
+
+
+def test_directional_contrast_hand_values_where_the_paper_and_the_squared_energies_disagree():
+    # Each case: (keys, local, frames, Delta_k by the paper, bound by the paper). The earlier statistic,
+    # |mean_R u|^2 - |mean_N u|^2 (each set against its own mean), is given in the comment: it differs.
+    r2, r3 = math.sqrt(2.0), math.sqrt(3.0)
+    cases = [
+        # R = {e0, e1}: mu_R = (e0 + e1)/sqrt2, A_R = 1/sqrt2; N = {e0}: A_N = cos(e0, mu_R) = 1/sqrt2.
+        # Delta = 0 (squared energies: 1/2 - 1 = -1/2). Frames {0}, {1}: sigma_t = 0, bound = 1 - 1/sqrt2.
+        (torch.stack([E[0], E[1], E[0]]), [True, True, False], [0, 1, 2], 0.0, 1 - 1 / r2),
+        # R = {2 e0, e0} is one direction: A_R = 1. N = {-e0, e1}: A_N = (-1 + 0)/2 = -1/2, negative.
+        # Delta = 3/2 (squared energies: 1 - 1/2 = 1/2). One frame of R, no spread: bound = 1 + 1/2.
+        (torch.stack([2 * E[0], E[0], -E[0], E[1]]), [True, True, False, False], [0, 0, 1, 1], 1.5, 1.5),
+        # R = {e0, e1, e2} (one frame): A_R = |(1,1,1)/3| = 1/sqrt3; N = {e3}: A_N = 0. Delta = 1/sqrt3
+        # (squared energies: 1/3 - 1 = -2/3). sigma^2 = 1 - 1/3: bound = 1 - 1/3 - 0 = 2/3.
+        (torch.stack([E[0], E[1], E[2], E[3]]), [True, True, True, False], [0, 0, 0, 1], 1 / r3, 2 / 3),
+        # R = {e0, e1} in one frame, N = {e0 + e1, e2}: A_R = 1/sqrt2, A_N = (1 + 0)/2 = 1/2.
+        # Delta = 1/sqrt2 - 1/2 (squared energies: 1/2 - |(e0 + e1)/(2 sqrt2) + e2/2|^2 = 1/2 - 1/2 = 0).
+        # sigma^2 = 1/2: bound = 1 - 1/4 - 1/2 = 1/4.
+        (torch.stack([E[0], E[1], E[0] + E[1], E[2]]), [True, True, False, False], [0, 0, 1, 1], 1 / r2 - 0.5, 0.25),
+    ]
+    for keys, local, frames, delta, bound in cases:
+        local, frames = torch.tensor(local), torch.tensor(frames)
+        assert directional_contrast(keys, local) == pytest.approx(delta, abs=1e-12)
+        assert contrast_bound(keys, local, frames) == pytest.approx(bound, abs=1e-12)
+        assert delta <= bound + 1e-12
+        a_r, a_n, _ = _paper_terms(keys, local, frames)
+        assert a_r - a_n == pytest.approx(delta, abs=1e-12)  # the hand values are the paper's
+
+
+def test_a_n_is_measured_against_the_recent_direction_and_can_be_negative():
+    keys = torch.stack([E[0], E[0], -E[0], -E[0]])
     local = torch.tensor([True, True, False, False])
-    assert directional_contrast(keys, local) == pytest.approx(0.5, abs=1e-12)
-    # R = {e0, -e0} cancels (A_R = 0); N = {3 e2, e2} is one direction (A_N = 1): Delta = -1.
-    keys = torch.stack([E[0], -E[0], 3 * E[2], E[2]])
-    assert directional_contrast(keys, local) == pytest.approx(-1.0, abs=1e-12)
-    # Three orthogonal keys in R: A_R = |(e0 + e1 + e2) / 3|^2 = 1/3; N = {e3}: A_N = 1.
+    a_r, a_n, spread = contrast_terms(keys, local, torch.tensor([0, 0, 1, 1]))
+    assert (float(a_r), float(a_n), float(spread)) == pytest.approx((1.0, -1.0, 0.0), abs=1e-12)
+    assert directional_contrast(keys, local) == pytest.approx(2.0, abs=1e-12)  # N opposes R: the maximum
+    assert contrast_bound(keys, local, torch.tensor([0, 0, 1, 1])) == pytest.approx(2.0, abs=1e-12)  # tight
+
+
+def test_a_r_identity_one_minus_half_the_mean_squared_distance_to_mu_r():
+    gen = torch.Generator().manual_seed(11)
+    for _ in range(50):
+        n, d = int(torch.randint(3, 40, (1,), generator=gen)), int(torch.randint(2, 12, (1,), generator=gen))
+        keys = torch.randn(n, d, generator=gen, dtype=torch.float64) + torch.randn(d, generator=gen,
+                                                                                  dtype=torch.float64)
+        local = torch.rand(n, generator=gen) < 0.5
+        local[0], local[1] = True, False
+        a_r, _, _ = contrast_terms(keys, local, torch.zeros(n, dtype=torch.long))
+        u = _unit(keys)[local]
+        mu_r = _unit(u.mean(0))
+        assert float(a_r) == pytest.approx(1 - float((u - mu_r).pow(2).sum(-1).mean()) / 2, abs=1e-12)
+        assert float(a_r) == pytest.approx(float(u.mean(0).norm()), abs=1e-12)  # = |mean_R u| for unit keys
+
+
+def test_directional_contrast_and_bound_equal_the_direct_formula_on_random_sets():
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(40):
+        n = int(torch.randint(2, 30, (1,), generator=gen))
+        keys = torch.randn(n, 5, generator=gen) * torch.rand(n, 1, generator=gen).add(0.05) * 4  # norms vary
+        keys = keys + torch.randn(5, generator=gen) * float(torch.rand(1, generator=gen)) * 2     # a common pull
+        local = torch.rand(n, generator=gen) < 0.4
+        local[0], local[1] = True, False
+        frames = torch.randint(0, 4, (n,), generator=gen)
+        a_r, a_n, bound = _paper_terms(keys, local, frames)
+        assert directional_contrast(keys, local) == pytest.approx(a_r - a_n, abs=1e-6)     # fp32 input
+        assert contrast_bound(keys, local, frames) == pytest.approx(bound, abs=1e-6)
+        assert directional_contrast(keys.double(), local) == pytest.approx(a_r - a_n, abs=1e-12)
+        assert contrast_bound(keys.double(), local, frames) == pytest.approx(bound, abs=1e-12)
+
+
+def test_paper_bound_holds_on_random_partitions():
+    slack_seen = []
+    for seed in range(400):
+        gen = torch.Generator().manual_seed(1000 + seed)
+        n_frames = int(torch.randint(2, 8, (1,), generator=gen))
+        keys, frames = _clustered_keys(gen, n_frames, int(torch.randint(1, 12, (1,), generator=gen)),
+                                       int(torch.randint(2, 10, (1,), generator=gen)), spread=float(seed % 5) * 0.4)
+        if seed % 2:  # a random partition of the keys, not only a window of frames
+            local = torch.rand(keys.shape[0], generator=gen) < float(torch.rand(1, generator=gen))
+            local[0], local[-1] = True, False
+        else:
+            local = local_mask(frames, n_frames - 1, int(torch.randint(1, n_frames, (1,), generator=gen)))
+        delta = directional_contrast(keys, local)
+        bound = contrast_bound(keys, local, frames)
+        assert delta <= bound + 1e-9
+        # The intermediate steps of the proof: A_R <= sum_t w_t |mu_t| <= 1 - (1/2) sum_t w_t sigma_t^2.
+        a_r, a_n, spread = contrast_terms(keys, local, torch.unique(frames, return_inverse=True)[1])
+        u, fr = _unit(keys)[local], frames[local]
+        w_mu = sum(float((fr == t).sum()) / fr.numel() * float(u[fr == t].mean(0).norm()) for t in fr.unique())
+        assert float(a_r) <= w_mu + 1e-12 <= 1 - 0.5 * float(spread) + 2e-12
+        assert bound == pytest.approx(1 - 0.5 * float(spread) - float(a_n), abs=1e-12)
+        slack_seen.append(bound - delta)
+    assert min(slack_seen) < 0.02  # exercised close to equality (tight, well-clustered frames), not only far
+
+
+def test_bound_is_an_equality_when_r_is_one_direction():
+    # R = {e0, 3 e0} over two frames: A_R = 1 and every sigma_t = 0, so Delta = 1 - A_N = the bound.
+    keys = torch.stack([E[0], 3 * E[0], E[0] + E[1], E[2]])
+    frames = torch.tensor([0, 1, 2, 3])
+    local = frames < 2
+    assert directional_contrast(keys, local) == pytest.approx(contrast_bound(keys, local, frames), abs=1e-12)
+    # ... and is strict once R spreads: {e0, e1} as one frame has A_R = 1/sqrt2 < 1 - (1/2)(1/2).
     keys = torch.stack([E[0], E[1], E[2], E[3]])
-    local = torch.tensor([True, True, True, False])
-    assert directional_contrast(keys, local) == pytest.approx(1 / 3 - 1, abs=1e-12)
+    frames = torch.tensor([0, 0, 1, 1])
+    local = frames < 1
+    assert directional_contrast(keys, local) == pytest.approx(1 / math.sqrt(2), abs=1e-12)
+    assert contrast_bound(keys, local, frames) == pytest.approx(0.75, abs=1e-12)
 
 
 def test_mean_direction_energy_is_mean_pairwise_cosine():
@@ -59,56 +171,6 @@ def test_mean_direction_energy_is_mean_pairwise_cosine():
         u = _unit(keys)
         pairwise = float((u @ u.T).mean())  # every ordered pair, self-pairs included
         assert mean_direction_energy(keys) == pytest.approx(pairwise, abs=1e-12)
-
-
-def test_directional_contrast_matches_brute_force_on_random_sets():
-    gen = torch.Generator().manual_seed(2)
-    for _ in range(30):
-        keys = torch.randn(25, 5, generator=gen) * torch.rand(25, 1, generator=gen) * 4  # norms vary
-        local = torch.rand(25, generator=gen) < 0.4
-        local[0], local[1] = True, False
-        u = _unit(keys.double())
-        expected = float((u[local] @ u[local].T).mean() - (u[~local] @ u[~local].T).mean())
-        assert directional_contrast(keys, local) == pytest.approx(expected, abs=1e-5)
-
-
-def test_paper_bound_holds_on_random_sets():
-    gen = torch.Generator().manual_seed(3)
-    checked = 0
-    slack_seen = []
-    for trial in range(300):
-        n_frames = int(torch.randint(2, 8, (1,), generator=gen))
-        keys, frames = _clustered_keys(gen, n_frames, int(torch.randint(1, 12, (1,), generator=gen)),
-                                       int(torch.randint(2, 10, (1,), generator=gen)), spread=float(trial % 5) * 0.4)
-        window = int(torch.randint(1, n_frames, (1,), generator=gen))
-        local = local_mask(frames, n_frames - 1, window)
-        delta = directional_contrast(keys, local)
-        bound = contrast_bound(keys, local, frames)
-        assert delta <= bound + 1e-9
-        # The tight form A_R <= 1 - sum_t w_t sigma_t^2, from the same per-frame dispersions.
-        sigma = dispersion(keys[local], frames[local])
-        w = torch.bincount(frames[local], minlength=sigma.numel()).double() / int(local.sum())
-        weighted = float(torch.nansum(w * sigma))
-        a_r = mean_direction_energy(keys[local])
-        a_n = mean_direction_energy(keys[~local])
-        assert a_r <= 1 - weighted + 1e-9
-        assert bound == pytest.approx(1 - 0.5 * weighted - a_n, abs=1e-9)
-        slack_seen.append(bound - delta)
-        checked += 1
-    assert checked == 300
-    assert min(slack_seen) < 0.05  # the bound is exercised close to equality, not only far from it
-
-
-def test_bound_is_tight_without_the_half_when_frame_means_agree():
-    # Two frames of R with the same mean (1/2, 1/2): A_R = 1/2 = 1 - sum_t w_t sigma_t^2 exactly.
-    keys = torch.stack([E[0], E[1], E[1], E[0], E[2], E[3]])
-    frames = torch.tensor([0, 0, 1, 1, 2, 2])
-    local = frames < 2
-    a_r, a_n, spread = contrast_terms(keys, local, frames)
-    assert float(a_r) == pytest.approx(0.5, abs=1e-12)
-    assert float(spread) == pytest.approx(0.5, abs=1e-12)
-    assert float(a_n) == pytest.approx(0.5, abs=1e-12)
-    assert contrast_bound(keys, local, frames) == pytest.approx(1 - 0.25 - 0.5, abs=1e-12)
 
 
 def test_contrast_terms_batched_equals_per_head_calls():

@@ -15,8 +15,15 @@ import torch
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import build_parser, main
 from fvkv.config import FrameKVConfig
-from fvkv.diagnose import CSV_FIELDS, PolicyProbe, diagnose_simulated, diagnose_streamvggt, slot_frames
-from fvkv.diagnostics import directional_contrast, local_mask
+from fvkv.diagnostics import (
+    CSV_FIELDS,
+    PolicyProbe,
+    attended_frames,
+    diagnose_simulated,
+    diagnose_streamvggt,
+    directional_contrast,
+    local_mask,
+)
 from fvkv.synthetic import SyntheticStream, SyntheticStreamSpec
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
@@ -43,6 +50,12 @@ def test_diagnose_writes_every_file_and_they_parse(diagnose_out):
     out = diagnose_out
     for name in ("delta_k.png", "s_eff.png", "memory.png", *(f"retention_{p}.png" for p in POLICIES)):
         assert (out / name).read_bytes()[:8] == PNG, name
+
+    def png_height(name):
+        return int.from_bytes((out / name).read_bytes()[20:24], "big")  # IHDR: width, height
+
+    # s_eff has a second panel, each policy's difference to FIFO (equal budgets draw one line above it).
+    assert png_height("s_eff.png") > 1.5 * png_height("delta_k.png")
     rows = _rows(out)
     assert list(rows[0]) == list(CSV_FIELDS)
     assert len(rows) == FRAMES * len(POLICIES) * LAYERS
@@ -53,7 +66,8 @@ def test_diagnose_writes_every_file_and_they_parse(diagnose_out):
         assert 1.0 <= values["s_eff"] <= values["attended_tokens"] + 1e-6
         if not math.isnan(values["delta_k"]):
             assert values["delta_k"] <= values["bound"] + 1e-6
-            assert -1.0 <= values["delta_k"] <= 1.0
+            assert -1.0 <= values["delta_k"] <= 2.0   # A_R in [0, 1], A_N in [-1, 1]
+            assert values["delta_k"] == pytest.approx(values["a_r"] - values["a_n"], abs=2e-6)
         assert 0.0 <= values["covering_radius"] <= 2.0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["policies"]) == set(POLICIES) and summary["frames"] == FRAMES
@@ -91,7 +105,7 @@ def test_token_diversity_never_drops_the_first_frame():
 
 
 def test_probe_measurements_equal_the_public_functions():
-    """slot_frames + the batched core reproduce directional_contrast on the cache's own keys, per head."""
+    """attended_frames + the batched core reproduce directional_contrast on the cache's own keys, per head."""
     spec = SyntheticStreamSpec(frames=12, num_layers=1, num_heads=3, tokens_per_frame=4, head_dim=8, num_places=3)
     cfg = FrameKVConfig(num_layers=1, num_heads=3, head_dim=8, tokens_per_frame=4, mid_capacity=3,
                         dtype=torch.float32)
@@ -103,7 +117,7 @@ def test_probe_measurements_equal_the_public_functions():
         for t, keys, values, _ in SyntheticStream(spec):
             probe.begin_frame(t)
             k_all, _ = cache.update(keys[0], values[0], 0)
-            frames = slot_frames(cache, 0, t)[0, 0]
+            frames = attended_frames(cache, 0, t)[0, 0]
             assert int((frames == t).sum()) == 4  # the new frame's tokens are located
             if cache.attn_mask() is not None:
                 assert torch.equal(frames >= 0, cache.attn_mask()[0, 0, 0])
@@ -128,16 +142,30 @@ def test_diagnose_help_documents_every_option():
         assert action.help, f"--{action.dest} has no help text"
 
 
+def _usage_error(capsys, argv, match):
+    """``fvkv diagnose argv`` fails with one line on stderr naming ``match``, exit status 2, no traceback."""
+    with pytest.raises(SystemExit) as info:
+        main(["diagnose", *argv])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("fvkv diagnose: "), err
+    assert match in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("argv, match", [
     (["--window", "0"], "--window"),
     (["--policies", "fifo", "fifo"], "twice"),
     (["--input", "x"], "--input needs --checkpoint"),
     (["--probe-layers", "5"], "probe_layers"),
     (["--heatmap-layer", "1", "--probe-layers", "0"], "heatmap_layer"),
+    (["--mid-capacity", "x"], "--mid-capacity"),
+    (["--policies", "lru"], "--policies"),
+    (["--noise", "-1"], "--noise"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
+    (["--device", "tpu"], "--device"),
 ])
-def test_diagnose_rejects_bad_options(tmp_path, argv, match):
-    with pytest.raises(SystemExit, match=match):
-        main(["diagnose", *SMALL, "--out", str(tmp_path / "o"), *argv])
+def test_diagnose_rejects_bad_options_in_one_line_with_status_2(tmp_path, capsys, argv, match):
+    _usage_error(capsys, [*SMALL, "--out", str(tmp_path / "o"), *argv], match)
 
 
 @pytest.fixture
@@ -145,18 +173,30 @@ def folder(tmp_path):
     return write_image_folder(tmp_path / "frames", 4)
 
 
-def test_diagnose_names_what_is_missing_for_streamvggt(tmp_path, folder, monkeypatch):
-    with pytest.raises(SystemExit, match="needs --input"):
-        main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")])
-    with pytest.raises(SystemExit, match="checkpoint not found"):
-        main(["diagnose", "--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder),
-              "--out", str(tmp_path / "o")])
+def test_diagnose_names_what_is_missing_for_streamvggt(tmp_path, folder, monkeypatch, capsys):
+    _usage_error(capsys, ["--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")], "needs --input")
+    _usage_error(capsys, ["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder),
+                          "--out", str(tmp_path / "o")], "checkpoint not found")
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"x")
     monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
-    with pytest.raises(SystemExit, match="StreamVGGT is not installed"):
-        main(["diagnose", "--checkpoint", str(ckpt), "--input", str(folder), "--out", str(tmp_path / "o"),
-              "--device", "cpu"])
+    _usage_error(capsys, ["--checkpoint", str(ckpt), "--input", str(folder), "--out", str(tmp_path / "o"),
+                          "--device", "cpu"], "StreamVGGT is not installed")
+
+
+def test_diagnose_a_stream_too_short_for_the_summary_window_says_so(tmp_path, capsys):
+    """3 frames with w = 4: every key is recent, so Delta_k is undefined: n/a and one line why, never nan."""
+    out = tmp_path / "short"
+    assert main(["diagnose", *SMALL, "--frames", "3", "--out", str(out), "--no-plot"]) == 0
+    text = capsys.readouterr().out
+    assert "nan" not in text.lower()
+    assert "the stream ends before the caches fill" in text
+    assert "n/a, they need keys older than the window (w=4), which a stream of 3 frames does not have" in text
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert summary["caches_filled"] is False and summary["steady_state_from_frame"] == 0
+    for m in summary["policies"].values():
+        assert m["delta_k"] is None and m["bound"] is None and m["a_n"] is None
+        assert m["s_eff"] > 1 and m["a_r"] is not None  # what exists is summarised
 
 
 def test_diagnose_on_streamvggt_layout_runs_every_policy(tmp_path, folder, monkeypatch):

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from fvkv.eval.depth import average_depth_metrics, depth_metrics, fit_scale, fit_scale_shift
+from tests._optional import require
 
 
 def gt_depth(seed: int = 0, shape=(3, 12, 16)) -> np.ndarray:
@@ -72,7 +73,7 @@ def test_scale_and_shift_alignment():
 
 
 def test_prediction_of_another_size_is_resized_to_the_gt():
-    pytest.importorskip("cv2", reason="opencv (the fvkv[eval] extra) is not installed")
+    require("cv2", what="opencv (cv2)")
     gt = np.full((2, 8, 10), 4.0)
     pred = np.full((2, 4, 5), 1.0)            # bicubic resize of a constant stays constant
     out = depth_metrics(pred, gt)

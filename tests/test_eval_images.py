@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("cv2", reason="opencv (the fvkv[eval] extra) is not installed")
+from tests._optional import require
+
+require("cv2", what="opencv (cv2)")
 
 from fvkv.eval.images import (  # noqa: E402
     crop_resize_recon,

@@ -17,6 +17,7 @@ from fvkv.eval.pose import (
     rpe,
     umeyama,
 )
+from tests._optional import require
 
 
 def rodrigues(axis, angle) -> np.ndarray:
@@ -218,7 +219,7 @@ def test_dataset_pose_score_is_the_plain_mean():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_ate_rpe_equal_evo_on_random_trajectories(seed):
-    pytest.importorskip("evo", reason="evo (PyPI 'evo') is not installed: no cross-check of ATE/RPE")
+    require("evo", "dev", what="evo (the ATE/RPE cross-check)")
     from evo.core import metrics
     from evo.core.trajectory import PosePath3D
 

@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-cv2 = pytest.importorskip("cv2", reason="opencv (the fvkv[eval] extra) is not installed")
+from tests._optional import require
+
+cv2 = require("cv2", what="opencv (cv2)")
 
 from fvkv.eval import bonn, nrgbd, sevenscenes, tum  # noqa: E402
 from fvkv.eval.datasets import load_dataset, resolve_roots  # noqa: E402
@@ -176,22 +178,25 @@ def test_associate_is_one_to_one_and_nearest_first():
 
 def test_7scenes_reads_test_split_poses_and_both_depth_sources(tmp_path):
     poses = write_7scenes(tmp_path, frames=7)
-    seqs = sevenscenes.list_sequences(tmp_path)          # stride 2 by default
+    seqs = sevenscenes.list_sequences(tmp_path, scenes=["chess"])          # stride 2 by default
     assert [s.name for s in seqs] == ["chess/seq-02", "chess/seq-05"]
     seq = seqs[0]
     assert [p.name for p in seq.image_paths] == [f"frame-{i:06d}.color.png" for i in (0, 2, 4, 6)]
     assert [p.name for p in seq.depth_paths][0] == "frame-000000.depth.proj.png"
     np.testing.assert_allclose(seq.c2w, poses["seq-02"][[0, 2, 4, 6]])
     np.testing.assert_allclose(seq.intrinsics, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])
-    raw = sevenscenes.list_sequences(tmp_path, depth_source="raw", stride=1, max_frames=2)[0]
+    raw = sevenscenes.list_sequences(tmp_path, scenes=["chess"], depth_source="raw", stride=1, max_frames=2)[0]
     assert [p.name for p in raw.depth_paths] == ["frame-000000.depth.png", "frame-000001.depth.png"]
+    # Raw depth is in the depth camera: the sequence carries what registers it to the RGB camera.
+    np.testing.assert_allclose(raw.depth_intrinsics[:2], [[585, 0, 319.5], [0, 585, 239.5]])
+    assert raw.depth_to_rgb.shape == (4, 4) and seq.depth_to_rgb is None
 
 
 def test_7scenes_depth_decoding_drops_65535(tmp_path):
     from fvkv.eval.images import read_depth_png
 
     write_7scenes(tmp_path, seqs=(1,), frames=2)
-    seq = sevenscenes.list_sequences(tmp_path, stride=1)[0]
+    seq = sevenscenes.list_sequences(tmp_path, scenes=["chess"], stride=1)[0]
     d = read_depth_png(seq.depth_paths[1], seq.depth_scale, min_depth=seq.depth_min, max_depth=seq.depth_max,
                        invalid_raw=seq.invalid_raw)
     assert d[0, 0] == 0.0                    # 65535 = no measurement
@@ -217,13 +222,13 @@ def test_7scenes_names_the_missing_file(tmp_path):
 
 def test_nrgbd_converts_opengl_poses_and_drops_nan_poses(tmp_path):
     c2w = write_nrgbd(tmp_path, frames=7, invalid=(2,))
-    seq = nrgbd.list_sequences(tmp_path, stride=1)[0]
+    seq = nrgbd.list_sequences(tmp_path, scenes=["kitchen"], stride=1)[0]
     assert seq.name == "kitchen"
     assert seq.frame_ids == ["0", "1", "3", "4", "5", "6"]
     assert [p.name for p in seq.image_paths][:3] == ["img0.png", "img1.png", "img3.png"]
     np.testing.assert_allclose(seq.c2w, c2w[[0, 1, 3, 4, 5, 6]], atol=1e-12)
     np.testing.assert_allclose(seq.intrinsics[0, 0], 554.2562584220408)
-    strided = nrgbd.list_sequences(tmp_path)[0]              # stride 2 over the valid frames
+    strided = nrgbd.list_sequences(tmp_path, scenes=["kitchen"])[0]      # stride 2 over the valid frames
     assert strided.frame_ids == ["0", "3", "5"]
 
 
@@ -231,14 +236,14 @@ def test_nrgbd_errors_name_the_file(tmp_path):
     write_nrgbd(tmp_path, frames=3, invalid=())
     (tmp_path / "kitchen" / "depth" / "depth1.png").unlink()
     with pytest.raises(FileNotFoundError, match=r"depth1\.png"):
-        nrgbd.list_sequences(tmp_path, stride=1)
+        nrgbd.list_sequences(tmp_path, scenes=["kitchen"], stride=1)
     (tmp_path / "kitchen" / "poses.txt").write_text("1 0 0 0\n0 1 0 0\n")
     with pytest.raises(ValueError, match="4 lines per frame"):
-        nrgbd.list_sequences(tmp_path)
+        nrgbd.list_sequences(tmp_path, scenes=["kitchen"])
     with pytest.raises(FileNotFoundError, match=r"poses\.txt"):
         nrgbd.list_sequences(tmp_path, scenes=["staircase"])
     (tmp_path / "empty").mkdir()
-    with pytest.raises(FileNotFoundError, match=r"NRGBD scenes at .*<scene>/poses\.txt .*none found"):
+    with pytest.raises(FileNotFoundError, match=r"(?s)NRGBD under .*: 9 missing \(0 scenes found\).*whiteroom/poses"):
         nrgbd.list_sequences(tmp_path / "empty")
 
 

@@ -16,8 +16,9 @@ from fvkv.eval.recon import (
     long3d_metrics,
     recon_metrics,
 )
+from tests._optional import require
 
-pytest.importorskip("open3d", reason="open3d (the fvkv[eval] extra) is not installed")
+require("open3d")
 
 
 def grid(nx: int, ny: int, nz: int = 1, spacing: float = 1.0) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 import math
 import os
 import socket
@@ -14,8 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("open3d", reason="open3d (the fvkv[eval] extra) is not installed")
-pytest.importorskip("cv2", reason="opencv (the fvkv[eval] extra) is not installed")
+from tests._optional import require
+
+require("open3d")
+require("cv2", what="opencv (cv2)")
 
 from fvkv.eval.datasets import load_dataset  # noqa: E402
 from fvkv.eval.runner import evaluate_sequence, run_evaluation  # noqa: E402
@@ -102,8 +105,8 @@ def recon_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("recon")
     write_7scenes(root / "7scenes", seqs=(1,), frames=3, hw=(480, 640))
     write_nrgbd(root / "neural_rgbd", frames=4, hw=(480, 640), invalid=(1,), seed=1)
-    datasets = {"7scenes": load_dataset("7scenes", root / "7scenes", stride=1),
-                "nrgbd": load_dataset("nrgbd", root / "neural_rgbd", stride=1)}
+    datasets = {"7scenes": load_dataset("7scenes", root / "7scenes", sequences=["chess"], stride=1),
+                "nrgbd": load_dataset("nrgbd", root / "neural_rgbd", sequences=["kitchen"], stride=1)}
     return root, datasets
 
 
@@ -128,6 +131,11 @@ def test_recon_runner_with_ground_truth_predictor_scores_zero(recon_data, tmp_pa
     assert "7-Scenes Acc↓" in md and "NRGBD NC↑" in md and "FrameVGGT paper (M=16)" in md
     assert "0.033" in md and "0.663" in md                   # the paper's M=16 numbers, beside ours
     assert "median z + sigma scale" in md and "central 224x224 crop" in md
+    # Where the public codes differ, the results say which one this run follows.
+    assert "frames with a nan pose dropped before the stride (StreamVGGT/CUT3R keep every frame" in md
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert any("depth.proj.png" in n for n in config["protocol_notes"]["7scenes"])
+    assert config["complete"] is True and config["missing"] == []
     rows = read_csv(tmp_path / "sequences.csv")
     assert [r["dataset"] for r in rows] == ["7scenes", "nrgbd"] and float(rows[0]["acc"]) < 1e-6
     log = read_csv(tmp_path / "log.csv")
@@ -390,7 +398,7 @@ def test_cli_requires_a_model_and_names_missing_data(tmp_path):
     stand_in = ["--predictor", "tests.test_eval_runner:red_depth_predictor"]
     with pytest.raises(SystemExit, match="rgbd_dataset_freiburg3_sitting_static"):
         main(["eval", "pose", "--data", str(tmp_path), *stand_in])
-    with pytest.raises(SystemExit, match=r"7scenes.*neural_rgbd"):
+    with pytest.raises(SystemExit, match=r"(?s)7scenes.*neural_rgbd"):
         main(["eval", "recon", "--data", str(tmp_path), *stand_in])
     with pytest.raises(SystemExit, match=r"data directory .*absent"):
         main(["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in])
@@ -420,6 +428,7 @@ def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
     (["--cuda-graph"], "fvkv M=16", {"mid_capacity": 16, "cuda_graph": True}),
 ])
 def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path, monkeypatch, extra, label, cache):
+    from fvkv import RetentionOptions
     from fvkv.cli import main
 
     root, truth, datasets = tum_data
@@ -430,7 +439,11 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
                "--device", "cpu", "--out", str(tmp_path), "--no-progress", *extra])
     assert rc == 0
     assert calls[0] == ("load", "w.pt", "cpu")
-    assert calls[1] == ("stream", "model", ("pose_enc",), False, cache)
+    # The retention options reach stream() as one RetentionOptions (resolved for the sequence), the rest as
+    # stream keywords.
+    stream_options = {k: v for k, v in cache.items() if k == "cuda_graph"}
+    retention = RetentionOptions(**{k: v for k, v in cache.items() if k != "cuda_graph"})
+    assert calls[1] == ("stream", "model", ("pose_enc",), False, {"retention": retention, **stream_options})
     md = (tmp_path / "summary.md").read_text()
     assert label in md
     if "--unbounded" in extra:
@@ -457,7 +470,7 @@ def test_missing_extras_name_the_eval_extra(monkeypatch):
 def test_importing_the_cli_module_stays_light():
     import subprocess
 
-    code = ("import sys, fvkv.eval.cli; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
+    code = ("import sys, fvkv.cli.eval; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
             " assert not heavy, heavy")
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -11,7 +11,7 @@ import torch
 
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
-from fvkv.integrations.stream_cli import rotmat_to_quat_xyzw
+from fvkv.eval.pose import rotmat_to_quat_xyzw
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 

@@ -1,8 +1,12 @@
 """Which datasets each task evaluates, where they sit under ``--data ROOT``, and their protocol defaults.
 
 ``ROOT`` holds one folder per dataset (``ROOT/7scenes``, ``ROOT/neural_rgbd``, ``ROOT/bonn``,
-``ROOT/tum``; a few common spellings are accepted); when one dataset is requested, ``ROOT`` may also be
-that dataset's own folder.
+``ROOT/tum``; a few common spellings are accepted, see :data:`DATASETS`); when one dataset is requested,
+``ROOT`` may also be that dataset's own folder.
+
+Partial downloads: :func:`resolve_roots` and :func:`load_dataset` take ``missing``, a list that collects
+every dataset, scene or sequence of the protocol that is not on disk (:class:`~fvkv.eval.sequence.Missing`)
+so that a run can evaluate what is there and say what is not; without it they raise, listing them all.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import importlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from fvkv.eval.sequence import Sequence
+from fvkv.eval.sequence import Missing, Sequence
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,12 @@ def find_root(root, name: str, *, allow_self: bool) -> Path | None:
     return root if allow_self and root.is_dir() else None
 
 
-def resolve_roots(root, task: str, datasets=None) -> dict[str, Path]:
+def folder_candidates(root, name: str) -> list[Path]:
+    """The folders under ``root`` that may hold dataset ``name``, in search order."""
+    return [Path(root) / folder for folder in DATASETS[name].folders]
+
+
+def resolve_roots(root, task: str, datasets=None, *, missing: list | None = None) -> dict[str, Path]:
     """Map each dataset of ``task`` to its folder under ``root``.
 
     Parameters
@@ -60,7 +69,11 @@ def resolve_roots(root, task: str, datasets=None) -> dict[str, Path]:
     root : path given as ``--data``
     task : {"recon", "depth", "pose"}
     datasets : iterable of str, optional
-        Restrict to these; default: every dataset of the task that is present (at least one must be).
+        Restrict to these (each must be present); default: every dataset of the task that is present (at
+        least one must be).
+    missing : list, optional
+        With the default ``datasets``, each absent dataset is appended as a
+        :class:`~fvkv.eval.sequence.Missing` (name ``"*"``) naming the folders looked for.
 
     Raises
     ------
@@ -78,17 +91,24 @@ def resolve_roots(root, task: str, datasets=None) -> dict[str, Path]:
         raise FileNotFoundError(f"expected the data directory {root} (not found)")
     single = len(wanted) == 1
     found = {name: find_root(root, name, allow_self=single) for name in wanted}
-    missing = [name for name, path in found.items() if path is None]
-    if datasets is None and len(missing) < len(wanted):
+    absent = [name for name, path in found.items() if path is None]
+
+    def looked(name: str) -> str:
+        return "expected a folder " + " or ".join(map(str, folder_candidates(root, name))) + " (not found)"
+
+    if datasets is None and len(absent) < len(wanted):
+        if missing is not None:
+            missing.extend(Missing(name, "*", looked(name)) for name in absent)
         return {name: path for name, path in found.items() if path is not None}
-    if missing:
-        looked = "; ".join(f"{name}: " + " or ".join(str(root / f) for f in DATASETS[name].folders) for name in missing)
-        raise FileNotFoundError(f"expected dataset folders under {root}: {looked}")
+    if absent:
+        lines = "\n".join(f"  {name}: {looked(name)}" for name in absent)
+        what = f"no dataset of task {task!r} found" if len(absent) == len(wanted) else "missing dataset folders"
+        raise FileNotFoundError(f"{what} under {root}:\n{lines}")
     return found
 
 
 def load_dataset(name: str, root, *, sequences=None, start: int | None = None, stride: int | None = None,
-                 max_frames: int | None = None, **reader_options) -> list[Sequence]:
+                 max_frames: int | None = None, missing: list | None = None, **reader_options) -> list[Sequence]:
     """Read the sequences of dataset ``name`` with the protocol's frame selection unless overridden.
 
     Parameters
@@ -96,11 +116,16 @@ def load_dataset(name: str, root, *, sequences=None, start: int | None = None, s
     name : a key of :data:`DATASETS`
     root : the dataset's folder
     sequences : iterable of str, optional
-        Sequence names (``chess/seq-03``) or scene names (``chess``) to keep; default: all.
+        Sequence names (``chess/seq-03``) or scene names (``chess``) to keep; default: all of the protocol.
     start, stride, max_frames : int, optional
         Override the protocol defaults (``all[start::stride][:max_frames]``).
+    missing : list, optional
+        Partial downloads: ``None`` raises one FileNotFoundError listing every missing sequence; a list
+        collects them (:class:`~fvkv.eval.sequence.Missing`) and the sequences present are returned
+        (possibly none).
     **reader_options
-        Passed to the reader (``depth_source`` for 7-Scenes, ``pairing`` for Bonn, ``max_diff`` for TUM).
+        Passed to the reader (``depth_source`` for 7-Scenes, ``nan_poses`` for NRGBD, ``pairing`` for Bonn,
+        ``max_diff`` for TUM).
     """
     if name not in DATASETS:
         raise ValueError(f"dataset must be one of {', '.join(DATASETS)}; got {name!r}")
@@ -114,12 +139,21 @@ def load_dataset(name: str, root, *, sequences=None, start: int | None = None, s
         wanted = list(sequences)
         # Read only the scenes asked for, then keep the exact sequences.
         kwargs[info.select_kw] = list(dict.fromkeys(s.split("/")[0] for s in wanted))
-        seqs = reader.list_sequences(root, **kwargs)
-        seqs = [s for s in seqs if s.name in wanted or s.name.split("/")[0] in wanted]
-        if not seqs:
+        local: list[Missing] = []
+        seqs = reader.list_sequences(root, missing=local, **kwargs)
+        keep = [s for s in seqs if s.name in wanted or s.name.split("/")[0] in wanted]
+        gone = [m for m in local if m.name in wanted or m.name.split("/")[0] in wanted]
+        if gone and missing is None:
+            lines = "\n".join(f"  {m.name}: {m.reason}" for m in gone)
+            raise FileNotFoundError(f"{info.title} under {root}: {len(gone)} of the sequences asked for missing:\n"
+                                    f"{lines}")
+        if missing is not None:
+            missing.extend(gone)
+        if not keep and not gone:
             raise ValueError(f"no {info.title} sequence matches {wanted}")
+        seqs = keep
     else:
-        seqs = reader.list_sequences(root, **kwargs)
+        seqs = reader.list_sequences(root, missing=missing, **kwargs)
     for seq in seqs:
         seq.selection = (kwargs["start"], kwargs["stride"], kwargs["max_frames"])
     return seqs

@@ -73,6 +73,57 @@ def read_depth_png(path, scale: float, *, min_depth: float = 0.0, max_depth: flo
     return depth
 
 
+def register_depth(depth, K_depth, K_rgb, depth_to_rgb, hw: tuple[int, int] | None = None) -> np.ndarray:
+    """Re-project a depth map from a depth camera into the RGB camera (the nearest point wins each pixel).
+
+    Every valid pixel ``(u, v)`` (finite, > 0) of ``depth`` is back-projected with ``K_depth``, moved by the
+    4x4 ``depth_to_rgb`` (depth-camera to RGB-camera coordinates), projected with ``K_rgb`` and written at the
+    nearest RGB pixel (rounded half to even), keeping the smallest depth where several points land (a
+    z-buffer). Pixels no point reaches are 0. This is how SimpleRecon's ``data_scripts/7scenes_preprocessing.py``
+    makes 7-Scenes' ``depth.proj.png`` from the raw Kinect depth, without its millimetre truncation.
+
+    Parameters
+    ----------
+    depth : array [h, w]
+        Metric depth of the depth camera; 0 (or non-finite) where invalid.
+    K_depth, K_rgb : array [3, 3]
+        Intrinsics, pixel centres at integer coordinates (see the module docstring).
+    depth_to_rgb : array [4, 4]
+    hw : (height, width) of the RGB image, optional
+        Default: the depth map's size.
+
+    Returns
+    -------
+    np.ndarray [height, width] float32
+        Depth along the RGB camera's axis.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"depth must have shape [h, w], got {list(d.shape)}")
+    kd, kr, pose = (np.asarray(m, dtype=np.float64) for m in (K_depth, K_rgb, depth_to_rgb))
+    if kd.shape != (3, 3) or kr.shape != (3, 3) or pose.shape != (4, 4):
+        raise ValueError("K_depth and K_rgb must be [3, 3] and depth_to_rgb [4, 4]")
+    height, width = d.shape if hw is None else hw
+    v, u = np.nonzero(np.isfinite(d) & (d > 0))
+    z = d[v, u]
+    cam = np.stack([(u - kd[0, 2]) * z / kd[0, 0], (v - kd[1, 2]) * z / kd[1, 1], z])
+    cam = pose[:3, :3] @ cam + pose[:3, 3:4]
+    front = cam[2] > 0
+    cam = cam[:, front]
+    col = np.rint(kr[0, 0] * cam[0] / cam[2] + kr[0, 2])
+    row = np.rint(kr[1, 1] * cam[1] / cam[2] + kr[1, 2])
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    index = (row[inside] * width + col[inside]).astype(np.int64)
+    zr = cam[2, inside]
+    out = np.zeros(height * width, dtype=np.float64)
+    if index.size:
+        order = np.lexsort((zr, index))            # by pixel, nearest first
+        index, zr = index[order], zr[order]
+        first = np.r_[True, index[1:] != index[:-1]]
+        out[index[first]] = zr[first]
+    return out.reshape(height, width).astype(np.float32)
+
+
 def to_tensor(rgb: np.ndarray):
     """``uint8 [H, W, 3]`` -> float32 torch tensor ``[3, H, W]`` in ``[0, 1]`` (what the model takes)."""
     import torch

@@ -41,6 +41,39 @@ def quat_to_rotmat(quat) -> np.ndarray:
     return rot.reshape(*q.shape[:-1], 3, 3)
 
 
+def rotmat_to_quat_xyzw(rot) -> np.ndarray:
+    """Unit quaternions of rotation matrices, scalar last, with ``w >= 0`` (the inverse of :func:`quat_to_rotmat`).
+
+    Parameters
+    ----------
+    rot : array [T, 3, 3]
+
+    Returns
+    -------
+    np.ndarray [T, 4]
+        ``(qx, qy, qz, qw)``.
+    """
+    R = array("rot", rot, shape=(None, 3, 3), finite=True)
+    q = np.empty((R.shape[0], 4))
+    for i, m in enumerate(R):
+        trace = np.trace(m)
+        if trace > 0:
+            s = 2.0 * np.sqrt(trace + 1.0)
+            q[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        else:
+            # Largest diagonal entry first: the branch whose square root stays away from zero.
+            k = int(np.argmax(np.diag(m)))
+            a, b = (k + 1) % 3, (k + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + m[k, k] - m[a, a] - m[b, b])
+            v = np.empty(3)
+            v[k] = 0.25 * s
+            v[a] = (m[a, k] + m[k, a]) / s
+            v[b] = (m[b, k] + m[k, b]) / s
+            q[i] = [*v, (m[b, a] - m[a, b]) / s]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return np.where(q[:, 3:4] < 0, -q, q)
+
+
 def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
     """Least-squares similarity transform mapping ``src`` onto ``dst`` (Umeyama, 1991).
 

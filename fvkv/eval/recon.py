@@ -7,15 +7,15 @@ The standard pipeline of one sequence (7-Scenes, NRGBD) is::
     pred, gt, valid = (center_crop(x, 224) for x in (pred, gt, valid))
     scores = recon_metrics(pred[valid], gt[valid], icp=True)
 
-``long3d_metrics`` is the Long3D variant (voxel grid, outlier removal, equal counts, point-to-plane ICP).
-open3d is imported inside the functions that need it (the ``fvkv[eval]`` extra).
+``long3d_metrics`` is the Long3D variant (voxel grid, outlier removal, equal counts, point-to-plane ICP);
+``write_ply`` saves a coloured cloud. open3d is imported inside the functions that need it (the ``fvkv[eval]`` extra).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from fvkv.eval._util import array, choice, points, require_open3d, to_numpy
+from fvkv.eval._util import OptionalDependencyError, array, choice, points, require_open3d, to_numpy
 
 METRIC_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
 ALIGN_MODES = ("median", "umeyama")
@@ -219,17 +219,30 @@ def recon_metrics(pred_pts, gt_pts, *, icp: bool = True, icp_threshold: float = 
     return _register_and_score(o3d, pcd_p, pcd_g, estimation, icp_threshold, icp_max_iter)
 
 
+def _centre_and_scale(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``p`` centred on its centroid and scaled so that its mean distance to it equals ``g``'s."""
+    p = p - p.mean(0)
+    spread_g = np.linalg.norm(g - g.mean(0), axis=1).mean()
+    return p * (spread_g / max(np.linalg.norm(p, axis=1).mean(), 1e-12))
+
+
 def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neighbors: int = 100,
                    outlier_std: float = 1.0, seed: int = 42, icp_threshold: float = 0.05,
                    icp_max_iter: int = 200, pred_fraction: float | None = None) -> dict:
     """The Long3D variant of :func:`recon_metrics`.
 
     Steps: optionally keep a random ``pred_fraction`` of the predicted points (the paper quotes 2% to
-    match GT density); voxel-downsample both clouds (``voxel_size``); statistical outlier removal
+    match GT density); centre the prediction and scale it so that its mean distance to the centroid equals
+    the GT's; voxel-downsample both clouds (``voxel_size``); statistical outlier removal
     (``outlier_neighbors``, ``outlier_std``); randomly reduce the larger cloud to the smaller's count
-    (``seed``); centre both clouds on their centroids and scale the prediction so that its mean distance
-    to the centroid equals the GT's (the GT keeps metres); point-to-plane ICP (``icp_threshold``,
-    ``icp_max_iter``); normals and metrics as in :func:`recon_metrics`.
+    (``seed``); centre both clouds on their centroids and scale the prediction again in the same way (the
+    GT keeps metres); point-to-plane ICP (``icp_threshold``, ``icp_max_iter``); normals and metrics as in
+    :func:`recon_metrics`.
+
+    The first scaling makes the score independent of the prediction's scale: the voxel size, the ICP
+    threshold (metres) and so the cleaned clouds would otherwise depend on the arbitrary unit of the
+    prediction (the same shape at 0.5x and 2x scored differently); now any scale (and offset) of the
+    prediction scores the same up to rounding.
 
     Parameters
     ----------
@@ -250,6 +263,7 @@ def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neigh
             raise ValueError(f"pred_fraction must lie in (0, 1], got {pred_fraction}")
         keep = max(1, int(round(pred_fraction * p.shape[0])))
         p = p[np.sort(rng.choice(p.shape[0], keep, replace=False))]
+    p = _centre_and_scale(p, g)
     clouds = []
     for pts in (p, g):
         pcd = _cloud(o3d, pts).voxel_down_sample(float(voxel_size))
@@ -263,9 +277,8 @@ def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neigh
         p = p[np.sort(rng.choice(p.shape[0], n, replace=False))]
     if g.shape[0] > n:
         g = g[np.sort(rng.choice(g.shape[0], n, replace=False))]
-    p = p - p.mean(0)
     g = g - g.mean(0)
-    p *= np.linalg.norm(g, axis=1).mean() / max(np.linalg.norm(p, axis=1).mean(), 1e-12)
+    p = _centre_and_scale(p, g)
     pcd_p, pcd_g = _cloud(o3d, p), _cloud(o3d, g)
     pcd_g.estimate_normals()  # point-to-plane ICP needs target normals
     estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
@@ -277,3 +290,41 @@ def average_recon_metrics(rows: list[dict]) -> dict:
     if not rows:
         raise ValueError("rows must hold at least one sequence's metrics")
     return {key: float(np.mean([row[key] for row in rows])) for key in METRIC_KEYS}
+
+
+def write_ply(path, pts, colors) -> None:
+    """Write a coloured point cloud as PLY: through open3d when installed, else a binary little-endian PLY.
+
+    Parameters
+    ----------
+    path : path of the ``.ply`` file
+    pts : array [N, 3]
+        Finite coordinates.
+    colors : array [N, 3], uint8
+        RGB per point.
+    """
+    from pathlib import Path
+
+    pts = points("pts", pts, min_points=0)
+    colors = array("colors", colors, shape=(pts.shape[0], 3), dtype=np.uint8)
+    try:
+        o3d = require_open3d()
+    except OptionalDependencyError:  # not installed, or fails to load: write the PLY by hand
+        o3d = None
+    if o3d is not None:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        cloud.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
+        o3d.io.write_point_cloud(str(path), cloud)
+        return
+    vertex = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
+                                       ("green", "u1"), ("blue", "u1")])
+    for i, name in enumerate("xyz"):
+        vertex[name] = pts[:, i]
+    for i, name in enumerate(("red", "green", "blue")):
+        vertex[name] = colors[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with Path(path).open("wb") as f:
+        f.write(header.encode())
+        f.write(vertex.tobytes())

@@ -3,8 +3,8 @@
 A *predictor* is any callable ``predictor(frames) -> iterator of per-frame dicts``: ``frames`` is a list
 of ``Tensor[3, H, W]`` in [0, 1] (one sequence, in temporal order) and each yielded dict holds torch
 tensors ``depth [1, H, W]`` (or ``[1, H, W, 1]``), ``depth_conf [1, H, W]``, ``world_points [1, H, W, 3]``
-and ``pose_enc [1, 9]`` (only the keys the task needs are read). :func:`fvkv.eval.predictor.streamvggt_predictor`
-builds the real one; tests pass stand-ins.
+and ``pose_enc [1, 9]`` (only the keys the task needs are read). :func:`fvkv.cli._predictors.streamvggt_predictor`
+builds the StreamVGGT one for ``fvkv eval``; tests pass stand-ins.
 
 Under ``torchrun`` (``WORLD_SIZE > 1``) sequences are dealt round-robin over ranks; the results are
 gathered with ``torch.distributed`` (gloo) and rank 0 writes the tables, so they are identical to a
@@ -24,6 +24,7 @@ import numpy as np
 
 from fvkv.eval import tables
 from fvkv.eval.sequence import Sequence
+from fvkv.eval.tables import TITLES
 from fvkv.eval.tasks import EvalOptions, collect, load_inputs, score
 
 LOG_FIELDS = ("dataset", "sequence", "frames", "rank", "load_s", "predict_s", "score_s", "predict_fps",
@@ -116,7 +117,7 @@ def _gather(results, error, world: int):
 
 def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], predictor, out_dir, *,
                    label: str = "fvkv", mid_capacity=None, progress: bool = True,
-                   run_info: dict | None = None) -> dict | None:
+                   run_info: dict | None = None, missing: list | None = None) -> dict | None:
     """Evaluate every sequence of ``datasets`` and write the tables under ``out_dir``.
 
     Parameters
@@ -136,6 +137,10 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         M of the run, to print the paper's numbers for the same M.
     run_info : dict, optional
         Extra facts recorded in ``config.json`` (checkpoint, cache options, ...).
+    missing : list of :class:`~fvkv.eval.sequence.Missing`, optional
+        What the protocol asks for but the data folder lacks (a partial download): printed as a warning and
+        recorded in ``summary.md`` and ``config.json`` (``missing``), so that a partial score is never
+        mistaken for the dataset's.
 
     Returns
     -------
@@ -150,9 +155,16 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         # Describe the frame selection the sequences were actually read with.
         variants = {name: options.describe(name, next((s.selection for s in seqs if s.selection), None))
                     for name, seqs in datasets.items()}
+        notes = {name: options.notes(name) for name in datasets}
+        missing = list(missing or [])
         if rank == 0:
-            for line in variants.values():
+            for name, line in variants.items():
                 print(f"[fvkv eval {options.task}] protocol variant: {line}", flush=True)
+                for note in notes[name]:
+                    print(f"[fvkv eval {options.task}] note ({name}): {note}", flush=True)
+            for item in missing:
+                print(f"[fvkv eval {options.task}] warning: not evaluated (missing): {item}", file=sys.stderr,
+                      flush=True)
             print(f"[fvkv eval {options.task}] {len(jobs)} sequences over {world} rank(s); predictor: {label}",
                   flush=True)
         results, error = [], None
@@ -183,7 +195,8 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         summaries = {name: dataset_summary(options.task, [r for r in rows if r["dataset"] == name])
                      for name in datasets if any(r["dataset"] == name for r in rows)}
         info = {"task": options.task, "label": label, "mid_capacity": mid_capacity, "world_size": world,
-                "options": options.as_dict(), "variants": variants, "environment": _environment(),
+                "options": options.as_dict(), "variants": variants, "protocol_notes": notes,
+                "missing": [m.as_dict() for m in missing], "complete": not missing, "environment": _environment(),
                 **(run_info or {})}
         write_outputs(Path(out_dir), options.task, list(summaries), rows, logs, summaries, info)
         return {"datasets": summaries, "sequences": rows, "log": logs}
@@ -201,7 +214,17 @@ def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], 
     label, mid = info["label"], info["mid_capacity"]
     summary_md = tables.summary_markdown(names, summaries, label, mid)
     variant_lines = "\n".join(f"- {info['variants'][name]}" for name in names)
-    (out_dir / "summary.md").write_text(f"# fvkv eval {task}\n\nProtocol variant:\n{variant_lines}\n\n{summary_md}")
+    notes = info.get("protocol_notes", {})
+    note_lines = "\n".join(f"- {TITLES[name]}: {note}" for name in names for note in notes.get(name, []))
+    text = f"# fvkv eval {task}\n\nProtocol variant:\n{variant_lines}\n\n"
+    if note_lines:
+        text += f"Where the public evaluation codes differ, this run follows:\n{note_lines}\n\n"
+    missing = info.get("missing", [])
+    if missing:
+        lines = "\n".join(f"- {m['dataset']} {m['name']}: {m['reason']}" for m in missing)
+        text += (f"**Incomplete data: {len(missing)} dataset(s)/sequence(s) of the protocol were not found and not "
+                 f"evaluated; the scores below are over what was found.**\n{lines}\n\n")
+    (out_dir / "summary.md").write_text(text + summary_md)
     summary_rows = []
     for name in names:
         ref = tables.paper_numbers(name, mid) or {}
@@ -224,6 +247,9 @@ def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], 
     tables.write_csv(out_dir / "log.csv", list(LOG_FIELDS), [[log.get(k) for k in LOG_FIELDS] for log in logs])
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
     print(summary_md, flush=True)
+    if missing:
+        print(f"[fvkv eval {task}] warning: incomplete data, {len(missing)} missing (listed in summary.md and "
+              "config.json); the scores are over what was found", file=sys.stderr, flush=True)
     print(f"[fvkv eval {task}] wrote {out_dir}/summary.md, summary.csv, sequences.md, sequences.csv, log.csv, "
           "config.json", flush=True)
 

@@ -37,6 +37,10 @@ class Sequence:
         Identifiers of the selected frames (index or timestamp), for logs.
     selection : (start, stride, max_frames) or None
         The frame selection that produced this sequence (set by :func:`fvkv.eval.datasets.load_dataset`).
+    depth_intrinsics, depth_to_rgb : np.ndarray [3, 3], [4, 4] or None
+        Set when the depth files are in a camera of their own (7-Scenes' raw Kinect depth): its intrinsics
+        and the transform from its coordinates to the RGB camera's. The depth is then registered to the RGB
+        camera on load (:func:`fvkv.eval.images.register_depth`).
     """
 
     dataset: str
@@ -51,9 +55,52 @@ class Sequence:
     invalid_raw: tuple[int, ...] = (0,)
     frame_ids: list[str] = field(default_factory=list)
     selection: tuple | None = None
+    depth_intrinsics: np.ndarray | None = None
+    depth_to_rgb: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.image_paths)
+
+
+@dataclass(frozen=True)
+class Missing:
+    """A sequence (or scene, or whole dataset) of the protocol that is not on disk, and why.
+
+    Attributes
+    ----------
+    dataset : str
+        e.g. ``"bonn"``.
+    name : str
+        The sequence (``"crowd3"``, ``"chess/seq-03"``), the scene (``"fire"``) or ``"*"`` for the dataset.
+    reason : str
+        The reader's message: the paths it looked for.
+    """
+
+    dataset: str
+    name: str
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.dataset} {self.name}: {self.reason}"
+
+    def as_dict(self) -> dict:
+        return {"dataset": self.dataset, "name": self.name, "reason": self.reason}
+
+
+def report_missing(title: str, root, found: list, problems: list[Missing], missing: list | None,
+                   unit: str = "sequences") -> list:
+    """End a reader's scan: return ``found``; record ``problems`` in ``missing``, or raise if it is None.
+
+    With ``missing=None`` (strict) any problem raises one FileNotFoundError that lists every missing
+    sequence with the paths looked for, not only the first.
+    """
+    if missing is not None:
+        missing.extend(problems)
+        return found
+    if problems:
+        lines = "\n".join(f"  {m.name}: {m.reason}" for m in problems)
+        raise FileNotFoundError(f"{title} under {root}: {len(problems)} missing ({len(found)} {unit} found):\n{lines}")
+    return found
 
 
 def select_frames(n: int, *, start: int = 0, stride: int = 1, max_frames: int | None = None) -> list[int]:
@@ -79,18 +126,6 @@ def require_dir(path: Path, what: str) -> Path:
     if not Path(path).is_dir():
         raise FileNotFoundError(f"expected {what} directory at {path} (not found)")
     return Path(path)
-
-
-def scenes_marked_by(root: Path, marker: str, what: str, known) -> list[str]:
-    """Sorted names of the folders under ``root`` that hold a file ``marker``; FileNotFoundError if none.
-
-    ``what`` names the dataset and ``known`` lists its scenes in the message.
-    """
-    scenes = sorted(p.name for p in root.iterdir() if (p / marker).is_file())
-    if not scenes:
-        raise FileNotFoundError(
-            f"expected {what} scenes at {root}/<scene>/{marker} (scenes: {', '.join(known)}); none found")
-    return scenes
 
 
 def associate(query, reference, max_diff: float = 0.02) -> list[tuple[int, int]]:

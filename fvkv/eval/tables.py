@@ -16,7 +16,7 @@ COLUMNS = {
 COLUMNS["nrgbd"] = COLUMNS["7scenes"]
 TITLES = {"7scenes": "7-Scenes", "nrgbd": "NRGBD", "bonn": "Bonn", "tum": "TUM-dynamics"}
 
-# FrameVGGT paper, by mid-term capacity M (EVAL_PROTOCOL.md). Medians are not reported there.
+# The FrameVGGT paper's tables, by mid-term capacity M (see docs/eval.md). It reports no medians.
 PAPER = {
     "7scenes": {12: {"acc": 0.035, "comp": 0.020, "nc": 0.562}, 16: {"acc": 0.033, "comp": 0.019, "nc": 0.564},
                 24: {"acc": 0.028, "comp": 0.019, "nc": 0.564}},

@@ -34,7 +34,10 @@ class EvalOptions:
     start, stride, max_frames : int or None
         Frame selection overrides; None keeps each dataset's protocol default.
     depth_source : {"proj", "raw"}
-        7-Scenes GT depth file.
+        7-Scenes GT depth: the registered ``depth.proj.png``, or the raw ``depth.png`` registered to the RGB
+        camera on load.
+    nan_poses : {"drop", "identity"}
+        NRGBD frames with a nan pose: dropped before the stride, or kept with an identity pose (StreamVGGT).
     align : {"median", "umeyama"}
         Reconstruction alignment: median-z + sigma scale, or Umeyama Sim(3) first.
     icp : bool
@@ -47,7 +50,8 @@ class EvalOptions:
         Long3D keeps every n-th frame's points.
     long3d_pred_fraction : float or None
         Long3D: random fraction of predicted points kept before voxelisation (the paper quotes 0.02).
-    depth_align : {"scale", "scale&shift"}
+    depth_align : {"scale", "scale&shift", "scale&shift-l1", "scale&shift-adam"}
+        See :data:`fvkv.eval.depth.ALIGN_MODES`.
     max_depth : float
     pairing : {"index", "timestamp"}
         Bonn RGB-depth pairing.
@@ -62,6 +66,7 @@ class EvalOptions:
     stride: int | None = None
     max_frames: int | None = None
     depth_source: str = "proj"
+    nan_poses: str = "drop"
     align: str = "median"
     icp: bool = True
     crop: int = 224
@@ -77,11 +82,14 @@ class EvalOptions:
 
     def __post_init__(self):
         choice("task", self.task, tuple(TASK_OUTPUTS))
+        from fvkv.eval.depth import ALIGN_MODES
+
         choice("depth_source", self.depth_source, ("proj", "raw"))
+        choice("nan_poses", self.nan_poses, ("drop", "identity"))
         choice("align", self.align, ("median", "umeyama"))
         choice("points", self.points, ("head", "depth"))
         choice("variant", self.variant, ("standard", "long3d"))
-        choice("depth_align", self.depth_align, ("scale", "scale&shift"))
+        choice("depth_align", self.depth_align, ALIGN_MODES)
         choice("pairing", self.pairing, ("index", "timestamp"))
         if self.height_rounding is not None:
             choice("height_rounding", self.height_rounding, ("round", "floor"))
@@ -105,8 +113,47 @@ class EvalOptions:
 
     def reader_options(self, dataset: str) -> dict:
         """Keyword options of the dataset's reader."""
-        return {"7scenes": {"depth_source": self.depth_source}, "bonn": {"pairing": self.pairing},
-                "tum": {"max_diff": self.max_diff}}.get(dataset, {})
+        return {"7scenes": {"depth_source": self.depth_source}, "nrgbd": {"nan_poses": self.nan_poses},
+                "bonn": {"pairing": self.pairing}, "tum": {"max_diff": self.max_diff}}.get(dataset, {})
+
+    def notes(self, dataset: str) -> list[str]:
+        """Where this run follows one public evaluation code and not another, for ``dataset``.
+
+        Printed with the protocol variant and written to ``summary.md`` and ``config.json``.
+        """
+        out = []
+        if self.task == "recon":
+            if dataset == "7scenes":
+                if self.depth_source == "proj":
+                    out.append("GT depth frame-*.depth.proj.png: the raw depth registered to the RGB camera by "
+                               "SimpleRecon's data_scripts/7scenes_preprocessing.py (not shipped with 7-Scenes)")
+                else:
+                    out.append("GT depth: raw frame-*.depth.png registered to the RGB camera on load as SimpleRecon's "
+                               "7scenes_preprocessing.py makes depth.proj.png (585 -> 525, its depth-to-colour "
+                               "extrinsic, nearest point per pixel), in float metres instead of its mm truncation")
+            if dataset == "nrgbd":
+                if self.nan_poses == "drop":
+                    out.append("frames with a nan pose dropped before the stride (StreamVGGT/CUT3R keep every frame, "
+                               "a nan pose read as the identity: --nrgbd-nan-poses identity)")
+                else:
+                    out.append("frames with a nan pose kept with an identity pose, as StreamVGGT/CUT3R's loader "
+                               "(their GT is placed at that pose)")
+            if self.variant == "long3d":
+                out.append("Long3D: the prediction is centred and scaled to the GT (mean distance to the centroid) "
+                           "before the voxel grid and again after cleaning, so the score does not depend on the "
+                           "prediction's scale; the GT keeps metres")
+        elif self.task == "depth":
+            out.append({
+                "scale": "one scale per sequence, IRLS L1 (10 it), as StreamVGGT/CUT3R's 'scale'",
+                "scale&shift": "scale&shift by least squares (CUT3R's lstsq reading; StreamVGGT's 'scale&shift' is an "
+                               "L1 fit by Adam: --align scale&shift-adam, or its converged minimum: scale&shift-l1)",
+                "scale&shift-l1": "scale&shift minimising the L1 error (exactly); StreamVGGT's Adam "
+                                  "(lr 1e-4, 1000 steps) stops short of this minimum: --align scale&shift-adam",
+                "scale&shift-adam": "scale&shift as StreamVGGT's code: Adam on the L1 error from "
+                                    "median(gt)/median(pred) and 0, lr 1e-4, at most 1000 steps (not its minimum: "
+                                    "scale&shift-l1)",
+            }[self.depth_align])
+        return out
 
     def describe(self, dataset: str, selection: tuple | None = None) -> str:
         """One line naming the protocol variant used for ``dataset``.
@@ -127,13 +174,17 @@ class EvalOptions:
             parts.append("images (a): principal-point crop, cover-resize, centre crop 518x392 "
                          "(Lanczos RGB, nearest depth)")
             if dataset == "7scenes":
-                suffix = "depth.proj.png" if self.depth_source == "proj" else "depth.png"
-                parts.append(f"GT depth frame-*.{suffix}")
+                parts.append("GT depth frame-*.depth.proj.png" if self.depth_source == "proj"
+                             else "GT depth frame-*.depth.png registered to the RGB camera (585 -> 525)")
+            if dataset == "nrgbd":
+                parts.append("nan-pose frames " + ("dropped before the stride" if self.nan_poses == "drop"
+                                                   else "kept with an identity pose"))
             parts.append("points " + ("point head" if self.points == "head" else "depth head + predicted cameras"))
             if self.variant == "long3d":
                 frac = "all" if self.long3d_pred_fraction is None else f"{self.long3d_pred_fraction:g}"
-                parts.append(f"Long3D: one frame in {self.long3d_every}, pred fraction {frac}, voxel 0.015, "
-                             "SOR 100/1.0, equal counts (seed 42), centre+scale, point-to-plane ICP 0.05/200")
+                parts.append(f"Long3D: one frame in {self.long3d_every}, pred fraction {frac}, pred scaled to GT, "
+                             "voxel 0.015, SOR 100/1.0, equal counts (seed 42), centre+scale, point-to-plane ICP "
+                             "0.05/200")
             else:
                 parts.append("align " + ("median z + sigma scale (StreamVGGT/CUT3R)" if self.align == "median"
                                          else "Umeyama Sim(3), then median z + sigma scale"))
@@ -144,8 +195,10 @@ class EvalOptions:
             h = "378" if self.rounding == "floor" else "392"
             parts.append(f"images (b): 518x{h} for 640x480 (height {self.rounding}ed to 14)")
             parts.append(f"RGB-depth pairing by {self.pairing}")
-            parts.append(f"align {self.depth_align} per sequence"
-                         + (" (IRLS L1, 10 it)" if self.depth_align == "scale" else " (least squares)"))
+            how = {"scale": "IRLS L1, 10 it", "scale&shift": "least squares",
+                   "scale&shift-l1": "L1 minimum",
+                   "scale&shift-adam": "L1 by Adam, lr 1e-4, <= 1000 steps"}[self.depth_align]
+            parts.append(f"align {self.depth_align} per sequence ({how})")
             parts.append(f"0 < GT < {self.max_depth:g} m, pred resized bicubic to GT, pixel-weighted mean")
         else:
             h = "378" if self.rounding == "floor" else "392"
@@ -178,7 +231,14 @@ def load_inputs(seq: Sequence, options: EvalOptions):
         for img_path, depth_path in zip(seq.image_paths, seq.depth_paths, strict=True):
             depth = images.read_depth_png(depth_path, seq.depth_scale, min_depth=seq.depth_min,
                                           max_depth=seq.depth_max, invalid_raw=seq.invalid_raw)
-            rgb, depth, K = images.crop_resize_recon(images.read_rgb(img_path), depth, seq.intrinsics)
+            rgb = images.read_rgb(img_path)
+            if seq.depth_to_rgb is not None:
+                # Raw depth of a separate depth camera (7-Scenes): into the RGB camera first, then the same
+                # validity range as a registered file.
+                depth = images.register_depth(depth, seq.depth_intrinsics, seq.intrinsics, seq.depth_to_rgb,
+                                              rgb.shape[:2])
+                depth[(depth < seq.depth_min) | (depth > seq.depth_max)] = 0.0
+            rgb, depth, K = images.crop_resize_recon(rgb, depth, seq.intrinsics)
             frames.append(images.to_tensor(rgb))
             depths.append(depth)
             intr.append(K)

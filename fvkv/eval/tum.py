@@ -4,6 +4,7 @@ Layout: ``ROOT/rgbd_dataset_freiburg3_<name>/`` (or ``ROOT/<name>``) with ``rgb.
 filename``; without it the ``rgb/`` listing, file names being timestamps), ``rgb/`` and
 ``groundtruth.txt`` (``t tx ty tz qx qy qz qw``, camera-to-world). Each RGB frame is associated to a GT
 pose by timestamp (max 0.02 s, one-to-one); unassociated frames are dropped, then ``[start::stride][:300]``.
+:func:`write_tum` writes a trajectory in the same format.
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fvkv.eval.pose import quat_to_rotmat
+from fvkv.eval.pose import quat_to_rotmat, rotmat_to_quat_xyzw
 from fvkv.eval.sequence import (
+    Missing,
     Sequence,
     associate,
     read_timestamp_list,
+    report_missing,
     require_dir,
     require_file,
     select_frames,
@@ -77,8 +80,14 @@ def _rgb_list(seq_dir: Path) -> list[tuple[float, Path]]:
 
 
 def list_sequences(root, *, sequences=SEQUENCES, max_diff: float = 0.02, start: int = 0, stride: int = 1,
-                   max_frames: int | None = 300) -> list[Sequence]:
+                   max_frames: int | None = 300, missing: list | None = None) -> list[Sequence]:
     """The TUM-dynamics sequences under ``root`` with GT poses associated by timestamp.
+
+    Parameters
+    ----------
+    missing : list, optional
+        Partial downloads. ``None`` (strict): missing sequences or files raise one FileNotFoundError
+        listing every one. A list: each is appended as a :class:`Missing` and skipped.
 
     Returns
     -------
@@ -86,18 +95,47 @@ def list_sequences(root, *, sequences=SEQUENCES, max_diff: float = 0.02, start: 
         ``c2w`` holds the associated GT poses; ``frame_ids`` the RGB timestamps.
     """
     root = require_dir(Path(root), "TUM-dynamics")
-    out = []
+    out, problems = [], []
     for name in sequences:
-        seq_dir = sequence_dir(root, name)
-        gt_t, gt_c2w = read_groundtruth(seq_dir / "groundtruth.txt")
-        rgb = _rgb_list(seq_dir)
+        try:
+            seq_dir = sequence_dir(root, name)
+            gt_t, gt_c2w = read_groundtruth(seq_dir / "groundtruth.txt")
+            rgb = _rgb_list(seq_dir)
+        except FileNotFoundError as err:
+            problems.append(Missing(NAME, name, str(err)))
+            continue
         pairs = associate([t for t, _ in rgb], gt_t, max_diff)
         chosen = [pairs[k] for k in select_frames(len(pairs), start=start, stride=stride, max_frames=max_frames)]
         if len(chosen) < 2:
             raise ValueError(
                 f"TUM {name}: {len(chosen)} RGB frames associate to a GT pose within {max_diff} s; need >= 2")
-        images = [require_file(rgb[i][1], "TUM image") for i, _ in chosen]
+        try:
+            images = [require_file(rgb[i][1], "TUM image") for i, _ in chosen]
+        except FileNotFoundError as err:
+            problems.append(Missing(NAME, name, str(err)))
+            continue
         out.append(Sequence(
             dataset=NAME, name=name, image_paths=images, c2w=gt_c2w[[j for _, j in chosen]],
             frame_ids=[f"{rgb[i][0]:.6f}" for i, _ in chosen]))
-    return out
+    return report_missing("TUM-dynamics", root, out, problems, missing)
+
+
+def write_tum(path, timestamps, c2w) -> None:
+    """Write a trajectory as TUM lines ``t tx ty tz qx qy qz qw``.
+
+    Parameters
+    ----------
+    path : path of the text file
+    timestamps : sequence of T numbers
+    c2w : array [T, 4, 4]
+        Camera-to-world matrices.
+    """
+    from fvkv.eval._util import array
+
+    c2w = array("c2w", c2w, shape=(None, 4, 4), finite=True)
+    if len(timestamps) != c2w.shape[0]:
+        raise ValueError(f"timestamps must hold one entry per pose ({c2w.shape[0]}), got {len(timestamps)}")
+    quats = rotmat_to_quat_xyzw(c2w[:, :3, :3])
+    with Path(path).open("w") as f:
+        for t, m, q in zip(timestamps, c2w, quats):
+            f.write(f"{t} {m[0, 3]:.6f} {m[1, 3]:.6f} {m[2, 3]:.6f} {q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n")

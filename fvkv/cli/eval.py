@@ -1,12 +1,22 @@
 """``fvkv eval recon|depth|pose``: the paper's evaluation tables from the command line.
 
 Only argparse is imported here; the evaluation code (numpy, torch, open3d, opencv, the model) is
-imported when a command runs.
+imported when a command runs. The protocol is summarised in ``docs/eval.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from fvkv.cli.options import (
+    DEFAULT_WHICH,
+    add_device_argument,
+    add_retention_arguments,
+    int_at_least,
+    resolve_device,
+    retention_from_args,
+    retention_label,
+)
 
 _TASK_HELP = {
     "recon": "multi-view reconstruction on 7-Scenes and NRGBD (Acc, Comp, NC)",
@@ -16,23 +26,11 @@ _TASK_HELP = {
 _TASK_DATASETS = {"recon": ("7scenes", "nrgbd"), "depth": ("bonn",), "pose": ("tum",)}
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
+_positive_int = int_at_least(1)
+_non_negative_int = int_at_least(0)
 
 
 def _common(parser: argparse.ArgumentParser, task: str) -> None:
-    from fvkv.config import FRAME_POLICIES  # torch comes with it: imported when the parser is built
-
     data = parser.add_argument_group("data")
     data.add_argument("--data", required=True, metavar="ROOT",
                       help="folder holding the datasets (7scenes/, neural_rgbd/, bonn/, tum/) or, with one "
@@ -44,22 +42,21 @@ def _common(parser: argparse.ArgumentParser, task: str) -> None:
     data.add_argument("--start", type=_non_negative_int, help="first frame (default: the protocol's)")
     data.add_argument("--stride", type=_positive_int, help="frame stride (default: the protocol's)")
     data.add_argument("--max-frames", type=_positive_int, help="frame cap after the stride (default: the protocol's)")
+    data.add_argument("--strict", action="store_true",
+                      help="fail, listing them, when any dataset, scene or sequence of the protocol is missing "
+                           "(default: evaluate what is there, warn and record what is missing)")
 
     model = parser.add_argument_group("model")
     model.add_argument("--checkpoint", metavar="PATH", help="StreamVGGT checkpoint")
     model.add_argument("--predictor", metavar="MODULE:NAME",
                        help="instead of --checkpoint: a callable predictor(frames) -> per-frame dicts")
-    model.add_argument("--device", help="default: cuda:$LOCAL_RANK if available, else cpu")
-    model.add_argument("--mid-capacity", type=_positive_int, default=16, metavar="M",
-                       help="mid-term bank capacity M (default 16; the paper reports 12, 16, 24)")
-    model.add_argument("--anchors", type=_non_negative_int, metavar="B",
-                       help="historical anchors B_A (default: the cache's default)")
-    model.add_argument("--recent", type=_non_negative_int, metavar="K", help="always keep the K newest frames")
-    model.add_argument("--policy", choices=FRAME_POLICIES,
-                       help="eviction policy (default: the cache's default, kcenter)")
-    model.add_argument("--unbounded", action="store_true",
-                       help="no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
-                            "cache (short sequences only)")
+    add_device_argument(model)
+    # The camera head's cache follows frame slots: token-level policies do not apply to StreamVGGT.
+    add_retention_arguments(
+        model, which=(*DEFAULT_WHICH, "unbounded"), frame_policies_only=True, show_defaults=True,
+        helps={"mid_capacity": "M, frames in each layer's mid-term bank (the paper reports 12, 16, 24)",
+               "unbounded": "no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
+                            "cache (short sequences only)"})
     model.add_argument("--cuda-graph", action="store_true", help="replay the frame step as a CUDA graph")
 
     out = parser.add_argument_group("output")
@@ -82,7 +79,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     _common(recon, "recon")
     group = recon.add_argument_group("protocol variant")
     group.add_argument("--depth-source", choices=("proj", "raw"), default="proj",
-                       help="7-Scenes GT depth: frame-*.depth.proj.png (default) or raw frame-*.depth.png")
+                       help="7-Scenes GT depth: frame-*.depth.proj.png (default; made by SimpleRecon's "
+                            "data_scripts/7scenes_preprocessing.py) or the raw frame-*.depth.png, registered to "
+                            "the RGB camera on load the same way")
+    group.add_argument("--nrgbd-nan-poses", choices=("drop", "identity"), default="drop",
+                       help="NRGBD frames with a nan pose: drop them before the stride (default) or keep them with "
+                            "an identity pose as StreamVGGT/CUT3R do")
     group.add_argument("--align", choices=("median", "umeyama"), default="median",
                        help="median z + sigma scale (default, StreamVGGT/CUT3R) or Umeyama Sim(3) first")
     group.add_argument("--no-icp", action="store_true", help="skip the point-to-point ICP refinement")
@@ -99,8 +101,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     depth = tasks.add_parser("depth", help=_TASK_HELP["depth"], description=_TASK_HELP["depth"])
     _common(depth, "depth")
     group = depth.add_argument_group("protocol variant")
-    group.add_argument("--align", choices=("scale", "scale&shift"), default="scale",
-                       help="one scale per sequence by an L1 fit (default) or least-squares scale and shift")
+    group.add_argument("--align", choices=("scale", "scale&shift", "scale&shift-l1", "scale&shift-adam"),
+                       default="scale",
+                       help="one scale per sequence by an L1 fit (default); scale and shift by least squares, by "
+                            "the exact L1 minimum, or by StreamVGGT's Adam L1 fit (lr 1e-4, 1000 steps; slow)")
     group.add_argument("--max-depth", type=float, default=70.0, help="GT depth cap in metres (default 70)")
     group.add_argument("--height-rounding", choices=("floor", "round"), default="floor",
                        help="model height for 640x480: floor -> 518x378 (default, the depth loader), round -> 518x392")
@@ -125,7 +129,8 @@ def options_from_args(args):
     task = args.eval_task
     common = {"task": task, "start": args.start, "stride": args.stride, "max_frames": args.max_frames}
     if task == "recon":
-        return EvalOptions(**common, depth_source=args.depth_source, align=args.align, icp=not args.no_icp,
+        return EvalOptions(**common, depth_source=args.depth_source, nan_poses=args.nrgbd_nan_poses,
+                           align=args.align, icp=not args.no_icp,
                            crop=args.crop, points=args.points, variant=args.variant,
                            long3d_every=args.long3d_every, long3d_pred_fraction=args.long3d_pred_fraction)
     if task == "depth":
@@ -134,54 +139,63 @@ def options_from_args(args):
     return EvalOptions(**common, height_rounding=args.height_rounding, max_diff=args.max_diff)
 
 
-def cache_options_from_args(args) -> dict:
-    """Options for ``stream(..., **cache_options)``; ``{"mid_capacity": None}`` means unbounded (M = length)."""
-    if args.unbounded:
-        return {"mid_capacity": None}
-    options = {"mid_capacity": args.mid_capacity}
-    for key, value in (("num_anchors", args.anchors), ("recent", args.recent), ("policy", args.policy)):
-        if value is not None:
-            options[key] = value
-    return options
-
-
 def run_cli(args) -> int:
     """Run ``fvkv eval <task>`` for parsed arguments; returns the exit status."""
-    from fvkv.eval.datasets import load_dataset, resolve_roots
-    from fvkv.eval.predictor import load_callable, streamvggt_predictor
+    from fvkv.cli._predictors import load_callable, streamvggt_predictor
     from fvkv.eval.runner import run_evaluation
 
     task = args.eval_task
     if (args.checkpoint is None) == (args.predictor is None):
         raise SystemExit("fvkv eval: give exactly one of --checkpoint PATH or --predictor MODULE:NAME")
+    retention = retention_from_args(args, command=f"eval {task}")
     options = options_from_args(args)
     try:
         # Missing or malformed dataset files are the user's to fix: say which, without a traceback.
-        roots = resolve_roots(args.data, task, args.dataset)
-        if args.sequences and len(roots) != 1:
-            raise ValueError(f"--sequences needs a single --dataset (found {', '.join(roots)})")
-        datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start,
-                                       stride=args.stride, max_frames=args.max_frames,
-                                       **options.reader_options(name))
-                    for name, root in roots.items()}
+        datasets, missing = find_data(args, task, options)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"fvkv eval {task}: {err}") from err
-    cache_options = cache_options_from_args(args)
     if args.predictor is not None:
-        predictor = load_callable(args.predictor)
+        try:
+            predictor = load_callable(args.predictor)
+        except (ImportError, ValueError) as err:
+            raise SystemExit(f"fvkv eval {task}: {err}") from err
         label = args.label or args.predictor
     else:
-        predictor = streamvggt_predictor(args.checkpoint, device=args.device, outputs=options.outputs(),
-                                         cache_options=cache_options,
+        device = resolve_device(args.device, command=f"eval {task}")
+        predictor = streamvggt_predictor(args.checkpoint, device=device, outputs=options.outputs(), retention=retention,
                                          stream_options={"cuda_graph": True} if args.cuda_graph else None)
-        if args.unbounded:
-            label = args.label or "StreamVGGT (unbounded)"
-        else:
-            extras = "".join(f" {k}={v}" for k, v in cache_options.items() if k != "mid_capacity")
-            label = args.label or f"fvkv M={args.mid_capacity}{extras}"
-    mid = None if args.unbounded else args.mid_capacity
+        default_label = "StreamVGGT (unbounded)" if retention.is_unbounded else f"fvkv {retention_label(retention)}"
+        label = args.label or default_label
+    mid = None if retention.is_unbounded else retention.mid_capacity
     run_evaluation(options, datasets, predictor, args.out or f"fvkv_eval/{task}", label=label, mid_capacity=mid,
                    progress=not args.no_progress,
                    run_info={"data": str(args.data), "checkpoint": args.checkpoint, "predictor": args.predictor,
-                             "cache_options": cache_options if args.predictor is None else None})
+                             "strict": args.strict,
+                             "retention": retention.to_dict() if args.predictor is None else None},
+                   missing=missing)
     return 0
+
+
+def find_data(args, task: str, options):
+    """The sequences to evaluate per dataset, and what of the protocol is missing under ``--data``.
+
+    A partial download evaluates what is there (the runner warns and records the rest) unless ``--strict``;
+    when nothing at all is found, or with ``--strict`` when anything is missing, FileNotFoundError lists every
+    missing dataset, scene or sequence with the paths looked for.
+    """
+    from fvkv.eval.datasets import load_dataset, resolve_roots
+
+    missing: list = []
+    roots = resolve_roots(args.data, task, args.dataset, missing=missing)
+    if args.sequences and len(roots) != 1:
+        raise ValueError(f"--sequences needs a single --dataset (found {', '.join(roots)})")
+    datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start, stride=args.stride,
+                                   max_frames=args.max_frames, missing=missing, **options.reader_options(name))
+                for name, root in roots.items()}
+    datasets = {name: seqs for name, seqs in datasets.items() if seqs}
+    listing = "\n".join(f"  {item}" for item in missing)
+    if not datasets:
+        raise FileNotFoundError(f"nothing to evaluate under {args.data}: {len(missing)} missing:\n{listing}")
+    if missing and args.strict:
+        raise FileNotFoundError(f"--strict: {len(missing)} missing under {args.data}:\n{listing}")
+    return datasets, missing

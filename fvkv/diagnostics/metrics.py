@@ -1,23 +1,34 @@
-"""Diagnostics of what a bounded KV memory keeps: directional contrast, attention entropy, dispersion, coverage.
+"""Measures of what a bounded KV memory keeps: directional contrast, attention entropy, dispersion, coverage.
 
 These measure the FrameVGGT paper's argument on real caches: token-level retention concentrates attention
 (low entropy, small effective memory) and fragments frames, while frame-level retention keeps the
 directional dispersion of whole frames and covers the history.
 
-Definitions (all over L2-normalised keys ``u_i = k_i / max(|k_i|, 1e-12)``, as for prototypes):
+Definitions (the FrameVGGT paper's, over L2-normalised keys ``u_i = k_i / max(|k_i|, 1e-12)``, as for
+prototypes), for a query's key set split into R, the keys of the frames within the last ``w`` frames of the
+query (its own frame included), and N, the rest:
 
-- **Mean-direction energy** of a key set S: ``A(S) = |mean_{i in S} u_i|^2``. It equals the mean pairwise
-  cosine similarity over all ordered pairs of S, self-pairs included: ``(1/|S|^2) sum_{i,j} <u_i, u_j>``.
-- **Directional contrast** of a query's key set: ``Delta_k = A_R - A_N`` with R the keys of the frames
-  within the last ``w`` frames of the query (its own frame included) and N the rest.
-- **Dispersion** of a group t (a frame's retained keys): ``sigma_t^2 = mean_{i in t} |u_i - mu_t|^2`` with
-  ``mu_t = mean_{i in t} u_i``; for unit keys ``sigma_t^2 = 1 - |mu_t|^2``.
-- **The bound** (paper): with ``w_t = n_t / |R|`` the share of R's keys from frame t,
-  ``Delta_k <= 1 - (1/2) sum_t w_t sigma_t^2 - A_N``. Proof: ``A_R = |sum_t w_t mu_t|^2 <= sum_t w_t |mu_t|^2``
-  (convexity of the squared norm) ``<= 1 - sum_t w_t sigma_t^2`` (since ``mean |u|^2 <= 1``), which is at
-  most ``1 - (1/2) sum_t w_t sigma_t^2``; subtract ``A_N``. The middle form is the tight one (equality when
-  every frame of R has the same mean); the paper's ``1/2`` is exact when sigma_t^2 denotes the mean
-  *pairwise* squared distance of the group, which is twice the spread around the mean used here.
+- **Reference direction** ``mu_R = m_R / max(|m_R|, 1e-12)`` with ``m_R = mean_{i in R} u_i``: the normalised
+  mean direction of R (0 when R's keys cancel).
+- **Agreements** ``A_R = mean_{i in R} cos(u_i, mu_R)`` and ``A_N = mean_{j in N} cos(u_j, mu_R)``, **both
+  against the same** ``mu_R``. For unit keys ``A_R = <m_R, mu_R> = |m_R|`` in ``[0, 1]``, and
+  ``A_N = <m_N, mu_R>``, the projection of N's mean on R's direction, in ``[-1, 1]`` (negative when the
+  history points away from the recent keys).
+- **Directional contrast** ``Delta_k = A_R - A_N``, in ``[-1, 2]``.
+- **Identity**: for unit keys ``|u_i - mu_R|^2 = 2 - 2 cos(u_i, mu_R)``, so
+  ``A_R = 1 - (1 / (2 |R|)) sum_{i in R} |u_i - mu_R|^2``.
+- **Dispersion** of a group t (a frame's keys): ``sigma_t^2 = mean_{i in t} |u_i - mu_t|^2`` with
+  ``mu_t = mean_{i in t} u_i`` (the mean, not normalised); for unit keys ``sigma_t^2 = 1 - |mu_t|^2``.
+- **The bound** (paper): with S_t the keys of frame t in R and ``w_t = |S_t| / |R|`` its share,
+  ``Delta_k <= 1 - (1/2) sum_t w_t sigma_t^2 - A_N``.
+  Proof: ``m_R = sum_t w_t mu_t``, so ``A_R = |m_R| <= sum_t w_t |mu_t|`` (triangle inequality). For each
+  frame ``|mu_t|^2 = mean_{i in t} |u_i|^2 - sigma_t^2 <= 1 - sigma_t^2``, and ``sqrt(1 - x) <= 1 - x / 2``
+  for ``x`` in ``[0, 1]`` (square both sides: ``1 - x <= 1 - x + x^2 / 4``), so ``|mu_t| <= 1 - sigma_t^2 / 2``.
+  Hence ``A_R <= 1 - (1/2) sum_t w_t sigma_t^2``; subtract ``A_N``. Equality needs every frame of R to point
+  one way (``mu_t`` parallel) and no spread (``sigma_t = 0``); the slack grows with the spread as
+  ``1 - x/2 - sqrt(1 - x)``, i.e. about ``x^2 / 8``.
+- **Mean-direction energy** ``|mean_{i in S} u_i|^2`` of a key set S: the mean pairwise cosine over all
+  ordered pairs of S, self-pairs included (``A_R^2`` for the set R of unit keys); kept as an inspection helper.
 - **Attention entropy** ``H = -sum_j p_j log p_j``, ``p = softmax(scores)``, natural log; the **effective
   memory size** ``s_eff = exp(H)`` is the number of keys a uniform attention with that entropy would read.
 - **Covering radius** of a retained set Q over the history F: ``max_{f in F} min_{q in Q} (1 - <v_f, v_q>)``,
@@ -86,7 +97,9 @@ def normalize_keys(keys: torch.Tensor) -> torch.Tensor:
 
 
 def mean_direction_energy(keys: torch.Tensor) -> float:
-    """``A(S) = |mean of the normalised keys|^2``, the mean pairwise cosine similarity of S (self-pairs included).
+    """``|mean of the normalised keys|^2``, the mean pairwise cosine similarity of S (self-pairs included).
+
+    Not the paper's agreement: for unit keys ``A_R = |mean_R u|`` (:func:`contrast_terms`), whose square this is.
 
     Parameters
     ----------
@@ -144,9 +157,10 @@ def directional_contrast(keys: torch.Tensor, local: torch.Tensor) -> float:
 
     Returns
     -------
-    float in [-1, 1]
-        ``|mean_R u|^2 - |mean_N u|^2``, i.e. mean pairwise cosine similarity within R minus within N.
-        Positive: the recent keys agree with each other more than the retained history does.
+    float in [-1, 2]
+        ``A_R - A_N`` with ``mu_R`` the normalised mean of R's normalised keys, ``A_R = mean_{i in R}
+        cos(k_i, mu_R)`` and ``A_N = mean_{j in N} cos(k_j, mu_R)`` (the same reference ``mu_R``).
+        Positive: the recent keys agree with their own direction more than the retained history does.
     """
     _check_keys("keys", keys)
     _check_index("local", local, keys.shape[0], dtype=torch.bool, device=keys.device)
@@ -208,7 +222,9 @@ def contrast_terms(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor
     Returns
     -------
     a_r, a_n, spread : Tensor[...]
-        ``A_R``, ``A_N`` and ``sum_{t in R} w_t sigma_t^2``; NaN where R (or N) is empty.
+        ``A_R = mean_R cos(u, mu_R)``, ``A_N = mean_N cos(u, mu_R)`` (``mu_R`` the normalised mean of R's
+        normalised keys ``u``) and ``sum_{t in R} w_t sigma_t^2``; NaN where R (or, for ``a_n``, N) is empty.
+        ``directional_contrast = a_r - a_n`` and ``contrast_bound = 1 - spread / 2 - a_n``.
     """
     u = normalize_keys(keys)
     shape = u.shape[:-1]
@@ -216,8 +232,12 @@ def contrast_terms(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor
     in_r = (local.expand(shape) & valid).to(u.dtype)
     in_n = (~local.expand(shape) & valid).to(u.dtype)
     n_r, n_n = in_r.sum(-1), in_n.sum(-1)
-    a_r = ((in_r[..., None] * u).sum(-2) / n_r[..., None]).pow(2).sum(-1)
-    a_n = ((in_n[..., None] * u).sum(-2) / n_n[..., None]).pow(2).sum(-1)
+    m_r = (in_r[..., None] * u).sum(-2) / n_r[..., None]                 # mean of R's unit keys
+    m_n = (in_n[..., None] * u).sum(-2) / n_n[..., None]
+    mu_r = m_r / m_r.norm(dim=-1, keepdim=True).clamp_min(_EPS)          # the common reference direction
+    # mean_i cos(u_i, mu_R) = <mean_i u_i, mu_R>: cos with a unit key is a dot product, a zero key scores 0.
+    a_r = (m_r * mu_r).sum(-1)
+    a_n = (m_n * mu_r).sum(-1)
     # sum_t w_t sigma_t^2 = (1/|R|) sum_t (sum_{i in t} |u_i|^2 - |sum_{i in t} u_i|^2 / n_t).
     count, sums, sq = _group_sums(u, groups.expand(shape), in_r)
     spread = (sq.sum(-1) - (sums.pow(2).sum(-1) / count.clamp_min(1)).sum(-1)) / n_r
@@ -427,7 +447,8 @@ def token_retention(token_frames: torch.Tensor, num_frames: int, tokens_per_fram
     Parameters
     ----------
     token_frames : LongTensor[..., T]
-        Frame index of the token in each slot, -1 for empty slots (``TokenKVCache.token_frames(l)``);
+        Frame index of the token in each slot, -1 for empty slots (``cache.token_frames(l)[b]`` of either
+        cache);
         leading dimensions (e.g. heads of a per-head selection) are averaged.
     num_frames : int
         Columns F (frames seen so far, or more).

@@ -1,7 +1,8 @@
-"""The real predictor: StreamVGGT streamed through fvkv's bounded cache (or unpatched).
+"""Predictors the ``fvkv eval`` command builds: StreamVGGT through fvkv's bounded cache, or a user's callable.
 
-Built only when a checkpoint is given; ``fvkv.integrations.streamvggt`` (and through it ``streamvggt``)
-is imported inside :func:`streamvggt_predictor`.
+:mod:`fvkv.eval` takes any predictor and imports no model adapter; this is where the command line builds
+the real one. ``fvkv.integrations.streamvggt`` (and through it ``streamvggt``) is imported inside
+:func:`streamvggt_predictor`.
 """
 
 from __future__ import annotations
@@ -10,51 +11,46 @@ import importlib
 
 
 def streamvggt_predictor(checkpoint, *, device=None, outputs=("depth", "depth_conf", "world_points", "pose_enc"),
-                         cache_options: dict | None = None, stream_options: dict | None = None):
+                         retention=None, stream_options: dict | None = None):
     """A predictor ``frames -> iterator of per-frame dicts`` backed by StreamVGGT.
 
     The model is loaded once with ``load_streamvggt(checkpoint, device)``; every call streams one
-    sequence with ``stream(model, frames, outputs=outputs, progress=False, **stream_options,
-    **cache_options)`` (which patches the model for that sequence and reverts it afterwards) and hands
-    each frame's outputs back as float32 CPU tensors, so that a long sequence does not accumulate
-    predictions in GPU memory. ``stream`` moves each frame to the model's device itself.
+    sequence with ``stream(model, frames, outputs=outputs, progress=False, retention=..., **stream_options)``
+    (which patches the model for that sequence and reverts it afterwards) and hands each frame's outputs
+    back as float32 CPU tensors, so that a long sequence does not accumulate predictions in GPU memory.
+    ``stream`` moves each frame to the model's device itself.
 
     Parameters
     ----------
     checkpoint : path of the StreamVGGT weights
     device : str or torch.device, optional
-        Default: ``cuda:$LOCAL_RANK`` when CUDA is available, else ``cpu``.
+        Default: ``cuda:$LOCAL_RANK`` when CUDA is available, else ``cpu`` (``--device auto``).
     outputs : tuple of str
         Prediction keys to request.
-    cache_options : dict, optional
-        :class:`fvkv.FrameKVConfig` options for ``stream`` (``mid_capacity``, ``num_anchors``, ...).
-        ``mid_capacity=None`` means unbounded: each sequence runs with ``mid_capacity`` = its length, so
-        no frame is ever evicted, which the adapter guarantees equals the unpatched model.
+    retention : fvkv.RetentionOptions, optional
+        Budget and policy (default ``RetentionOptions()``). ``RetentionOptions.unbounded()`` runs each
+        sequence with ``mid_capacity`` = its length (``.for_length(len(frames))``), so no frame is ever
+        evicted, which the adapter guarantees equals the unpatched model.
     stream_options : dict, optional
         Other ``stream`` keywords, e.g. ``cuda_graph=True``.
     """
-    import os
-
     import torch
 
+    from fvkv.cli.options import resolve_device
     from fvkv.integrations.streamvggt import load_streamvggt, stream
+    from fvkv.options import resolve_retention
 
-    if device is None:
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    device = torch.device(device)
+    device = resolve_device("auto") if device is None else torch.device(device)
     if device.type == "cuda":
         torch.cuda.set_device(device)
     model = load_streamvggt(checkpoint, device)
-    options = dict(cache_options or {})
+    retention = resolve_retention(retention)
     extra = dict(stream_options or {})
     keys = tuple(outputs)
 
     def predictor(frames):
-        per_sequence = dict(options)
-        if "mid_capacity" in per_sequence and per_sequence["mid_capacity"] is None:
-            per_sequence["mid_capacity"] = max(1, len(frames))
-        for out in stream(model, frames, outputs=keys, progress=False, **extra, **per_sequence):
+        per_sequence = retention.for_length(max(1, len(frames)))
+        for out in stream(model, frames, outputs=keys, progress=False, retention=per_sequence, **extra):
             yield {key: out[key].detach().float().cpu() for key in keys if key in out}
 
     return predictor
