@@ -1,0 +1,90 @@
+"""The README is executable documentation: its Python snippets run as printed, its set-up commands are there.
+
+Every ```python block of README.md is executed exactly as printed, each in a fresh namespace, on the CPU. A
+snippet that needs what a CI machine lacks starts with a marker line, ``# needs: <what>`` (one of
+:data:`KNOWN_NEEDS`); it is compiled, so a syntax error still fails, but not run. The two set-up commands are
+what ``.ci/run`` executes in spirit, so they must appear verbatim, each as a line of a ```bash block. Relative
+links of the README and of the docs written with it must point to files of the repository.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+COMMANDS = (
+    "pip install torch==2.13.0 && pip install -e . && fvkv demo",
+    'pip install torch==2.13.0 && pip install -e ".[eval,dev]" && python -m pytest -q',
+)
+#: What a marked snippet may need; anything else in a ``# needs:`` line is a typo, and fails.
+KNOWN_NEEDS = ("streamvggt checkpoint", "cuda")
+
+_FENCE = re.compile(r"^```([\w+-]*)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
+_MARKER = re.compile(r"#\s*needs:\s*(.*?)\s*$")
+_LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _blocks(text: str, language: str) -> list[tuple[int, str]]:
+    """``(first line number, source)`` of every fenced block of ``language`` in ``text``."""
+    return [(text.count("\n", 0, m.start()) + 1, m.group(2)) for m in _FENCE.finditer(text) if m.group(1) == language]
+
+
+def _need(source: str) -> str | None:
+    """What a snippet's marker line says it needs, or None for a snippet CI runs."""
+    first = source.lstrip("\n").splitlines()[0] if source.strip() else ""
+    match = _MARKER.fullmatch(first.strip())
+    return match.group(1) if match else None
+
+
+README_TEXT = README.read_text(encoding="utf-8")
+SNIPPETS = _blocks(README_TEXT, "python")
+
+
+def test_every_python_fence_is_extracted():
+    # A block the pattern missed (indented, or a stray character after the language) would silently not run.
+    opening = [line for line in README_TEXT.splitlines() if line.strip().startswith(("```python", "```py"))]
+    assert len(opening) == len(SNIPPETS), f"{len(opening)} python fences, {len(SNIPPETS)} extracted"
+
+
+def test_readme_has_runnable_snippets():
+    runnable = [line for line, src in SNIPPETS if _need(src) is None]
+    assert len(runnable) >= 2, f"the README should show the API with snippets CI runs; runnable at lines {runnable}"
+
+
+@pytest.mark.parametrize(("line", "source"), SNIPPETS, ids=[f"README.md:{line}" for line, _ in SNIPPETS])
+def test_snippet_runs_as_printed(line, source, monkeypatch):
+    code = compile(source, f"README.md:{line}", "exec")  # a marked snippet still has to be valid Python
+    need = _need(source)
+    if need is not None:
+        assert need in KNOWN_NEEDS, f"README.md:{line}: unknown marker '# needs: {need}' (known: {KNOWN_NEEDS})"
+        return
+    # Unmarked means "runs on a CPU-only machine as printed": no device but the CPU, the default backend.
+    assert "cuda" not in source, f"README.md:{line} uses CUDA: mark it '# needs: cuda' or run it on the CPU"
+    monkeypatch.delenv("FVKV_BACKEND", raising=False)
+    namespace = {"__name__": "__readme__"}
+    exec(code, namespace)
+    assert len(namespace) > 2, f"README.md:{line} defined nothing: did it run?"
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_setup_command_is_printed_verbatim(command):
+    lines = {line.strip() for _, src in _blocks(README_TEXT, "bash") for line in src.splitlines()}
+    assert command in lines, f"README.md must show, as a line of a bash block: {command}"
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/README.md", "docs/design.md", "docs/benchmarks.md"])
+def test_relative_links_point_to_files(doc):
+    path = ROOT / doc
+    text = path.read_text(encoding="utf-8")
+    missing = []
+    for target in _LINK.findall(text):
+        if re.match(r"[a-z]+://|mailto:|#", target):
+            continue
+        if not (path.parent / target.split("#", 1)[0]).exists():
+            missing.append(target)
+    assert not missing, f"{doc} links to files that do not exist: {missing}"
