@@ -3,12 +3,18 @@
 The command modules hold argparse and a ``run`` function that calls the library; their heavy imports (the
 models, open3d, matplotlib, the caches) happen inside ``run``, so ``fvkv --help`` stays light and imports
 neither triton nor CUDA. The flags they share come from :mod:`fvkv.cli.options`.
+
+A user error ends a command with one line on stderr, ``fvkv COMMAND: error: ...``, and exit status 2 (as
+argparse's own usage errors do), never a traceback: :func:`main` turns the errors the library raises for
+bad input (``ValueError``, ``TypeError``, ``RuntimeError``, ``OSError``, ``ImportError``: each names what it
+rejects) and a command's ``SystemExit(message)`` into that line. ``FVKV_TRACEBACK=1`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: Modules whose ``add_parser(subparsers)`` registers a sub-command, in the order ``--help`` lists them.
@@ -40,7 +46,30 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    command = f"{parser.prog} {args.command}"
+    try:
+        return int(args.func(args) or 0)
+    except SystemExit as err:
+        if isinstance(err.code, str):  # a command's one-line refusal
+            return _user_error(command, err.code)
+        raise
+    except KeyboardInterrupt:
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, TypeError, RuntimeError, OSError, ImportError) as err:
+        if os.environ.get("FVKV_TRACEBACK", "") not in ("", "0"):
+            raise
+        return _user_error(command, f"{type(err).__name__}: {err}" if not str(err) else str(err))
+
+
+def _user_error(command: str, message: str) -> int:
+    """Print ``message`` as one ``COMMAND: error: ...`` line on stderr; return argparse's usage status."""
+    text = " ".join(message.split())  # one line, whatever the message held
+    head, sep, rest = text.partition(": ")
+    if sep and head.startswith(command):  # the message already names the command (``fvkv eval pose: ...``)
+        command, text = head, rest
+    print(f"{command}: error: {text}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
