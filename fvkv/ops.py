@@ -1,8 +1,25 @@
-"""The public ops of fvkv: validated at the boundary, then dispatched to Triton or the torch reference.
+"""The public ops of fvkv: each documented and validated here, once, then dispatched to Triton or the torch reference.
 
 Each op has the signature of its twin in :mod:`fvkv.reference` plus a keyword ``backend``
-(``"auto"`` | ``"triton"`` | ``"torch"``, see :mod:`fvkv.backend`). The Triton kernels live in
-``fvkv.kernels`` and are imported only when the Triton backend is chosen.
+(``"auto"`` | ``"triton"`` | ``"torch"``, see :mod:`fvkv.backend`). Every argument is checked here (rank,
+shape, dtype, device, sizes), and an error names the argument. The Triton launchers in ``fvkv.kernels``
+are trusted: they check only what keeps a kernel inside its tensors (sizes that address memory, layouts
+and strides, the size limits of what one program holds in registers), so call them through these ops.
+The kernels are imported only when the Triton backend is chosen; ``backend="auto"`` runs torch for inputs
+past a kernel's limit (:mod:`fvkv._spec` holds the limits), ``"triton"`` then raises naming the limit.
+
+What :class:`fvkv.FrameKVCache` runs, and what is a standalone building block:
+
+- ``segment_mean``, ``cosine_distance``, ``greedy_kcenter``: on the Triton path the cache runs none of them
+  as such: they are fused into one ``end_frame`` selection kernel (``fvkv.kernels.end_frame``, which shares
+  their device code: the prototype partial sums, the distance row, the farthest-first loop). On the torch
+  path the cache calls their references (:mod:`fvkv.reference`) directly, its inputs being its own. As ops
+  they are building blocks, and the oracle-tested parts of the selection.
+- ``paged_write``: the slot write. ``update`` runs its fused per-layer form (``fvkv.kernels.paged.write_frame``
+  through a launch planned once per layer, K and V in one launch) on the Triton path, an indexed
+  assignment on the torch path; the op itself is the general block write.
+- ``paged_gather``: never on the hot path; copies retained blocks into a dense tensor for export,
+  inspection and diagnostics.
 """
 
 from __future__ import annotations
@@ -13,22 +30,12 @@ import torch
 
 from fvkv import _validate as check
 from fvkv import reference
+from fvkv._spec import KCENTER_MAX_CANDIDATES, head_dim_unsupported
 from fvkv.backend import resolve_backend
 
-__all__ = ["segment_mean", "cosine_distance", "greedy_kcenter", "paged_gather", "paged_write"]
+__all__ = ["segment_mean", "cosine_distance", "greedy_kcenter", "paged_gather", "paged_write", "pool_attention"]
 
 _INDEX_DTYPES = check.INDEX_DTYPES
-
-
-#: Widest head the segment-mean kernels take: they hold a row of D fp32 accumulators per thread block.
-SEGMENT_MEAN_MAX_HEAD_DIM = 256
-
-
-def triton_head_dim_unsupported(head_dim: int) -> str | None:
-    """Why the Triton segment mean cannot take keys of this head dim (None: it can)."""
-    if head_dim > SEGMENT_MEAN_MAX_HEAD_DIM:
-        return f"head dim {head_dim} > {SEGMENT_MEAN_MAX_HEAD_DIM} (the segment-mean kernels' limit)"
-    return None
 
 
 def _kernel(module: str, name: str):
@@ -36,41 +43,59 @@ def _kernel(module: str, name: str):
 
 
 def segment_mean(keys: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
-    """Prototype of each segment: mean key over heads and tokens, L2-normalised (floor 1e-12).
+    """Prototype of each segment: the mean key over heads and tokens, L2-normalised (floor 1e-12).
 
     Parameters
     ----------
     keys : Tensor[G, H, N, D]
-        float32, float16 or bfloat16.
+        G segments (e.g. layers x streams) of H heads, N tokens and head dim D; float32, float16 or
+        bfloat16, any strides; no empty dimension.
     backend : str
-        ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= 256``: ``"auto"`` runs torch for
-        wider heads, ``"triton"`` raises.
+        ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= fvkv._spec.SEGMENT_MEAN_MAX_HEAD_DIM``
+        (256): ``"auto"`` runs torch for wider heads, ``"triton"`` raises.
 
     Returns
     -------
     Tensor[G, D], float32
+        ``v / max(|v|, 1e-12)`` with ``v = mean_{h, n} keys[g, h, n]``, accumulated in fp32 (an all-zero
+        segment has prototype 0). The kernel's partial sums are added in a fixed order: deterministic.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``keys`` (rank, dtype, an empty dimension) or ``backend``.
     """
     check.tensor("keys", keys, ndim=4, dtypes=check.FLOAT_DTYPES)
     if min(keys.shape) < 1:
         raise ValueError(f"keys must have no empty dimension, got shape {list(keys.shape)}")
-    if resolve_backend(backend, keys.device, triton_head_dim_unsupported(keys.shape[3])) == "triton":
+    if resolve_backend(backend, keys.device, head_dim_unsupported(keys.shape[3])) == "triton":
         return _kernel("segment_mean", "segment_mean")(keys)
     return reference.segment_mean(keys)
 
 
 def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None, *, backend: str = "auto") -> torch.Tensor:
-    """Cosine distance ``1 - <a_i, b_j>`` of normalised prototypes, computed in fp32.
+    """Cosine distance ``1 - <a_i, b_j>`` of (already normalised) prototypes, computed in fp32.
 
     Parameters
     ----------
     a : Tensor[G, C, D]
+        float32, float16 or bfloat16 (converted exactly to fp32), any strides.
     b : Tensor[G, C2, D], optional
-        Defaults to ``a``.
+        Same dtype family and device as ``a``. Defaults to ``a`` (the square matrix, exactly symmetric on
+        the Triton path); ``C2 = 1`` is the row form (the new frame against the bank).
     backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"``.
 
     Returns
     -------
     Tensor[G, C, C2], float32
+        True fp32 products (no tf32), every entry reduced in the same order on the Triton path, so equal
+        prototypes give exactly equal distances.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``a`` or ``b`` (rank, dtype, device, mismatched G or D) or ``backend``.
     """
     check.tensor("a", a, ndim=3, dtypes=check.FLOAT_DTYPES)
     if b is not None:
@@ -93,29 +118,51 @@ def greedy_kcenter(
     *,
     backend: str = "auto",
 ) -> torch.Tensor:
-    """Greedy farthest-first k-center, batched over G groups (see :func:`fvkv.reference.greedy_kcenter`).
+    """Greedy farthest-first k-center selection, batched over G independent groups.
+
+    ``Q = {start}``, ``m(c) = d(c, start)``; then, until ``k`` are chosen: add the valid, unchosen candidate
+    with the largest ``m`` (among equal ``m`` the smallest ``tie_key``, then the smallest index), and set
+    ``m <- min(m, d(., new))``. ``forced`` candidates (the recent-K reserve) are added right after ``start``,
+    in ascending ``tie_key`` order, before any farthest-first step. The Triton kernel's selections are
+    bit-identical to the reference's, ties and the ``-1`` fill included.
 
     Parameters
     ----------
-    dist : Tensor[G, C, C], float
-    k : int, >= 1
+    dist : Tensor[G, C, C]
+        Symmetric candidate distances (row ``dist[g, i]`` is ``d(i, .)``); float32, float16 or bfloat16,
+        finite, any strides; ``C >= 1``. The kernel holds a group's candidates in registers:
+        ``C <= fvkv._spec.KCENTER_MAX_CANDIDATES`` (1024); ``"auto"`` runs torch past it.
+    k : int
+        Number to select, >= 1 (a compile-time constant of the kernel: fixed for a stream).
     start : LongTensor[G]
+        int64 or int32: the first selection of each group; it must index a valid candidate.
     valid : BoolTensor[G, C], optional
+        Candidates that may be selected (default: all).
     tie_key : LongTensor[G, C], optional
-        Smallest wins among equal distances (default: the index).
+        int64 or int32, distinct among valid candidates, below ``2**63 - 1``; smallest wins among equal
+        coverage (default: the index).
     forced : BoolTensor[G, C], optional
-        Selected right after ``start`` (the recent-K reserve).
+        Valid candidates selected unconditionally right after ``start``.
     backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"``.
 
     Returns
     -------
     LongTensor[G, k]
-        Selection order, ``-1`` past the last valid candidate.
+        Candidate indices in selection order (``[:, 0] == start``); ``-1`` where fewer than ``k``
+        candidates are valid.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming the argument (rank, shape, dtype, device; ``k`` not an int >= 1) or ``backend``.
     """
     check.tensor("dist", dist, ndim=3, dtypes=check.FLOAT_DTYPES)
     G, C, C2 = dist.shape
     if C != C2:
         raise ValueError(f"dist must be square in its last two dimensions, got {list(dist.shape)}")
+    if C < 1:
+        raise ValueError(f"dist must hold at least one candidate, got shape {list(dist.shape)}")
     check.positive_int("k", k)
     check.tensor("start", start, ndim=1, dtypes=_INDEX_DTYPES)
     check.shape("start", start, [G])
@@ -125,7 +172,10 @@ def greedy_kcenter(
             check.tensor(name, value, ndim=2, dtypes=dtypes)
             check.shape(name, value, [G, C])
     check.same_device(dist=dist, start=start, valid=valid, tie_key=tie_key, forced=forced)
-    if resolve_backend(backend, dist.device) == "triton":
+    unsupported = None
+    if C > KCENTER_MAX_CANDIDATES:
+        unsupported = f"{C} candidates > {KCENTER_MAX_CANDIDATES} (the k-center kernel's limit)"
+    if resolve_backend(backend, dist.device, unsupported) == "triton":
         return _kernel("kcenter", "greedy_kcenter")(dist, k, start, valid, tie_key, forced)
     return reference.greedy_kcenter(dist, k, start, valid, tie_key, forced)
 
@@ -136,12 +186,24 @@ def paged_gather(pool: torch.Tensor, table: torch.Tensor, *, backend: str = "aut
     Parameters
     ----------
     pool : Tensor[S, *block]
+        S blocks of any shape and dtype (copied bit-exactly). On the Triton path a block may have any
+        strides that collapse to at most 3 strided dimensions (e.g. a permuted ``[P, H, N, D]`` view of an
+        ``[H, P, N, D]`` pool); contiguous is fastest.
     table : LongTensor[G, n]
+        int64 or int32 block indices into ``pool``, on its device; ``-1`` yields a zero block (the kernel
+        also gathers zeros for any index outside ``[0, S)``: it cannot report one without a host sync).
     backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"``.
 
     Returns
     -------
     Tensor[G, n, *block]
+        Contiguous; ``out[g, j] = pool[table[g, j]]``.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``pool`` or ``table`` (rank, dtype, device) or ``backend``.
     """
     check.tensor("pool", pool)
     if pool.dim() < 1:
@@ -159,16 +221,24 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor, *, b
     Parameters
     ----------
     pool : Tensor[S, *block]
+        Destination, modified in place; any dtype, block strides as in :func:`paged_gather`.
     table : LongTensor[G, n]
-        Distinct slot indices in ``[0, S)``.
+        int64 or int32, distinct slot indices in ``[0, S)``, on ``pool``'s device (the kernel writes
+        nothing for an index outside that range: it cannot report one without a host sync).
     src : Tensor[G, n, *block]
-        Same dtype as ``pool``.
+        ``pool``'s dtype, any strides.
     backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"``.
 
     Returns
     -------
     Tensor[S, *block]
-        ``pool``.
+        ``pool`` itself, with ``pool[table[g, j]] = src[g, j]``.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``pool``, ``table`` or ``src`` (rank, shape, dtype, device) or ``backend``.
     """
     check.tensor("pool", pool)
     if pool.dim() < 1:
@@ -180,3 +250,97 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor, *, b
     if resolve_backend(backend, pool.device) == "triton":
         return _kernel("paged", "paged_write")(pool, table, src)
     return reference.paged_write(pool, table, src)
+
+
+#: Widest head the Triton pool attention takes (a [BLOCK_M, D] fp32 accumulator per program).
+POOL_ATTENTION_MAX_HEAD_DIM = 256
+
+
+def _rows_without_valid_slot(slot_valid: torch.Tensor) -> list[int] | None:
+    """Batch rows of ``slot_valid`` with no True entry, or None where looking would cost a host sync.
+
+    CPU tensors are always checked (no device to wait for). CUDA tensors are checked in eager calls
+    (one host sync of a [B] reduction) but not while a CUDA graph is being captured, under
+    ``torch.compile``, or while ``torch.cuda.set_sync_debug_mode`` asks to be told about syncs; fake and
+    meta tensors never.
+    """
+    if torch.compiler.is_compiling() or type(slot_valid) is not torch.Tensor:
+        return None
+    if slot_valid.device.type == "cuda":
+        if torch.cuda.is_current_stream_capturing() or torch.cuda.get_sync_debug_mode() != 0:
+            return None
+    elif slot_valid.device.type != "cpu":
+        return None
+    return (~slot_valid.any(dim=1)).nonzero().flatten().tolist()
+
+
+def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
+                   tokens_per_slot: int, scale: float | None = None, *, backend: str = "auto") -> torch.Tensor:
+    """Attention of queries over the valid slots of a K/V cache pool (empty slots are never attended).
+
+    Equals ``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)`` with
+    ``mask[b, 0, 0, p*N:(p+1)*N] = slot_valid[b, p]``. The Triton kernel reads ``k``/``v`` in place
+    (any strides), skips the key blocks of empty slots on the device, splits the key range over the grid
+    when the queries alone cannot fill the GPU, and is CUDA-graph safe; see ``fvkv.kernels.pool_attention``.
+
+    Parameters
+    ----------
+    q : Tensor[B, H, Nq, D]
+        float32, float16 or bfloat16.
+    k, v : Tensor[B, H, P*N, D]
+        ``q``'s dtype and device; a view of the pool (keys ``p*N .. p*N + N - 1`` are slot ``p``), any
+        strides. The contents of empty slots do not matter (NaN included).
+    slot_valid : BoolTensor[B, P]
+        False: an empty slot. Every batch row needs at least one valid slot: a row without one raises
+        ``ValueError`` where that can be checked without a host sync in the way (CPU tensors always;
+        CUDA tensors in eager calls, at the cost of one sync, but not during CUDA-graph capture, under
+        ``torch.compile`` or with a sync debug mode set). Unchecked, such a row yields zeros.
+    tokens_per_slot : int
+        N, >= 1; ``k.shape[2]`` must be a multiple of it.
+    scale : float, optional
+        Softmax scale, default ``1 / sqrt(D)``.
+    backend : str
+        ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= 256``: ``"auto"`` runs torch for
+        wider heads, ``"triton"`` raises.
+
+    Returns
+    -------
+    Tensor[B, H, Nq, D]
+        In ``q``'s dtype (contiguous on the Triton path).
+    """
+    check.tensor("q", q, ndim=4, dtypes=check.FLOAT_DTYPES)
+    B, H, Nq, D = q.shape
+    if min(B, H, D) < 1:
+        raise ValueError(f"q must have no empty batch, head or head-dim dimension, got shape {list(q.shape)}")
+    for name, t in (("k", k), ("v", v)):
+        check.tensor(name, t, ndim=4, dtypes=(q.dtype,))
+        check.shape(name, t, [B, H, None, D])
+    if v.shape != k.shape:
+        raise ValueError(f"v must have the shape of k {list(k.shape)}, got {list(v.shape)}")
+    check.positive_int("tokens_per_slot", tokens_per_slot)
+    T = k.shape[2]
+    if T == 0 or T % tokens_per_slot:
+        raise ValueError(f"k: the key length {T} must be a positive multiple of tokens_per_slot={tokens_per_slot}")
+    P = T // tokens_per_slot
+    check.tensor("slot_valid", slot_valid, ndim=2, dtypes=(torch.bool,))
+    check.shape("slot_valid", slot_valid, [B, P])
+    check.same_device(q=q, k=k, v=v, slot_valid=slot_valid)
+    if scale is not None:
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+            raise TypeError(f"scale must be a float or None, got {type(scale).__name__}")
+        scale = float(scale)
+        if not abs(scale) < float("inf"):  # NaN too
+            raise ValueError(f"scale must be finite, got {scale}")
+    empty_rows = _rows_without_valid_slot(slot_valid)
+    if empty_rows:
+        raise ValueError(f"slot_valid: batch rows {empty_rows} have no valid slot (every row needs one to attend to)")
+    unsupported = None
+    if D > POOL_ATTENTION_MAX_HEAD_DIM:
+        unsupported = f"head dim {D} > {POOL_ATTENTION_MAX_HEAD_DIM} (the pool-attention kernel's limit)"
+    if resolve_backend(backend, q.device, unsupported) == "triton":
+        # A plain import rather than _kernel's importlib call: torch.compile traces it (the layer's
+        # attention sits inside compiled frame steps).
+        from fvkv.kernels.pool_attention import pool_attention as kernel
+
+        return kernel(q, k, v, slot_valid, tokens_per_slot, scale)
+    return reference.pool_attention(q, k, v, slot_valid, tokens_per_slot, scale)
