@@ -14,6 +14,7 @@ the cache may read is exposed through read-only accessors (the pools as :attr:`P
 from __future__ import annotations
 
 import contextlib
+import numbers
 
 import torch
 
@@ -29,6 +30,7 @@ class PooledKVCache:
     def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
         if not isinstance(cfg, FrameKVConfig):
             raise TypeError(f"cfg must be a FrameKVConfig, got {type(cfg).__name__}")
+        check.device("device", device)  # before anything touches it: a clear error, not torch's assertion
         self.cfg = cfg
         self.backend = resolve_backend(cfg.backend, device, self._triton_unsupported(cfg))
         self._frames_seen = 0
@@ -99,7 +101,11 @@ class PooledKVCache:
         Parameters
         ----------
         key_states, value_states : Tensor[B, H, N, D]
-            The new frame's (post-norm, post-RoPE) keys and its values, in ``cfg.dtype``.
+            The new frame's (post-norm, post-RoPE) keys and its values, in ``cfg.dtype``. Inputs that require
+            grad are detached on write: the cache stores values and never joins autograd (the pool, and so
+            the K/V returned, have no ``grad_fn``, and no frame's graph is kept alive by the stream). Gradients
+            do not flow into the history through the cache; a caller that needs the current frame's gradient
+            attends to it separately.
         layer_idx : int
             In ``[0, num_layers)``; each layer once per frame.
 
@@ -114,6 +120,7 @@ class PooledKVCache:
             for name, value in (("key_states", key_states), ("value_states", value_states)):
                 if not bool(torch.isfinite(value).all()):
                     raise ValueError(f"{name} of layer {layer_idx} contains NaN or inf")
+        key_states, value_states = key_states.detach(), value_states.detach()
         if not self._full and not any(self._updated):
             self._refresh_mask()
         self._write(layer_idx, key_states, value_states)
@@ -136,14 +143,18 @@ class PooledKVCache:
         Parameters
         ----------
         stats : FrameStats or None
-            What the anchor tier needs about this frame (None: not eligible for promotion).
+            What the anchor tier needs about this frame (None: not eligible for promotion). Checked before
+            anything changes: its types and shapes always, its values for NaN/inf where ``check_finite``
+            checks keys (then ``nonfinite_stats="raise"`` raises a ``ValueError`` naming the field); where
+            the host does not look, the tier drops a non-finite stream's statistics on the device (see
+            :class:`fvkv.FrameKVConfig`). Statistics that require grad are detached.
         """
         missing = [l for l, done in enumerate(self._updated) if not done]
         if missing:
             raise RuntimeError(f"end_frame called before update of layers {missing} for frame "
                                f"{self._frames_seen}")
         if stats is not None:
-            validate_stats(stats, self.cfg.batch_size, self.device)
+            validate_stats(stats, self.cfg.batch_size, self.device, finite=self._check_stats_now())
         self._select(stats)
         self._close_frame_on_host()
 
@@ -213,6 +224,10 @@ class PooledKVCache:
             return self.device.type == "cpu" or not self._full
         return mode == "always"
 
+    def _check_stats_now(self) -> bool:
+        """Whether ``end_frame`` checks its ``FrameStats`` for NaN/inf on the host (where keys are checked)."""
+        return self.cfg.nonfinite_stats == "raise" and self._check_finite_now()
+
     @staticmethod
     def _sorted_ids(frames: torch.Tensor) -> torch.Tensor:
         """Distinct non-negative ids of each row [B, ...] sorted, -1 padded to the longest row (a host sync)."""
@@ -250,30 +265,112 @@ class PooledKVCache:
         sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
         return sd
 
+    #: Configuration fields that are host-side policy, not stream state: a state made under one value loads
+    #: under another.
+    _HOST_POLICY_FIELDS = ("backend", "check_finite", "nonfinite_stats")
+
     def load_state_dict(self, state_dict: dict) -> None:
-        """Resume a stream from :meth:`state_dict` (copied in place: views and graphs stay valid)."""
-        if not isinstance(state_dict, dict) or "config" not in state_dict:
-            raise ValueError(f"state_dict must be a dict made by {type(self).__name__}.state_dict()")
-        ignore = ("backend", "check_finite")
-        mine = {k: v for k, v in self.cfg.to_dict().items() if k not in ignore}
-        theirs = {k: v for k, v in state_dict["config"].items() if k not in ignore}
+        """Resume a stream from :meth:`state_dict` (copied in place: views and graphs stay valid).
+
+        The whole dict is validated before anything is copied (the configuration, every host field's type
+        and range, every tensor's shape, dtype and layout, and the values' consistency: counters, slot
+        codes, indices), so a load that raises leaves the cache exactly as it was. The attention mask is
+        rebuilt from the loaded state, so a stream snapshotted between two updates of a frame goes on
+        exactly. A snapshot taken between CUDA-graph replays without :meth:`replayed` (host and device
+        frame counters apart) is refused.
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming the key that is missing, malformed or inconsistent.
+        """
+        tensors, host = self._validated_state(state_dict)
+        for name, target in self._state_tensors().items():
+            target.copy_(tensors[name])
+        self._frames_seen, self._full, self._updated = host
+        self._refresh_mask()
+
+    def _validated_state(self, state_dict) -> tuple[dict[str, torch.Tensor], tuple[int, bool, list[bool]]]:
+        """Check a whole state dict against this cache; return its tensors (detached) and host fields."""
+        me = type(self).__name__
+        if not isinstance(state_dict, dict):
+            raise TypeError(f"state_dict must be a dict made by {me}.state_dict(), got {type(state_dict).__name__}")
+        targets = self._state_tensors()
+        expected = {"config", "frames_seen", "full", "updated", *targets}
+        missing = [k for k in ("config", "frames_seen", "full", "updated", *targets) if k not in state_dict]
+        if missing:
+            raise ValueError(f"state_dict lacks {missing} (not a complete {me}.state_dict())")
+        unexpected = sorted(str(k) for k in state_dict if k not in expected)
+        if unexpected:
+            raise ValueError(f"state_dict has unexpected keys {unexpected} (not made by {me}.state_dict())")
+
+        config = state_dict["config"]
+        if not isinstance(config, dict):
+            raise TypeError(f"state_dict['config'] must be a dict (FrameKVConfig.to_dict()), got "
+                            f"{type(config).__name__}")
+        mine = {k: v for k, v in self.cfg.to_dict().items() if k not in self._HOST_POLICY_FIELDS}
+        theirs = {k: v for k, v in config.items() if k not in self._HOST_POLICY_FIELDS}
         if mine != theirs:
-            diff = sorted(k for k in mine if mine.get(k) != theirs.get(k))
+            diff = sorted(str(k) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise ValueError(f"state_dict was made with another configuration (differs in {diff})")
-        updated = state_dict.get("updated", [])
-        if len(updated) != self.cfg.num_layers:
-            raise ValueError(f"state_dict['updated'] must list {self.cfg.num_layers} layers, got {len(updated)}")
-        tensors = self._state_tensors()
-        for name, target in tensors.items():
-            value = state_dict.get(name)
-            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
-                raise ValueError(f"state_dict[{name!r}] must be a {target.dtype} tensor of shape "
-                                 f"{list(target.shape)}")
-        for name, target in tensors.items():
-            target.copy_(state_dict[name])
-        self._frames_seen = int(state_dict["frames_seen"])
-        self._full = bool(state_dict["full"])
-        self._updated = [bool(u) for u in updated]
+
+        frames_seen = state_dict["frames_seen"]
+        if isinstance(frames_seen, bool) or not isinstance(frames_seen, numbers.Integral):
+            raise TypeError(f"state_dict['frames_seen'] must be an int, got {type(frames_seen).__name__}")
+        if frames_seen < 0:
+            raise ValueError(f"state_dict['frames_seen'] must be >= 0, got {frames_seen}")
+        full = state_dict["full"]
+        if not isinstance(full, bool):
+            raise TypeError(f"state_dict['full'] must be a bool, got {type(full).__name__}")
+        updated = state_dict["updated"]
+        L = self.cfg.num_layers
+        if not isinstance(updated, (list, tuple)) or len(updated) != L or \
+                not all(isinstance(u, bool) for u in updated):
+            got = f"{len(updated)} items" if isinstance(updated, (list, tuple)) else type(updated).__name__
+            raise ValueError(f"state_dict['updated'] must be a list of {L} bools (layers updated in the current "
+                             f"frame), got {got}")
+
+        tensors = {}
+        for name, target in targets.items():
+            value = state_dict[name]
+            want = f"a {target.dtype} tensor of shape {list(target.shape)}"
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"state_dict[{name!r}] must be {want}, got {type(value).__name__}")
+            if value.shape != target.shape or value.dtype != target.dtype:
+                raise ValueError(f"state_dict[{name!r}] must be {want}, got a {value.dtype} tensor of shape "
+                                 f"{list(value.shape)}")
+            if value.layout != torch.strided or value.device.type == "meta":
+                raise ValueError(f"state_dict[{name!r}] must be a dense tensor with data, got layout {value.layout} "
+                                 f"on {value.device}")
+            tensors[name] = value.detach()
+        self._check_state_values(tensors, int(frames_seen), full)
+        return tensors, (int(frames_seen), full, list(updated))
+
+    def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
+        """Subclass hook: raise ``ValueError`` naming the key when loaded values contradict each other."""
+
+    @staticmethod
+    def _require_range(tensors: dict[str, torch.Tensor], name: str, low: int, high: int, what: str) -> None:
+        """Every value of ``tensors[name]`` in ``[low, high)`` (a host sync: state loads are not on the hot path)."""
+        t = tensors[name]
+        if t.numel() and not (int(t.min()) >= low and int(t.max()) < high):
+            raise ValueError(f"state_dict[{name!r}] must hold {what} in [{low}, {high}), got values in "
+                             f"[{int(t.min())}, {int(t.max())}]")
+
+    @staticmethod
+    def _require_finite(tensors: dict[str, torch.Tensor], *names: str) -> None:
+        for name in names:
+            if not bool(torch.isfinite(tensors[name]).all()):
+                raise ValueError(f"state_dict[{name!r}] contains NaN or inf (a stream fed non-finite keys with "
+                                 "check_finite='never' cannot be resumed)")
+
+    @staticmethod
+    def _require_step(tensors: dict[str, torch.Tensor], name: str, frames_seen: int) -> None:
+        step = int(tensors[name])
+        if step != frames_seen:
+            raise ValueError(f"state_dict['frames_seen'] ({frames_seen}) disagrees with the device frame counter "
+                             f"state_dict[{name!r}] ({step}); after CUDA-graph replays call replayed() before "
+                             "state_dict()")
 
     @contextlib.contextmanager
     def rehearsal(self, *, full: bool | None = None):

@@ -55,3 +55,18 @@ def head_dim_unsupported(head_dim: int) -> str | None:
     if head_dim > SEGMENT_MEAN_MAX_HEAD_DIM:
         return f"head dim {head_dim} > {SEGMENT_MEAN_MAX_HEAD_DIM} (the segment-mean kernels' limit)"
     return None
+
+
+#: Most slots per layer and stream the fused Triton ``end_frame`` takes: one program holds the group's
+#: ``BLOCK_P x BLOCK_P`` distance tile (``BLOCK_P = next_pow2(P)``) and a ``BLOCK_P x BLOCK_D`` prototype tile in
+#: registers; at 128 slots that is 64 KiB of fp32 distances per program, past which it spills (or exceeds
+#: Triton's block size). Larger pools run the torch path under ``backend="auto"``.
+END_FRAME_MAX_SLOTS = 128
+
+
+def end_frame_slots_unsupported(num_slots: int) -> str | None:
+    """Why the fused Triton ``end_frame`` cannot take a pool of ``num_slots`` slots (None: it can)."""
+    if num_slots > END_FRAME_MAX_SLOTS:
+        return (f"{num_slots} slots per layer and stream > {END_FRAME_MAX_SLOTS} (END_FRAME_MAX_SLOTS, the fused "
+                "end_frame kernel's limit: it holds a slots x slots distance tile in registers)")
+    return None

@@ -54,3 +54,40 @@ def positive_int(name: str, value, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return value
+
+
+def device(name: str, value) -> torch.device:
+    """Check that ``value`` names a device tensors can be made on here; return it as a ``torch.device``.
+
+    An unknown device string, or a CUDA device on a machine without CUDA (or without that GPU), is a
+    ``ValueError`` naming the argument, not torch's ``RuntimeError`` or ``AssertionError`` from deep inside.
+    """
+    if isinstance(value, bool) or not isinstance(value, (str, torch.device, int)):
+        raise TypeError(f"{name} must be a torch.device or a device string such as 'cpu' or 'cuda', "
+                        f"got {type(value).__name__}")
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, ValueError, TypeError) as err:
+        raise ValueError(f"{name}={value!r} is not a device ({err})") from None
+    if dev.type == "cpu":
+        return dev
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is a CPU build" if torch.version.cuda is None else "torch finds no GPU"
+            raise ValueError(f"{name}={value!r}: CUDA is not available ({why}); use device='cpu'")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{name}={value!r}: CUDA is not available for GPU {dev.index} "
+                             f"(this machine has {torch.cuda.device_count()})")
+        return dev
+    try:  # another backend (mps, xpu, ...): usable if a tensor can be made there
+        torch.empty(0, device=dev)
+    except Exception as err:  # noqa: BLE001 - each backend fails in its own way; the message says how
+        raise ValueError(f"{name}={value!r} cannot hold tensors here ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    return dev
+
+
+def finite(name: str, value: torch.Tensor) -> None:
+    """Raise ``ValueError`` naming the argument if ``value`` holds NaN or inf (reads a flag back: a host sync)."""
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name} contains NaN or inf")

@@ -62,8 +62,13 @@ def pose_signature(pose_enc: torch.Tensor) -> torch.Tensor:
     return F.normalize(pose_enc[:, :7].float(), dim=-1, eps=1e-12)
 
 
-def validate_stats(stats: FrameStats, batch_size: int, device: torch.device) -> None:
-    """Raise a ``ValueError`` naming the field when ``stats`` does not fit the cache."""
+def validate_stats(stats: FrameStats, batch_size: int, device: torch.device, *, finite: bool = False) -> None:
+    """Raise a ``ValueError`` naming the field when ``stats`` does not fit the cache.
+
+    Checks metadata only (types, shapes, dtypes, devices), which reads nothing back; with ``finite=True``
+    also that every value of the three fields is finite, which reads a flag back per field (a host sync on
+    CUDA: the cache asks for it only where its ``check_finite`` setting allows one).
+    """
     if not isinstance(stats, FrameStats):
         raise TypeError(f"stats must be a FrameStats or None, got {type(stats).__name__}")
     conf = check.tensor("stats.confidence", stats.confidence, dtypes=check.FLOAT_DTYPES, device=device)
@@ -75,13 +80,19 @@ def validate_stats(stats: FrameStats, batch_size: int, device: torch.device) -> 
         raise ValueError(f"stats.image must have shape [{batch_size}, 3 or 1, H>=2, W>=2], got {list(image.shape)}")
     if pose.shape[0] != batch_size or pose.shape[1] < 7:
         raise ValueError(f"stats.pose_enc must have shape [{batch_size}, >=7], got {list(pose.shape)}")
+    if finite:
+        for name, value in (("stats.confidence", conf), ("stats.image", image), ("stats.pose_enc", pose)):
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} contains NaN or inf (FrameKVConfig(nonfinite_stats='skip') treats such "
+                                 "a stream's frame as one without statistics instead)")
 
 
 class AnchorTier:
     """Per-stream anchor bookkeeping on the device (first frame + a FIFO of ``num_anchors``).
 
     Entry 0 of the signature table is the first frame (when ``keep_first``); entries ``1..B_A`` are
-    the historical anchors.
+    the historical anchors. Each stream counts the frames whose statistics it recorded (``stats_seen``), so a
+    stream whose statistics are dropped for a frame (non-finite, see :meth:`decide`) keeps its own window.
     """
 
     def __init__(self, cfg: FrameKVConfig, device: torch.device):
@@ -94,7 +105,7 @@ class AnchorTier:
         self.last_anchor = torch.zeros(B, **i64)
         self.conf_window = torch.zeros(B, W, **f32)
         self.sharp_window = torch.zeros(B, W, **f32)
-        self.stats_seen = torch.zeros((), **i64)
+        self.stats_seen = torch.zeros(B, **i64)
         self._window_pos = torch.arange(W, device=device)
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -128,7 +139,9 @@ class AnchorTier:
         Parameters
         ----------
         stats : FrameStats or None
-            None: the frame is not eligible and the windows are left as they are.
+            None: the frame is not eligible and the windows are left as they are. A stream whose statistics
+            hold NaN/inf (or whose confidence mean or sharpness overflow fp32) is treated the same way,
+            alone: the other streams record theirs.
         frame : LongTensor[] (device scalar)
             Stream index of the frame just processed.
 
@@ -146,20 +159,26 @@ class AnchorTier:
         none = torch.full((B,), -1, dtype=torch.long, device=device)
         if stats is None:
             return no, none
-        q = stats.confidence.float().reshape(B, -1).mean(dim=1)
-        s = laplacian_variance(stats.image)
-        sig = pose_signature(stats.pose_enc)
-        slot = (self.stats_seen % cfg.anchor_window).view(1, 1).expand(B, 1)
-        self.conf_window.scatter_(1, slot, q[:, None])
-        self.sharp_window.scatter_(1, slot, s[:, None])
-        self.stats_seen += 1
-        filled = (self._window_pos < self.stats_seen)[None, :].expand(B, -1)
+        # The tier stores values: statistics that require grad must not attach its windows to autograd.
+        conf, image, pose = stats.confidence.detach(), stats.image.detach(), stats.pose_enc.detach()
+        q = conf.float().reshape(B, -1).mean(dim=1)
+        s = laplacian_variance(image)
+        # A stream whose statistics hold NaN/inf (or overflow fp32) has none this frame: decided on the device,
+        # without a host sync, so that one bad value can poison neither its windows nor its anchors' poses.
+        ok = torch.isfinite(q) & torch.isfinite(s) & torch.isfinite(pose).all(dim=1)
+        q, s = q.masked_fill(~ok, 0.0), s.masked_fill(~ok, 0.0)
+        sig = pose_signature(pose).masked_fill(~ok[:, None], 0.0)
+        slot = (self.stats_seen % cfg.anchor_window)[:, None]
+        self.conf_window.scatter_(1, slot, torch.where(ok[:, None], q[:, None], self.conf_window.gather(1, slot)))
+        self.sharp_window.scatter_(1, slot, torch.where(ok[:, None], s[:, None], self.sharp_window.gather(1, slot)))
+        self.stats_seen += ok.to(torch.long)
+        filled = self._window_pos[None, :] < self.stats_seen[:, None]
         phi = self._normalised_latest(self.conf_window, filled, q) * \
             self._normalised_latest(self.sharp_window, filled, s)
 
         if cfg.keep_first:
             # The first frame's signature is entry 0 (recorded when it comes with statistics).
-            is_first = (frame == 0).expand(B)
+            is_first = (frame == 0).expand(B) & ok
             self.signature[:, 0] = torch.where(is_first[:, None], sig, self.signature[:, 0])
             self.anchor_frame[:, 0] = torch.where(is_first, frame, self.anchor_frame[:, 0])
         if cfg.num_anchors == 0:
@@ -169,7 +188,7 @@ class AnchorTier:
         novelty = (1.0 - (self.signature @ sig[:, :, None]).squeeze(-1)).masked_fill(~present, float("inf"))
         novelty = novelty.amin(dim=1)
         promote = ((frame - self.last_anchor) >= cfg.anchor_gap) & (phi >= cfg.tau_conf) & \
-            (novelty >= cfg.tau_novel) & (frame > 0)
+            (novelty >= cfg.tau_novel) & (frame > 0) & ok
 
         # FIFO position: the first empty historical entry (-1 sorts first), else the oldest anchor.
         target = self.anchor_frame[:, 1:].argmin(dim=1) + 1

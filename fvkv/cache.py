@@ -22,7 +22,7 @@ import torch
 from fvkv import reference
 from fvkv._pooled import PooledKVCache
 from fvkv._selection import SelectionRule, SelectionState
-from fvkv._spec import Tier, head_dim_unsupported
+from fvkv._spec import Tier, end_frame_slots_unsupported, head_dim_unsupported
 from fvkv.anchors import AnchorTier
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.policies import FRAME_POLICIES, Candidates, MidPolicy, make_policy, policy_class
@@ -190,9 +190,10 @@ class FrameKVCache(PooledKVCache):
 
     @staticmethod
     def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
-        # The fused end_frame reduces prototypes with the segment-mean kernels, so it has their head-dim limit,
-        # and it runs the policy in one of its branches, so the policy needs one.
-        reason = head_dim_unsupported(cfg.head_dim)
+        # The fused end_frame reduces prototypes with the segment-mean kernels, so it has their head-dim limit;
+        # it holds a group's slots x slots distances in registers, so it has a slot limit; and it runs the
+        # policy in one of its branches, so the policy needs one.
+        reason = head_dim_unsupported(cfg.head_dim) or end_frame_slots_unsupported(cfg.num_slots)
         if reason is None and cfg.policy in FRAME_POLICIES and kernel_code_of(cfg.policy) is None:
             reason = f"policy {cfg.policy!r} has no branch in the fused Triton end_frame (its kernel_code is None)"
         return reason
@@ -323,6 +324,27 @@ class FrameKVCache(PooledKVCache):
         tensors = {"k_pool": self._k_pool, "v_pool": self._v_pool, **self._state.tensors()}
         tensors.update(self._anchors.tensors())
         return tensors
+
+    def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
+        cfg = self.cfg
+        B, P = cfg.batch_size, cfg.num_slots
+        self._require_step(tensors, "step", frames_seen)
+        self._require_range(tensors, "slot_tier", 0, len(Tier), "Tier codes")
+        self._require_range(tensors, "slot_frame", -1, max(frames_seen, 1), "frame indices (-1: empty)")
+        if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_tier"] == _EMPTY):
+            raise ValueError("state_dict['slot_frame'] and state_dict['slot_tier'] disagree on which slots are empty")
+        self._require_range(tensors, "write_slot", 0, P, "slot indices")
+        self._require_finite(tensors, "proto", "dist", "anchor_signature", "anchor_conf_window",
+                             "anchor_sharp_window")
+        self._require_range(tensors, "anchor_frame", -1, max(frames_seen, 1), "frame indices (-1: none)")
+        self._require_range(tensors, "anchor_last", 0, max(frames_seen, 1), "frame indices")
+        self._require_range(tensors, "anchor_stats_seen", 0, frames_seen + 1, "frame counts")
+        # Full exactly when the last end_frame left one empty slot per stream (the write slot), with or
+        # without anchors (the fill level _pool_full reads, or the frame count it follows from).
+        filled = int((tensors["slot_tier"][0] == _EMPTY).sum()) <= B
+        if full != filled:
+            raise ValueError(f"state_dict['full'] ({full}) disagrees with the slot tables, which say the pool is "
+                             f"{'' if filled else 'not '}full")
 
     def _clear(self) -> None:
         self._k_pool.zero_()

@@ -58,12 +58,22 @@ class FrameKVConfig:
     backend : str
         ``"auto"``, ``"triton"`` or ``"torch"`` (see :mod:`fvkv.backend`).
     check_finite : str
-        ``"auto"`` checks new keys for NaN/inf while the check costs no steady-state host sync (on the
-        CPU, or on CUDA until the pool is full); ``"always"`` checks every update (a host sync);
-        ``"never"`` skips the check. Nothing is checked while a CUDA graph is being captured (a graph cannot
-        read a flag back), so graph replays are unchecked.
+        ``"auto"`` checks new keys and values, and ``FrameStats`` (see ``nonfinite_stats``), for NaN/inf while
+        the check costs no steady-state host sync (on the CPU, or on CUDA until the pool is full); ``"always"``
+        checks every frame (a host sync); ``"never"`` skips the check. Nothing is checked while a CUDA graph
+        is being captured (a graph cannot read a flag back), so graph replays are unchecked.
     token_per_head : bool
         ``token_diversity`` only: select tokens per head instead of one selection shared by heads.
+    nonfinite_stats : str
+        What NaN/inf in a frame's :class:`FrameStats` does. ``"raise"`` (default): ``end_frame`` raises a
+        ``ValueError`` naming the field, before anything changes, wherever ``check_finite`` checks keys (the
+        check reads a flag back, so under ``"auto"`` a CUDA cache checks only until the pool is full).
+        ``"skip"``: no host check. Wherever the host does not look (``"skip"``, ``check_finite="never"``, a
+        full CUDA pool under ``"auto"``, a CUDA graph), the anchor tier drops on the device, per stream, the
+        statistics of a stream that holds NaN/inf (or whose confidence mean or sharpness overflow fp32): that
+        stream's frame is treated as one without statistics (not eligible, windows unchanged), so one bad
+        value never poisons the tier's windows or the first frame's pose. With ``num_anchors=0`` statistics
+        are not read at all, so the steady state reads nothing back either way.
     """
 
     num_layers: int
@@ -85,6 +95,7 @@ class FrameKVConfig:
     backend: str = "auto"
     check_finite: str = "auto"
     token_per_head: bool = False
+    nonfinite_stats: str = "raise"
 
     def __post_init__(self) -> None:
         for name in _SHAPE_FIELDS:

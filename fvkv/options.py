@@ -18,6 +18,7 @@ from fvkv.backend import BACKENDS
 from fvkv.policies import POLICIES
 
 CHECK_FINITE = ("auto", "always", "never")
+NONFINITE_STATS = ("raise", "skip")
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,8 @@ class RetentionOptions:
         ``"auto"``, ``"triton"`` or ``"torch"`` (see :mod:`fvkv.backend`).
     check_finite : str
         ``"auto"``, ``"always"`` or ``"never"`` (see :class:`fvkv.FrameKVConfig`).
+    nonfinite_stats : str
+        ``"raise"`` or ``"skip"``: what NaN/inf in a frame's ``FrameStats`` does (see :class:`fvkv.FrameKVConfig`).
     token_per_head : bool
         ``token_diversity`` only: select tokens per head instead of one selection shared by heads.
     is_unbounded : bool
@@ -70,6 +73,7 @@ class RetentionOptions:
     backend: str = "auto"
     check_finite: str = "auto"
     token_per_head: bool = False
+    nonfinite_stats: str = "raise"
     is_unbounded: bool = False
 
     def __post_init__(self) -> None:
@@ -91,6 +95,8 @@ class RetentionOptions:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.check_finite not in CHECK_FINITE:
             raise ValueError(f"check_finite must be one of {CHECK_FINITE}, got {self.check_finite!r}")
+        if self.nonfinite_stats not in NONFINITE_STATS:
+            raise ValueError(f"nonfinite_stats must be one of {NONFINITE_STATS}, got {self.nonfinite_stats!r}")
         for name in ("tau_conf", "tau_novel"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):

@@ -73,8 +73,9 @@ class MidPolicy(ABC):
 
     #: The name users pass as ``policy=``.
     name: str = ""
-    #: Branch of the fused Triton ``end_frame`` that runs the same rule.
-    kernel_code: PolicyCode
+    #: Branch of the fused Triton ``end_frame`` that runs the same rule; None (the default): the policy has
+    #: none, so it runs on the torch path only (``backend="auto"`` picks torch, ``"triton"`` raises).
+    kernel_code: PolicyCode | None = None
 
     @classmethod
     def from_options(cls, seed: int) -> MidPolicy:

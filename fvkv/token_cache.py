@@ -109,6 +109,18 @@ class TokenKVCache(PooledKVCache):
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
 
+    def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
+        cfg = self.cfg
+        self._require_step(tensors, "step", frames_seen)
+        self._require_range(tensors, "write_idx", 0, self.num_tokens, "token slot indices")
+        self._require_range(tensors, "slot_frame", -1, max(frames_seen, 1), "frame indices (-1: empty)")
+        self._require_range(tensors, "slot_token", -1, cfg.tokens_per_frame, "token indices (-1: empty)")
+        if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_token"] < 0):
+            raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] disagree on which slots are empty")
+        if full != (frames_seen >= cfg.num_slots - 1):
+            raise ValueError(f"state_dict['full'] ({full}) disagrees with state_dict['frames_seen'] ({frames_seen}): "
+                             f"the pool is full from frame {cfg.num_slots - 1} on")
+
     def _clear(self) -> None:
         self._k_pool.zero_()
         self._v_pool.zero_()

@@ -21,7 +21,15 @@ import triton
 import triton.language as tl
 
 from fvkv._selection import SelectionRule, SelectionState
-from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, SEGMENT_MEAN_MAX_HEAD_DIM, PolicyCode, Tier
+from fvkv._spec import (
+    END_FRAME_MAX_SLOTS,
+    HASH_GOLDEN,
+    HASH_MASK32,
+    HASH_MUL,
+    SEGMENT_MEAN_MAX_HEAD_DIM,
+    PolicyCode,
+    Tier,
+)
 from fvkv.kernels._launch import check_same_device, check_tensor, device_guard, eager_or_registered, next_pow2, require
 from fvkv.kernels.kcenter import _farthest, masked_argbest
 from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
@@ -227,6 +235,8 @@ def end_frame(k_pool: torch.Tensor, state: SelectionState, rule: SelectionRule, 
     require(state.shape == (L, B, P, D),
             f"state must have shape (L, B, P, D) = {(L, B, P, D)} of k_pool {list(k_pool.shape)}, got {state.shape}")
     require(D <= SEGMENT_MEAN_MAX_HEAD_DIM, f"k_pool: head dim must be <= {SEGMENT_MEAN_MAX_HEAD_DIM}, got {D}")
+    # The distance matrix of a group is a P x P register tile: past the limit it would spill or fail to compile.
+    require(P <= END_FRAME_MAX_SLOTS, f"k_pool: slots per layer must be <= {END_FRAME_MAX_SLOTS}, got {P}")
     # An unknown code would silently run the last branch: the cache sends such policies to the torch path.
     require(rule.policy_code is not None and int(rule.policy_code) in KERNEL_POLICIES,
             f"rule.policy_code must be one of {sorted(KERNEL_POLICIES)} (a branch of the fused end_frame kernel), "

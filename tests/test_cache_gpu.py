@@ -126,3 +126,45 @@ def test_triton_and_torch_backends_select_the_same_frames(batch):
             cache.end_frame()
         for l in range(shapes["num_layers"]):
             assert torch.equal(caches[0].frame_ids(l), caches[1].frame_ids(l)), f"frame {t} layer {l}"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_nonfinite_stats_raise_while_filling_and_are_dropped_without_a_sync_once_full(backend):
+    """Issue 16: the host check of FrameStats runs where it costs no steady-state sync; after that the device
+    drops a non-finite stream's statistics (the anchor tier stays finite), still without reading anything back."""
+    shapes = dict(SHAPES, num_layers=4)
+    cache = FrameKVCache(FrameKVConfig(**shapes, mid_capacity=4, num_anchors=2, anchor_gap=2, tau_conf=0.0,
+                                       tau_novel=0.0, backend=backend), device="cuda")
+    keys = _bank()
+
+    def frame(t, stats):
+        for l in range(4):
+            k = keys[(t + l) % len(keys)]
+            cache.update(k, k, l)
+        cache.end_frame(stats)
+
+    bad = _stats(0)
+    bad.pose_enc[0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"stats\.pose_enc contains NaN or inf"):
+        frame(0, bad)  # during warm-up: raised, before anything changed
+    cache.restart_frame()
+    t = 0
+    while not cache.is_full and t < 60:
+        frame(t, _stats(t))
+        t += 1
+    assert cache.is_full
+    recorded = t
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for i in range(4):
+            stats = _stats(t)
+            (stats.confidence if i % 2 else stats.image)[0, 0, 0] = float("inf" if i % 2 else "nan")
+            frame(t, stats)
+            t += 1
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    for name, value in cache.state_dict().items():
+        if name.startswith("anchor_") and value.is_floating_point():
+            assert bool(torch.isfinite(value).all()), name
+    assert int(cache.state_dict()["anchor_stats_seen"][0]) == recorded  # the non-finite frames were not recorded

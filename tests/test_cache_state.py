@@ -125,3 +125,75 @@ def test_rehearsal_refuses_an_open_frame_and_leaves_it_alone():
         with cache.rehearsal():
             pass
     assert _state_equal(before, cache.state_dict())
+
+
+def _cut_stream(kind: str):
+    """(make cache, frames, stats per frame, layer order per frame) of a stream for the resume-anywhere test."""
+    from fvkv.token_cache import TokenKVCache
+
+    rng = np.random.default_rng(11)
+    frames = 14
+    inputs = [(frame_keys(rng, L, 2, H, N, D), frame_keys(rng, L, 2, H, N, D)) for _ in range(frames)]
+    stats = [random_stats(rng, 2) if t % 4 != 1 else None for t in range(frames)]  # some frames without stats
+    orders = [list(rng.permutation(L)) for _ in range(frames)]  # layers in any order within a frame
+    cfgs = {"anchors": lambda: FrameKVCache(_cfg(anchor_gap=2)),
+            "no-anchors": lambda: FrameKVCache(_cfg(num_anchors=0, recent=0, policy="temporal")),
+            "token": lambda: TokenKVCache(_cfg(policy="token_diversity", num_anchors=0, recent=0)),
+            "token-per-head": lambda: TokenKVCache(_cfg(policy="token_diversity", num_anchors=0, recent=0,
+                                                        token_per_head=True))}
+    return cfgs[kind], inputs, stats, orders
+
+
+def _observe(cache, inputs, stats, orders, start=(0, 0), stop=None):
+    """Run the stream from (frame, updates done) `start`; record every output a caller sees, in order."""
+    seen = []
+    t0, j0 = start
+    for t in range(t0, len(inputs) if stop is None else stop):
+        keys, values = inputs[t]
+        for j, l in enumerate(orders[t]):
+            if t == t0 and j < j0:
+                continue
+            k, v = cache.update(keys[l], values[l], int(l))
+            mask = cache.attn_mask()
+            seen.append(("kv", t, int(l), k.clone(), v.clone(), None if mask is None else mask.clone()))
+        cache.end_frame(stats[t] if isinstance(cache, FrameKVCache) else None)
+        for l in range(L):
+            row = [cache.frame_ids(l), cache.token_frames(l)]
+            if isinstance(cache, FrameKVCache):
+                row += [cache.slot_frames(l).clone(), cache.slot_tiers(l).clone(), cache.write_slots(l).clone()]
+            seen.append(("frame", t, l, *row))
+        seen.append(("host", t, cache.frames_seen, cache.is_full))
+    return seen
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.dtype == b.dtype and \
+            a.shape == b.shape and torch.equal(a, b)
+    if isinstance(a, (tuple, list)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize("kind", ["anchors", "no-anchors", "token", "token-per-head"])
+def test_resume_from_any_point_of_any_frame_equals_the_uninterrupted_stream(kind):
+    """Snapshot between any two updates (warm-up and full), load into a fresh cache, go on: nothing differs."""
+    make, inputs, stats, orders = _cut_stream(kind)
+    whole = _observe(make(), inputs, stats, orders)
+    assert whole[-1][-1], "the stream never filled the pool: the test would not cover the full phase"
+    head = make()
+    done = 0  # outputs of `whole` the running cache has produced so far
+    for t in range(len(inputs)):
+        for j in range(L + 1):  # after j updates of frame t (j = L: every layer updated, end_frame not yet)
+            snapshot = head.state_dict()
+            resumed = make()
+            resumed.load_state_dict(snapshot)
+            rest = _observe(resumed, inputs, stats, orders, start=(t, j), stop=min(len(inputs), t + 4))
+            for got, want in zip(rest, whole[done:]):
+                assert _same(got, want), f"cut at frame {t} after {j} updates: {want[:3]} differs"
+            if j < L:  # advance the running cache by one update
+                l = int(orders[t][j])
+                head.update(inputs[t][0][l], inputs[t][1][l], l)
+                done += 1
+        head.end_frame(stats[t] if isinstance(head, FrameKVCache) else None)
+        done += L + 1
