@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests._cli import assert_user_error
 from tests._optional import require
 
 cv2 = require("cv2", what="opencv (cv2)")
@@ -264,13 +265,11 @@ def test_cli_runs_what_is_there_warns_records_and_strict_fails(tmp_path, capsys)
         "crowd3", "person_tracking2", "synchronous"]
     assert (tmp_path / "out" / "sequences.csv").read_text().count("\nbonn,") == 2
 
-    with pytest.raises(SystemExit, match=r"(?s)--strict: 3 missing.*crowd3.*person_tracking2.*synchronous"):
-        main([*args, "--strict", "--out", str(tmp_path / "strict")])
+    assert_user_error(capsys, [*args, "--strict", "--out", str(tmp_path / "strict")], r"(?s)--strict: 3 missing.*crowd3.*person_tracking2.*synchronous")
     assert not (tmp_path / "strict").exists()
     # Nothing found: fail with the list of all five.
     (tmp_path / "empty" / "bonn").mkdir(parents=True)
-    with pytest.raises(SystemExit, match=r"(?s)nothing to evaluate.*5 missing.*balloon2.*synchronous"):
-        main([*args[:2], "--data", str(tmp_path / "empty"), *args[4:]])
+    assert_user_error(capsys, [*args[:2], "--data", str(tmp_path / "empty"), *args[4:]], r"(?s)nothing to evaluate.*5 missing.*balloon2.*synchronous")
 
 
 def test_a_missing_dataset_of_the_task_is_recorded(tmp_path):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests._cli import assert_user_error
 from tests._optional import require
 
 require("open3d")
@@ -390,18 +391,13 @@ def test_cli_depth_with_a_stand_in_predictor(tmp_path, capsys):
     assert float(seq_rows[0]["scale"]) == pytest.approx(0.5, rel=1e-5)
 
 
-def test_cli_requires_a_model_and_names_missing_data(tmp_path):
-    from fvkv.cli import main
+def test_cli_requires_a_model_and_names_missing_data(tmp_path, capsys):
 
-    with pytest.raises(SystemExit, match="--checkpoint"):
-        main(["eval", "pose", "--data", str(tmp_path)])
+    assert_user_error(capsys, ["eval", "pose", "--data", str(tmp_path)], "--checkpoint")
     stand_in = ["--predictor", "tests.test_eval_runner:red_depth_predictor"]
-    with pytest.raises(SystemExit, match="rgbd_dataset_freiburg3_sitting_static"):
-        main(["eval", "pose", "--data", str(tmp_path), *stand_in])
-    with pytest.raises(SystemExit, match=r"(?s)7scenes.*neural_rgbd"):
-        main(["eval", "recon", "--data", str(tmp_path), *stand_in])
-    with pytest.raises(SystemExit, match=r"data directory .*absent"):
-        main(["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in])
+    assert_user_error(capsys, ["eval", "pose", "--data", str(tmp_path), *stand_in], "rgbd_dataset_freiburg3_sitting_static")
+    assert_user_error(capsys, ["eval", "recon", "--data", str(tmp_path), *stand_in], r"(?s)7scenes.*neural_rgbd")
+    assert_user_error(capsys, ["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in], r"data directory .*absent")
 
 
 def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:

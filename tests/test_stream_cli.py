@@ -12,6 +12,7 @@ import torch
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
 from fvkv.eval.pose import rotmat_to_quat_xyzw
+from tests._cli import assert_user_error
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 
@@ -41,14 +42,12 @@ def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
     assert len({r["cache_bytes"] for r in log["per_frame"]}) == 1
 
 
-def test_stream_cli_names_what_is_missing(tmp_path, folder, monkeypatch):
-    with pytest.raises(SystemExit, match="checkpoint not found"):
-        main(["stream", str(folder), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")])
+def test_stream_cli_names_what_is_missing(tmp_path, folder, monkeypatch, capsys):
+    assert_user_error(capsys, ["stream", str(folder), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")], "checkpoint not found")
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"x")
     monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
-    with pytest.raises(SystemExit, match="StreamVGGT is not installed"):
-        main(["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--device", "cpu"])
+    assert_user_error(capsys, ["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--device", "cpu"], "StreamVGGT is not installed")
 
 
 def test_rotmat_to_quat_round_trip():
