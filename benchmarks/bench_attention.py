@@ -37,9 +37,34 @@ from _common import environment, results_path, write_csv  # noqa: E402
 
 PROVIDERS = ("sdpa", "sdpa-masked", "triton")
 SDPA_BACKENDS = ("cudnn", "flash", "efficient", "math")
-COLUMNS = ("op", "provider", "backend", "batch", "heads", "queries", "slots", "valid_slots", "tokens", "head_dim",
-           "dtype", "median_ms", "p20_ms", "p80_ms", "ms_24_layers", "tflops", "max_abs_diff", "splits", "config",
-           "note", "gpu", "torch", "triton", "cuda", "python", "date")
+COLUMNS = (
+    "op",
+    "provider",
+    "backend",
+    "batch",
+    "heads",
+    "queries",
+    "slots",
+    "valid_slots",
+    "tokens",
+    "head_dim",
+    "dtype",
+    "median_ms",
+    "p20_ms",
+    "p80_ms",
+    "ms_24_layers",
+    "tflops",
+    "max_abs_diff",
+    "splits",
+    "config",
+    "note",
+    "gpu",
+    "torch",
+    "triton",
+    "cuda",
+    "python",
+    "date",
+)
 NO_CUDA = "bench_attention.py needs a CUDA device (torch.cuda.is_available() is False); nothing was run"
 
 
@@ -84,10 +109,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--layers", type=int, default=24, help="layers per frame, for the ms_24_layers column")
     parser.add_argument("--dtype", default="bf16", choices=("bf16", "fp16"))
     parser.add_argument("--providers", type=_csv_choices(PROVIDERS), default=list(PROVIDERS))
-    parser.add_argument("--backends", type=_csv_choices(SDPA_BACKENDS), default=list(SDPA_BACKENDS),
-                        help="SDPA backends to try")
-    parser.add_argument("--math-max-gb", type=float, default=8.0,
-                        help="skip the math backend where its fp32 score matrix would exceed this")
+    parser.add_argument(
+        "--backends", type=_csv_choices(SDPA_BACKENDS), default=list(SDPA_BACKENDS), help="SDPA backends to try"
+    )
+    parser.add_argument(
+        "--math-max-gb",
+        type=float,
+        default=8.0,
+        help="skip the math backend where its fp32 score matrix would exceed this",
+    )
     parser.add_argument("--rep-ms", type=float, default=100.0, help="do_bench repetition time per row")
     parser.add_argument("--sweep", action="store_true", help="also time Triton tile configs x split counts")
     parser.add_argument("--out", type=Path, default=None, help="results directory (default benchmarks/results)")
@@ -120,8 +150,12 @@ def _time(replay, rep_ms: float) -> tuple[float, float, float]:
 def _sdpa_backend(name: str):
     from torch.nn.attention import SDPBackend
 
-    return {"cudnn": SDPBackend.CUDNN_ATTENTION, "flash": SDPBackend.FLASH_ATTENTION,
-            "efficient": SDPBackend.EFFICIENT_ATTENTION, "math": SDPBackend.MATH}[name]
+    return {
+        "cudnn": SDPBackend.CUDNN_ATTENTION,
+        "flash": SDPBackend.FLASH_ATTENTION,
+        "efficient": SDPBackend.EFFICIENT_ATTENTION,
+        "math": SDPBackend.MATH,
+    }[name]
 
 
 def _inputs(args, batch: int):
@@ -186,8 +220,19 @@ def _bench_batch(args, B: int, env) -> list[dict]:
     rows = []
     for provider, backend, pattern, fn in _calls(args, q, k, v, patterns):
         valid_slots = int(patterns[pattern][0].sum())
-        row = {"op": "pool_attention", "provider": provider, "backend": backend, "batch": B, "heads": H,
-               "queries": N, "slots": P, "valid_slots": valid_slots, "tokens": N, "head_dim": D, "dtype": args.dtype}
+        row = {
+            "op": "pool_attention",
+            "provider": provider,
+            "backend": backend,
+            "batch": B,
+            "heads": H,
+            "queries": N,
+            "slots": P,
+            "valid_slots": valid_slots,
+            "tokens": N,
+            "head_dim": D,
+            "dtype": args.dtype,
+        }
         out = None
         if backend == "math" and B * H * N * P * N * 4 > args.math_max_gb * 2**30:
             row["note"] = f"skipped: the math backend's scores exceed --math-max-gb {args.math_max_gb:g}"
@@ -200,10 +245,14 @@ def _bench_batch(args, B: int, env) -> list[dict]:
         if out is not None:
             median, p20, p80 = _time(replay, args.rep_ms)
             ref = reference.setdefault(pattern, out.float())
-            row.update(median_ms=round(median, 4), p20_ms=round(p20, 4), p80_ms=round(p80, 4),
-                       ms_24_layers=round(median * args.layers, 3),
-                       tflops=round(flops(B, H, N, valid_slots * N, D) / (median * 1e-3) / 1e12, 1),
-                       max_abs_diff=float(f"{(out.float() - ref).abs().max().item():.3g}"))
+            row.update(
+                median_ms=round(median, 4),
+                p20_ms=round(p20, 4),
+                p80_ms=round(p80, 4),
+                ms_24_layers=round(median * args.layers, 3),
+                tflops=round(flops(B, H, N, valid_slots * N, D) / (median * 1e-3) / 1e12, 1),
+                max_abs_diff=float(f"{(out.float() - ref).abs().max().item():.3g}"),
+            )
             if provider == "triton":
                 cfg = tile_config(D, q.dtype, False)
                 row["splits"] = num_splits(-(-N // cfg["BLOCK_M"]) * B * H, P, sm_count(q.device))
@@ -215,8 +264,13 @@ def _bench_batch(args, B: int, env) -> list[dict]:
 
 
 #: Tile configs the sweep tries: (BLOCK_M, BLOCK_N, num_warps, num_stages, TAIL_IN_LOOP).
-SWEEP_CONFIGS = ((128, 64, 4, 3, False), (128, 64, 4, 3, True), (128, 64, 8, 3, False), (64, 64, 4, 3, False),
-                 (128, 128, 8, 2, False))
+SWEEP_CONFIGS = (
+    (128, 64, 4, 3, False),
+    (128, 64, 4, 3, True),
+    (128, 64, 8, 3, False),
+    (64, 64, 4, 3, False),
+    (128, 128, 8, 2, False),
+)
 #: Split counts the sweep tries, by batch size (the larger batches fill the GPU without splitting).
 SWEEP_SPLITS = {1: (1, 2, 3, 4, 7, 9, 13), 2: (1, 2, 3)}
 
@@ -230,23 +284,45 @@ def _sweep_batch(args, B: int, env) -> list[dict]:
     valid = torch.ones(B, P, dtype=torch.bool, device="cuda")
 
     def call(cfg, splits):
-        return lambda: launch(q, k, v, valid, N, D ** -0.5, splits, cfg)
+        return lambda: launch(q, k, v, valid, N, D**-0.5, splits, cfg)
 
     rows = []
     for bm, bn, warps, stages, tail_in_loop in SWEEP_CONFIGS:
-        cfg = {"BLOCK_M": bm, "BLOCK_N": bn, "BLOCK_D": max(16, 1 << (D - 1).bit_length()), "num_warps": warps,
-               "num_stages": stages, "TAIL_IN_LOOP": tail_in_loop}
+        cfg = {
+            "BLOCK_M": bm,
+            "BLOCK_N": bn,
+            "BLOCK_D": max(16, 1 << (D - 1).bit_length()),
+            "num_warps": warps,
+            "num_stages": stages,
+            "TAIL_IN_LOOP": tail_in_loop,
+        }
         name = f"{bm}x{bn} w{warps} s{stages}" + (" tail-in-loop" if tail_in_loop else "")
         for splits in SWEEP_SPLITS.get(B, (1, 2)):
-            row = {"op": "pool_attention-sweep", "provider": "triton", "backend": "triton", "batch": B, "heads": H,
-                   "queries": N, "slots": P, "valid_slots": P, "tokens": N, "head_dim": D, "dtype": args.dtype,
-                   "splits": splits, "config": name}
+            row = {
+                "op": "pool_attention-sweep",
+                "provider": "triton",
+                "backend": "triton",
+                "batch": B,
+                "heads": H,
+                "queries": N,
+                "slots": P,
+                "valid_slots": P,
+                "tokens": N,
+                "head_dim": D,
+                "dtype": args.dtype,
+                "splits": splits,
+                "config": name,
+            }
             try:
                 replay, _ = _graph(call(cfg, splits))
                 median, p20, p80 = _time(replay, min(args.rep_ms, 40.0))
-                row.update(median_ms=round(median, 4), p20_ms=round(p20, 4), p80_ms=round(p80, 4),
-                           ms_24_layers=round(median * args.layers, 3),
-                           tflops=round(flops(B, H, N, P * N, D) / (median * 1e-3) / 1e12, 1))
+                row.update(
+                    median_ms=round(median, 4),
+                    p20_ms=round(p20, 4),
+                    p80_ms=round(p80, 4),
+                    ms_24_layers=round(median * args.layers, 3),
+                    tflops=round(flops(B, H, N, P * N, D) / (median * 1e-3) / 1e12, 1),
+                )
             except Exception as err:  # noqa: BLE001 - e.g. out of shared memory for a config
                 torch.cuda.synchronize()
                 row["note"] = "failed: " + " ".join(str(err).split())[:160]
@@ -256,15 +332,20 @@ def _sweep_batch(args, B: int, env) -> list[dict]:
 
 
 def _print_row(row: dict) -> None:
-    what = f"{row['op']:20s} {row['provider']:11s} {row['backend']:9s} B{row['batch']} valid {row['valid_slots']:>2}/" \
-           f"{row['slots']}"
+    what = (
+        f"{row['op']:20s} {row['provider']:11s} {row['backend']:9s} B{row['batch']} valid {row['valid_slots']:>2}/"
+        f"{row['slots']}"
+    )
     extra = f" splits {row['splits']} {row['config']}" if row.get("config") else ""
     if "median_ms" not in row:
         print(f"{what}  {row.get('note', '')}{extra}", flush=True)
         return
     diff = f"  diff {row['max_abs_diff']:.2g}" if "max_abs_diff" in row else ""
-    print(f"{what}  {row['median_ms']:8.3f} ms  x24 {row['ms_24_layers']:8.2f} ms  {row['tflops']:6.1f} TFLOP/s"
-          f"{diff}{extra}", flush=True)
+    print(
+        f"{what}  {row['median_ms']:8.3f} ms  x24 {row['ms_24_layers']:8.2f} ms  {row['tflops']:6.1f} TFLOP/s"
+        f"{diff}{extra}",
+        flush=True,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

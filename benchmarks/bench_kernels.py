@@ -33,9 +33,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import environment, results_path, write_csv  # noqa: E402
 
 PROVIDERS = ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")
-COLUMNS = ("op", "provider", "shape", "dtype", "median_us", "p20_us", "p80_us", "bytes_moved", "gbps", "copy_gbps",
-           "frac_of_copy", "first_call_s", "matches_torch", "note", "gpu", "torch", "triton", "cuda", "python",
-           "date")
+COLUMNS = (
+    "op",
+    "provider",
+    "shape",
+    "dtype",
+    "median_us",
+    "p20_us",
+    "p80_us",
+    "bytes_moved",
+    "gbps",
+    "copy_gbps",
+    "frac_of_copy",
+    "first_call_s",
+    "matches_torch",
+    "note",
+    "gpu",
+    "torch",
+    "triton",
+    "cuda",
+    "python",
+    "date",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,10 +160,14 @@ def _write_frame(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(torch_write)
     return OpBench(
         shape=f"B{B} H{H} P{P} N{N} D{D}",
-        providers={"torch": lambda: torch_write(kpool, vpool, slots, k_new, v_new),
-                   "torch.compile": lambda: compiled(kpool, vpool, slots, k_new, v_new),
-                   "triton": lambda: paged.write_frame(kpool, vpool, slots, k_new, v_new)},
-        bytes_moved=2 * 2 * B * s.frame_bytes, comparable=False)
+        providers={
+            "torch": lambda: torch_write(kpool, vpool, slots, k_new, v_new),
+            "torch.compile": lambda: compiled(kpool, vpool, slots, k_new, v_new),
+            "triton": lambda: paged.write_frame(kpool, vpool, slots, k_new, v_new),
+        },
+        bytes_moved=2 * 2 * B * s.frame_bytes,
+        comparable=False,
+    )
 
 
 @bench("segment_mean")
@@ -156,9 +179,13 @@ def _segment_mean(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.segment_mean)
     return OpBench(
         shape=f"G{s.groups} H{s.heads} N{s.tokens} D{s.head_dim}",
-        providers={"torch": lambda: reference.segment_mean(keys), "torch.compile": lambda: compiled(keys),
-                   "triton": lambda: segment_mean.segment_mean(keys)},
-        bytes_moved=keys.numel() * keys.element_size())
+        providers={
+            "torch": lambda: reference.segment_mean(keys),
+            "torch.compile": lambda: compiled(keys),
+            "triton": lambda: segment_mean.segment_mean(keys),
+        },
+        bytes_moved=keys.numel() * keys.element_size(),
+    )
 
 
 @bench("segment_mean_slots")
@@ -178,9 +205,13 @@ def _segment_mean_slots(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(torch_slots)
     return OpBench(
         shape=f"L{L} B{B} H{s.heads} P{s.slots} N{s.tokens} D{s.head_dim}",
-        providers={"torch": lambda: torch_slots(pool, slots), "torch.compile": lambda: compiled(pool, slots),
-                   "triton": lambda: segment_mean.segment_mean_slots(pool, slots)},
-        bytes_moved=L * B * s.frame_bytes)
+        providers={
+            "torch": lambda: torch_slots(pool, slots),
+            "torch.compile": lambda: compiled(pool, slots),
+            "triton": lambda: segment_mean.segment_mean_slots(pool, slots),
+        },
+        bytes_moved=L * B * s.frame_bytes,
+    )
 
 
 def _prototypes(s: Shapes, ctx: Context) -> torch.Tensor:
@@ -196,8 +227,12 @@ def _cosine_square(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.cosine_distance)
     return OpBench(
         shape=f"G{s.groups} C{s.slots} D{s.head_dim}",
-        providers={"torch": lambda: reference.cosine_distance(protos), "torch.compile": lambda: compiled(protos),
-                   "triton": lambda: cosine.cosine_distance(protos)})
+        providers={
+            "torch": lambda: reference.cosine_distance(protos),
+            "torch.compile": lambda: compiled(protos),
+            "triton": lambda: cosine.cosine_distance(protos),
+        },
+    )
 
 
 @bench("cosine_distance_row")
@@ -210,9 +245,12 @@ def _cosine_row(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.cosine_distance)
     return OpBench(
         shape=f"G{s.groups} C{s.slots} C2=1 D{s.head_dim}",
-        providers={"torch": lambda: reference.cosine_distance(protos, new),
-                   "torch.compile": lambda: compiled(protos, new),
-                   "triton": lambda: cosine.cosine_distance(protos, new)})
+        providers={
+            "torch": lambda: reference.cosine_distance(protos, new),
+            "torch.compile": lambda: compiled(protos, new),
+            "triton": lambda: cosine.cosine_distance(protos, new),
+        },
+    )
 
 
 @bench("greedy_kcenter")
@@ -233,8 +271,12 @@ def _kcenter(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.greedy_kcenter)
     return OpBench(
         shape=f"G{G} C{C} k{k}",
-        providers={"torch": lambda: reference.greedy_kcenter(*args), "torch.compile": lambda: compiled(*args),
-                   "triton": lambda: kcenter.greedy_kcenter(*args)})
+        providers={
+            "torch": lambda: reference.greedy_kcenter(*args),
+            "torch.compile": lambda: compiled(*args),
+            "triton": lambda: kcenter.greedy_kcenter(*args),
+        },
+    )
 
 
 @bench("paged_gather")
@@ -249,10 +291,13 @@ def _paged_gather(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.paged_gather)
     return OpBench(
         shape=f"S{P} block[H{s.heads} N{s.tokens} D{s.head_dim}] n{P}",
-        providers={"torch": lambda: reference.paged_gather(frames, table),
-                   "torch.compile": lambda: compiled(frames, table),
-                   "triton": lambda: paged.paged_gather(frames, table)},
-        bytes_moved=2 * P * s.frame_bytes)
+        providers={
+            "torch": lambda: reference.paged_gather(frames, table),
+            "torch.compile": lambda: compiled(frames, table),
+            "triton": lambda: paged.paged_gather(frames, table),
+        },
+        bytes_moved=2 * P * s.frame_bytes,
+    )
 
 
 @bench("paged_write")
@@ -267,19 +312,33 @@ def _paged_write(s: Shapes, ctx: Context) -> OpBench:
     compiled = ctx.compiled(reference.paged_write)
     return OpBench(
         shape=f"S{G * P} block[H{s.heads} N{s.tokens} D{s.head_dim}] G{G} n1",
-        providers={"torch": lambda: reference.paged_write(pool, table, src),
-                   "torch.compile": lambda: compiled(pool, table, src),
-                   "triton": lambda: paged.paged_write(pool, table, src)},
-        bytes_moved=2 * G * s.frame_bytes, comparable=False)
+        providers={
+            "torch": lambda: reference.paged_write(pool, table, src),
+            "torch.compile": lambda: compiled(pool, table, src),
+            "triton": lambda: paged.paged_write(pool, table, src),
+        },
+        bytes_moved=2 * G * s.frame_bytes,
+        comparable=False,
+    )
 
 
 def _full_cache(s: Shapes, ctx: Context, backend: str):
     """A ``FrameKVCache`` at ``s`` whose pool is full (steady state), on ``backend``."""
     from fvkv import FrameKVCache, FrameKVConfig
 
-    cache = FrameKVCache(FrameKVConfig(num_layers=s.layers, num_heads=s.heads, head_dim=s.head_dim,
-                                       tokens_per_frame=s.tokens, mid_capacity=s.mid, batch_size=s.batch,
-                                       dtype=s.dtype, backend=backend), device=ctx.device)
+    cache = FrameKVCache(
+        FrameKVConfig(
+            num_layers=s.layers,
+            num_heads=s.heads,
+            head_dim=s.head_dim,
+            tokens_per_frame=s.tokens,
+            mid_capacity=s.mid,
+            batch_size=s.batch,
+            dtype=s.dtype,
+            backend=backend,
+        ),
+        device=ctx.device,
+    )
     keys = [ctx.randn(s.batch, s.heads, s.tokens, s.head_dim, offset=True) for _ in range(4)]
     for t in range(s.slots + 1):
         for layer in range(s.layers):
@@ -302,8 +361,12 @@ def _update(s: Shapes, ctx: Context) -> OpBench:
     if ctx.device == "cuda":  # the write's GPU time without the host's checks and launch gaps
         for backend, cache in caches.items():
             providers[f"{backend}-graph"] = _graph_replay(lambda c=cache: update_layer0(c))
-    return OpBench(shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)", providers=providers,
-                   bytes_moved=2 * 2 * s.batch * s.frame_bytes, comparable=False)
+    return OpBench(
+        shape=f"B{s.batch} H{s.heads} N{s.tokens} D{s.head_dim} (one layer)",
+        providers=providers,
+        bytes_moved=2 * 2 * s.batch * s.frame_bytes,
+        comparable=False,
+    )
 
 
 @bench("end_frame")
@@ -332,8 +395,12 @@ def _end_frame(s: Shapes, ctx: Context) -> OpBench:
     if ctx.device == "cuda":
         for backend in ("torch", "triton"):
             providers[f"{backend}-graph"] = _graph_replay(step(backend))
-    return OpBench(shape=f"L{s.layers} B{s.batch} M{s.mid} P{s.slots}", providers=providers,
-                   bytes_moved=s.groups * s.frame_bytes, comparable=False)
+    return OpBench(
+        shape=f"L{s.layers} B{s.batch} M{s.mid} P{s.slots}",
+        providers=providers,
+        bytes_moved=s.groups * s.frame_bytes,
+        comparable=False,
+    )
 
 
 def _graph_replay(fn: Callable[[], object]) -> Callable[[], None]:
@@ -404,8 +471,16 @@ def run(args) -> list[dict]:
     started = time.perf_counter()
     rows: list[dict] = []
     big_copy = 2 * (16 << 20 if args.small else 512 << 20)
-    rows.append({"op": "copy", "provider": "torch", "shape": f"{big_copy // 2 >> 20} MiB",
-                 "bytes_moved": big_copy, "gbps": round(ceiling.gbps(big_copy), 1), **env})
+    rows.append(
+        {
+            "op": "copy",
+            "provider": "torch",
+            "shape": f"{big_copy // 2 >> 20} MiB",
+            "bytes_moved": big_copy,
+            "gbps": round(ceiling.gbps(big_copy), 1),
+            **env,
+        }
+    )
     print(f"copy ceiling: {rows[0]['gbps']} GB/s ({rows[0]['shape']})", flush=True)
     for name in args.ops:
         spec = BENCHES[name](shapes, ctx)
@@ -413,8 +488,12 @@ def run(args) -> list[dict]:
         for provider, fn in spec.providers.items():
             if provider not in args.providers:
                 continue
-            row = {"op": name, "provider": provider, "shape": spec.shape,
-                   "dtype": str(shapes.dtype).replace("torch.", "")}
+            row = {
+                "op": name,
+                "provider": provider,
+                "shape": spec.shape,
+                "dtype": str(shapes.dtype).replace("torch.", ""),
+            }
             if provider == "torch.compile" and time.perf_counter() - started > args.budget_s:
                 row["note"] = f"skipped: past the {args.budget_s:.0f} s budget (compile warm-up)"
                 rows.append({**row, **env})
@@ -434,8 +513,12 @@ def run(args) -> list[dict]:
             if spec.bytes_moved:
                 gbps = spec.bytes_moved / (median * 1e-6) / 1e9
                 copy = ceiling.gbps(spec.bytes_moved)
-                row.update(bytes_moved=spec.bytes_moved, gbps=round(gbps, 1), copy_gbps=round(copy, 1),
-                           frac_of_copy=round(gbps / copy, 3))
+                row.update(
+                    bytes_moved=spec.bytes_moved,
+                    gbps=round(gbps, 1),
+                    copy_gbps=round(copy, 1),
+                    frac_of_copy=round(gbps / copy, 3),
+                )
             rows.append({**row, **env})
             extra = f" {row['gbps']:8.1f} GB/s ({row['frac_of_copy']:.0%} of copy)" if spec.bytes_moved else ""
             print(f"{name:24s} {provider:14s} {median:10.2f} us  [{p20:.2f}, {p80:.2f}]{extra}", flush=True)
@@ -468,8 +551,11 @@ def plot(rows: list[dict], path: Path) -> Path:
     ax.set_yscale("log")
     ax.set_ylabel("median time per call (us, log)")
     env = rows[0]  # the large-copy row: its gbps is the ceiling
-    ax.set_title(f"fvkv kernels on {env['gpu']} (torch {env['torch']}, triton {env['triton']}, {env['date']})"
-                 f"\nbar labels: GB/s; device copy ceiling {env['gbps']} GB/s", fontsize=9)
+    ax.set_title(
+        f"fvkv kernels on {env['gpu']} (torch {env['torch']}, triton {env['triton']}, {env['date']})"
+        f"\nbar labels: GB/s; device copy ceiling {env['gbps']} GB/s",
+        fontsize=9,
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -485,8 +571,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mid", type=int, default=24, help="mid-term bank capacity M")
     parser.add_argument("--plot", action="store_true", help="also write a PNG next to the CSV")
     parser.add_argument("--out", type=Path, default=None, help="results directory (default benchmarks/results)")
-    parser.add_argument("--budget-s", type=float, default=150.0,
-                        help="skip torch.compile providers once this many seconds have passed")
+    parser.add_argument(
+        "--budget-s", type=float, default=150.0, help="skip torch.compile providers once this many seconds have passed"
+    )
     parser.add_argument("--compile-backend", default="inductor", help="torch.compile backend")
     parser.add_argument("--device", default="cuda", choices=("cuda", "cpu"))
     parser.add_argument("--small", action="store_true", help="tiny shapes (smoke test)")

@@ -32,8 +32,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
 
 CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000)
-ALL_MODES = ("unbounded", "fifo", "nocache", "fvkv-torch", "fvkv-triton", "fvkv-graph", "fvkv-graph-torch", "sdpa",
-             "soak")
+ALL_MODES = (
+    "unbounded",
+    "fifo",
+    "nocache",
+    "fvkv-torch",
+    "fvkv-triton",
+    "fvkv-graph",
+    "fvkv-graph-torch",
+    "sdpa",
+    "soak",
+)
 
 
 def _src_on_path() -> None:
@@ -83,7 +92,7 @@ def _record(lat: list[float], mem: list[float], profiled: int) -> dict:
     for c in CHECKPOINTS:
         if c <= len(lat):
             first = max(0, c - 5)
-            window = [x for i, x in enumerate(lat[first:c], first) if i != profiled] or lat[c - 1:c]
+            window = [x for i, x in enumerate(lat[first:c], first) if i != profiled] or lat[c - 1 : c]
             at[c] = {"ms": round(statistics.median(window), 2), "mem_gib": round(mem[c - 1], 3)}
     return at
 
@@ -111,7 +120,7 @@ def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int)
                 model.depth_head(tokens, images=img, patch_start_idx=start)
         if mode == "fifo":
             past = [(k[:, :, -M:], v[:, :, -M:]) for k, v in past]
-            past_cam = [(k[:, :, -4 * M:], v[:, :, -4 * M:]) for k, v in past_cam]
+            past_cam = [(k[:, :, -4 * M :], v[:, :, -4 * M :]) for k, v in past_cam]
 
     with torch.no_grad():
         for t in range(frames):
@@ -128,10 +137,16 @@ def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int)
                 break
             lat.append((time.perf_counter() - t0) * 1e3)
             mem.append(torch.cuda.memory_allocated() / 2**30)
-    return {"at": _record(lat, mem, profile_at), "frames": len(lat), "oom_at": oom, "gpu_ms_steady": gpu_ms,
-            "profiled_frame": profile_at + 1,
-            "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
-            "lat_ms": [round(x, 3) for x in lat], "mem_gib": [round(x, 4) for x in mem]}
+    return {
+        "at": _record(lat, mem, profile_at),
+        "frames": len(lat),
+        "oom_at": oom,
+        "gpu_ms_steady": gpu_ms,
+        "profiled_frame": profile_at + 1,
+        "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
+        "lat_ms": [round(x, 3) for x in lat],
+        "mem_gib": [round(x, 4) for x in mem],
+    }
 
 
 def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> dict:
@@ -143,8 +158,9 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
     backend = "torch" if mode in ("fvkv-torch", "fvkv-graph-torch") else "triton"
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=M, backend=backend)
     image = torch.rand(1, 3, 392, 518, device="cuda")
-    step = FrameStep(model, handle, tuple(image.shape), torch.device("cuda"), torch.bfloat16,
-                     {"depth"} if heads else set())
+    step = FrameStep(
+        model, handle, tuple(image.shape), torch.device("cuda"), torch.bfloat16, {"depth"} if heads else set()
+    )
     step.new_stream()
     runner = GraphedFrameStep(step) if mode.startswith("fvkv-graph") else step
     lat, mem, gpu_ms = [], [], None
@@ -163,13 +179,20 @@ def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> di
             if t + 1 == 100:
                 peak_at_100 = torch.cuda.max_memory_allocated() / 2**30
     cache = handle.cache
-    return {"at": _record(lat, mem, profile_at), "frames": len(lat), "gpu_ms_steady": gpu_ms,
-            "profiled_frame": profile_at + 1, "backend": cache.backend,
-            "cache_gib": round(cache.nbytes() / 2**30, 3),
-            "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
-            "peak_gib_at_100": None if peak_at_100 is None else round(peak_at_100, 3),
-            "frames_seen": cache.frames_seen, "retained_layer0": cache.frame_ids(0)[0].tolist(),
-            "lat_ms": [round(x, 3) for x in lat], "mem_gib": [round(x, 4) for x in mem]}
+    return {
+        "at": _record(lat, mem, profile_at),
+        "frames": len(lat),
+        "gpu_ms_steady": gpu_ms,
+        "profiled_frame": profile_at + 1,
+        "backend": cache.backend,
+        "cache_gib": round(cache.nbytes() / 2**30, 3),
+        "peak_gib": round(torch.cuda.max_memory_allocated() / 2**30, 3),
+        "peak_gib_at_100": None if peak_at_100 is None else round(peak_at_100, 3),
+        "frames_seen": cache.frames_seen,
+        "retained_layer0": cache.frame_ids(0)[0].tolist(),
+        "lat_ms": [round(x, 3) for x in lat],
+        "mem_gib": [round(x, 4) for x in mem],
+    }
 
 
 def run_sdpa(M: int) -> dict:
@@ -214,8 +237,12 @@ def run_soak(frames: int, M: int) -> dict:
     """The cache alone, 24 layers at StreamVGGT shapes, synthetic K/V, Triton backend."""
     from fvkv import FrameKVCache, FrameKVConfig
 
-    cache = FrameKVCache(FrameKVConfig(num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041,
-                                       mid_capacity=M, backend="triton"), device="cuda")
+    cache = FrameKVCache(
+        FrameKVConfig(
+            num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041, mid_capacity=M, backend="triton"
+        ),
+        device="cuda",
+    )
     keys = [torch.randn(1, 16, 1041, 64, device="cuda", dtype=torch.bfloat16) for _ in range(8)]
     mem, lat = [], []
     t0 = time.perf_counter()
@@ -229,9 +256,15 @@ def run_soak(frames: int, M: int) -> dict:
             lat.append((time.perf_counter() - t0) * 1e3 / 500)
             mem.append(torch.cuda.memory_allocated())
             t0 = time.perf_counter()
-    return {"frames": frames, "mem_bytes_every_500": mem, "ms_per_frame_every_500": [round(x, 4) for x in lat],
-            "memory_constant": len(set(mem[1:])) <= 1, "cache_bytes": cache.nbytes(),
-            "frames_seen": cache.frames_seen, "retained_layer0": cache.frame_ids(0)[0].tolist()}
+    return {
+        "frames": frames,
+        "mem_bytes_every_500": mem,
+        "ms_per_frame_every_500": [round(x, 4) for x in lat],
+        "memory_constant": len(set(mem[1:])) <= 1,
+        "cache_bytes": cache.nbytes(),
+        "frames_seen": cache.frames_seen,
+        "retained_layer0": cache.frame_ids(0)[0].tolist(),
+    }
 
 
 def run_mode(args) -> dict:
@@ -241,8 +274,7 @@ def run_mode(args) -> dict:
         frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
         out = run_streamvggt(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode.startswith("fvkv"):
-        caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap,
-                "fvkv-graph-torch": args.graph_torch_cap}
+        caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap, "fvkv-graph-torch": args.graph_torch_cap}
         frames = min(args.frames, caps.get(args.mode, args.frames))
         out = run_fvkv(args.mode, frames, args.M, args.heads, args.profile_at)
     elif args.mode == "sdpa":
@@ -270,8 +302,11 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR, help="results directory (with --all)")
     p.add_argument("--plot", action="store_true")
-    p.add_argument("--combine", action="store_true",
-                   help="only merge the stream_*.part.json that a killed --all run left in --out-dir")
+    p.add_argument(
+        "--combine",
+        action="store_true",
+        help="only merge the stream_*.part.json that a killed --all run left in --out-dir",
+    )
     p.add_argument("--plot-from", type=Path, default=None, help="only re-plot a results JSON written earlier")
     args = p.parse_args()
     if args.plot_from is not None:
@@ -279,8 +314,10 @@ def main() -> int:
         return 0
     if not args.combine and not torch.cuda.is_available():
         # Every mode runs StreamVGGT at 518x392 in bf16 and reads CUDA memory and profiler time.
-        p.error("the stream benchmark needs a CUDA device (torch.cuda.is_available() is False); "
-                "--combine and --plot-from work without one")
+        p.error(
+            "the stream benchmark needs a CUDA device (torch.cuda.is_available() is False); "
+            "--combine and --plot-from work without one"
+        )
     if not args.all:
         result = run_mode(args)
         text = json.dumps(result)
@@ -326,10 +363,20 @@ def _write_results(results: list[dict], out_dir: Path, plot: bool) -> None:
     """The run's JSON (every mode, with per-frame series), CSV (checkpoint frames) and optional PNG."""
     env = next((r for r in results if "gpu" in r), environment())
     results_path("stream", env, ".json", out_dir).write_text(json.dumps(results, indent=1))
-    rows = [{"mode": r["mode"], "frame": frame, "ms": point["ms"], "mem_gib": point["mem_gib"],
-             "gpu_ms_steady": r.get("gpu_ms_steady"), "peak_gib": r.get("peak_gib"), "M": r.get("M"),
-             **{k: r.get(k) for k in ("gpu", "torch", "triton", "cuda", "date")}}
-            for r in results for frame, point in (r.get("at") or {}).items()]
+    rows = [
+        {
+            "mode": r["mode"],
+            "frame": frame,
+            "ms": point["ms"],
+            "mem_gib": point["mem_gib"],
+            "gpu_ms_steady": r.get("gpu_ms_steady"),
+            "peak_gib": r.get("peak_gib"),
+            "M": r.get("M"),
+            **{k: r.get(k) for k in ("gpu", "torch", "triton", "cuda", "date")},
+        }
+        for r in results
+        for frame, point in (r.get("at") or {}).items()
+    ]
     write_csv(results_path("stream", env, directory=out_dir), rows)
     if plot:
         _plot(results_path("stream", env, ".png", out_dir), results)
@@ -352,9 +399,13 @@ def _plot(path: Path, results: list[dict]) -> None:
             a.plot(frames, lat, lw=1, label=r["mode"])
             b.plot(frames, r["mem_gib"], lw=1.5, label=r["mode"])
     skipped = ", ".join(str(f) for f in sorted(profiled - {None}))
-    a.set(yscale="log", xlabel="frame", ylabel="ms per frame (wall)",
-          title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}"
-                + (f" (frame {skipped}: profiled, not drawn)" if skipped else ""))
+    a.set(
+        yscale="log",
+        xlabel="frame",
+        ylabel="ms per frame (wall)",
+        title=f"StreamVGGT 518x392 bf16, {results[0].get('gpu')}"
+        + (f" (frame {skipped}: profiled, not drawn)" if skipped else ""),
+    )
     b.set(xlabel="frame", ylabel="GiB allocated")
     if any("lat_ms" in r for r in results):  # a run whose every mode failed has nothing to label
         a.legend()

@@ -60,8 +60,13 @@ def machine_tags() -> dict[str, object]:
             if line.startswith("model name"):
                 model = line.split(":", 1)[1].strip()
                 break
-    return {"machine": platform.machine(), "cpu_model": model or "unknown", "cpu_count": os.cpu_count(),
-            "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+    return {
+        "machine": platform.machine(),
+        "cpu_model": model or "unknown",
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 class TinyModel(torch.nn.Module):
@@ -82,7 +87,7 @@ class TinyModel(torch.nn.Module):
         B, N, _ = x.shape
         side = self.image
         feat = x.mean(dim=1)  # [B, width]
-        conf = 1 + F.softplus(self.conf(x)).view(B, N).repeat(1, side * side // N + 1)[:, :side * side]
+        conf = 1 + F.softplus(self.conf(x)).view(B, N).repeat(1, side * side // N + 1)[:, : side * side]
         image = torch.sigmoid(self.pix(x)).mean(dim=1)[:, :, None, None] * torch.rand(B, 3, side, side)
         return FrameStats(confidence=conf.view(B, side, side), image=image, pose_enc=self.pose(feat))
 
@@ -93,9 +98,21 @@ def run(args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     L, B, H, N, D = args.layers, args.batch, args.heads, args.tokens, args.head_dim
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, batch_size=B,
-                        mid_capacity=args.mid, num_anchors=args.anchors, anchor_gap=args.anchor_gap, tau_conf=0.1,
-                        tau_novel=0.01, anchor_window=16, dtype=torch.float32, backend="torch")
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        batch_size=B,
+        mid_capacity=args.mid,
+        num_anchors=args.anchors,
+        anchor_gap=args.anchor_gap,
+        tau_conf=0.1,
+        tau_novel=0.01,
+        anchor_window=16,
+        dtype=torch.float32,
+        backend="torch",
+    )
     cache = FrameKVCache(cfg)
     model = TinyModel(L, H, D, image=16)
     source, read_rss = rss_reader()
@@ -115,14 +132,24 @@ def run(args) -> dict:
         del x, q, k, v, k_all, v_all, out
         if frame in marks:
             gc.collect()
-            samples.append({"frame": frame, "rss_bytes": read_rss(), "gc_objects": len(gc.get_objects()),
-                            "pool_bytes": cache.nbytes(), "pool_has_grad_fn": cache.k_pool.grad_fn is not None,
-                            "anchors_held": int(sum(len(a) for a in cache.tiers(0)["anchors"])),
-                            "seconds": round(time.perf_counter() - started, 3)})
+            samples.append(
+                {
+                    "frame": frame,
+                    "rss_bytes": read_rss(),
+                    "gc_objects": len(gc.get_objects()),
+                    "pool_bytes": cache.nbytes(),
+                    "pool_has_grad_fn": cache.k_pool.grad_fn is not None,
+                    "anchors_held": int(sum(len(a) for a in cache.tiers(0)["anchors"])),
+                    "seconds": round(time.perf_counter() - started, 3),
+                }
+            )
             if args.verbose:
                 s = samples[-1]
-                print(f"frame {frame:>6}: rss {s['rss_bytes'] / 2**20:8.2f} MiB, {s['gc_objects']} objects, "
-                      f"{s['seconds']:.1f} s", flush=True)
+                print(
+                    f"frame {frame:>6}: rss {s['rss_bytes'] / 2**20:8.2f} MiB, {s['gc_objects']} objects, "
+                    f"{s['seconds']:.1f} s",
+                    flush=True,
+                )
     by_frame = {s["frame"]: s for s in samples}
     base, last = by_frame[args.baseline_frame], by_frame[args.frames]
     growth = (last["rss_bytes"] - base["rss_bytes"]) / base["rss_bytes"]
@@ -164,8 +191,19 @@ def parse_args(argv=None):
     p.add_argument("--strict", action="store_true", help="exit 1 when the growth is over the target")
     p.add_argument("--verbose", action="store_true", help="print every sample")
     args = p.parse_args(argv)
-    for name in ("frames", "sample_every", "baseline_frame", "layers", "batch", "heads", "tokens", "head_dim", "mid",
-                 "anchor_gap", "threads"):
+    for name in (
+        "frames",
+        "sample_every",
+        "baseline_frame",
+        "layers",
+        "batch",
+        "heads",
+        "tokens",
+        "head_dim",
+        "mid",
+        "anchor_gap",
+        "threads",
+    ):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.anchors < 0:
@@ -182,19 +220,29 @@ def main(argv=None) -> int:
     json_path = results_path(prefix, result["env"], ".json", args.out)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(result, indent=2) + "\n")
-    csv_path = write_csv(results_path(prefix, result["env"], ".csv", args.out),
-                         [{**s, "torch": result["env"]["torch"], "machine": result["env"]["cpu_model"],
-                           "date": result["env"]["date"]} for s in result["samples"]])
+    csv_path = write_csv(
+        results_path(prefix, result["env"], ".csv", args.out),
+        [
+            {**s, "torch": result["env"]["torch"], "machine": result["env"]["cpu_model"], "date": result["env"]["date"]}
+            for s in result["samples"]
+        ],
+    )
     base = next(s for s in result["samples"] if s["frame"] == args.baseline_frame)
     last = result["samples"][-1]
-    print(f"soak_grad: {args.frames} frames, inputs requiring grad, torch {result['env']['torch']}, "
-          f"{result['env']['cpu_model']}, {result['env']['date']}")
-    print(f"  RSS ({result['rss_source']}) at frame {args.baseline_frame}: {base['rss_bytes'] / 2**20:.2f} MiB; "
-          f"at frame {last['frame']}: {last['rss_bytes'] / 2**20:.2f} MiB; growth "
-          f"{result['rss_growth_bytes'] / 2**20:+.2f} MiB ({100 * result['rss_growth_fraction']:+.2f}%, target "
-          f"within {100 * TARGET_GROWTH:.0f}%): {'OK' if result['within_target'] else 'OVER TARGET'}")
-    print(f"  gc objects {base['gc_objects']} -> {last['gc_objects']}; pool {last['pool_bytes']} bytes; "
-          f"pool grad_fn: {last['pool_has_grad_fn']}; {result['seconds']:.1f} s")
+    print(
+        f"soak_grad: {args.frames} frames, inputs requiring grad, torch {result['env']['torch']}, "
+        f"{result['env']['cpu_model']}, {result['env']['date']}"
+    )
+    print(
+        f"  RSS ({result['rss_source']}) at frame {args.baseline_frame}: {base['rss_bytes'] / 2**20:.2f} MiB; "
+        f"at frame {last['frame']}: {last['rss_bytes'] / 2**20:.2f} MiB; growth "
+        f"{result['rss_growth_bytes'] / 2**20:+.2f} MiB ({100 * result['rss_growth_fraction']:+.2f}%, target "
+        f"within {100 * TARGET_GROWTH:.0f}%): {'OK' if result['within_target'] else 'OVER TARGET'}"
+    )
+    print(
+        f"  gc objects {base['gc_objects']} -> {last['gc_objects']}; pool {last['pool_bytes']} bytes; "
+        f"pool grad_fn: {last['pool_has_grad_fn']}; {result['seconds']:.1f} s"
+    )
     print(f"  wrote {json_path} and {csv_path}")
     return 1 if args.strict and not result["within_target"] else 0
 

@@ -31,8 +31,10 @@ def kernel_table(rows: list[dict]) -> list[str]:
             out.append(f"| {r['op']} | {r['provider']} | {r.get('note') or 'not timed'} | | |")
             continue
         frac = _num(r.get("frac_of_copy"))
-        out.append(f"| {r['op']} | {r['provider']} | {float(r['median_us']):.1f} ({float(r['p20_us']):.1f}-"
-                   f"{float(r['p80_us']):.1f}) | {r.get('gbps') or ''} | {'' if frac is None else f'{frac:.0%}'} |")
+        out.append(
+            f"| {r['op']} | {r['provider']} | {float(r['median_us']):.1f} ({float(r['p20_us']):.1f}-"
+            f"{float(r['p80_us']):.1f}) | {r.get('gbps') or ''} | {'' if frac is None else f'{frac:.0%}'} |"
+        )
     return out
 
 
@@ -47,26 +49,30 @@ def kernel_targets(rows: list[dict]) -> dict:
         for other, need in (("torch", 10), ("torch.compile", 2)):
             if med.get(("end_frame", other)):
                 ratio = med[("end_frame", other)] / ef
-                checks[f"end_frame_speedup_vs_{other}"] = {"value": round(ratio, 2), "target": f">= {need}",
-                                                          "met": ratio >= need}
+                checks[f"end_frame_speedup_vs_{other}"] = {
+                    "value": round(ratio, 2),
+                    "target": f">= {need}",
+                    "met": ratio >= need,
+                }
     efg = med.get(("end_frame", "triton-graph"))
     if efg:  # the target's "GPU time": the same call replayed as a CUDA graph, kernels back to back
         checks["end_frame_triton_gpu_us"] = {"value": efg, "target": "<= 60", "met": efg <= 60}
         if med.get(("end_frame", "torch-graph")):
             ratio = med[("end_frame", "torch-graph")] / efg
-            checks["end_frame_gpu_speedup_vs_torch"] = {"value": round(ratio, 2), "target": ">= 10",
-                                                        "met": ratio >= 10}
+            checks["end_frame_gpu_speedup_vs_torch"] = {"value": round(ratio, 2), "target": ">= 10", "met": ratio >= 10}
     for provider in ("triton", "triton-graph"):
         up = t.get(("update", provider))
         if up and _num(up.get("copy_gbps")):
             copy_us = float(up["bytes_moved"]) / (float(up["copy_gbps"]) * 1e9) * 1e6
             name = "update_triton_us_vs_copy_us" + ("" if provider == "triton" else "_graph")
-            checks[name] = {"value": [med[("update", provider)], round(copy_us, 2)],
-                            "target": "copy + launch latency"}
+            checks[name] = {"value": [med[("update", provider)], round(copy_us, 2)], "target": "copy + launch latency"}
     pg = t.get(("paged_gather", "triton"))
     if pg and _num(pg.get("frac_of_copy")):
-        checks["paged_gather_frac_of_copy"] = {"value": float(pg["frac_of_copy"]), "target": ">= 0.8",
-                                               "met": float(pg["frac_of_copy"]) >= 0.8}
+        checks["paged_gather_frac_of_copy"] = {
+            "value": float(pg["frac_of_copy"]),
+            "target": ">= 0.8",
+            "met": float(pg["frac_of_copy"]) >= 0.8,
+        }
     return checks
 
 
@@ -84,8 +90,11 @@ def stream_table(results: list[dict]) -> list[str]:
             p = _point(r, f)
             cells.append(f"{p['ms']:.1f} / {p['mem_gib']:.2f}" if p else "")
         gpu = r.get("gpu_ms_steady")
-        out.append(f"| {r['mode']}{' (OOM at ' + str(r['oom_at']) + ')' if r.get('oom_at') else ''} | "
-                   + " | ".join(cells) + f" | {'' if gpu is None else f'{gpu:.1f}'} | {r.get('peak_gib', '')} |")
+        out.append(
+            f"| {r['mode']}{' (OOM at ' + str(r['oom_at']) + ')' if r.get('oom_at') else ''} | "
+            + " | ".join(cells)
+            + f" | {'' if gpu is None else f'{gpu:.1f}'} | {r.get('peak_gib', '')} |"
+        )
     return out
 
 
@@ -123,26 +132,37 @@ def stream_targets(results: list[dict]) -> dict:
             warm = [x for i, x in enumerate(lat) if 1 <= i < full_at + 5 and i != skip]
             checks[f"{mode}_warmup_over_steady"] = {
                 "value": {"max": round(max(warm) / med, 2), "median": round(statistics.median(warm) / med, 2)},
-                "target": "<= 1.5", "met": max(warm) / med <= 1.5}
-            after = mem[full_at + 5:]
-            checks[f"{mode}_memory_constant_once_full"] = {"value": [min(after), max(after)],
-                                                           "met": max(after) == min(after)}
+                "target": "<= 1.5",
+                "met": max(warm) / med <= 1.5,
+            }
+            after = mem[full_at + 5 :]
+            checks[f"{mode}_memory_constant_once_full"] = {
+                "value": [min(after), max(after)],
+                "met": max(after) == min(after),
+            }
         if r.get("frames", 0) >= 2000 and r.get("peak_gib_at_100") is not None:
-            checks[f"{mode}_peak_2000_equals_peak_100"] = {"value": [r["peak_gib"], r["peak_gib_at_100"]],
-                                                           "met": r["peak_gib"] == r["peak_gib_at_100"]}
+            checks[f"{mode}_peak_2000_equals_peak_100"] = {
+                "value": [r["peak_gib"], r["peak_gib_at_100"]],
+                "met": r["peak_gib"] == r["peak_gib_at_100"],
+            }
     g = by.get("fvkv-graph")
     if g and _at(g, 100):
         for other, need in (("fifo", 3), ("unbounded", 10)):
             if by.get(other) and _at(by[other], 100):
                 ratio = _at(by[other], 100) / _at(g, 100)
-                checks[f"graph_speedup_vs_{other}_f100"] = {"value": round(ratio, 2), "target": f">= {need}",
-                                                           "met": ratio >= need}
+                checks[f"graph_speedup_vs_{other}_f100"] = {
+                    "value": round(ratio, 2),
+                    "target": f">= {need}",
+                    "met": ratio >= need,
+                }
     nc, sd = by.get("nocache", {}).get("gpu_ms_steady"), by.get("sdpa", {}).get("ms_median")
     if g and g.get("gpu_ms_steady") is not None and nc is not None and sd is not None:
         bound = nc + sd + 2
-        checks["graph_gpu_ms_vs_floor"] = {"value": round(g["gpu_ms_steady"], 2),
-                                           "target": f"<= nocache {nc:.2f} + sdpa {sd:.2f} + 2 = {bound:.2f}",
-                                           "met": g["gpu_ms_steady"] <= bound}
+        checks["graph_gpu_ms_vs_floor"] = {
+            "value": round(g["gpu_ms_steady"], 2),
+            "target": f"<= nocache {nc:.2f} + sdpa {sd:.2f} + 2 = {bound:.2f}",
+            "met": g["gpu_ms_steady"] <= bound,
+        }
     soak = by.get("soak")
     if soak and "memory_constant" in soak:
         checks["soak_memory_constant"] = {"value": soak["frames"], "met": soak["memory_constant"]}
@@ -158,8 +178,10 @@ def main(argv=None) -> int:
     targets = {}
     if args.kernels_csv != "-":
         rows = list(csv.DictReader(open(args.kernels_csv)))
-        print(f"Kernels: {rows[0]['gpu']}, torch {rows[0]['torch']}, triton {rows[0]['triton']}, {rows[0]['date']}; "
-              f"device copy {rows[0]['gbps']} GB/s\n")
+        print(
+            f"Kernels: {rows[0]['gpu']}, torch {rows[0]['torch']}, triton {rows[0]['triton']}, {rows[0]['date']}; "
+            f"device copy {rows[0]['gbps']} GB/s\n"
+        )
         print("\n".join(kernel_table(rows)) + "\n")
         targets["kernels"] = kernel_targets(rows)
     if args.stream_json != "-":

@@ -80,8 +80,10 @@ class PooledKVCache:
         replayed only where the fill level follows from the frame count (``warmup_replayable``).
         """
         if not self._full and not self.warmup_replayable:
-            raise RuntimeError("replayed() before the pool is full needs a fill level known on the host "
-                               "(warmup_replayable); this cache's warm-up must run eagerly")
+            raise RuntimeError(
+                "replayed() before the pool is full needs a fill level known on the host "
+                "(warmup_replayable); this cache's warm-up must run eagerly"
+            )
         for _ in range(frames):
             self._close_frame_on_host()
 
@@ -151,8 +153,7 @@ class PooledKVCache:
         """
         missing = [l for l, done in enumerate(self._updated) if not done]
         if missing:
-            raise RuntimeError(f"end_frame called before update of layers {missing} for frame "
-                               f"{self._frames_seen}")
+            raise RuntimeError(f"end_frame called before update of layers {missing} for frame {self._frames_seen}")
         if stats is not None:
             validate_stats(stats, self.cfg.batch_size, self.device, finite=self._check_stats_now())
         self._select(stats)
@@ -207,8 +208,9 @@ class PooledKVCache:
             check.tensor(name, value, ndim=4, dtypes=(cfg.dtype,), device=self.device)
             check.shape(name, value, expected)
         if self._updated[layer_idx]:
-            raise RuntimeError(f"update called twice for layer {layer_idx} in frame {self._frames_seen}; "
-                               "call end_frame() first")
+            raise RuntimeError(
+                f"update called twice for layer {layer_idx} in frame {self._frames_seen}; call end_frame() first"
+            )
 
     def _check_layer(self, layer_idx) -> None:
         if isinstance(layer_idx, bool) or not isinstance(layer_idx, int):
@@ -234,13 +236,14 @@ class PooledKVCache:
         frames = frames.flatten(1)
         big = torch.iinfo(torch.long).max
         ordered = torch.where(frames >= 0, frames, big).sort(dim=1).values
-        distinct = torch.cat([torch.ones_like(ordered[:, :1], dtype=torch.bool), ordered[:, 1:] != ordered[:, :-1]],
-                             dim=1) & (ordered != big)
+        distinct = torch.cat(
+            [torch.ones_like(ordered[:, :1], dtype=torch.bool), ordered[:, 1:] != ordered[:, :-1]], dim=1
+        ) & (ordered != big)
         n = int(distinct.sum(dim=1).max())
         rows = [ordered[b][distinct[b]] for b in range(frames.shape[0])]
         out = torch.full((frames.shape[0], n), -1, dtype=torch.long, device=frames.device)
         for b, row in enumerate(rows):
-            out[b, :len(row)] = row
+            out[b, : len(row)] = row
         return out
 
     # ------------------------------------------------------------------ state
@@ -260,8 +263,12 @@ class PooledKVCache:
             ``config`` (plain fields), ``frames_seen``, ``full``, ``updated`` (layers already
             updated in the current frame) and every state tensor.
         """
-        sd = {"config": self.cfg.to_dict(), "frames_seen": self._frames_seen, "full": self._full,
-              "updated": list(self._updated)}
+        sd = {
+            "config": self.cfg.to_dict(),
+            "frames_seen": self._frames_seen,
+            "full": self._full,
+            "updated": list(self._updated),
+        }
         sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
         return sd
 
@@ -306,8 +313,9 @@ class PooledKVCache:
 
         config = state_dict["config"]
         if not isinstance(config, dict):
-            raise TypeError(f"state_dict['config'] must be a dict (FrameKVConfig.to_dict()), got "
-                            f"{type(config).__name__}")
+            raise TypeError(
+                f"state_dict['config'] must be a dict (FrameKVConfig.to_dict()), got {type(config).__name__}"
+            )
         mine = {k: v for k, v in self.cfg.to_dict().items() if k not in self._HOST_POLICY_FIELDS}
         theirs = {k: v for k, v in config.items() if k not in self._HOST_POLICY_FIELDS}
         if mine != theirs:
@@ -324,11 +332,11 @@ class PooledKVCache:
             raise TypeError(f"state_dict['full'] must be a bool, got {type(full).__name__}")
         updated = state_dict["updated"]
         L = self.cfg.num_layers
-        if not isinstance(updated, (list, tuple)) or len(updated) != L or \
-                not all(isinstance(u, bool) for u in updated):
+        if not isinstance(updated, (list, tuple)) or len(updated) != L or not all(isinstance(u, bool) for u in updated):
             got = f"{len(updated)} items" if isinstance(updated, (list, tuple)) else type(updated).__name__
-            raise ValueError(f"state_dict['updated'] must be a list of {L} bools (layers updated in the current "
-                             f"frame), got {got}")
+            raise ValueError(
+                f"state_dict['updated'] must be a list of {L} bools (layers updated in the current frame), got {got}"
+            )
 
         tensors = {}
         for name, target in targets.items():
@@ -337,11 +345,14 @@ class PooledKVCache:
             if not isinstance(value, torch.Tensor):
                 raise TypeError(f"state_dict[{name!r}] must be {want}, got {type(value).__name__}")
             if value.shape != target.shape or value.dtype != target.dtype:
-                raise ValueError(f"state_dict[{name!r}] must be {want}, got a {value.dtype} tensor of shape "
-                                 f"{list(value.shape)}")
+                raise ValueError(
+                    f"state_dict[{name!r}] must be {want}, got a {value.dtype} tensor of shape {list(value.shape)}"
+                )
             if value.layout != torch.strided or value.device.type == "meta":
-                raise ValueError(f"state_dict[{name!r}] must be a dense tensor with data, got layout {value.layout} "
-                                 f"on {value.device}")
+                raise ValueError(
+                    f"state_dict[{name!r}] must be a dense tensor with data, got layout {value.layout} "
+                    f"on {value.device}"
+                )
             tensors[name] = value.detach()
         self._check_state_values(tensors, int(frames_seen), full)
         return tensors, (int(frames_seen), full, list(updated))
@@ -354,23 +365,29 @@ class PooledKVCache:
         """Every value of ``tensors[name]`` in ``[low, high)`` (a host sync: state loads are not on the hot path)."""
         t = tensors[name]
         if t.numel() and not (int(t.min()) >= low and int(t.max()) < high):
-            raise ValueError(f"state_dict[{name!r}] must hold {what} in [{low}, {high}), got values in "
-                             f"[{int(t.min())}, {int(t.max())}]")
+            raise ValueError(
+                f"state_dict[{name!r}] must hold {what} in [{low}, {high}), got values in "
+                f"[{int(t.min())}, {int(t.max())}]"
+            )
 
     @staticmethod
     def _require_finite(tensors: dict[str, torch.Tensor], *names: str) -> None:
         for name in names:
             if not bool(torch.isfinite(tensors[name]).all()):
-                raise ValueError(f"state_dict[{name!r}] contains NaN or inf (a stream fed non-finite keys with "
-                                 "check_finite='never' cannot be resumed)")
+                raise ValueError(
+                    f"state_dict[{name!r}] contains NaN or inf (a stream fed non-finite keys with "
+                    "check_finite='never' cannot be resumed)"
+                )
 
     @staticmethod
     def _require_step(tensors: dict[str, torch.Tensor], name: str, frames_seen: int) -> None:
         step = int(tensors[name])
         if step != frames_seen:
-            raise ValueError(f"state_dict['frames_seen'] ({frames_seen}) disagrees with the device frame counter "
-                             f"state_dict[{name!r}] ({step}); after CUDA-graph replays call replayed() before "
-                             "state_dict()")
+            raise ValueError(
+                f"state_dict['frames_seen'] ({frames_seen}) disagrees with the device frame counter "
+                f"state_dict[{name!r}] ({step}); after CUDA-graph replays call replayed() before "
+                "state_dict()"
+            )
 
     @contextlib.contextmanager
     def rehearsal(self, *, full: bool | None = None):
@@ -393,8 +410,10 @@ class PooledKVCache:
             Inside an open frame (some layer updated since the last ``end_frame``).
         """
         if any(self._updated):
-            raise RuntimeError("rehearsal() inside an open frame: the rehearsed steps would overwrite the K/V "
-                               "this frame has written; call it between frames (after end_frame)")
+            raise RuntimeError(
+                "rehearsal() inside an open frame: the rehearsed steps would overwrite the K/V "
+                "this frame has written; call it between frames (after end_frame)"
+            )
         kept = {name: t for name, t in self._state_tensors().items() if name not in ("k_pool", "v_pool")}
         kept["_mask"] = self._mask
         saved = {name: t.clone() for name, t in kept.items()}

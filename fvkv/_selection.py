@@ -81,17 +81,20 @@ class SelectionState:
                 raise ValueError(f"{name} must be contiguous")
 
     @classmethod
-    def empty(cls, num_layers: int, batch_size: int, num_slots: int, head_dim: int,
-              device: torch.device | str = "cpu") -> SelectionState:
+    def empty(
+        cls, num_layers: int, batch_size: int, num_slots: int, head_dim: int, device: torch.device | str = "cpu"
+    ) -> SelectionState:
         """The state of a cache that has seen no frame: every slot empty, the first frame going to slot 0."""
         L, B, P, D = num_layers, batch_size, num_slots, head_dim
         i64 = dict(dtype=torch.long, device=device)
-        return cls(proto=torch.zeros(L, B, P, D, dtype=torch.float32, device=device),
-                   dist=torch.zeros(L, B, P, P, dtype=torch.float32, device=device),
-                   slot_frame=torch.full((L, B, P), -1, **i64),
-                   slot_tier=torch.full((L, B, P), int(Tier.EMPTY), dtype=torch.int8, device=device),
-                   write_slot=torch.zeros(L, B, **i64),
-                   step=torch.zeros((), **i64))
+        return cls(
+            proto=torch.zeros(L, B, P, D, dtype=torch.float32, device=device),
+            dist=torch.zeros(L, B, P, P, dtype=torch.float32, device=device),
+            slot_frame=torch.full((L, B, P), -1, **i64),
+            slot_tier=torch.full((L, B, P), int(Tier.EMPTY), dtype=torch.int8, device=device),
+            write_slot=torch.zeros(L, B, **i64),
+            step=torch.zeros((), **i64),
+        )
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
@@ -152,6 +155,11 @@ class SelectionRule:
     @classmethod
     def for_config(cls, cfg, policy_code: PolicyCode | None) -> SelectionRule:
         """The rule of a :class:`fvkv.FrameKVConfig` whose policy runs in kernel branch ``policy_code``."""
-        return cls(mid_capacity=int(cfg.mid_capacity), reserve=protected_newest(cfg.recent),
-                   keep_first=bool(cfg.keep_first), policy_code=policy_code, has_anchors=cfg.num_anchors > 0,
-                   seed=int(cfg.seed))
+        return cls(
+            mid_capacity=int(cfg.mid_capacity),
+            reserve=protected_newest(cfg.recent),
+            keep_first=bool(cfg.keep_first),
+            policy_code=policy_code,
+            has_anchors=cfg.num_anchors > 0,
+            seed=int(cfg.seed),
+        )

@@ -67,6 +67,8 @@ END_FRAME_MAX_SLOTS = 128
 def end_frame_slots_unsupported(num_slots: int) -> str | None:
     """Why the fused Triton ``end_frame`` cannot take a pool of ``num_slots`` slots (None: it can)."""
     if num_slots > END_FRAME_MAX_SLOTS:
-        return (f"{num_slots} slots per layer and stream > {END_FRAME_MAX_SLOTS} (END_FRAME_MAX_SLOTS, the fused "
-                "end_frame kernel's limit: it holds a slots x slots distance tile in registers)")
+        return (
+            f"{num_slots} slots per layer and stream > {END_FRAME_MAX_SLOTS} (END_FRAME_MAX_SLOTS, the fused "
+            "end_frame kernel's limit: it holds a slots x slots distance tile in registers)"
+        )
     return None

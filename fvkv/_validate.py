@@ -16,8 +16,14 @@ def require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-def tensor(name: str, value, *, ndim: int | None = None, dtypes: Sequence[torch.dtype] | None = None,
-           device: torch.device | None = None) -> torch.Tensor:
+def tensor(
+    name: str,
+    value,
+    *,
+    ndim: int | None = None,
+    dtypes: Sequence[torch.dtype] | None = None,
+    device: torch.device | None = None,
+) -> torch.Tensor:
     """Check that ``value`` is a tensor of the given rank, dtype and device; return it."""
     if not isinstance(value, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
@@ -63,8 +69,9 @@ def device(name: str, value) -> torch.device:
     ``ValueError`` naming the argument, not torch's ``RuntimeError`` or ``AssertionError`` from deep inside.
     """
     if isinstance(value, bool) or not isinstance(value, (str, torch.device, int)):
-        raise TypeError(f"{name} must be a torch.device or a device string such as 'cpu' or 'cuda', "
-                        f"got {type(value).__name__}")
+        raise TypeError(
+            f"{name} must be a torch.device or a device string such as 'cpu' or 'cuda', got {type(value).__name__}"
+        )
     try:
         dev = torch.device(value)
     except (RuntimeError, ValueError, TypeError) as err:
@@ -76,14 +83,18 @@ def device(name: str, value) -> torch.device:
             why = "this torch is a CPU build" if torch.version.cuda is None else "torch finds no GPU"
             raise ValueError(f"{name}={value!r}: CUDA is not available ({why}); use device='cpu'")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"{name}={value!r}: CUDA is not available for GPU {dev.index} "
-                             f"(this machine has {torch.cuda.device_count()})")
+            raise ValueError(
+                f"{name}={value!r}: CUDA is not available for GPU {dev.index} "
+                f"(this machine has {torch.cuda.device_count()})"
+            )
         return dev
     try:  # another backend (mps, xpu, ...): usable if a tensor can be made there
         torch.empty(0, device=dev)
     except Exception as err:  # noqa: BLE001 - each backend fails in its own way; the message says how
-        raise ValueError(f"{name}={value!r} cannot hold tensors here ({type(err).__name__}: "
-                         f"{str(err).splitlines()[0] if str(err) else ''})") from None
+        raise ValueError(
+            f"{name}={value!r} cannot hold tensors here ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''})"
+        ) from None
     return dev
 
 

@@ -83,8 +83,10 @@ def validate_stats(stats: FrameStats, batch_size: int, device: torch.device, *, 
     if finite:
         for name, value in (("stats.confidence", conf), ("stats.image", image), ("stats.pose_enc", pose)):
             if not bool(torch.isfinite(value).all()):
-                raise ValueError(f"{name} contains NaN or inf (FrameKVConfig(nonfinite_stats='skip') treats such "
-                                 "a stream's frame as one without statistics instead)")
+                raise ValueError(
+                    f"{name} contains NaN or inf (FrameKVConfig(nonfinite_stats='skip') treats such "
+                    "a stream's frame as one without statistics instead)"
+                )
 
 
 class AnchorTier:
@@ -173,8 +175,9 @@ class AnchorTier:
         self.sharp_window.scatter_(1, slot, torch.where(ok[:, None], s[:, None], self.sharp_window.gather(1, slot)))
         self.stats_seen += ok.to(torch.long)
         filled = self._window_pos[None, :] < self.stats_seen[:, None]
-        phi = self._normalised_latest(self.conf_window, filled, q) * \
-            self._normalised_latest(self.sharp_window, filled, s)
+        phi = self._normalised_latest(self.conf_window, filled, q) * self._normalised_latest(
+            self.sharp_window, filled, s
+        )
 
         if cfg.keep_first:
             # The first frame's signature is entry 0 (recorded when it comes with statistics).
@@ -187,8 +190,13 @@ class AnchorTier:
         present = self.anchor_frame >= 0
         novelty = (1.0 - (self.signature @ sig[:, :, None]).squeeze(-1)).masked_fill(~present, float("inf"))
         novelty = novelty.amin(dim=1)
-        promote = ((frame - self.last_anchor) >= cfg.anchor_gap) & (phi >= cfg.tau_conf) & \
-            (novelty >= cfg.tau_novel) & (frame > 0) & ok
+        promote = (
+            ((frame - self.last_anchor) >= cfg.anchor_gap)
+            & (phi >= cfg.tau_conf)
+            & (novelty >= cfg.tau_novel)
+            & (frame > 0)
+            & ok
+        )
 
         # FIFO position: the first empty historical entry (-1 sorts first), else the oldest anchor.
         target = self.anchor_frame[:, 1:].argmin(dim=1) + 1

@@ -79,8 +79,9 @@ class FrameSelector:
         self._stream_ids = torch.arange(B, **i64).repeat(L)
         self._rows = torch.arange(B, **i64)
 
-    def __call__(self, k_pool: torch.Tensor, state: SelectionState, promote: torch.Tensor,
-                 dropped: torch.Tensor) -> None:
+    def __call__(
+        self, k_pool: torch.Tensor, state: SelectionState, promote: torch.Tensor, dropped: torch.Tensor
+    ) -> None:
         """Close the frame just written to ``k_pool`` at ``state.write_slot``; ``state`` is updated in place.
 
         Parameters
@@ -132,17 +133,27 @@ class FrameSelector:
         need_evict = valid.sum(dim=1) > rule.mid_capacity
         newer = ((frames[:, None, :] > frames[:, :, None]) & valid[:, None, :]).sum(dim=2)
         protected = valid & (newer < rule.reserve)  # fvkv._spec.protected_newest: the newest and `recent` newest
-        evict = self.policy.evict(Candidates(
-            dist=dist, valid=valid, frame=frames, new_slot=new_slot, protected=protected,
-            layer=self._layer_ids, stream=self._stream_ids, step=step,
-            capacity=rule.mid_capacity))
+        evict = self.policy.evict(
+            Candidates(
+                dist=dist,
+                valid=valid,
+                frame=frames,
+                new_slot=new_slot,
+                protected=protected,
+                layer=self._layer_ids,
+                stream=self._stream_ids,
+                step=step,
+                capacity=rule.mid_capacity,
+            )
+        )
         freed = torch.where(need_evict, evict, drop_slot)
 
         is_freed = (self._slot_ids == freed[:, None]) & (freed[:, None] >= 0)
         tiers.masked_fill_(is_freed, _EMPTY)
         frames.masked_fill_(is_freed, -1)
-        first_empty = masked_argbest(self._slot_ids.double().expand(G, P), tiers == _EMPTY,
-                                     self._slot_ids.expand(G, P), largest=False)
+        first_empty = masked_argbest(
+            self._slot_ids.double().expand(G, P), tiers == _EMPTY, self._slot_ids.expand(G, P), largest=False
+        )
         state.write_slot.view(G).copy_(torch.where(freed >= 0, freed, first_empty))
         step += 1
 
@@ -204,8 +215,10 @@ class FrameKVCache(PooledKVCache):
             if self._writers is None:  # built at the first write: constructing a cache does not import triton
                 from fvkv.kernels.paged import FrameWriter
 
-                self._writers = [FrameWriter(self._k_pool[l], self._v_pool[l], self._state.write_slot[l])
-                                 for l in range(self.cfg.num_layers)]
+                self._writers = [
+                    FrameWriter(self._k_pool[l], self._v_pool[l], self._state.write_slot[l])
+                    for l in range(self.cfg.num_layers)
+                ]
             self._writers[layer_idx](key_states, value_states)
         else:
             slots = self._state.write_slot[layer_idx]
@@ -334,8 +347,7 @@ class FrameKVCache(PooledKVCache):
         if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_tier"] == _EMPTY):
             raise ValueError("state_dict['slot_frame'] and state_dict['slot_tier'] disagree on which slots are empty")
         self._require_range(tensors, "write_slot", 0, P, "slot indices")
-        self._require_finite(tensors, "proto", "dist", "anchor_signature", "anchor_conf_window",
-                             "anchor_sharp_window")
+        self._require_finite(tensors, "proto", "dist", "anchor_signature", "anchor_conf_window", "anchor_sharp_window")
         self._require_range(tensors, "anchor_frame", -1, max(frames_seen, 1), "frame indices (-1: none)")
         self._require_range(tensors, "anchor_last", 0, max(frames_seen, 1), "frame indices")
         self._require_range(tensors, "anchor_stats_seen", 0, frames_seen + 1, "frame counts")
@@ -343,8 +355,10 @@ class FrameKVCache(PooledKVCache):
         # without anchors (the fill level _pool_full reads, or the frame count it follows from).
         filled = int((tensors["slot_tier"][0] == _EMPTY).sum()) <= B
         if full != filled:
-            raise ValueError(f"state_dict['full'] ({full}) disagrees with the slot tables, which say the pool is "
-                             f"{'' if filled else 'not '}full")
+            raise ValueError(
+                f"state_dict['full'] ({full}) disagrees with the slot tables, which say the pool is "
+                f"{'' if filled else 'not '}full"
+            )
 
     def _clear(self) -> None:
         self._k_pool.zero_()

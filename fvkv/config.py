@@ -105,14 +105,29 @@ class FrameKVConfig:
         RetentionOptions(**{name: getattr(self, name) for name in retention_fields()})  # validates them all
 
     @classmethod
-    def from_retention(cls, retention: RetentionOptions, *, num_layers: int, num_heads: int, head_dim: int,
-                       tokens_per_frame: int, batch_size: int = 1,
-                       dtype: torch.dtype = torch.bfloat16) -> FrameKVConfig:
+    def from_retention(
+        cls,
+        retention: RetentionOptions,
+        *,
+        num_layers: int,
+        num_heads: int,
+        head_dim: int,
+        tokens_per_frame: int,
+        batch_size: int = 1,
+        dtype: torch.dtype = torch.bfloat16,
+    ) -> FrameKVConfig:
         """The model's shapes with a user's retention options (resolved: not unbounded)."""
         if not isinstance(retention, RetentionOptions):
             raise TypeError(f"retention must be a RetentionOptions, got {type(retention).__name__}")
-        return cls(num_layers=num_layers, num_heads=num_heads, head_dim=head_dim, tokens_per_frame=tokens_per_frame,
-                   batch_size=batch_size, dtype=dtype, **retention.cache_fields())
+        return cls(
+            num_layers=num_layers,
+            num_heads=num_heads,
+            head_dim=head_dim,
+            tokens_per_frame=tokens_per_frame,
+            batch_size=batch_size,
+            dtype=dtype,
+            **retention.cache_fields(),
+        )
 
     @property
     def retention(self) -> RetentionOptions:

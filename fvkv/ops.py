@@ -166,8 +166,11 @@ def greedy_kcenter(
     check.positive_int("k", k)
     check.tensor("start", start, ndim=1, dtypes=_INDEX_DTYPES)
     check.shape("start", start, [G])
-    for name, value, dtypes in (("valid", valid, (torch.bool,)), ("tie_key", tie_key, _INDEX_DTYPES),
-                                ("forced", forced, (torch.bool,))):
+    for name, value, dtypes in (
+        ("valid", valid, (torch.bool,)),
+        ("tie_key", tie_key, _INDEX_DTYPES),
+        ("forced", forced, (torch.bool,)),
+    ):
         if value is not None:
             check.tensor(name, value, ndim=2, dtypes=dtypes)
             check.shape(name, value, [G, C])
@@ -274,8 +277,16 @@ def _rows_without_valid_slot(slot_valid: torch.Tensor) -> list[int] | None:
     return (~slot_valid.any(dim=1)).nonzero().flatten().tolist()
 
 
-def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
-                   tokens_per_slot: int, scale: float | None = None, *, backend: str = "auto") -> torch.Tensor:
+def pool_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    slot_valid: torch.Tensor,
+    tokens_per_slot: int,
+    scale: float | None = None,
+    *,
+    backend: str = "auto",
+) -> torch.Tensor:
     """Attention of queries over the valid slots of a K/V cache pool (empty slots are never attended).
 
     Equals ``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)`` with

@@ -102,8 +102,10 @@ class RetentionOptions:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
         if self.policy == "token_diversity" and (self.num_anchors or self.recent):
-            raise ValueError("num_anchors and recent must be 0 with policy='token_diversity' (token-level "
-                             "storage has no frame tiers)")
+            raise ValueError(
+                "num_anchors and recent must be 0 with policy='token_diversity' (token-level "
+                "storage has no frame tiers)"
+            )
 
     @classmethod
     def unbounded(cls, **changes) -> RetentionOptions:

@@ -45,14 +45,21 @@ def _rolling_mean(values: list, width: int) -> list:
     half = width // 2
     out = []
     for i in range(len(values)):
-        window = values[max(0, i - half): i + half + 1]
+        window = values[max(0, i - half) : i + half + 1]
         out.append(sum(window) / len(window))
     return out
 
 
-def plot_policy_series(path: Path, series: dict[str, tuple[list, list]], title: str, ylabel: str,
-                       dashed: dict[str, tuple[list, list]] | None = None, dashed_label: str = "",
-                       reference: str | None = None, smooth: int = 15) -> None:
+def plot_policy_series(
+    path: Path,
+    series: dict[str, tuple[list, list]],
+    title: str,
+    ylabel: str,
+    dashed: dict[str, tuple[list, list]] | None = None,
+    dashed_label: str = "",
+    reference: str | None = None,
+    smooth: int = 15,
+) -> None:
     """One line per policy over stream frames (``series[policy] = (frames, values)``).
 
     Optional companions (``dashed``, drawn dotted) in the same colour (e.g. each policy's bound), labelled
@@ -64,8 +71,15 @@ def plot_policy_series(path: Path, series: dict[str, tuple[list, list]], title: 
     if reference is not None and reference not in series:
         raise ValueError(f"reference {reference!r} is not among the plotted policies {list(series)}")
     rows = 2 if reference is not None and len(series) > 1 else 1
-    fig, axes = plt.subplots(rows, 1, figsize=(9, 4 if rows == 1 else 7), constrained_layout=True, squeeze=False,
-                             sharex=True, gridspec_kw={"height_ratios": [3, 2][:rows]})
+    fig, axes = plt.subplots(
+        rows,
+        1,
+        figsize=(9, 4 if rows == 1 else 7),
+        constrained_layout=True,
+        squeeze=False,
+        sharex=True,
+        gridspec_kw={"height_ratios": [3, 2][:rows]},
+    )
     ax = axes[0, 0]
     for i, (policy, (xs, ys)) in enumerate(series.items()):
         color = f"C{i}"
@@ -89,17 +103,32 @@ def plot_policy_series(path: Path, series: dict[str, tuple[list, list]], title: 
                 continue
             dx, dy = zip(*pairs)
             diff_ax.plot(dx, dy, lw=0.6, color=f"C{i}", alpha=0.35)
-            diff_ax.plot(dx, _rolling_mean(list(dy), smooth), lw=1.8, color=f"C{i}",
-                         label=f"{policy} - {reference} ({smooth}-frame mean)")
-        diff_ax.set(xlabel="stream frame", ylabel=f"difference to {reference}",
-                    title=f"difference to {reference}, frame by frame (thin) and smoothed (bold)")
+            diff_ax.plot(
+                dx,
+                _rolling_mean(list(dy), smooth),
+                lw=1.8,
+                color=f"C{i}",
+                label=f"{policy} - {reference} ({smooth}-frame mean)",
+            )
+        diff_ax.set(
+            xlabel="stream frame",
+            ylabel=f"difference to {reference}",
+            title=f"difference to {reference}, frame by frame (thin) and smoothed (bold)",
+        )
         diff_ax.legend(fontsize="small")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_drift(path: Path, panels: list[tuple], *, styles: dict[str, tuple[str, str]] | None = None,
-               log: bool = True, floor: float = 0.0, suptitle: str = "") -> None:
+def plot_drift(
+    path: Path,
+    panels: list[tuple],
+    *,
+    styles: dict[str, tuple[str, str]] | None = None,
+    log: bool = True,
+    floor: float = 0.0,
+    suptitle: str = "",
+) -> None:
     """Drift curves over stream frames: one panel per measure, one line per policy variant.
 
     Parameters
@@ -122,8 +151,9 @@ def plot_drift(path: Path, panels: list[tuple], *, styles: dict[str, tuple[str, 
     plt = _pyplot()
     cols = 1 if len(panels) == 1 else 2
     rows = (len(panels) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(9 if cols == 1 else 13, 4 * rows), constrained_layout=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(9 if cols == 1 else 13, 4 * rows), constrained_layout=True, squeeze=False
+    )
     markers = "os^vDP*Xh<>"
     for k, (title, ylabel, series, *rest) in enumerate(panels):
         ax = axes[k // cols, k % cols]
@@ -139,8 +169,17 @@ def plot_drift(path: Path, panels: list[tuple], *, styles: dict[str, tuple[str, 
             positive = True
             px, py = zip(*keep)
             every = max(1, len(px) // 12)
-            ax.plot(px, py, lw=1.4, color=color, ls=ls, marker=markers[i % len(markers)], markersize=4,
-                    markevery=every, label=name)
+            ax.plot(
+                px,
+                py,
+                lw=1.4,
+                color=color,
+                ls=ls,
+                marker=markers[i % len(markers)],
+                markersize=4,
+                markevery=every,
+                label=name,
+            )
         if log and positive:
             ax.set_yscale("log")
         ax.set(title=title, xlabel=rest[0] if rest else "stream frame", ylabel=ylabel)
@@ -149,8 +188,9 @@ def plot_drift(path: Path, panels: list[tuple], *, styles: dict[str, tuple[str, 
             ax.legend(fontsize="small")
         else:
             below = f"below {floor:g}" if log and floor > 0 else "zero"
-            ax.text(0.5, 0.5, f"{below} at every frame (nothing evicted)", ha="center", va="center",
-                    transform=ax.transAxes)
+            ax.text(
+                0.5, 0.5, f"{below} at every frame (nothing evicted)", ha="center", va="center", transform=ax.transAxes
+            )
     for k in range(len(panels), rows * cols):
         axes[k // cols, k % cols].axis("off")
     if suptitle:
@@ -163,8 +203,7 @@ def plot_retention_heatmap(path: Path, matrix, policy: str, layer: int) -> None:
     """Retention heatmap: ``matrix[s, f]`` = share of frame f's tokens held after stream step s (0..1)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6), constrained_layout=True)
-    image = ax.imshow(matrix, origin="lower", aspect="auto", cmap="magma", vmin=0.0, vmax=1.0,
-                      interpolation="nearest")
+    image = ax.imshow(matrix, origin="lower", aspect="auto", cmap="magma", vmin=0.0, vmax=1.0, interpolation="nearest")
     ax.set(title=f"what layer {layer} retains ({policy})", xlabel="retained frame", ylabel="stream frame")
     fig.colorbar(image, ax=ax, label="share of the frame's tokens retained")
     fig.savefig(path, dpi=110)

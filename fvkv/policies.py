@@ -127,8 +127,9 @@ def hash32(x: torch.Tensor) -> torch.Tensor:
     return (x >> 16) ^ x
 
 
-def random_scores(seed: int, step: torch.Tensor, layer: torch.Tensor, stream: torch.Tensor,
-                  frame: torch.Tensor) -> torch.Tensor:
+def random_scores(
+    seed: int, step: torch.Tensor, layer: torch.Tensor, stream: torch.Tensor, frame: torch.Tensor
+) -> torch.Tensor:
     """Counter-based pseudo-random score of each candidate (a resumed stream draws the same).
 
     Parameters

@@ -50,8 +50,9 @@ def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Ten
     return 1.0 - torch.bmm(a32, b32.transpose(1, 2))
 
 
-def masked_argbest(score: torch.Tensor, mask: torch.Tensor, tie_key: torch.Tensor, *,
-                   largest: bool = True) -> torch.Tensor:
+def masked_argbest(
+    score: torch.Tensor, mask: torch.Tensor, tie_key: torch.Tensor, *, largest: bool = True
+) -> torch.Tensor:
     """Index of the best score among masked entries of each row; equal scores go to the smallest key.
 
     Parameters
@@ -183,8 +184,14 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> t
     return pool
 
 
-def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
-                   tokens_per_slot: int, scale: float | None = None) -> torch.Tensor:
+def pool_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    slot_valid: torch.Tensor,
+    tokens_per_slot: int,
+    scale: float | None = None,
+) -> torch.Tensor:
     """Attention of queries over the valid slots of a K/V pool: SDPA with the matching key mask.
 
     Parameters
@@ -208,5 +215,6 @@ def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid
     """
     mask = slot_valid.repeat_interleave(tokens_per_slot, dim=1)[:, None, None, :]
     out = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)
-    return torch.where(slot_valid.any(dim=1)[:, None, None, None], out, torch.zeros((), dtype=out.dtype,
-                                                                                     device=out.device))
+    return torch.where(
+        slot_valid.any(dim=1)[:, None, None, None], out, torch.zeros((), dtype=out.dtype, device=out.device)
+    )

@@ -19,8 +19,26 @@ import torch
 
 #: The embedded default route: (place, frames dwelt there); travel legs between stops are generated.
 DEFAULT_ROUTE = (
-    (0, 30), (1, 10), (2, 10), (3, 40), (4, 10), (5, 10), (6, 30), (7, 10), (8, 10), (9, 40), (10, 10),
-    (11, 10), (3, 20), (7, 20), (1, 30), (10, 10), (5, 20), (0, 20), (8, 10), (2, 20),
+    (0, 30),
+    (1, 10),
+    (2, 10),
+    (3, 40),
+    (4, 10),
+    (5, 10),
+    (6, 30),
+    (7, 10),
+    (8, 10),
+    (9, 40),
+    (10, 10),
+    (11, 10),
+    (3, 20),
+    (7, 20),
+    (1, 30),
+    (10, 10),
+    (5, 20),
+    (0, 20),
+    (8, 10),
+    (2, 20),
 )
 
 
@@ -77,8 +95,9 @@ def nearest_place(schedule_entry: tuple[int, int, float]) -> int:
 class SyntheticStream:
     """Iterator over ``(t, keys, values, place)``: keys/values a list over layers of ``[1, H, N, D]``."""
 
-    def __init__(self, spec: SyntheticStreamSpec, *, device: torch.device | str = "cpu",
-                 dtype: torch.dtype = torch.float32):
+    def __init__(
+        self, spec: SyntheticStreamSpec, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32
+    ):
         self.spec = spec
         self.device = torch.device(device)
         self.dtype = dtype
@@ -135,8 +154,14 @@ def _coverage(cache, places: list[int], layer: int = 0) -> int:
     return len({places[f] for f in ids if f >= 0})
 
 
-def compare_policies(spec: SyntheticStreamSpec, retention=None, *, compare: str = "fifo",
-                     device: torch.device | str = "cpu", progress: bool = False) -> PolicyComparison:
+def compare_policies(
+    spec: SyntheticStreamSpec,
+    retention=None,
+    *,
+    compare: str = "fifo",
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+) -> PolicyComparison:
     """Stream the simulated route through two caches of one budget and record memory, cost and coverage.
 
     Parameters
@@ -169,8 +194,14 @@ def compare_policies(spec: SyntheticStreamSpec, retention=None, *, compare: str 
     retention = resolve_retention(retention).for_length(spec.frames)
     device = torch.device(device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
-    base = FrameKVConfig.from_retention(retention, num_layers=spec.num_layers, num_heads=spec.num_heads,
-                                        head_dim=spec.head_dim, tokens_per_frame=spec.tokens_per_frame, dtype=dtype)
+    base = FrameKVConfig.from_retention(
+        retention,
+        num_layers=spec.num_layers,
+        num_heads=spec.num_heads,
+        head_dim=spec.head_dim,
+        tokens_per_frame=spec.tokens_per_frame,
+        dtype=dtype,
+    )
     policy = retention.policy
     main = FrameKVCache(base, device=device)
     other = FrameKVCache(base.replace(policy=compare), device=device)
@@ -179,8 +210,7 @@ def compare_policies(spec: SyntheticStreamSpec, retention=None, *, compare: str 
     frame_bytes = 2 * layers * spec.num_heads * spec.tokens_per_frame * spec.head_dim * dtype.itemsize
 
     rows, places, timeline = [], [], []
-    for t, keys, values, place in tqdm(stream, total=len(stream), desc="fvkv demo", unit="frame",
-                                       disable=not progress):
+    for t, keys, values, place in tqdm(stream, total=len(stream), desc="fvkv demo", unit="frame", disable=not progress):
         places.append(place)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -196,23 +226,34 @@ def compare_policies(spec: SyntheticStreamSpec, retention=None, *, compare: str 
         other.end_frame()
         retained = main.frame_ids(0)[0].tolist()
         timeline.append(retained)
-        rows.append({
-            "frame": t, "place": place, "ms": round(ms, 4), "cache_bytes": main.nbytes(),
-            "unbounded_bytes": (t + 1) * frame_bytes,
-            "places_seen": len(set(places)),
-            f"places_{policy}": _coverage(main, places), f"places_{compare}": _coverage(other, places),
-            "retained": " ".join(map(str, retained)),
-        })
+        rows.append(
+            {
+                "frame": t,
+                "place": place,
+                "ms": round(ms, 4),
+                "cache_bytes": main.nbytes(),
+                "unbounded_bytes": (t + 1) * frame_bytes,
+                "places_seen": len(set(places)),
+                f"places_{policy}": _coverage(main, places),
+                f"places_{compare}": _coverage(other, places),
+                "retained": " ".join(map(str, retained)),
+            }
+        )
 
     # Steady state: once the pool is full (the warm-up frames fill its slots one by one).
-    steady = [r["ms"] for r in rows[main.cfg.num_slots:]] or [r["ms"] for r in rows]
+    steady = [r["ms"] for r in rows[main.cfg.num_slots :]] or [r["ms"] for r in rows]
     last = rows[-1]
     summary = {
         "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
-        "backend": main.backend, "frames": spec.frames, "budget_frames": main.cfg.budget_frames,
-        "cache_bytes": main.nbytes(), "cache_bytes_constant": len({r["cache_bytes"] for r in rows}) == 1,
-        "unbounded_bytes_at_end": last["unbounded_bytes"], "median_ms_per_frame": statistics.median(steady),
-        "places_seen": last["places_seen"], f"places_{policy}": last[f"places_{policy}"],
+        "backend": main.backend,
+        "frames": spec.frames,
+        "budget_frames": main.cfg.budget_frames,
+        "cache_bytes": main.nbytes(),
+        "cache_bytes_constant": len({r["cache_bytes"] for r in rows}) == 1,
+        "unbounded_bytes_at_end": last["unbounded_bytes"],
+        "median_ms_per_frame": statistics.median(steady),
+        "places_seen": last["places_seen"],
+        f"places_{policy}": last[f"places_{policy}"],
         f"places_{compare}": last[f"places_{compare}"],
         "mean_places": {p: statistics.mean(r[f"places_{p}"] for r in rows) for p in (policy, compare)},
         "retention": retention.to_dict(),

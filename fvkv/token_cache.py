@@ -18,8 +18,14 @@ from fvkv._pooled import PooledKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 
 #: State-dict key -> attribute of each state tensor.
-_STATE_KEYS = {"k_pool": "_k_pool", "v_pool": "_v_pool", "slot_frame": "_slot_frame", "slot_token": "_slot_token",
-               "write_idx": "_write_idx", "step": "_step"}
+_STATE_KEYS = {
+    "k_pool": "_k_pool",
+    "v_pool": "_v_pool",
+    "slot_frame": "_slot_frame",
+    "slot_token": "_slot_token",
+    "write_idx": "_write_idx",
+    "step": "_step",
+}
 
 
 class TokenKVCache(PooledKVCache):
@@ -118,8 +124,10 @@ class TokenKVCache(PooledKVCache):
         if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_token"] < 0):
             raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] disagree on which slots are empty")
         if full != (frames_seen >= cfg.num_slots - 1):
-            raise ValueError(f"state_dict['full'] ({full}) disagrees with state_dict['frames_seen'] ({frames_seen}): "
-                             f"the pool is full from frame {cfg.num_slots - 1} on")
+            raise ValueError(
+                f"state_dict['full'] ({full}) disagrees with state_dict['frames_seen'] ({frames_seen}): "
+                f"the pool is full from frame {cfg.num_slots - 1} on"
+            )
 
     def _clear(self) -> None:
         self._k_pool.zero_()

@@ -31,8 +31,16 @@ class CameraFollowerCache:
     dtype : torch.dtype
     """
 
-    def __init__(self, frames: FrameKVCache, follow_layer: int, num_blocks: int, num_heads: int, head_dim: int,
-                 iterations: int, dtype: torch.dtype):
+    def __init__(
+        self,
+        frames: FrameKVCache,
+        follow_layer: int,
+        num_blocks: int,
+        num_heads: int,
+        head_dim: int,
+        iterations: int,
+        dtype: torch.dtype,
+    ):
         self.frames = frames
         self.follow_layer = follow_layer
         self.iterations = iterations
@@ -83,8 +91,7 @@ class CameraFollowerCache:
         """
         j = self._calls[block]
         if j >= self.iterations:
-            raise RuntimeError(f"camera trunk block {block} was called more than {self.iterations} times in one "
-                               "frame")
+            raise RuntimeError(f"camera trunk block {block} was called more than {self.iterations} times in one frame")
         self._calls[block] = j + 1
         slots = self.frames.write_slots(self.follow_layer)  # [B]: where this frame is written
         self.k_pool[block, :, :, :, j][self._rows, :, slots] = key[:, :, 0]

@@ -29,14 +29,19 @@ def _crop_height(image: torch.Tensor) -> torch.Tensor:
     if image.shape[1] <= TARGET_WIDTH:
         return image
     top = (image.shape[1] - TARGET_WIDTH) // 2
-    return image[:, top:top + TARGET_WIDTH]
+    return image[:, top : top + TARGET_WIDTH]
 
 
 def _resize_tensor(image: torch.Tensor) -> torch.Tensor:
     """[3, H, W] in [0, 1] -> StreamVGGT size (bicubic, antialiased; centre crop when taller than 518)."""
     _, h, w = image.shape
-    out = F.interpolate(image[None].float(), size=(_resized_height(h, w), TARGET_WIDTH), mode="bicubic",
-                        align_corners=False, antialias=True)[0].clamp(0, 1)
+    out = F.interpolate(
+        image[None].float(),
+        size=(_resized_height(h, w), TARGET_WIDTH),
+        mode="bicubic",
+        align_corners=False,
+        antialias=True,
+    )[0].clamp(0, 1)
     return _crop_height(out)
 
 
@@ -120,8 +125,11 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
     elif isinstance(source, torch.Tensor) and source.dim() == 4:
         frames = (prepare_tensor(f) for f in source[::stride])
     else:
-        frames = (load_image(Path(f)) if isinstance(f, (str, Path)) else prepare_tensor(f)
-                  for i, f in enumerate(source) if i % stride == 0)
+        frames = (
+            load_image(Path(f)) if isinstance(f, (str, Path)) else prepare_tensor(f)
+            for i, f in enumerate(source)
+            if i % stride == 0
+        )
     for count, frame in enumerate(frames):
         if max_frames is not None and count >= max_frames:
             return

@@ -23,5 +23,14 @@ from fvkv.integrations.streamvggt_patch import (
 )
 from fvkv.integrations.streamvggt_stream import DEFAULT_OUTPUTS, load_streamvggt, stream
 
-__all__ = ["StreamVGGTHandle", "apply_fvkv_to_streamvggt", "fvkv_streamvggt", "new_frame_qkv", "patched_handle",
-           "revert_fvkv", "stream", "load_streamvggt", "DEFAULT_OUTPUTS"]
+__all__ = [
+    "StreamVGGTHandle",
+    "apply_fvkv_to_streamvggt",
+    "fvkv_streamvggt",
+    "new_frame_qkv",
+    "patched_handle",
+    "revert_fvkv",
+    "stream",
+    "load_streamvggt",
+    "DEFAULT_OUTPUTS",
+]

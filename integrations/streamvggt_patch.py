@@ -82,8 +82,10 @@ def resolve_adapter_retention(retention: RetentionOptions | None, overrides: dic
     if bad:
         raise ValueError(f"options {bad} are inferred from the model and the first frame; do not pass them")
     if "mid_capacity" in overrides and overrides["mid_capacity"] is None:
-        raise ValueError("mid_capacity=None is not a capacity: for 'keep every frame' pass "
-                         "retention=RetentionOptions.unbounded() (stream() resolves it to the stream's length)")
+        raise ValueError(
+            "mid_capacity=None is not a capacity: for 'keep every frame' pass "
+            "retention=RetentionOptions.unbounded() (stream() resolves it to the stream's length)"
+        )
     return resolve_retention(retention, **overrides)
 
 
@@ -224,8 +226,9 @@ class StreamVGGTHandle:
         self._originals.clear()
 
     # -- called by the patched forwards of this module
-    def _begin_layer(self, layer: int, x: torch.Tensor, value_dtype: torch.dtype, num_heads: int, head_dim: int,
-                     new_stream: bool) -> FrameKVCache | TokenKVCache:
+    def _begin_layer(
+        self, layer: int, x: torch.Tensor, value_dtype: torch.dtype, num_heads: int, head_dim: int, new_stream: bool
+    ) -> FrameKVCache | TokenKVCache:
         if layer == 0:
             B, N = x.shape[0], x.shape[1]
             if new_stream or self.cache is None:
@@ -238,8 +241,15 @@ class StreamVGGTHandle:
         return self.cache
 
     def _allocate(self, B: int, N: int, H: int, D: int, dtype: torch.dtype, device: torch.device) -> None:
-        cfg = FrameKVConfig.from_retention(self.retention, num_layers=self.num_layers, num_heads=H, head_dim=D,
-                                           tokens_per_frame=N, batch_size=B, dtype=dtype)
+        cfg = FrameKVConfig.from_retention(
+            self.retention,
+            num_layers=self.num_layers,
+            num_heads=H,
+            head_dim=D,
+            tokens_per_frame=N,
+            batch_size=B,
+            dtype=dtype,
+        )
         if self.cache is not None and self.cache.cfg == cfg and self.cache.device == torch.device(device):
             self.reset()
         else:
@@ -256,21 +266,36 @@ class StreamVGGTHandle:
     def _camera_begin(self, iterations: int) -> None:
         """The camera head starts this frame's ``iterations`` refinement steps."""
         if self.cache is None or not self.frame_open:
-            raise RuntimeError("the camera head's cache follows the global layers' cache: run the aggregator "
-                               "for this frame before the camera head")
+            raise RuntimeError(
+                "the camera head's cache follows the global layers' cache: run the aggregator "
+                "for this frame before the camera head"
+            )
         self._camera_iterations = iterations
         self._camera_pending = True
 
     def _camera_for(self, attn, dtype: torch.dtype) -> CameraFollowerCache:
         if isinstance(self.cache, TokenKVCache):
-            raise RuntimeError("policy='token_diversity' bounds the aggregator only: the camera head's cache "
-                               "follows frame slots, which token-level retention does not have")
+            raise RuntimeError(
+                "policy='token_diversity' bounds the aggregator only: the camera head's cache "
+                "follows frame slots, which token-level retention does not have"
+            )
         if self._camera_pending:
             iterations = self._camera_iterations
-            if self.camera is None or self.camera.dtype != dtype or self.camera.iterations != iterations \
-                    or self.camera.frames is not self.cache:
-                self.camera = CameraFollowerCache(self.cache, self.num_layers - 1, len(self.model.camera_head.trunk),
-                                                  attn.num_heads, attn.head_dim, iterations, dtype)
+            if (
+                self.camera is None
+                or self.camera.dtype != dtype
+                or self.camera.iterations != iterations
+                or self.camera.frames is not self.cache
+            ):
+                self.camera = CameraFollowerCache(
+                    self.cache,
+                    self.num_layers - 1,
+                    len(self.model.camera_head.trunk),
+                    attn.num_heads,
+                    attn.head_dim,
+                    iterations,
+                    dtype,
+                )
             self.camera.begin_frame(iterations)
             self._camera_pending = False
         if self.camera is None:
@@ -325,8 +350,9 @@ def _finish(attn, out: torch.Tensor, B: int, N: int) -> torch.Tensor:
 def _global_forward(handle: StreamVGGTHandle, layer: int):
     def forward(self, x, pos=None, attn_mask=None, past_key_values=None, use_cache=False):
         if not use_cache:
-            return type(self).forward(self, x, pos=pos, attn_mask=attn_mask, past_key_values=past_key_values,
-                                      use_cache=use_cache)
+            return type(self).forward(
+                self, x, pos=pos, attn_mask=attn_mask, past_key_values=past_key_values, use_cache=use_cache
+            )
         B, N, _ = x.shape
         q, k, v = new_frame_qkv(self, x, pos)
         cache = handle._begin_layer(layer, x, v.dtype, self.num_heads, self.head_dim, past_key_values is None)
@@ -345,8 +371,9 @@ def _global_forward(handle: StreamVGGTHandle, layer: int):
 def _camera_forward(handle: StreamVGGTHandle, block: int):
     def forward(self, x, pos=None, attn_mask=None, past_key_values=None, use_cache=False):
         if not use_cache:
-            return type(self).forward(self, x, pos=pos, attn_mask=attn_mask, past_key_values=past_key_values,
-                                      use_cache=use_cache)
+            return type(self).forward(
+                self, x, pos=pos, attn_mask=attn_mask, past_key_values=past_key_values, use_cache=use_cache
+            )
         B, N, _ = x.shape
         if N != 1:
             raise ValueError(f"the cached camera head expects one pose token per frame, got {N}")
@@ -399,14 +426,18 @@ def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, *
     """
     options = resolve_adapter_retention(retention, overrides)
     if options.is_unbounded:
-        raise ValueError("retention is unbounded, but the adapter allocates its pool at the first frame, before "
-                         "the stream's length is known: pass retention.for_length(n) for a stream of n frames, "
-                         "or call stream(model, frames, retention=...) with frames whose length is known")
+        raise ValueError(
+            "retention is unbounded, but the adapter allocates its pool at the first frame, before "
+            "the stream's length is known: pass retention.for_length(n) for a stream of n frames, "
+            "or call stream(model, frames, retention=...) with frames whose length is known"
+        )
     existing = getattr(model, _MARK, None)
     if existing is not None:
         if existing.retention != options:
-            raise ValueError(f"model is already patched with {existing.retention}; call revert_fvkv(model) "
-                             f"before patching it with {options}")
+            raise ValueError(
+                f"model is already patched with {existing.retention}; call revert_fvkv(model) "
+                f"before patching it with {options}"
+            )
         return existing
     _check_layout(model)
     handle = StreamVGGTHandle(model, options)

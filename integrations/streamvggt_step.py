@@ -36,10 +36,14 @@ class FrameStep:
 
     def __init__(self, model, handle: StreamVGGTHandle, image_shape, device, amp_dtype, heads):
         agg = model.aggregator
-        if list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"] or \
-                getattr(agg, "aa_block_size", 1) != 1:
-            raise ValueError("the fvkv frame step supports the aggregator layout aa_order=['frame', 'global'], "
-                             "aa_block_size=1 (StreamVGGT's)")
+        if (
+            list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"]
+            or getattr(agg, "aa_block_size", 1) != 1
+        ):
+            raise ValueError(
+                "the fvkv frame step supports the aggregator layout aa_order=['frame', 'global'], "
+                "aa_block_size=1 (StreamVGGT's)"
+            )
         self.model, self.handle, self.device, self.amp_dtype = model, handle, torch.device(device), amp_dtype
         self.heads = set(heads)
         # StreamVGGT makes these buffers with the legacy FloatTensor constructor, which ignores a default
@@ -62,16 +66,16 @@ class FrameStep:
     def _patch_rope(self, rope, table_size: int) -> None:
         for name in ("_compute_frequency_components", "_apply_1d_rope"):
             if not hasattr(rope, name):
-                raise ValueError(f"the model's RoPE has no {name}(): the fvkv frame step cannot run it without "
-                                 "a host sync")
+                raise ValueError(
+                    f"the model's RoPE has no {name}(): the fvkv frame step cannot run it without a host sync"
+                )
         static = self.pos
 
         def forward(self, tokens, positions):
             if positions is not static:
                 return type(self).forward(self, tokens, positions)
             # StreamVGGT's RoPE with the table size known in advance instead of int(positions.max()) + 1.
-            cos, sin = self._compute_frequency_components(tokens.size(-1) // 2, table_size, tokens.device,
-                                                          tokens.dtype)
+            cos, sin = self._compute_frequency_components(tokens.size(-1) // 2, table_size, tokens.device, tokens.dtype)
             vertical, horizontal = tokens.chunk(2, dim=-1)
             vertical = self._apply_1d_rope(vertical, positions[..., 0], cos, sin)
             horizontal = self._apply_1d_rope(horizontal, positions[..., 1], cos, sin)
@@ -134,13 +138,18 @@ class FrameStep:
         """image [B, 3, H, W] -> every computed output of this frame; the frame is closed (end_frame)."""
         model = self.model
         images = image[:, None]
-        with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                            enabled=self.amp_dtype is not None, cache_enabled=False):
+        with torch.autocast(
+            self.device.type,
+            dtype=self.amp_dtype or torch.float32,
+            enabled=self.amp_dtype is not None,
+            cache_enabled=False,
+        ):
             tokens, start = self.aggregate(images)
         out: dict[str, torch.Tensor] = {}
         with torch.autocast(self.device.type, enabled=False):
-            poses, self._camera_past = model.camera_head(tokens, past_key_values_camera=self._camera_past,
-                                                         use_cache=True)
+            poses, self._camera_past = model.camera_head(
+                tokens, past_key_values_camera=self._camera_past, use_cache=True
+            )
             out["pose_enc"] = poses[-1][:, 0]
             if "depth" in self.heads:
                 depth, conf = model.depth_head(tokens, images=images, patch_start_idx=start)

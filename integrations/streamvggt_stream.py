@@ -37,8 +37,10 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
     try:
         from streamvggt.models.streamvggt import StreamVGGT
     except ImportError as err:
-        raise ImportError("StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
-                          "src/) on PYTHONPATH or pip-install it; fvkv does not ship it") from err
+        raise ImportError(
+            "StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
+            "src/) on PYTHONPATH or pip-install it; fvkv does not ship it"
+        ) from err
     model = StreamVGGT()
     if checkpoint is not None:
         path = Path(checkpoint)
@@ -114,11 +116,20 @@ class GraphedFrameStep:
                 self.graphs[phase] = (graph, self.step(self.static_image))
 
 
-
-
-def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False, progress: bool = True,
-           dtype: torch.dtype | None = None, stride: int = 1, max_frames: int | None = None,
-           retention: RetentionOptions | None = None, **overrides) -> Iterator[dict]:
+def stream(
+    model,
+    frames,
+    *,
+    outputs=DEFAULT_OUTPUTS,
+    device=None,
+    cuda_graph: bool = False,
+    progress: bool = True,
+    dtype: torch.dtype | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    retention: RetentionOptions | None = None,
+    **overrides,
+) -> Iterator[dict]:
     """Stream frames through StreamVGGT with fvkv's bounded cache; yield one result per frame.
 
     Parameters
@@ -173,8 +184,10 @@ def stream(model, frames, *, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: b
         if options.is_unbounded:
             length = count_frames(frames, stride=stride, max_frames=max_frames)
             if length is None:
-                raise ValueError("retention is unbounded but the length of frames is unknown (a video or an "
-                                 "iterator): pass max_frames, or retention.for_length(n)")
+                raise ValueError(
+                    "retention is unbounded but the length of frames is unknown (a video or an "
+                    "iterator): pass max_frames, or retention.for_length(n)"
+                )
             options = options.for_length(max(length, 1))
         handle = apply_fvkv_to_streamvggt(model, options)
     try:
@@ -206,10 +219,11 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
                 step.new_stream()
                 runner = GraphedFrameStep(step) if cuda_graph else step
             elif tuple(image.shape[2:]) != step.image_hw:
-                raise ValueError(f"frame {i} has shape {list(image.shape[1:])}, the stream started with "
-                                 f"{[3, *step.image_hw]}: every frame of a stream must have one size")
+                raise ValueError(
+                    f"frame {i} has shape {list(image.shape[1:])}, the stream started with "
+                    f"{[3, *step.image_hw]}: every frame of a stream must have one size"
+                )
             result = runner(image)
             bar.update(1)
             yield {"frame": i, "cache_bytes": handle.cache.nbytes(), **{name: result[name] for name in outputs}}
     bar.close()
-

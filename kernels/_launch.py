@@ -101,9 +101,11 @@ def block_geometry(name: str, shape, *strides, max_dims: int = 3):
         ``(R0, R1, W, per-tensor (s0, s1, sw))``; ``R0 * R1`` rows of ``W`` elements.
     """
     dims = collapse_block(shape, *strides)
-    require(len(dims) <= max_dims,
-            f"{name}: a block of shape {list(shape)} with these strides needs {len(dims)} strided "
-            f"dimensions, the copy kernels handle {max_dims}; pass a contiguous tensor")
+    require(
+        len(dims) <= max_dims,
+        f"{name}: a block of shape {list(shape)} with these strides needs {len(dims)} strided "
+        f"dimensions, the copy kernels handle {max_dims}; pass a contiguous tensor",
+    )
     dims = [(1, tuple(0 for _ in strides))] * (max_dims - len(dims)) + dims
     (r0, st0), (r1, st1), (w, stw) = dims
     per_tensor = tuple((st0[t], st1[t], stw[t]) for t in range(len(strides)))

@@ -29,9 +29,21 @@ _PRODUCT_ELEMS = 8192
 
 @triton.jit
 def _cosine_distance_kernel(
-    a, b, out, C, C2,
-    s_ag, s_ac, s_ad, s_bg, s_bc, s_bd,
-    D: tl.constexpr, BLOCK_I: tl.constexpr, BLOCK_J: tl.constexpr, BLOCK_K: tl.constexpr,
+    a,
+    b,
+    out,
+    C,
+    C2,
+    s_ag,
+    s_ac,
+    s_ad,
+    s_bg,
+    s_bc,
+    s_bd,
+    D: tl.constexpr,
+    BLOCK_I: tl.constexpr,
+    BLOCK_J: tl.constexpr,
+    BLOCK_K: tl.constexpr,
 ):
     # D is a constexpr: the loop bound must be one for the triton 3.6 interpreter under numpy >= 2.4,
     # and the head dim is fixed per model.
@@ -66,8 +78,17 @@ def _cosine_distance_launch(a: torch.Tensor, b: Optional[torch.Tensor]) -> torch
     grid = (G, triton.cdiv(C, block_i), triton.cdiv(C2, block_j))
     with device_guard(a):
         _cosine_distance_kernel[grid](
-            a, b, out, C, C2, *a.stride(), *b.stride(),
-            D=D, BLOCK_I=block_i, BLOCK_J=block_j, BLOCK_K=block_k,
+            a,
+            b,
+            out,
+            C,
+            C2,
+            *a.stride(),
+            *b.stride(),
+            D=D,
+            BLOCK_I=block_i,
+            BLOCK_J=block_j,
+            BLOCK_K=block_k,
         )
     return out
 
@@ -91,6 +112,8 @@ def cosine_distance(a: torch.Tensor, b: Optional[torch.Tensor] = None) -> torch.
     if b is not None:
         check_tensor("b", b, ndim=3)
         check_same_device(a=a, b=b)
-        require(b.shape[0] == a.shape[0] and b.shape[2] == a.shape[2],
-                f"b must have shape [{a.shape[0]}, *, {a.shape[2]}], got {list(b.shape)}")
+        require(
+            b.shape[0] == a.shape[0] and b.shape[2] == a.shape[2],
+            f"b must have shape [{a.shape[0]}, *, {a.shape[2]}], got {list(b.shape)}",
+        )
     return eager_or_registered(_cosine_distance_op, _cosine_distance_launch, a)(a, b)

@@ -50,8 +50,9 @@ _NO_KEY = tl.constexpr(2**63 - 1)  # the torch path's "no key" value (torch.iinf
 
 #: Policy codes (``fvkv._spec.PolicyCode`` values) this kernel has a branch for (listed, not derived from the
 #: enum: a code added to ``_spec`` before its branch here must be refused, not run the last branch).
-KERNEL_POLICIES = frozenset(int(code) for code in (PolicyCode.KCENTER, PolicyCode.FIFO, PolicyCode.RANDOM,
-                                                   PolicyCode.TEMPORAL))
+KERNEL_POLICIES = frozenset(
+    int(code) for code in (PolicyCode.KCENTER, PolicyCode.FIFO, PolicyCode.RANDOM, PolicyCode.TEMPORAL)
+)
 
 
 @triton.jit
@@ -63,11 +64,29 @@ def _hash32(x):
 
 @triton.jit
 def _end_frame_kernel(
-    part, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped,
-    B, count, seed,
-    P: tl.constexpr, D: tl.constexpr, R: tl.constexpr, M: tl.constexpr, RESERVE: tl.constexpr,
-    KEEP_FIRST: tl.constexpr, POLICY: tl.constexpr, HAS_ANCHORS: tl.constexpr,
-    BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr, BLOCK_R: tl.constexpr,
+    part,
+    proto,
+    dist,
+    slot_frame,
+    slot_tier,
+    write_slot,
+    step,
+    promote,
+    dropped,
+    B,
+    count,
+    seed,
+    P: tl.constexpr,
+    D: tl.constexpr,
+    R: tl.constexpr,
+    M: tl.constexpr,
+    RESERVE: tl.constexpr,
+    KEEP_FIRST: tl.constexpr,
+    POLICY: tl.constexpr,
+    HAS_ANCHORS: tl.constexpr,
+    BLOCK_P: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+    BLOCK_R: tl.constexpr,
 ):
     g = tl.program_id(0).to(tl.int64)
     layer = g // B
@@ -111,8 +130,11 @@ def _end_frame_kernel(
         gone = tl.load(dropped + stream).to(tl.int64)
         tiers = tl.where(is_new & promoted, _ANCHOR, tiers)
         drop_mask = inside & (tiers == _ANCHOR) & (frames == gone) & (gone >= 0)
-        drop_slot = tl.where(tl.sum(drop_mask.to(tl.int32), axis=0) > 0,
-                             tl.argmax(drop_mask.to(tl.int32), axis=0, tie_break_left=True).to(tl.int64), -1)
+        drop_slot = tl.where(
+            tl.sum(drop_mask.to(tl.int32), axis=0) > 0,
+            tl.argmax(drop_mask.to(tl.int32), axis=0, tie_break_left=True).to(tl.int64),
+            -1,
+        )
 
     # 4. The mid-term policy, over the candidates of this group.
     valid = inside & (tiers == _MID)
@@ -170,10 +192,23 @@ def _end_frame_kernel(
     tl.store(write_slot + g, tl.where(freed >= 0, freed, first_empty))
 
 
-def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Tensor, slot_frame: torch.Tensor,
-                      slot_tier: torch.Tensor, write_slot: torch.Tensor, step: torch.Tensor, promote: torch.Tensor,
-                      dropped: torch.Tensor, mid_capacity: int, reserve: int, keep_first: bool, policy: int,
-                      has_anchors: bool, seed: int) -> None:
+def _end_frame_launch(
+    k_pool: torch.Tensor,
+    proto: torch.Tensor,
+    dist: torch.Tensor,
+    slot_frame: torch.Tensor,
+    slot_tier: torch.Tensor,
+    write_slot: torch.Tensor,
+    step: torch.Tensor,
+    promote: torch.Tensor,
+    dropped: torch.Tensor,
+    mid_capacity: int,
+    reserve: int,
+    keep_first: bool,
+    policy: int,
+    has_anchors: bool,
+    seed: int,
+) -> None:
     """The launches of :func:`end_frame` (the registered op's body, also called directly when eager)."""
     L, B, H, P, N, D = k_pool.shape
     part = slot_partials(k_pool, write_slot)  # [L*B, R, D]: launch 1, straight out of the pool
@@ -181,29 +216,65 @@ def _end_frame_launch(k_pool: torch.Tensor, proto: torch.Tensor, dist: torch.Ten
     block_d = next_pow2(D)
     with device_guard(k_pool):
         _end_frame_kernel[(G,)](
-            part, proto, dist, slot_frame, slot_tier, write_slot, step, promote.view(torch.uint8), dropped,
-            B, float(H * N), seed,
-            P=P, D=D, R=R, M=mid_capacity, RESERVE=reserve, KEEP_FIRST=keep_first, POLICY=policy,
-            HAS_ANCHORS=has_anchors, BLOCK_P=next_pow2(P), BLOCK_D=block_d,
+            part,
+            proto,
+            dist,
+            slot_frame,
+            slot_tier,
+            write_slot,
+            step,
+            promote.view(torch.uint8),
+            dropped,
+            B,
+            float(H * N),
+            seed,
+            P=P,
+            D=D,
+            R=R,
+            M=mid_capacity,
+            RESERVE=reserve,
+            KEEP_FIRST=keep_first,
+            POLICY=policy,
+            HAS_ANCHORS=has_anchors,
+            BLOCK_P=next_pow2(P),
+            BLOCK_D=block_d,
             BLOCK_R=min(next_pow2(R), max(1, _TILE_ELEMS // block_d)),
             num_warps=4,
         )
     step.add_(1)
 
 
-_end_frame_op = torch.library.custom_op("fvkv::end_frame", _end_frame_launch,
-                                        mutates_args=("proto", "dist", "slot_frame", "slot_tier", "write_slot",
-                                                      "step"))
+_end_frame_op = torch.library.custom_op(
+    "fvkv::end_frame",
+    _end_frame_launch,
+    mutates_args=("proto", "dist", "slot_frame", "slot_tier", "write_slot", "step"),
+)
 
 
 @_end_frame_op.register_fake
-def _(k_pool, proto, dist, slot_frame, slot_tier, write_slot, step, promote, dropped, mid_capacity, reserve,
-      keep_first, policy, has_anchors, seed):
+def _(
+    k_pool,
+    proto,
+    dist,
+    slot_frame,
+    slot_tier,
+    write_slot,
+    step,
+    promote,
+    dropped,
+    mid_capacity,
+    reserve,
+    keep_first,
+    policy,
+    has_anchors,
+    seed,
+):
     return None
 
 
-def end_frame(k_pool: torch.Tensor, state: SelectionState, rule: SelectionRule, promote: torch.Tensor,
-              dropped: torch.Tensor) -> None:
+def end_frame(
+    k_pool: torch.Tensor, state: SelectionState, rule: SelectionRule, promote: torch.Tensor, dropped: torch.Tensor
+) -> None:
     """One selection step of every layer and stream (``FrameKVCache.end_frame`` on the Triton path): three launches.
 
     Reads the new frame's keys out of ``k_pool`` at ``state.write_slot``, then updates ``state`` in place:
@@ -232,21 +303,39 @@ def end_frame(k_pool: torch.Tensor, state: SelectionState, rule: SelectionRule, 
     if not isinstance(rule, SelectionRule):
         raise TypeError(f"rule must be a SelectionRule, got {type(rule).__name__}")
     L, B, _, P, _, D = k_pool.shape
-    require(state.shape == (L, B, P, D),
-            f"state must have shape (L, B, P, D) = {(L, B, P, D)} of k_pool {list(k_pool.shape)}, got {state.shape}")
+    require(
+        state.shape == (L, B, P, D),
+        f"state must have shape (L, B, P, D) = {(L, B, P, D)} of k_pool {list(k_pool.shape)}, got {state.shape}",
+    )
     require(D <= SEGMENT_MEAN_MAX_HEAD_DIM, f"k_pool: head dim must be <= {SEGMENT_MEAN_MAX_HEAD_DIM}, got {D}")
     # The distance matrix of a group is a P x P register tile: past the limit it would spill or fail to compile.
     require(P <= END_FRAME_MAX_SLOTS, f"k_pool: slots per layer must be <= {END_FRAME_MAX_SLOTS}, got {P}")
     # An unknown code would silently run the last branch: the cache sends such policies to the torch path.
-    require(rule.policy_code is not None and int(rule.policy_code) in KERNEL_POLICIES,
-            f"rule.policy_code must be one of {sorted(KERNEL_POLICIES)} (a branch of the fused end_frame kernel), "
-            f"got {rule.policy_code!r}")
+    require(
+        rule.policy_code is not None and int(rule.policy_code) in KERNEL_POLICIES,
+        f"rule.policy_code must be one of {sorted(KERNEL_POLICIES)} (a branch of the fused end_frame kernel), "
+        f"got {rule.policy_code!r}",
+    )
     check_tensor("promote", promote, ndim=1, dtypes=(torch.bool,))
     check_tensor("dropped", dropped, ndim=1, dtypes=(torch.int64,))
     for name, t in (("promote", promote), ("dropped", dropped)):
         require(t.shape[0] == B and t.is_contiguous(), f"{name} must be a contiguous [{B}] tensor, got {list(t.shape)}")
     check_same_device(k_pool=k_pool, state=state.proto, promote=promote, dropped=dropped)
     run = eager_or_registered(_end_frame_op, _end_frame_launch, k_pool)
-    run(k_pool, state.proto, state.dist, state.slot_frame, state.slot_tier, state.write_slot, state.step,
-        promote, dropped, rule.mid_capacity, rule.reserve, rule.keep_first, int(rule.policy_code), rule.has_anchors,
-        rule.seed)
+    run(
+        k_pool,
+        state.proto,
+        state.dist,
+        state.slot_frame,
+        state.slot_tier,
+        state.write_slot,
+        state.step,
+        promote,
+        dropped,
+        rule.mid_capacity,
+        rule.reserve,
+        rule.keep_first,
+        int(rule.policy_code),
+        rule.has_anchors,
+        rule.seed,
+    )

@@ -52,10 +52,29 @@ def _farthest(avail, cover, key):
 
 @triton.jit
 def _greedy_kcenter_kernel(
-    dist, start, valid, tie_key, forced, out,
-    s_dg, s_dr, s_dc, s_start, s_vg, s_vc, s_tg, s_tc, s_fg, s_fc,
-    C: tl.constexpr, K: tl.constexpr, HAS_VALID: tl.constexpr, HAS_TIE: tl.constexpr,
-    HAS_FORCED: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
+    dist,
+    start,
+    valid,
+    tie_key,
+    forced,
+    out,
+    s_dg,
+    s_dr,
+    s_dc,
+    s_start,
+    s_vg,
+    s_vc,
+    s_tg,
+    s_tc,
+    s_fg,
+    s_fc,
+    C: tl.constexpr,
+    K: tl.constexpr,
+    HAS_VALID: tl.constexpr,
+    HAS_TIE: tl.constexpr,
+    HAS_FORCED: tl.constexpr,
+    BLOCK_C: tl.constexpr,
+    BLOCK_K: tl.constexpr,
 ):
     # C and K are constexprs: loop bounds must be for the triton 3.6 interpreter under numpy >= 2.4, and
     # both are fixed for a stream (candidates = bank + 1, k = bank capacity).
@@ -101,8 +120,9 @@ def _greedy_kcenter_kernel(
         avail = avail & ~hit
         if HAS_FORCED:
             pending = pending & ~hit
-        row = tl.load(dist + g * s_dg + pick.to(tl.int64) * s_dr + idx * s_dc, mask=tl.where(has_pick, inside, False),
-                      other=0.0)
+        row = tl.load(
+            dist + g * s_dg + pick.to(tl.int64) * s_dr + idx * s_dc, mask=tl.where(has_pick, inside, False), other=0.0
+        )
         cover = tl.where(inside & has_pick, tl.minimum(cover, row.to(tl.float32)), cover)
         n_avail -= has_pick.to(tl.int32)
     # Positions past C can never be filled; written separately so no two threads store one address.
@@ -132,14 +152,24 @@ def _greedy_kcenter_launch(
 
     with device_guard(dist):
         _greedy_kcenter_kernel[(G,)](
-            dist, start,
+            dist,
+            start,
             dist if valid_b is None else valid_b,
             dist if tie_key is None else tie_key,
             dist if forced_b is None else forced_b,
             out,
-            *dist.stride(), start.stride(0), *strides(valid_b), *strides(tie_key), *strides(forced_b),
-            C=C, K=k, HAS_VALID=valid is not None, HAS_TIE=tie_key is not None,
-            HAS_FORCED=forced is not None, BLOCK_C=next_pow2(C), BLOCK_K=min(next_pow2(k), 128),
+            *dist.stride(),
+            start.stride(0),
+            *strides(valid_b),
+            *strides(tie_key),
+            *strides(forced_b),
+            C=C,
+            K=k,
+            HAS_VALID=valid is not None,
+            HAS_TIE=tie_key is not None,
+            HAS_FORCED=forced is not None,
+            BLOCK_C=next_pow2(C),
+            BLOCK_K=min(next_pow2(k), 128),
             # One warp: the loop is latency-bound on its reductions, and warp-level ones need no shared
             # memory round trip.
             num_warps=1 if C <= 128 else 4,
@@ -179,8 +209,11 @@ def greedy_kcenter(
     require(k >= 1, f"k must be >= 1, got {k}")
     check_tensor("start", start, ndim=1)
     require(tuple(start.shape) == (G,), f"start must have shape [{G}], got {list(start.shape)}")
-    for name, value, dtypes in (("valid", valid, (torch.bool,)), ("tie_key", tie_key, None),
-                                ("forced", forced, (torch.bool,))):
+    for name, value, dtypes in (
+        ("valid", valid, (torch.bool,)),
+        ("tie_key", tie_key, None),
+        ("forced", forced, (torch.bool,)),
+    ):
         if value is not None:
             check_tensor(name, value, ndim=2, dtypes=dtypes)
             require(tuple(value.shape) == (G, C), f"{name} must have shape [{G}, {C}], got {list(value.shape)}")

@@ -27,10 +27,23 @@ from fvkv.kernels._launch import (
 
 @triton.jit
 def _copy_tile(
-    src, dst, tile, R, R1, W, tiles_w,
-    ss0, ss1, ssw, sd0, sd1, sdw,
-    load_ok, store_ok,
-    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+    src,
+    dst,
+    tile,
+    R,
+    R1,
+    W,
+    tiles_w,
+    ss0,
+    ss1,
+    ssw,
+    sd0,
+    sd1,
+    sdw,
+    load_ok,
+    store_ok,
+    BLOCK_R: tl.constexpr,
+    BLOCK_W: tl.constexpr,
 ):
     # Copies tile number `tile` of a block of R = R0 * R1 rows of W elements from src to dst (both
     # already offset to the block). Rows that load_ok rules out are stored as zeros; store_ok=False
@@ -48,9 +61,28 @@ def _copy_tile(
 
 @triton.jit
 def _paged_gather_kernel(
-    pool, table, out, S, n, t_g, t_n, s_blk, o_blk, tiles, R, R1, W, tiles_w,
-    ss0, ss1, ssw, sd0, sd1, sdw,
-    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+    pool,
+    table,
+    out,
+    S,
+    n,
+    t_g,
+    t_n,
+    s_blk,
+    o_blk,
+    tiles,
+    R,
+    R1,
+    W,
+    tiles_w,
+    ss0,
+    ss1,
+    ssw,
+    sd0,
+    sd1,
+    sdw,
+    BLOCK_R: tl.constexpr,
+    BLOCK_W: tl.constexpr,
 ):
     pid = tl.program_id(0)
     entry = pid // tiles  # g * n + j
@@ -61,15 +93,34 @@ def _paged_gather_kernel(
     present = (blk >= 0) & (blk < S)  # -1 (and anything out of range) gathers a zero block
     src = pool + tl.where(present, blk, 0) * s_blk
     dst = out + entry.to(tl.int64) * o_blk
-    _copy_tile(src, dst, tile, R, R1, W, tiles_w, ss0, ss1, ssw, sd0, sd1, sdw, present, True,
-               BLOCK_R, BLOCK_W)
+    _copy_tile(src, dst, tile, R, R1, W, tiles_w, ss0, ss1, ssw, sd0, sd1, sdw, present, True, BLOCK_R, BLOCK_W)
 
 
 @triton.jit
 def _paged_write_kernel(
-    pool, table, src, S, n, t_g, t_n, s_blk, x_g, x_n, tiles, R, R1, W, tiles_w,
-    ss0, ss1, ssw, sd0, sd1, sdw,
-    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+    pool,
+    table,
+    src,
+    S,
+    n,
+    t_g,
+    t_n,
+    s_blk,
+    x_g,
+    x_n,
+    tiles,
+    R,
+    R1,
+    W,
+    tiles_w,
+    ss0,
+    ss1,
+    ssw,
+    sd0,
+    sd1,
+    sdw,
+    BLOCK_R: tl.constexpr,
+    BLOCK_W: tl.constexpr,
 ):
     pid = tl.program_id(0)
     entry = pid // tiles
@@ -79,16 +130,62 @@ def _paged_write_kernel(
     blk = tl.load(table + g * t_g + j * t_n).to(tl.int64)
     inside = (blk >= 0) & (blk < S)  # an out-of-range slot writes nothing rather than corrupt memory
     dst = pool + tl.where(inside, blk, 0) * s_blk
-    _copy_tile(src + g * x_g + j * x_n, dst, tile, R, R1, W, tiles_w, ss0, ss1, ssw, sd0, sd1, sdw,
-               True, inside, BLOCK_R, BLOCK_W)
+    _copy_tile(
+        src + g * x_g + j * x_n,
+        dst,
+        tile,
+        R,
+        R1,
+        W,
+        tiles_w,
+        ss0,
+        ss1,
+        ssw,
+        sd0,
+        sd1,
+        sdw,
+        True,
+        inside,
+        BLOCK_R,
+        BLOCK_W,
+    )
 
 
 @triton.jit
 def _write_frame_kernel(
-    kpool, vpool, slots, k_new, v_new, B, P, t_b, tiles, R, R1, W, tiles_w,
-    kp_b, kp_p, vp_b, vp_p, kn_b, vn_b,
-    ks0, ks1, ksw, kd0, kd1, kdw, vs0, vs1, vsw, vd0, vd1, vdw,
-    BLOCK_R: tl.constexpr, BLOCK_W: tl.constexpr,
+    kpool,
+    vpool,
+    slots,
+    k_new,
+    v_new,
+    B,
+    P,
+    t_b,
+    tiles,
+    R,
+    R1,
+    W,
+    tiles_w,
+    kp_b,
+    kp_p,
+    vp_b,
+    vp_p,
+    kn_b,
+    vn_b,
+    ks0,
+    ks1,
+    ksw,
+    kd0,
+    kd1,
+    kdw,
+    vs0,
+    vs1,
+    vsw,
+    vd0,
+    vd1,
+    vdw,
+    BLOCK_R: tl.constexpr,
+    BLOCK_W: tl.constexpr,
 ):
     # Program pid copies one tile of K (first half of the grid) or V (second half) of stream b.
     pid = tl.program_id(0)
@@ -103,11 +200,45 @@ def _write_frame_kernel(
     # Two inlined copies instead of selecting pointers and strides with tl.where: the strides stay
     # kernel arguments, so a unit inner stride is specialised and the accesses vectorise.
     if is_v:
-        _copy_tile(v_new + b * vn_b, vpool + b * vp_b + slot * vp_p, tile, R, R1, W, tiles_w,
-                   vs0, vs1, vsw, vd0, vd1, vdw, True, inside, BLOCK_R, BLOCK_W)
+        _copy_tile(
+            v_new + b * vn_b,
+            vpool + b * vp_b + slot * vp_p,
+            tile,
+            R,
+            R1,
+            W,
+            tiles_w,
+            vs0,
+            vs1,
+            vsw,
+            vd0,
+            vd1,
+            vdw,
+            True,
+            inside,
+            BLOCK_R,
+            BLOCK_W,
+        )
     else:
-        _copy_tile(k_new + b * kn_b, kpool + b * kp_b + slot * kp_p, tile, R, R1, W, tiles_w,
-                   ks0, ks1, ksw, kd0, kd1, kdw, True, inside, BLOCK_R, BLOCK_W)
+        _copy_tile(
+            k_new + b * kn_b,
+            kpool + b * kp_b + slot * kp_p,
+            tile,
+            R,
+            R1,
+            W,
+            tiles_w,
+            ks0,
+            ks1,
+            ksw,
+            kd0,
+            kd1,
+            kdw,
+            True,
+            inside,
+            BLOCK_R,
+            BLOCK_W,
+        )
 
 
 def _check_table(table: torch.Tensor) -> None:
@@ -125,8 +256,23 @@ def _paged_gather_launch(pool: torch.Tensor, table: torch.Tensor) -> torch.Tenso
     block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, src.element_size())
     with device_guard(pool):
         _paged_gather_kernel[(G * n * tiles,)](
-            src, table, dst, pool.shape[0], n, *table.stride(), src.stride(0), dst.stride(0),
-            tiles, R0 * R1, R1, W, tiles_w, *s_src, *s_dst, BLOCK_R=block_r, BLOCK_W=block_w,
+            src,
+            table,
+            dst,
+            pool.shape[0],
+            n,
+            *table.stride(),
+            src.stride(0),
+            dst.stride(0),
+            tiles,
+            R0 * R1,
+            R1,
+            W,
+            tiles_w,
+            *s_src,
+            *s_dst,
+            BLOCK_R=block_r,
+            BLOCK_W=block_w,
         )
     return out
 
@@ -149,8 +295,24 @@ def _paged_write_launch(pool: torch.Tensor, table: torch.Tensor, src: torch.Tens
     block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, dst.element_size())
     with device_guard(pool):
         _paged_write_kernel[(G * n * tiles,)](
-            dst, table, x, pool.shape[0], n, *table.stride(), dst.stride(0), x.stride(0), x.stride(1),
-            tiles, R0 * R1, R1, W, tiles_w, *s_src, *s_dst, BLOCK_R=block_r, BLOCK_W=block_w,
+            dst,
+            table,
+            x,
+            pool.shape[0],
+            n,
+            *table.stride(),
+            dst.stride(0),
+            x.stride(0),
+            x.stride(1),
+            tiles,
+            R0 * R1,
+            R1,
+            W,
+            tiles_w,
+            *s_src,
+            *s_dst,
+            BLOCK_R=block_r,
+            BLOCK_W=block_w,
         )
 
 
@@ -174,9 +336,26 @@ def _write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new):
         "k_new/v_new/pools", (H, N, D), kn.stride()[1:], frame_strides(kp), vn.stride()[1:], frame_strides(vp)
     )
     block_r, block_w, tiles, tiles_w = copy_tiles(R0 * R1, W, kp.element_size())
-    scalars = (B, P, slots_l.stride(0), tiles, R0 * R1, R1, W, tiles_w,
-               kp.stride(0), kp.stride(2), vp.stride(0), vp.stride(2), kn.stride(0), vn.stride(0),
-               *ks, *kd, *vs, *vd)
+    scalars = (
+        B,
+        P,
+        slots_l.stride(0),
+        tiles,
+        R0 * R1,
+        R1,
+        W,
+        tiles_w,
+        kp.stride(0),
+        kp.stride(2),
+        vp.stride(0),
+        vp.stride(2),
+        kn.stride(0),
+        vn.stride(0),
+        *ks,
+        *kd,
+        *vs,
+        *vd,
+    )
     return (2 * B * tiles,), kp, vp, scalars, {"BLOCK_R": block_r, "BLOCK_W": block_w}
 
 
@@ -186,15 +365,15 @@ def _launch_write_frame_plan(plan, slots_l, k_new, v_new) -> None:
         _write_frame_kernel[grid](kp, vp, slots_l, as_bits(k_new), as_bits(v_new), *scalars, **constants)
 
 
-def _write_frame_launch(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
-                        k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+def _write_frame_launch(
+    kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor, k_new: torch.Tensor, v_new: torch.Tensor
+) -> None:
     if k_new.numel() == 0:
         return
     _launch_write_frame_plan(_write_frame_plan(kpool_l, vpool_l, slots_l, k_new, v_new), slots_l, k_new, v_new)
 
 
-_write_frame_op = torch.library.custom_op("fvkv::write_frame", _write_frame_launch,
-                                          mutates_args=("kpool_l", "vpool_l"))
+_write_frame_op = torch.library.custom_op("fvkv::write_frame", _write_frame_launch, mutates_args=("kpool_l", "vpool_l"))
 
 
 @_write_frame_op.register_fake
@@ -234,8 +413,9 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor) -> t
     return pool
 
 
-def write_frame(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor,
-                k_new: torch.Tensor, v_new: torch.Tensor) -> None:
+def write_frame(
+    kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Tensor, k_new: torch.Tensor, v_new: torch.Tensor
+) -> None:
     """Write one layer's new frame K/V into each stream's slot, K and V in one launch (the update hot path).
 
     ``kpool_l[b, :, slots_l[b]] = k_new[b]`` and ``vpool_l[b, :, slots_l[b]] = v_new[b]`` for every
@@ -255,8 +435,10 @@ def write_frame(kpool_l: torch.Tensor, vpool_l: torch.Tensor, slots_l: torch.Ten
     """
     check_tensor("kpool_l", kpool_l, ndim=5)
     check_tensor("vpool_l", vpool_l, ndim=5, dtypes=(kpool_l.dtype,))
-    require(vpool_l.shape == kpool_l.shape,
-            f"vpool_l must have the shape of kpool_l {list(kpool_l.shape)}, got {list(vpool_l.shape)}")
+    require(
+        vpool_l.shape == kpool_l.shape,
+        f"vpool_l must have the shape of kpool_l {list(kpool_l.shape)}, got {list(vpool_l.shape)}",
+    )
     B, H, _, N, D = kpool_l.shape
     check_tensor("slots_l", slots_l, ndim=1, dtypes=INDEX_DTYPES)
     require(tuple(slots_l.shape) == (B,), f"slots_l must have shape [{B}], got {list(slots_l.shape)}")

@@ -60,8 +60,26 @@ _LOG2E = 1.4426950408889634
 
 @triton.jit
 def _attend_block(
-    acc, m_i, l_i, q, k_blk, v_blk, start, N, offs_n, offs_d, s_kn, s_kd, s_vn, s_vd, qk_scale,
-    D: tl.constexpr, EVEN_D: tl.constexpr, MASK_N: tl.constexpr, UPCAST: tl.constexpr, IEEE: tl.constexpr,
+    acc,
+    m_i,
+    l_i,
+    q,
+    k_blk,
+    v_blk,
+    start,
+    N,
+    offs_n,
+    offs_d,
+    s_kn,
+    s_kd,
+    s_vn,
+    s_vd,
+    qk_scale,
+    D: tl.constexpr,
+    EVEN_D: tl.constexpr,
+    MASK_N: tl.constexpr,
+    UPCAST: tl.constexpr,
+    IEEE: tl.constexpr,
 ):
     # One online-softmax step over keys [start, start + BLOCK_N) of one slot (k_blk, v_blk: the slot's
     # first key). MASK_N: the slot's tail block, keys at or past N belong to the next slot and are masked.
@@ -114,16 +132,45 @@ def _attend_block(
 
 @triton.jit
 def _pool_attention_kernel(
-    q, k, v, valid, out, part_o, part_lse,
-    H, Nq, qk_scale,
-    s_qb, s_qh, s_qm, s_qd,
-    s_kb, s_kh, s_kn, s_kd,
-    s_vb, s_vh, s_vn, s_vd,
-    s_sb, s_sp,
-    s_ob, s_oh, s_om, s_od,
-    P: tl.constexpr, N: tl.constexpr, D: tl.constexpr, SPLITS: tl.constexpr,
-    BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
-    UPCAST: tl.constexpr, IEEE: tl.constexpr, NEGATE_Q: tl.constexpr, TAIL_IN_LOOP: tl.constexpr,
+    q,
+    k,
+    v,
+    valid,
+    out,
+    part_o,
+    part_lse,
+    H,
+    Nq,
+    qk_scale,
+    s_qb,
+    s_qh,
+    s_qm,
+    s_qd,
+    s_kb,
+    s_kh,
+    s_kn,
+    s_kd,
+    s_vb,
+    s_vh,
+    s_vn,
+    s_vd,
+    s_sb,
+    s_sp,
+    s_ob,
+    s_oh,
+    s_om,
+    s_od,
+    P: tl.constexpr,
+    N: tl.constexpr,
+    D: tl.constexpr,
+    SPLITS: tl.constexpr,
+    BLOCK_M: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+    UPCAST: tl.constexpr,
+    IEEE: tl.constexpr,
+    NEGATE_Q: tl.constexpr,
+    TAIL_IN_LOOP: tl.constexpr,
 ):
     # P, N and SPLITS are constexprs: every loop bound is static (the triton 3.6 interpreter cannot run a
     # loop with a runtime bound under numpy >= 2.4), and they are fixed for a stream anyway.
@@ -161,18 +208,75 @@ def _pool_attention_kernel(
             v_blk = v_bh + first * s_vn
             if TAIL_IN_LOOP:  # one pipelined loop over all the slot's blocks, each masked on the key index
                 for j in range(0, FULL + TAIL):
-                    acc, m_i, l_i = _attend_block(acc, m_i, l_i, q_tile, k_blk, v_blk, j * BLOCK_N, N, offs_n,
-                                                  offs_d, s_kn, s_kd, s_vn, s_vd, qk_scale, D, D == BLOCK_D, TAIL,
-                                                  UPCAST, IEEE)
+                    acc, m_i, l_i = _attend_block(
+                        acc,
+                        m_i,
+                        l_i,
+                        q_tile,
+                        k_blk,
+                        v_blk,
+                        j * BLOCK_N,
+                        N,
+                        offs_n,
+                        offs_d,
+                        s_kn,
+                        s_kd,
+                        s_vn,
+                        s_vd,
+                        qk_scale,
+                        D,
+                        D == BLOCK_D,
+                        TAIL,
+                        UPCAST,
+                        IEEE,
+                    )
             else:  # unmasked full blocks, then the tail block
                 for j in range(0, FULL):
-                    acc, m_i, l_i = _attend_block(acc, m_i, l_i, q_tile, k_blk, v_blk, j * BLOCK_N, N, offs_n,
-                                                  offs_d, s_kn, s_kd, s_vn, s_vd, qk_scale, D, D == BLOCK_D, False,
-                                                  UPCAST, IEEE)
+                    acc, m_i, l_i = _attend_block(
+                        acc,
+                        m_i,
+                        l_i,
+                        q_tile,
+                        k_blk,
+                        v_blk,
+                        j * BLOCK_N,
+                        N,
+                        offs_n,
+                        offs_d,
+                        s_kn,
+                        s_kd,
+                        s_vn,
+                        s_vd,
+                        qk_scale,
+                        D,
+                        D == BLOCK_D,
+                        False,
+                        UPCAST,
+                        IEEE,
+                    )
                 if TAIL:
-                    acc, m_i, l_i = _attend_block(acc, m_i, l_i, q_tile, k_blk, v_blk, FULL * BLOCK_N, N, offs_n,
-                                                  offs_d, s_kn, s_kd, s_vn, s_vd, qk_scale, D, D == BLOCK_D, True,
-                                                  UPCAST, IEEE)
+                    acc, m_i, l_i = _attend_block(
+                        acc,
+                        m_i,
+                        l_i,
+                        q_tile,
+                        k_blk,
+                        v_blk,
+                        FULL * BLOCK_N,
+                        N,
+                        offs_n,
+                        offs_d,
+                        s_kn,
+                        s_kd,
+                        s_vn,
+                        s_vd,
+                        qk_scale,
+                        D,
+                        D == BLOCK_D,
+                        True,
+                        UPCAST,
+                        IEEE,
+                    )
     # No valid slot in this split (or in the whole row): l_i == 0, output 0 and lse -inf (weight 0).
     empty = l_i == 0.0
     o = acc / tl.where(empty, 1.0, l_i)[:, None]
@@ -190,8 +294,19 @@ def _pool_attention_kernel(
 
 @triton.jit
 def _merge_splits_kernel(
-    part_o, part_lse, out, H, Nq, s_ob, s_oh, s_om, s_od,
-    SPLITS: tl.constexpr, D: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_D: tl.constexpr,
+    part_o,
+    part_lse,
+    out,
+    H,
+    Nq,
+    s_ob,
+    s_oh,
+    s_om,
+    s_od,
+    SPLITS: tl.constexpr,
+    D: tl.constexpr,
+    BLOCK_M: tl.constexpr,
+    BLOCK_D: tl.constexpr,
 ):
     # out = sum_s w_s o_s / sum_s w_s with w_s = 2^(lse_s - max_s lse_s): the exact softmax over all keys.
     pid_m = tl.program_id(0)
@@ -284,8 +399,15 @@ def num_splits(programs: int, slots: int, sms: int, programs_per_sm: int = _PROG
     return next(s for s in candidates if cost(s) <= 1.1 * best)
 
 
-def _pool_attention_launch(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
-                           tokens_per_slot: int, scale: float, splits: int) -> torch.Tensor:
+def _pool_attention_launch(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    slot_valid: torch.Tensor,
+    tokens_per_slot: int,
+    scale: float,
+    splits: int,
+) -> torch.Tensor:
     return launch(q, k, v, slot_valid, tokens_per_slot, scale, splits)
 
 
@@ -306,8 +428,10 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
         splits = num_splits(m_tiles * B * H, P, sm_count(q.device))
     splits = min(splits, P)
     # Key offsets inside one slot are int32 in the kernel (the slot base is int64).
-    require(N * max(abs(k.stride(2)), abs(v.stride(2))) < 2**31,
-            "k/v: one slot spans more than 2**31 elements; pass a denser layout")
+    require(
+        N * max(abs(k.stride(2)), abs(v.stride(2))) < 2**31,
+        "k/v: one slot spans more than 2**31 elements; pass a denser layout",
+    )
     valid_b = slot_valid.view(torch.uint8)  # bool as bytes: a free reinterpretation
     if splits > 1:
         part_o = torch.empty((splits, B * H, Nq, D), dtype=torch.float32, device=q.device)
@@ -316,19 +440,49 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
         part_o = part_lse = out  # unused
     with device_guard(q):
         _pool_attention_kernel[(m_tiles, B * H, splits)](
-            q, k, v, valid_b, out, part_o, part_lse,
-            H, Nq, abs(float(scale)) * _LOG2E,
-            *q.stride(), *k.stride(), *v.stride(), *valid_b.stride(), *out.stride(),
-            P=P, N=N, D=D, SPLITS=splits, BLOCK_M=block_m, BLOCK_N=block_n, BLOCK_D=block_d,
-            UPCAST=interpret, IEEE=q.dtype == torch.float32, NEGATE_Q=float(scale) < 0,
+            q,
+            k,
+            v,
+            valid_b,
+            out,
+            part_o,
+            part_lse,
+            H,
+            Nq,
+            abs(float(scale)) * _LOG2E,
+            *q.stride(),
+            *k.stride(),
+            *v.stride(),
+            *valid_b.stride(),
+            *out.stride(),
+            P=P,
+            N=N,
+            D=D,
+            SPLITS=splits,
+            BLOCK_M=block_m,
+            BLOCK_N=block_n,
+            BLOCK_D=block_d,
+            UPCAST=interpret,
+            IEEE=q.dtype == torch.float32,
+            NEGATE_Q=float(scale) < 0,
             TAIL_IN_LOOP=cfg.get("TAIL_IN_LOOP", False),
-            num_warps=cfg["num_warps"], num_stages=cfg["num_stages"],
+            num_warps=cfg["num_warps"],
+            num_stages=cfg["num_stages"],
         )
         if splits > 1:
             merge_m = 16 if interpret else 64
             _merge_splits_kernel[(triton.cdiv(Nq, merge_m), B * H)](
-                part_o, part_lse, out, H, Nq, *out.stride(),
-                SPLITS=splits, D=D, BLOCK_M=merge_m, BLOCK_D=block_d, num_warps=4,
+                part_o,
+                part_lse,
+                out,
+                H,
+                Nq,
+                *out.stride(),
+                SPLITS=splits,
+                D=D,
+                BLOCK_M=merge_m,
+                BLOCK_D=block_d,
+                num_warps=4,
             )
     return out
 
@@ -341,8 +495,16 @@ def _(q, k, v, slot_valid, tokens_per_slot, scale, splits):
     return q.new_empty(q.shape)
 
 
-def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid: torch.Tensor,
-                   tokens_per_slot: int, scale: float | None = None, *, _splits: int = 0) -> torch.Tensor:
+def pool_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    slot_valid: torch.Tensor,
+    tokens_per_slot: int,
+    scale: float | None = None,
+    *,
+    _splits: int = 0,
+) -> torch.Tensor:
     """Attention of ``q`` over the valid slots of a K/V pool; empty slots cost nothing. One or two launches.
 
     Checks metadata only (no host synchronisation; a row without a valid slot gives zeros, unchecked), so
@@ -374,17 +536,22 @@ def pool_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, slot_valid
     require(D <= MAX_HEAD_DIM, f"q: head dim must be <= {MAX_HEAD_DIM}, got {D}")
     for name, t in (("k", k), ("v", v)):
         check_tensor(name, t, ndim=4, dtypes=(q.dtype,))
-        require(t.shape[0] == B and t.shape[1] == H and t.shape[3] == D,
-                f"{name} must have shape [{B}, {H}, P*N, {D}], got {list(t.shape)}")
+        require(
+            t.shape[0] == B and t.shape[1] == H and t.shape[3] == D,
+            f"{name} must have shape [{B}, {H}, P*N, {D}], got {list(t.shape)}",
+        )
     require(v.shape == k.shape, f"v must have the shape of k {list(k.shape)}, got {list(v.shape)}")
     if isinstance(tokens_per_slot, bool) or not isinstance(tokens_per_slot, int) or tokens_per_slot < 1:
         raise ValueError(f"tokens_per_slot must be a positive int, got {tokens_per_slot!r}")
-    require(k.shape[2] % tokens_per_slot == 0 and k.shape[2] > 0,
-            f"k: the key length {k.shape[2]} must be a positive multiple of tokens_per_slot={tokens_per_slot}")
+    require(
+        k.shape[2] % tokens_per_slot == 0 and k.shape[2] > 0,
+        f"k: the key length {k.shape[2]} must be a positive multiple of tokens_per_slot={tokens_per_slot}",
+    )
     P = k.shape[2] // tokens_per_slot
     check_tensor("slot_valid", slot_valid, ndim=2, dtypes=(torch.bool,))
     require(tuple(slot_valid.shape) == (B, P), f"slot_valid must have shape [{B}, {P}], got {list(slot_valid.shape)}")
     check_same_device(q=q, k=k, v=v, slot_valid=slot_valid)
-    scale = D ** -0.5 if scale is None else float(scale)
+    scale = D**-0.5 if scale is None else float(scale)
     return eager_or_registered(_pool_attention_op, _pool_attention_launch, q)(
-        q, k, v, slot_valid, tokens_per_slot, scale, int(_splits))
+        q, k, v, slot_valid, tokens_per_slot, scale, int(_splits)
+    )

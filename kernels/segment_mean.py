@@ -33,11 +33,26 @@ _TILES_PER_PROGRAM = 4
 
 @triton.jit
 def _segment_mean_kernel(
-    src, slots, part,
-    B, P, N, D, n_chunks,
-    s_l, s_b, s_h, s_p, s_n, s_d,
-    t_l, t_b,
-    HAS_SLOTS: tl.constexpr, ROWS: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_D: tl.constexpr,
+    src,
+    slots,
+    part,
+    B,
+    P,
+    N,
+    D,
+    n_chunks,
+    s_l,
+    s_b,
+    s_h,
+    s_p,
+    s_n,
+    s_d,
+    t_l,
+    t_b,
+    HAS_SLOTS: tl.constexpr,
+    ROWS: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    BLOCK_D: tl.constexpr,
 ):
     # One program sums ROWS tokens of one head of one segment g = l * B + b into a fp32 partial.
     g = tl.program_id(0)
@@ -71,8 +86,7 @@ def _segment_mean_kernel(
 
 
 @triton.jit
-def _segment_mean_finalize_kernel(part, out, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr,
-                                  BLOCK_D: tl.constexpr):
+def _segment_mean_finalize_kernel(part, out, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
     g = tl.program_id(0).to(tl.int64)
     cols = tl.arange(0, BLOCK_D)
     tl.store(out + g * D + cols, finish_prototype(part, g, D, count, R, BLOCK_R, BLOCK_D), mask=cols < D)
@@ -106,10 +120,20 @@ def _partials(src, slots, L, B, H, P, N, D, strides, slot_strides) -> torch.Tens
     part = torch.empty((L * B, H * n_chunks, D), dtype=torch.float32, device=src.device)
     with device_guard(src):
         _segment_mean_kernel[(L * B, H, n_chunks)](
-            src, src if slots is None else slots, part,
-            B, P, N, D, n_chunks,
-            *strides, *slot_strides,
-            HAS_SLOTS=slots is not None, ROWS=rows, BLOCK_N=block_n, BLOCK_D=block_d,
+            src,
+            src if slots is None else slots,
+            part,
+            B,
+            P,
+            N,
+            D,
+            n_chunks,
+            *strides,
+            *slot_strides,
+            HAS_SLOTS=slots is not None,
+            ROWS=rows,
+            BLOCK_N=block_n,
+            BLOCK_D=block_d,
         )
     return part
 
@@ -140,7 +164,12 @@ def _finalize(part: torch.Tensor, count: int) -> torch.Tensor:
     out = torch.empty((G, D), dtype=torch.float32, device=part.device)
     with device_guard(part):
         _segment_mean_finalize_kernel[(G,)](
-            part, out, D, float(count), R=R, BLOCK_R=min(next_pow2(R), max(1, _TILE_ELEMS // block_d)),
+            part,
+            out,
+            D,
+            float(count),
+            R=R,
+            BLOCK_R=min(next_pow2(R), max(1, _TILE_ELEMS // block_d)),
             BLOCK_D=block_d,
         )
     return out
@@ -167,8 +196,9 @@ def _segment_mean_slots_launch(pool: torch.Tensor, slots: torch.Tensor) -> torch
     return _finalize(slot_partials(pool, slots), H * N).view(L, B, D)
 
 
-_segment_mean_slots_op = torch.library.custom_op("fvkv::segment_mean_slots", _segment_mean_slots_launch,
-                                                 mutates_args=())
+_segment_mean_slots_op = torch.library.custom_op(
+    "fvkv::segment_mean_slots", _segment_mean_slots_launch, mutates_args=()
+)
 
 
 @_segment_mean_slots_op.register_fake
@@ -216,7 +246,9 @@ def segment_mean_slots(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
     require(min(pool.shape) >= 1, f"pool must have no empty dimension, got shape {list(pool.shape)}")
     require(pool.shape[5] <= _MAX_D, f"pool: head dim must be <= {_MAX_D}, got {pool.shape[5]}")
     check_tensor("slots", slots, ndim=2, dtypes=INDEX_DTYPES)
-    require(tuple(slots.shape) == tuple(pool.shape[:2]),
-            f"slots must have shape {list(pool.shape[:2])} (layers, streams), got {list(slots.shape)}")
+    require(
+        tuple(slots.shape) == tuple(pool.shape[:2]),
+        f"slots must have shape {list(pool.shape[:2])} (layers, streams), got {list(slots.shape)}",
+    )
     check_same_device(pool=pool, slots=slots)
     return eager_or_registered(_segment_mean_slots_op, _segment_mean_slots_launch, pool)(pool, slots)

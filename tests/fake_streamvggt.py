@@ -47,11 +47,17 @@ class Rope2D(nn.Module):
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         dim = tokens.shape[-1] // 2
-        cos_table, sin_table = self._compute_frequency_components(dim, int(positions.max()) + 1, tokens.device,
-                                                                  tokens.dtype)
+        cos_table, sin_table = self._compute_frequency_components(
+            dim, int(positions.max()) + 1, tokens.device, tokens.dtype
+        )
         y_part, x_part = tokens.chunk(2, dim=-1)
-        return torch.cat([self._apply_1d_rope(y_part, positions[..., 0], cos_table, sin_table),
-                          self._apply_1d_rope(x_part, positions[..., 1], cos_table, sin_table)], dim=-1)
+        return torch.cat(
+            [
+                self._apply_1d_rope(y_part, positions[..., 0], cos_table, sin_table),
+                self._apply_1d_rope(x_part, positions[..., 1], cos_table, sin_table),
+            ],
+            dim=-1,
+        )
 
 
 class Attention(nn.Module):
@@ -122,16 +128,24 @@ def _special_tokens(token: torch.Tensor, B: int, S: int) -> torch.Tensor:
 
 
 class Aggregator(nn.Module):
-    def __init__(self, patch_size: int = 14, embed_dim: int = 32, depth: int = 3, num_heads: int = 4,
-                 num_register_tokens: int = 2):
+    def __init__(
+        self,
+        patch_size: int = 14,
+        embed_dim: int = 32,
+        depth: int = 3,
+        num_heads: int = 4,
+        num_register_tokens: int = 2,
+    ):
         super().__init__()
         self.patch_embed = PatchEmbed(patch_size, embed_dim)
         self.rope = Rope2D()
         self.position_getter = PositionGetter()
         self.frame_blocks = nn.ModuleList(
-            [Block(embed_dim, num_heads, qk_norm=True, rope=self.rope) for _ in range(depth)])
+            [Block(embed_dim, num_heads, qk_norm=True, rope=self.rope) for _ in range(depth)]
+        )
         self.global_blocks = nn.ModuleList(
-            [Block(embed_dim, num_heads, qk_norm=True, rope=self.rope) for _ in range(depth)])
+            [Block(embed_dim, num_heads, qk_norm=True, rope=self.rope) for _ in range(depth)]
+        )
         self.depth = depth
         self.aa_order = ["frame", "global"]
         self.aa_block_size = 1
@@ -141,16 +155,19 @@ class Aggregator(nn.Module):
         self.patch_start_idx = 1 + num_register_tokens
         # As StreamVGGT: the legacy constructor, which puts the buffers on the CPU whatever the default device
         # (the forward moves them to the images' device).
-        self.register_buffer("_resnet_mean", torch.FloatTensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1),
-                             persistent=False)
-        self.register_buffer("_resnet_std", torch.FloatTensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1),
-                             persistent=False)
+        self.register_buffer(
+            "_resnet_mean", torch.FloatTensor([0.485, 0.456, 0.406]).view(1, 1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "_resnet_std", torch.FloatTensor([0.229, 0.224, 0.225]).view(1, 1, 3, 1, 1), persistent=False
+        )
 
     def forward(self, images, past_key_values=None, use_cache=False, past_frame_idx=0):
         B, S, _, H, W = images.shape
         frames_so_far = past_key_values[0][0].shape[2] + 1 if (use_cache and past_key_values[0] is not None) else S
         x = ((images - self._resnet_mean.to(images.device)) / self._resnet_std.to(images.device)).reshape(
-            B * S, 3, H, W)
+            B * S, 3, H, W
+        )
         patches = self.patch_embed(x)
         if use_cache:
             cam = _special_tokens(self.camera_token, B, frames_so_far)[-1:]
@@ -169,8 +186,7 @@ class Aggregator(nn.Module):
             tokens = tokens.reshape(B, S * P, C)
             gpos = pos.reshape(B, S * P, 2)
             if use_cache:
-                tokens, kv = self.global_blocks[i](tokens, pos=gpos, past_key_values=past_key_values[i],
-                                                   use_cache=True)
+                tokens, kv = self.global_blocks[i](tokens, pos=gpos, past_key_values=past_key_values[i], use_cache=True)
                 past_key_values[i] = kv
             else:
                 ids = torch.arange(S * P, device=tokens.device) // P
@@ -260,6 +276,12 @@ class FakeStreamVGGT(nn.Module):
             tokens, start, past = self.aggregator(images, past_key_values=past, use_cache=True, past_frame_idx=i)
             poses, past_camera = self.camera_head(tokens, past_key_values_camera=past_camera, use_cache=True)
             depth, conf = self.depth_head(tokens, images=images, patch_start_idx=start)
-            results.append({"camera_pose": poses[-1][:, 0], "depth": depth[:, 0], "depth_conf": conf[:, 0],
-                            "tokens": [t.clone() for t in tokens]})
+            results.append(
+                {
+                    "camera_pose": poses[-1][:, 0],
+                    "depth": depth[:, 0],
+                    "depth_conf": conf[:, 0],
+                    "tokens": [t.clone() for t in tokens],
+                }
+            )
         return results

@@ -26,11 +26,10 @@ def distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.float32(1.0) - np.dot(a, b).astype(np.float32))
 
 
-def kcenter_keep(cands: list[int], protos: dict[int, np.ndarray], newest: int, capacity: int,
-                 recent: int) -> list[int]:
+def kcenter_keep(cands: list[int], protos: dict[int, np.ndarray], newest: int, capacity: int, recent: int) -> list[int]:
     """Greedy farthest-first from the newest frame (recent newest frames seed it); ties -> older."""
     by_age = sorted(cands, reverse=True)
-    seeds = [newest] + sorted(f for f in by_age[:protected_newest(recent)] if f != newest)
+    seeds = [newest] + sorted(f for f in by_age[: protected_newest(recent)] if f != newest)
     chosen = list(seeds)
     cover = {c: min(distance(protos[c], protos[q]) for q in chosen) for c in cands if c not in chosen}
     while len(chosen) < capacity and cover:
@@ -68,13 +67,31 @@ def laplacian_variance(image: np.ndarray) -> float:
 class Oracle:
     """Simulates one stream set; ``retained[l][b]`` is the sorted list of kept frames after each frame."""
 
-    def __init__(self, *, layers: int, batch: int, mid_capacity: int, recent: int = 0, num_anchors: int = 0,
-                 keep_first: bool = True, policy: str = "kcenter", anchor_gap: int = 20, tau_conf: float = 0.25,
-                 tau_novel: float = 0.05, anchor_window: int = 32, seed: int = 0):
+    def __init__(
+        self,
+        *,
+        layers: int,
+        batch: int,
+        mid_capacity: int,
+        recent: int = 0,
+        num_anchors: int = 0,
+        keep_first: bool = True,
+        policy: str = "kcenter",
+        anchor_gap: int = 20,
+        tau_conf: float = 0.25,
+        tau_novel: float = 0.05,
+        anchor_window: int = 32,
+        seed: int = 0,
+    ):
         self.L, self.B, self.M, self.K = layers, batch, mid_capacity, recent
         self.A, self.keep_first, self.policy = num_anchors, keep_first, policy
         self.gap, self.tau_conf, self.tau_novel, self.W, self.seed = (
-            anchor_gap, tau_conf, tau_novel, anchor_window, seed)
+            anchor_gap,
+            tau_conf,
+            tau_novel,
+            anchor_window,
+            seed,
+        )
         self.t = 0
         self.protos = [[{} for _ in range(batch)] for _ in range(layers)]
         self.mid = [[[] for _ in range(batch)] for _ in range(layers)]
@@ -93,7 +110,7 @@ class Oracle:
         s = laplacian_variance(image[b])
         sig = pose[b, :7].astype(np.float64)
         sig = sig / max(float(np.linalg.norm(sig)), 1e-12)
-        self.window[b] = (self.window[b] + [(q, s)])[-self.W:]
+        self.window[b] = (self.window[b] + [(q, s)])[-self.W :]
         if self.t == 0 and self.keep_first:
             self.signatures[b][0] = sig
         if self.A == 0:
@@ -104,8 +121,12 @@ class Oracle:
         sn = (s - min(ss)) / max(max(ss) - min(ss), 1e-12)
         current = ([0] if (self.keep_first and 0 in self.signatures[b]) else []) + self.anchors[b]
         novelty = min((1.0 - float(np.dot(sig, self.signatures[b][a])) for a in current), default=math.inf)
-        ok = (self.t - self.last_anchor[b] >= self.gap and qn * sn >= self.tau_conf
-              and novelty >= self.tau_novel and self.t > 0)
+        ok = (
+            self.t - self.last_anchor[b] >= self.gap
+            and qn * sn >= self.tau_conf
+            and novelty >= self.tau_novel
+            and self.t > 0
+        )
         if ok:
             self.signatures[b][self.t] = sig
             self.last_anchor[b] = self.t
@@ -114,7 +135,7 @@ class Oracle:
     # -- mid-term policies
     def _evict(self, l: int, b: int, cands: list[int]) -> int:
         newest = self.t
-        protected = set(sorted(cands, reverse=True)[:protected_newest(self.K)])
+        protected = set(sorted(cands, reverse=True)[: protected_newest(self.K)])
         evictable = [c for c in cands if c not in protected]
         if self.policy == "kcenter":
             kept = kcenter_keep(cands, self.protos[l][b], newest, self.M, self.K)
@@ -167,8 +188,11 @@ class Oracle:
         return sorted(first + self.anchors[b] + self.mid[l][b])
 
     def tiers(self, l: int, b: int) -> dict[str, list[int]]:
-        return {"first": [0] if (self.keep_first and self.t > 0) else [],
-                "anchors": sorted(self.anchors[b]), "mid": sorted(self.mid[l][b])}
+        return {
+            "first": [0] if (self.keep_first and self.t > 0) else [],
+            "anchors": sorted(self.anchors[b]),
+            "mid": sorted(self.mid[l][b]),
+        }
 
     def tier_codes(self, l: int, b: int) -> dict[int, int]:
         """Retained frame -> the ``Tier`` code its slot must carry."""

@@ -8,8 +8,9 @@ import torch
 from fvkv import FrameStats
 
 
-def frame_keys(rng: np.random.Generator, layers: int, batch: int, heads: int, tokens: int, dim: int,
-               *, dtype=torch.float32) -> list[torch.Tensor]:
+def frame_keys(
+    rng: np.random.Generator, layers: int, batch: int, heads: int, tokens: int, dim: int, *, dtype=torch.float32
+) -> list[torch.Tensor]:
     """Keys [B, H, N, D] per layer: a random direction per frame, layer and stream, plus noise."""
     out = []
     for _ in range(layers):
@@ -19,8 +20,9 @@ def frame_keys(rng: np.random.Generator, layers: int, batch: int, heads: int, to
     return out
 
 
-def frame_values(t: int, layers: int, batch: int, heads: int, tokens: int, dim: int,
-                 *, dtype=torch.float32) -> list[torch.Tensor]:
+def frame_values(
+    t: int, layers: int, batch: int, heads: int, tokens: int, dim: int, *, dtype=torch.float32
+) -> list[torch.Tensor]:
     """Values whose every entry encodes (frame, layer, stream) exactly, so returned K/V can be audited."""
     out = []
     for l in range(layers):

@@ -55,13 +55,13 @@ def _stats(conf: float, sharp: bool, pose: list[float]) -> FrameStats:
     img = torch.from_numpy(_scene(size=(16, 16))).permute(2, 0, 1)[None]
     if not sharp:
         img = torch.full_like(img, 0.5)
-    return FrameStats(confidence=torch.full((1, 4, 4), conf), image=img,
-                      pose_enc=torch.tensor([pose + [1.0, 1.0]]))
+    return FrameStats(confidence=torch.full((1, 4, 4), conf), image=img, pose_enc=torch.tensor([pose + [1.0, 1.0]]))
 
 
 def _stream(cfg_opts, frames):
-    cfg = FrameKVConfig(num_layers=2, num_heads=1, head_dim=4, tokens_per_frame=2, dtype=torch.float32,
-                        mid_capacity=2, **cfg_opts)
+    cfg = FrameKVConfig(
+        num_layers=2, num_heads=1, head_dim=4, tokens_per_frame=2, dtype=torch.float32, mid_capacity=2, **cfg_opts
+    )
     cache = FrameKVCache(cfg)
     for stats in frames:
         for l in range(2):

@@ -88,9 +88,11 @@ def test_import_fvkv_imports_neither_triton_nor_cuda():
     import subprocess
     import sys
 
-    code = ("import sys, fvkv, fvkv.ops, fvkv.cache, fvkv.cli; "
-            "import torch; assert 'triton' not in sys.modules, 'triton imported'; "
-            "assert not torch.cuda.is_initialized(), 'cuda initialised'; print('ok')")
+    code = (
+        "import sys, fvkv, fvkv.ops, fvkv.cache, fvkv.cli; "
+        "import torch; assert 'triton' not in sys.modules, 'triton imported'; "
+        "assert not torch.cuda.is_initialized(), 'cuda initialised'; print('ok')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
@@ -106,8 +108,9 @@ def test_a_policy_without_a_kernel_branch_runs_torch_under_auto_and_makes_triton
         kernel_code = None
 
     monkeypatch.delenv("FVKV_BACKEND", raising=False)
-    monkeypatch.setattr(fvkv.cache, "policy_class",
-                        lambda name: NoKernelBranch if name == "fifo" else policy_class(name))
+    monkeypatch.setattr(
+        fvkv.cache, "policy_class", lambda name: NoKernelBranch if name == "fifo" else policy_class(name)
+    )
     cfg = FrameKVConfig(num_layers=1, num_heads=1, head_dim=8, tokens_per_frame=3, mid_capacity=2, policy="fifo")
     assert "policy 'fifo'" in FrameKVCache._triton_unsupported(cfg)
     assert FrameKVCache._triton_unsupported(cfg.replace(policy="kcenter")) is None

@@ -27,12 +27,18 @@ def test_defaults_are_streamvggt_shapes():
 
 
 def test_parses_lists_and_rejects_unknown_names(capsys):
-    args = bench_attention.parse_args(["--batch", "2,4", "--providers", "triton", "--backends", "cudnn,flash",
-                                       "--sweep", "--out", "/tmp/x"])
+    args = bench_attention.parse_args(
+        ["--batch", "2,4", "--providers", "triton", "--backends", "cudnn,flash", "--sweep", "--out", "/tmp/x"]
+    )
     assert args.batch == [2, 4] and args.providers == ["triton"] and args.backends == ["cudnn", "flash"]
     assert args.sweep and args.out == Path("/tmp/x")
-    for bad in (["--backends", "xformers"], ["--batch", "0"], ["--batch", "a"], ["--slots", "0"],
-                ["--providers", "torch"]):
+    for bad in (
+        ["--backends", "xformers"],
+        ["--batch", "0"],
+        ["--batch", "a"],
+        ["--slots", "0"],
+        ["--providers", "torch"],
+    ):
         with pytest.raises(SystemExit):
             bench_attention.parse_args(bad)
     assert "unknown ['torch']" in capsys.readouterr().err  # argparse names what it rejected
@@ -54,8 +60,9 @@ def test_half_valid_is_the_warm_up_mask():
 
 def test_refuses_without_cuda():
     env = dict(os.environ, CUDA_VISIBLE_DEVICES="")
-    done = subprocess.run([sys.executable, str(SCRIPT), "--batch", "1"], capture_output=True, text=True,
-                          env=env, timeout=120)
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--batch", "1"], capture_output=True, text=True, env=env, timeout=120
+    )
     assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
     assert bench_attention.NO_CUDA in done.stderr
     assert "needs a CUDA device" in done.stderr

@@ -14,9 +14,24 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_kernels.py"
 
 def test_bench_kernels_smoke_on_cpu(tmp_path):
     ops = "update,end_frame,segment_mean,greedy_kcenter,paged_gather"
-    done = subprocess.run([sys.executable, str(SCRIPT), "--device", "cpu", "--small", "--ops", ops,
-                           "--providers", "torch,triton", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--device",
+            "cpu",
+            "--small",
+            "--ops",
+            ops,
+            "--providers",
+            "torch,triton",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     [path] = tmp_path.glob("kernels_cpu_*.csv")
     rows = list(csv.DictReader(path.open()))

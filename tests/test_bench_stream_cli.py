@@ -29,9 +29,19 @@ def test_without_cuda_the_benchmark_refuses_and_names_the_device(tmp_path):
 
 
 def test_combine_merges_the_part_files_a_cut_run_left(tmp_path):
-    series = {"lat_ms": [400.0, 30.0, 31.0], "mem_gib": [1.0, 2.0, 2.0],
-              "at": {"1": {"ms": 400.0, "mem_gib": 1.0}}, "gpu": "test-card", "torch": "t", "triton": "tr",
-              "cuda": "c", "date": "2026-12-13", "M": 2, "gpu_ms_steady": 20.0, "peak_gib": 2.5}
+    series = {
+        "lat_ms": [400.0, 30.0, 31.0],
+        "mem_gib": [1.0, 2.0, 2.0],
+        "at": {"1": {"ms": 400.0, "mem_gib": 1.0}},
+        "gpu": "test-card",
+        "torch": "t",
+        "triton": "tr",
+        "cuda": "c",
+        "date": "2026-12-13",
+        "M": 2,
+        "gpu_ms_steady": 20.0,
+        "peak_gib": 2.5,
+    }
     for mode in ("fvkv-graph", "fifo"):
         (tmp_path / f"stream_{mode}.part.json").write_text(json.dumps({"mode": mode, **series}))
     done = _run("--all", "--combine", "--plot", "--out-dir", str(tmp_path))
@@ -40,6 +50,8 @@ def test_combine_merges_the_part_files_a_cut_run_left(tmp_path):
     assert [r["mode"] for r in json.loads(merged.read_text())] == ["fifo", "fvkv-graph"]
     [table] = tmp_path.glob("stream_test-card_*.csv")
     rows = list(csv.DictReader(table.open()))
-    assert {(r["mode"], r["frame"], r["gpu"]) for r in rows} == {("fifo", "1", "test-card"),
-                                                                   ("fvkv-graph", "1", "test-card")}
+    assert {(r["mode"], r["frame"], r["gpu"]) for r in rows} == {
+        ("fifo", "1", "test-card"),
+        ("fvkv-graph", "1", "test-card"),
+    }
     assert list(tmp_path.glob("stream_test-card_*.png"))

@@ -11,16 +11,27 @@ def _fvkv(mode, steady_ms, warm_ms, frames=1000, M=24):
     lat = [500.0] + [warm_ms] * M + [steady_ms] * (frames - M - 1)
     mem = [1.0] * M + [2.0] * (frames - M)
     at = {str(f): {"ms": lat[f - 1], "mem_gib": mem[f - 1]} for f in summarize.FRAMES if f <= frames}
-    return {"mode": mode, "M": M, "lat_ms": lat, "mem_gib": mem, "at": at, "frames": frames,
-            "gpu_ms_steady": 25.0, "peak_gib": 3.0, "peak_gib_at_100": 3.0}
+    return {
+        "mode": mode,
+        "M": M,
+        "lat_ms": lat,
+        "mem_gib": mem,
+        "at": at,
+        "frames": frames,
+        "gpu_ms_steady": 25.0,
+        "peak_gib": 3.0,
+        "peak_gib_at_100": 3.0,
+    }
 
 
 def test_stream_targets_read_the_ratios_from_the_results():
-    results = [_fvkv("fvkv-graph", 30.0, 40.0, frames=2000),
-               {"mode": "fifo", "at": {"100": {"ms": 120.0, "mem_gib": 9}}, "gpu_ms_steady": 60.0},
-               {"mode": "unbounded", "at": {"100": {"ms": 290.0, "mem_gib": 9}}},
-               {"mode": "nocache", "at": {"100": {"ms": 100.0, "mem_gib": 1}}, "gpu_ms_steady": 20.0},
-               {"mode": "sdpa", "ms_median": 4.0}]
+    results = [
+        _fvkv("fvkv-graph", 30.0, 40.0, frames=2000),
+        {"mode": "fifo", "at": {"100": {"ms": 120.0, "mem_gib": 9}}, "gpu_ms_steady": 60.0},
+        {"mode": "unbounded", "at": {"100": {"ms": 290.0, "mem_gib": 9}}},
+        {"mode": "nocache", "at": {"100": {"ms": 100.0, "mem_gib": 1}}, "gpu_ms_steady": 20.0},
+        {"mode": "sdpa", "ms_median": 4.0},
+    ]
     t = summarize.stream_targets(results)
     assert t["fvkv-graph_f1000_over_f100"]["met"] and t["fvkv-graph_memory_constant_once_full"]["met"]
     assert t["fvkv-graph_warmup_over_steady"]["value"]["max"] == round(40 / 30, 2)
@@ -40,13 +51,15 @@ def test_warmup_check_includes_the_phase_switch_into_the_full_pool():
 
 
 def test_kernel_targets_compare_against_the_same_runs_rows():
-    rows = [{"op": "copy", "provider": "torch", "gbps": "2000"},
-            {"op": "end_frame", "provider": "torch", "median_us": "900"},
-            {"op": "end_frame", "provider": "torch.compile", "median_us": "100"},
-            {"op": "end_frame", "provider": "triton", "median_us": "75"},
-            {"op": "end_frame", "provider": "torch-graph", "median_us": "500"},
-            {"op": "end_frame", "provider": "triton-graph", "median_us": "61"},
-            {"op": "paged_gather", "provider": "triton", "median_us": "50", "frac_of_copy": "0.85"}]
+    rows = [
+        {"op": "copy", "provider": "torch", "gbps": "2000"},
+        {"op": "end_frame", "provider": "torch", "median_us": "900"},
+        {"op": "end_frame", "provider": "torch.compile", "median_us": "100"},
+        {"op": "end_frame", "provider": "triton", "median_us": "75"},
+        {"op": "end_frame", "provider": "torch-graph", "median_us": "500"},
+        {"op": "end_frame", "provider": "triton-graph", "median_us": "61"},
+        {"op": "paged_gather", "provider": "triton", "median_us": "50", "frac_of_copy": "0.85"},
+    ]
     t = summarize.kernel_targets(rows)
     # The 60 us GPU-time target is judged on the graph replay (no launch gaps), not on the eager call.
     assert "met" not in t["end_frame_triton_us"] and t["end_frame_triton_gpu_us"]["met"] is False

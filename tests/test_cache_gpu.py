@@ -11,8 +11,7 @@ import torch
 from fvkv import FrameKVCache, FrameKVConfig, FrameStats
 from fvkv.backend import triton_available
 
-pytestmark = [pytest.mark.gpu,
-              pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
 BACKENDS = ["torch"] + (["triton"] if triton_available() else [])
 SHAPES = dict(num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041)
 
@@ -24,9 +23,11 @@ def _bank(n=6, seed=0):
 
 def _stats(t):
     gen = torch.Generator(device="cuda").manual_seed(1000 + t)
-    return FrameStats(confidence=torch.rand(1, 28, 37, device="cuda", generator=gen) + 1,
-                      image=torch.rand(1, 3, 56, 74, device="cuda", generator=gen),
-                      pose_enc=torch.randn(1, 9, device="cuda", generator=gen))
+    return FrameStats(
+        confidence=torch.rand(1, 28, 37, device="cuda", generator=gen) + 1,
+        image=torch.rand(1, 3, 56, 74, device="cuda", generator=gen),
+        pose_enc=torch.randn(1, 9, device="cuda", generator=gen),
+    )
 
 
 def _frame(cache, keys, t, stats=None):
@@ -39,8 +40,12 @@ def _frame(cache, keys, t, stats=None):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("anchors", [0, 2])
 def test_no_host_sync_once_full(backend, anchors):
-    cache = FrameKVCache(FrameKVConfig(**SHAPES, mid_capacity=12, num_anchors=anchors, anchor_gap=3, tau_conf=0.0,
-                                       tau_novel=0.0, backend=backend), device="cuda")
+    cache = FrameKVCache(
+        FrameKVConfig(
+            **SHAPES, mid_capacity=12, num_anchors=anchors, anchor_gap=3, tau_conf=0.0, tau_novel=0.0, backend=backend
+        ),
+        device="cuda",
+    )
     keys = _bank()
     t = 0
     while not cache.is_full and t < 60:
@@ -114,12 +119,16 @@ def test_memory_constant_in_steady_state(backend):
 @pytest.mark.parametrize("batch", [1, 4])
 def test_triton_and_torch_backends_select_the_same_frames(batch):
     shapes = dict(SHAPES, num_layers=6) if batch > 1 else SHAPES
-    caches = [FrameKVCache(FrameKVConfig(**shapes, mid_capacity=12, batch_size=batch, backend=b), device="cuda")
-              for b in ("torch", "triton")]
+    caches = [
+        FrameKVCache(FrameKVConfig(**shapes, mid_capacity=12, batch_size=batch, backend=b), device="cuda")
+        for b in ("torch", "triton")
+    ]
     gen = torch.Generator(device="cuda").manual_seed(3)
     for t in range(40):
-        ks = [torch.randn(batch, 16, 1041, 64, device="cuda", dtype=torch.bfloat16, generator=gen)
-              for _ in range(shapes["num_layers"])]
+        ks = [
+            torch.randn(batch, 16, 1041, 64, device="cuda", dtype=torch.bfloat16, generator=gen)
+            for _ in range(shapes["num_layers"])
+        ]
         for cache in caches:
             for l, k in enumerate(ks):
                 cache.update(k, k, l)
@@ -133,8 +142,12 @@ def test_nonfinite_stats_raise_while_filling_and_are_dropped_without_a_sync_once
     """Issue 16: the host check of FrameStats runs where it costs no steady-state sync; after that the device
     drops a non-finite stream's statistics (the anchor tier stays finite), still without reading anything back."""
     shapes = dict(SHAPES, num_layers=4)
-    cache = FrameKVCache(FrameKVConfig(**shapes, mid_capacity=4, num_anchors=2, anchor_gap=2, tau_conf=0.0,
-                                       tau_novel=0.0, backend=backend), device="cuda")
+    cache = FrameKVCache(
+        FrameKVConfig(
+            **shapes, mid_capacity=4, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0, backend=backend
+        ),
+        device="cuda",
+    )
     keys = _bank()
 
     def frame(t, stats):

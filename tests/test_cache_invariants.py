@@ -14,8 +14,17 @@ L, H, N, D = 3, 2, 4, 8
 
 
 def _cache(**opts) -> FrameKVCache:
-    base = dict(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, dtype=torch.float32,
-                anchor_gap=5, tau_conf=0.1, tau_novel=0.01, anchor_window=8)
+    base = dict(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        dtype=torch.float32,
+        anchor_gap=5,
+        tau_conf=0.1,
+        tau_novel=0.01,
+        anchor_window=8,
+    )
     base.update(opts)
     return FrameKVCache(FrameKVConfig(**base))
 
@@ -29,11 +38,14 @@ def _frames_in(values: torch.Tensor, mask: torch.Tensor | None, layer: int, stre
     return dict(zip(frames.tolist(), counts.tolist()))
 
 
-@pytest.mark.parametrize("opts", [
-    dict(mid_capacity=4, batch_size=1),
-    dict(mid_capacity=3, num_anchors=2, recent=1, batch_size=3),
-    dict(mid_capacity=2, num_anchors=1, keep_first=False, batch_size=2, policy="temporal"),
-])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        dict(mid_capacity=4, batch_size=1),
+        dict(mid_capacity=3, num_anchors=2, recent=1, batch_size=3),
+        dict(mid_capacity=2, num_anchors=1, keep_first=False, batch_size=2, policy="temporal"),
+    ],
+)
 def test_every_retained_frame_attended_exactly_once(opts):
     cache = _cache(**opts)
     cfg = cache.cfg
@@ -97,8 +109,9 @@ def test_ties_keep_the_older_frame():
     rng = np.random.default_rng(3)
     a, c, z = (torch.from_numpy(rng.normal(size=(1, 1, 2, 4))).float() for _ in range(3))
     new = -a  # farthest from a: both copies of a tie for the first farthest-first pick
-    cache = FrameKVCache(FrameKVConfig(num_layers=1, num_heads=1, head_dim=4, tokens_per_frame=2,
-                                       mid_capacity=3, dtype=torch.float32))
+    cache = FrameKVCache(
+        FrameKVConfig(num_layers=1, num_heads=1, head_dim=4, tokens_per_frame=2, mid_capacity=3, dtype=torch.float32)
+    )
     for k in (z, a, a.clone(), c, new):
         cache.update(k, k, 0)
         cache.end_frame()
@@ -121,8 +134,10 @@ def test_slot_accessors_describe_the_pool_view_update_returns():
     cfg = cache.cfg
     B, P = cfg.batch_size, cfg.num_slots
     rng = np.random.default_rng(5)
-    live = [(cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
-            for l in range(L)]
+    live = [
+        (cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
+        for l in range(L)
+    ]
     for t in range(20):
         keys, values = frame_keys(rng, L, B, H, N, D), frame_values(t, L, B, H, N, D)
         for l in range(L):
@@ -139,15 +154,20 @@ def test_slot_accessors_describe_the_pool_view_update_returns():
             assert token_frames.shape == (B, 1, P * N)
             assert torch.equal(token_frames[:, 0], frames.repeat_interleave(N, dim=1))
             for b in range(B):
-                written = v_all[b, 0, int(slot[b]) * N:(int(slot[b]) + 1) * N, 0]
+                written = v_all[b, 0, int(slot[b]) * N : (int(slot[b]) + 1) * N, 0]
                 assert {decode_frame(v, l, b) for v in written.tolist()} == {t}  # this frame's slot
-                held = [(f, decode_frame(v_all[b, 0, p * N, 0].item(), l, b)) for p, f in enumerate(frames[b].tolist())
-                        if f >= 0 and p != int(slot[b])]
+                held = [
+                    (f, decode_frame(v_all[b, 0, p * N, 0].item(), l, b))
+                    for p, f in enumerate(frames[b].tolist())
+                    if f >= 0 and p != int(slot[b])
+                ]
                 assert all(f == g for f, g in held), held  # every registered slot holds its frame's K/V
         cache.end_frame(random_stats(rng, B))
         for l in range(L):
             kept = sorted(f for f in cache.slot_frames(l).flatten().tolist() if f >= 0)
             assert kept == sorted(f for f in cache.frame_ids(l).flatten().tolist() if f >= 0)
-    assert live == [(cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
-                    for l in range(L)]  # live views of one static state
+    assert live == [
+        (cache.slot_frames(l).data_ptr(), cache.slot_tiers(l).data_ptr(), cache.write_slots(l).data_ptr())
+        for l in range(L)
+    ]  # live views of one static state
     assert cache.selection_state.slot_frame.data_ptr() == live[0][0]

@@ -17,13 +17,42 @@ L, H, N, D = 2, 2, 3, 8
 FRAMES = 200
 
 
-def _run(policy: str, M: int, recent: int, anchors: int, batch: int, *, keep_first: bool = True,
-         frames: int = FRAMES, seed: int = 0) -> None:
+def _run(
+    policy: str,
+    M: int,
+    recent: int,
+    anchors: int,
+    batch: int,
+    *,
+    keep_first: bool = True,
+    frames: int = FRAMES,
+    seed: int = 0,
+) -> None:
     rng = np.random.default_rng(1000 * M + 10 * recent + anchors + batch)
-    opts = dict(mid_capacity=M, recent=recent, num_anchors=anchors, keep_first=keep_first, policy=policy,
-                anchor_gap=7, tau_conf=0.2, tau_novel=0.02, anchor_window=10, seed=seed)
-    cache = FrameKVCache(FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N,
-                                       batch_size=batch, dtype=torch.float32, backend="torch", **opts))
+    opts = dict(
+        mid_capacity=M,
+        recent=recent,
+        num_anchors=anchors,
+        keep_first=keep_first,
+        policy=policy,
+        anchor_gap=7,
+        tau_conf=0.2,
+        tau_novel=0.02,
+        anchor_window=10,
+        seed=seed,
+    )
+    cache = FrameKVCache(
+        FrameKVConfig(
+            num_layers=L,
+            num_heads=H,
+            head_dim=D,
+            tokens_per_frame=N,
+            batch_size=batch,
+            dtype=torch.float32,
+            backend="torch",
+            **opts,
+        )
+    )
     oracle = Oracle(layers=L, batch=batch, **opts)
     promotions = 0
     for t in range(frames):
@@ -32,9 +61,10 @@ def _run(policy: str, M: int, recent: int, anchors: int, batch: int, *, keep_fir
         for l in range(L):
             cache.update(keys[l], torch.zeros_like(keys[l]), l)
         cache.end_frame(stats)
-        oracle.step([k.numpy() for k in keys],
-                    None if stats is None else (stats.confidence.numpy(), stats.image.numpy(),
-                                                stats.pose_enc.numpy()))
+        oracle.step(
+            [k.numpy() for k in keys],
+            None if stats is None else (stats.confidence.numpy(), stats.image.numpy(), stats.pose_enc.numpy()),
+        )
         for l in range(L):
             got = cache.frame_ids(l)
             tiers = cache.tiers(l)
@@ -78,8 +108,18 @@ def test_without_keep_first_matches_oracle(policy):
 def test_random_policy_depends_on_seed():
     def kept(seed):
         rng = np.random.default_rng(0)
-        cache = FrameKVCache(FrameKVConfig(num_layers=1, num_heads=H, head_dim=D, tokens_per_frame=N,
-                                           mid_capacity=4, policy="random", seed=seed, dtype=torch.float32))
+        cache = FrameKVCache(
+            FrameKVConfig(
+                num_layers=1,
+                num_heads=H,
+                head_dim=D,
+                tokens_per_frame=N,
+                mid_capacity=4,
+                policy="random",
+                seed=seed,
+                dtype=torch.float32,
+            )
+        )
         for _ in range(40):
             k = frame_keys(rng, 1, 1, H, N, D)[0]
             cache.update(k, k, 0)

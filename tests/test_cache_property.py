@@ -41,8 +41,18 @@ from tests.streams import frame_keys, random_stats
 from tests.test_reliability import FRAME_BAD, TOKEN_BAD, SkippingOracle, full_state, same_state
 from tests.test_token_cache import _oracle_keep
 
-_ORACLE_OPTS = ("mid_capacity", "num_anchors", "recent", "keep_first", "policy", "anchor_gap", "tau_conf",
-                "tau_novel", "anchor_window", "seed")
+_ORACLE_OPTS = (
+    "mid_capacity",
+    "num_anchors",
+    "recent",
+    "keep_first",
+    "policy",
+    "anchor_gap",
+    "tau_conf",
+    "tau_novel",
+    "anchor_window",
+    "seed",
+)
 
 
 class TokenOracle:
@@ -51,8 +61,7 @@ class TokenOracle:
     def __init__(self, cfg: FrameKVConfig):
         self.cfg = cfg
         self.S = cfg.num_heads if cfg.token_per_head else 1
-        self.kept = {(l, b, s): [] for l in range(cfg.num_layers) for b in range(cfg.batch_size)
-                     for s in range(self.S)}
+        self.kept = {(l, b, s): [] for l in range(cfg.num_layers) for b in range(cfg.batch_size) for s in range(self.S)}
         self.keys: dict = {}
         self.t = 0
 
@@ -79,16 +88,34 @@ class TokenOracle:
 
 def _random_config(rng: np.random.Generator, kind: str, backend: str) -> FrameKVConfig:
     pick = lambda *xs: xs[int(rng.integers(len(xs)))]  # noqa: E731
-    shapes = dict(num_layers=pick(1, 2, 3), batch_size=pick(1, 2, 3), num_heads=pick(1, 2), tokens_per_frame=pick(2, 3),
-                  head_dim=pick(4, 8), dtype=torch.float32, backend=backend, keep_first=pick(True, False))
+    shapes = dict(
+        num_layers=pick(1, 2, 3),
+        batch_size=pick(1, 2, 3),
+        num_heads=pick(1, 2),
+        tokens_per_frame=pick(2, 3),
+        head_dim=pick(4, 8),
+        dtype=torch.float32,
+        backend=backend,
+        keep_first=pick(True, False),
+    )
     if kind == "token":
-        return FrameKVConfig(**shapes, policy="token_diversity", mid_capacity=pick(1, 2, 3, 4),
-                             token_per_head=pick(True, False))
+        return FrameKVConfig(
+            **shapes, policy="token_diversity", mid_capacity=pick(1, 2, 3, 4), token_per_head=pick(True, False)
+        )
     M = pick(1, 2, 3, 4, 5)
-    return FrameKVConfig(**shapes, mid_capacity=M, recent=int(rng.integers(M + 1)), num_anchors=pick(0, 1, 2, 3),
-                         policy=pick("kcenter", "kcenter", "fifo", "random", "temporal"), anchor_gap=pick(1, 2, 4),
-                         tau_conf=pick(0.0, 0.1, 0.3), tau_novel=pick(0.0, 0.02), anchor_window=pick(3, 5, 8),
-                         seed=int(rng.integers(2**32)), nonfinite_stats=pick("raise", "skip"))
+    return FrameKVConfig(
+        **shapes,
+        mid_capacity=M,
+        recent=int(rng.integers(M + 1)),
+        num_anchors=pick(0, 1, 2, 3),
+        policy=pick("kcenter", "kcenter", "fifo", "random", "temporal"),
+        anchor_gap=pick(1, 2, 4),
+        tau_conf=pick(0.0, 0.1, 0.3),
+        tau_novel=pick(0.0, 0.02),
+        anchor_window=pick(3, 5, 8),
+        seed=int(rng.integers(2**32)),
+        nonfinite_stats=pick("raise", "skip"),
+    )
 
 
 class Driver:
@@ -129,7 +156,8 @@ class Driver:
             field = ("confidence", "image", "pose_enc")[int(self.rng.integers(3))]
             t = getattr(stats, field)
             t.view(t.shape[0], -1)[int(self.rng.integers(t.shape[0])), 0] = (float("nan"), float("inf"))[
-                int(self.rng.integers(2))]
+                int(self.rng.integers(2))
+            ]
         return stats
 
     # -- checks
@@ -191,8 +219,9 @@ class Driver:
         stats = None if r < 0.3 else self._stats(nonfinite=nonfinite)
         self.cache.end_frame(stats)
         keys = [self.keys[l] for l in range(self.cfg.num_layers)]
-        self.oracle.step(keys, None if stats is None else tuple(x.numpy() for x in (stats.confidence, stats.image,
-                                                                                       stats.pose_enc)))
+        self.oracle.step(
+            keys, None if stats is None else tuple(x.numpy() for x in (stats.confidence, stats.image, stats.pose_enc))
+        )
         self.keys, self.done = {}, set()
         self.check_oracle()
         self._count("end_frame" if stats is None else "end_frame+nonfinite stats" if nonfinite else "end_frame+stats")
@@ -243,8 +272,9 @@ class Driver:
             shape[dim] += 1
             name = ("key_states", "value_states")[int(rng.integers(2))]
             args = {"key_states": k, "value_states": v, name: torch.randn(shape)}
-            self.invalid("update: shape", lambda: self.cache.update(args["key_states"], args["value_states"],
-                                                                    any_layer), name)
+            self.invalid(
+                "update: shape", lambda: self.cache.update(args["key_states"], args["value_states"], any_layer), name
+            )
         elif which == 1:
             self.invalid("update: rank", lambda: self.cache.update(k[..., 0], v, any_layer), "key_states")
         elif which == 2:
@@ -264,8 +294,9 @@ class Driver:
             bad = (k.clone(), v.clone())
             name = int(rng.integers(2))
             bad[name].view(-1)[int(rng.integers(bad[name].numel()))] = (float("nan"), float("inf"))[which % 2]
-            self.invalid("update: NaN/inf", lambda: self.cache.update(*bad, left[0]),
-                         ("key_states", "value_states")[name])
+            self.invalid(
+                "update: NaN/inf", lambda: self.cache.update(*bad, left[0]), ("key_states", "value_states")[name]
+            )
 
     def bad_end_frame(self) -> None:
         cfg, rng = self.cfg, self.rng
@@ -296,13 +327,16 @@ class Driver:
         self.invalid(f"end_frame: {match.split()[0]}", lambda: self.cache.end_frame(make()), match)
 
     def _poisoned(self, stats: FrameStats, field: str) -> FrameStats:
-        parts = {"confidence": stats.confidence.clone(), "image": stats.image.clone(),
-                 "pose_enc": stats.pose_enc.clone()}
+        parts = {
+            "confidence": stats.confidence.clone(),
+            "image": stats.image.clone(),
+            "pose_enc": stats.pose_enc.clone(),
+        }
         parts[field].view(-1)[int(self.rng.integers(parts[field].numel()))] = float("nan")
         return FrameStats(**parts)
 
     def bad_load(self) -> None:
-        cases = (FRAME_BAD if self.kind == "frame" else TOKEN_BAD)
+        cases = FRAME_BAD if self.kind == "frame" else TOKEN_BAD
         name, edit = cases[int(self.rng.integers(len(cases)))]
         base = self.snapshots[-1][0] if self.snapshots and self.rng.random() < 0.5 else self.cache.state_dict()
         bad = dict(base)
@@ -313,8 +347,10 @@ class Driver:
         L = self.cfg.num_layers
         layer = (L, -1, 99, -L - 1, True, 2.0, None)[int(self.rng.integers(7))]
         names = ("frame_ids", "token_frames") + (
-            ("tiers", "slot_frames", "slot_tiers", "write_slots", "slot_occupied") if self.kind == "frame"
-            else ("retained_tokens",))
+            ("tiers", "slot_frames", "slot_tiers", "write_slots", "slot_occupied")
+            if self.kind == "frame"
+            else ("retained_tokens",)
+        )
         name = names[int(self.rng.integers(len(names)))]
         self.invalid(f"{name}: layer", lambda: getattr(self.cache, name)(layer), "layer_idx")
 
@@ -369,11 +405,31 @@ def test_the_sequences_cover_every_call():
     for seed in range(8):
         for name, n in run_sequence("frame", seed, 600, nonfinite_stats=("raise", "skip")[seed % 2]).items():
             counts[name] = counts.get(name, 0) + n
-    for name in ("update", "end_frame", "end_frame+stats", "state_dict", "load_state_dict", "reset", "restart_frame",
-                 "update: shape", "update: rank", "update: dtype", "update: device", "update: type", "update: layer",
-                 "update: twice", "update: NaN/inf", "end_frame: early", "end_frame: stats.image",
-                 "end_frame: before", "tiers: layer", "end_frame+nonfinite stats", "end_frame, pool full",
-                 "end_frame, anchors held", "end_frame+nonfinite stats, anchors held"):
+    for name in (
+        "update",
+        "end_frame",
+        "end_frame+stats",
+        "state_dict",
+        "load_state_dict",
+        "reset",
+        "restart_frame",
+        "update: shape",
+        "update: rank",
+        "update: dtype",
+        "update: device",
+        "update: type",
+        "update: layer",
+        "update: twice",
+        "update: NaN/inf",
+        "end_frame: early",
+        "end_frame: stats.image",
+        "end_frame: before",
+        "tiers: layer",
+        "end_frame+nonfinite stats",
+        "end_frame, pool full",
+        "end_frame, anchors held",
+        "end_frame+nonfinite stats, anchors held",
+    ):
         assert counts.get(name, 0) > 0, f"{name} never ran: {counts}"
     assert sum(n for name, n in counts.items() if name.startswith("load_state_dict:")) > 20
 

@@ -14,17 +14,30 @@ L, H, N, D = 2, 2, 3, 8
 
 
 def _cfg(**opts):
-    base = dict(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, num_anchors=2,
-                recent=1, batch_size=2, dtype=torch.float32, anchor_gap=4, tau_conf=0.1, tau_novel=0.01,
-                anchor_window=6)
+    base = dict(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=3,
+        num_anchors=2,
+        recent=1,
+        batch_size=2,
+        dtype=torch.float32,
+        anchor_gap=4,
+        tau_conf=0.1,
+        tau_novel=0.01,
+        anchor_window=6,
+    )
     base.update(opts)
     return FrameKVConfig(**base)
 
 
 def _inputs(frames: int, seed: int = 0):
     rng = np.random.default_rng(seed)
-    return [(frame_keys(rng, L, 2, H, N, D), frame_keys(rng, L, 2, H, N, D), random_stats(rng, 2))
-            for _ in range(frames)]
+    return [
+        (frame_keys(rng, L, 2, H, N, D), frame_keys(rng, L, 2, H, N, D), random_stats(rng, 2)) for _ in range(frames)
+    ]
 
 
 def _step(cache, keys, values, stats):
@@ -136,11 +149,14 @@ def _cut_stream(kind: str):
     inputs = [(frame_keys(rng, L, 2, H, N, D), frame_keys(rng, L, 2, H, N, D)) for _ in range(frames)]
     stats = [random_stats(rng, 2) if t % 4 != 1 else None for t in range(frames)]  # some frames without stats
     orders = [list(rng.permutation(L)) for _ in range(frames)]  # layers in any order within a frame
-    cfgs = {"anchors": lambda: FrameKVCache(_cfg(anchor_gap=2)),
-            "no-anchors": lambda: FrameKVCache(_cfg(num_anchors=0, recent=0, policy="temporal")),
-            "token": lambda: TokenKVCache(_cfg(policy="token_diversity", num_anchors=0, recent=0)),
-            "token-per-head": lambda: TokenKVCache(_cfg(policy="token_diversity", num_anchors=0, recent=0,
-                                                        token_per_head=True))}
+    cfgs = {
+        "anchors": lambda: FrameKVCache(_cfg(anchor_gap=2)),
+        "no-anchors": lambda: FrameKVCache(_cfg(num_anchors=0, recent=0, policy="temporal")),
+        "token": lambda: TokenKVCache(_cfg(policy="token_diversity", num_anchors=0, recent=0)),
+        "token-per-head": lambda: TokenKVCache(
+            _cfg(policy="token_diversity", num_anchors=0, recent=0, token_per_head=True)
+        ),
+    }
     return cfgs[kind], inputs, stats, orders
 
 
@@ -168,8 +184,13 @@ def _observe(cache, inputs, stats, orders, start=(0, 0), stop=None):
 
 def _same(a, b) -> bool:
     if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
-        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.dtype == b.dtype and \
-            a.shape == b.shape and torch.equal(a, b)
+        return (
+            isinstance(a, torch.Tensor)
+            and isinstance(b, torch.Tensor)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and torch.equal(a, b)
+        )
     if isinstance(a, (tuple, list)):
         return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     return a == b

@@ -40,12 +40,31 @@ def _step(cache, keys, stats):
     cache.end_frame(stats)
 
 
-@pytest.mark.parametrize("opts", [dict(policy="kcenter", recent=1), dict(policy="random"), dict(policy="fifo"),
-                                  dict(policy="temporal"), dict(policy="kcenter", num_anchors=2)])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        dict(policy="kcenter", recent=1),
+        dict(policy="random"),
+        dict(policy="fifo"),
+        dict(policy="temporal"),
+        dict(policy="kcenter", num_anchors=2),
+    ],
+)
 def test_steady_frames_run_the_same_ops_and_read_nothing_back(opts):
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, batch_size=2,
-                        dtype=torch.float32, check_finite="never", anchor_gap=3, tau_conf=0.0, tau_novel=0.0,
-                        **opts)
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=3,
+        batch_size=2,
+        dtype=torch.float32,
+        check_finite="never",
+        anchor_gap=3,
+        tau_conf=0.0,
+        tau_novel=0.0,
+        **opts,
+    )
     cache = FrameKVCache(cfg)
     rng = np.random.default_rng(0)
     for _ in range(40):
@@ -80,13 +99,21 @@ def test_check_finite_auto_reads_back_only_while_filling_on_cuda_like_devices():
 
 def test_compiled_selection_equals_eager_once_full():
     """The end-of-frame selection traces as one graph (what the benchmark's torch.compile provider times)."""
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, batch_size=2,
-                        dtype=torch.float32, check_finite="never", backend="torch")
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=3,
+        batch_size=2,
+        dtype=torch.float32,
+        check_finite="never",
+        backend="torch",
+    )
     eager = FrameKVCache(cfg)
     rng = np.random.default_rng(1)
     # end_frame minus its host-side checks, as the benchmark calls it, on a copy of the cache's state
-    select = torch.compile(FrameSelector(cfg, "cpu", "torch").__call__, backend="eager", fullgraph=True,
-                           dynamic=False)
+    select = torch.compile(FrameSelector(cfg, "cpu", "torch").__call__, backend="eager", fullgraph=True, dynamic=False)
     promote, dropped = torch.zeros(2, dtype=torch.bool), torch.full((2,), -1)
     compiled = None
     for frame in range(12):

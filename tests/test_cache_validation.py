@@ -26,8 +26,18 @@ def _state_equal(a: dict, b: dict) -> bool:
 
 @pytest.fixture
 def cache():
-    c = FrameKVCache(FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N,
-                                   mid_capacity=2, num_anchors=1, batch_size=B, dtype=torch.float32))
+    c = FrameKVCache(
+        FrameKVConfig(
+            num_layers=L,
+            num_heads=H,
+            head_dim=D,
+            tokens_per_frame=N,
+            mid_capacity=2,
+            num_anchors=1,
+            batch_size=B,
+            dtype=torch.float32,
+        )
+    )
     rng = np.random.default_rng(0)
     for _ in range(5):  # a stream under way, pool full
         for l, k in enumerate(frame_keys(rng, L, B, H, N, D)):
@@ -93,13 +103,26 @@ def test_bad_stats_names_field_and_changes_nothing(cache, name, make):
     cache.end_frame(None)  # the cache still works
 
 
-@pytest.mark.parametrize("field,value,error", [
-    ("mid_capacity", 0, ValueError), ("num_layers", 0, ValueError), ("num_heads", -1, ValueError),
-    ("tokens_per_frame", 0, ValueError), ("batch_size", 0, ValueError), ("num_anchors", -1, ValueError),
-    ("recent", 5, ValueError), ("policy", "lru", ValueError), ("backend", "cuda", ValueError),
-    ("dtype", torch.int32, ValueError), ("tau_conf", float("nan"), ValueError), ("anchor_gap", 0, ValueError),
-    ("mid_capacity", 2.5, TypeError), ("keep_first", 1, TypeError), ("check_finite", "sometimes", ValueError),
-])
+@pytest.mark.parametrize(
+    "field,value,error",
+    [
+        ("mid_capacity", 0, ValueError),
+        ("num_layers", 0, ValueError),
+        ("num_heads", -1, ValueError),
+        ("tokens_per_frame", 0, ValueError),
+        ("batch_size", 0, ValueError),
+        ("num_anchors", -1, ValueError),
+        ("recent", 5, ValueError),
+        ("policy", "lru", ValueError),
+        ("backend", "cuda", ValueError),
+        ("dtype", torch.int32, ValueError),
+        ("tau_conf", float("nan"), ValueError),
+        ("anchor_gap", 0, ValueError),
+        ("mid_capacity", 2.5, TypeError),
+        ("keep_first", 1, TypeError),
+        ("check_finite", "sometimes", ValueError),
+    ],
+)
 def test_bad_config_names_field(field, value, error):
     opts = dict(num_layers=1, num_heads=1, head_dim=4, tokens_per_frame=2, mid_capacity=4)
     opts[field] = value
@@ -121,8 +144,18 @@ def test_frame_ids_rejects_bad_layer(cache):
 
 
 def test_load_state_dict_rejects_other_config(cache):
-    other = FrameKVCache(FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N,
-                                       mid_capacity=3, num_anchors=1, batch_size=B, dtype=torch.float32))
+    other = FrameKVCache(
+        FrameKVConfig(
+            num_layers=L,
+            num_heads=H,
+            head_dim=D,
+            tokens_per_frame=N,
+            mid_capacity=3,
+            num_anchors=1,
+            batch_size=B,
+            dtype=torch.float32,
+        )
+    )
     before = other.state_dict()
     with pytest.raises(ValueError, match="mid_capacity"):
         other.load_state_dict(cache.state_dict())
@@ -138,9 +171,12 @@ def test_selection_state_rejects_tensors_that_do_not_fit():
     state = SelectionState.empty(2, 3, 4, 8)
     assert state.shape == (2, 3, 4, 8)
     assert set(state.tensors()) == {"proto", "dist", "slot_frame", "slot_tier", "write_slot", "step"}
-    for name, value in (("dist", torch.zeros(2, 3, 4, 5)), ("slot_tier", torch.zeros(2, 3, 4, dtype=torch.long)),
-                        ("write_slot", torch.zeros(2, 3, 2, dtype=torch.long)[..., 0]),
-                        ("step", torch.zeros((), dtype=torch.long, device="meta"))):
+    for name, value in (
+        ("dist", torch.zeros(2, 3, 4, 5)),
+        ("slot_tier", torch.zeros(2, 3, 4, dtype=torch.long)),
+        ("write_slot", torch.zeros(2, 3, 2, dtype=torch.long)[..., 0]),
+        ("step", torch.zeros((), dtype=torch.long, device="meta")),
+    ):
         with pytest.raises(ValueError, match=name):
             dataclasses.replace(state, **{name: value})
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -27,8 +27,9 @@ if not torch.cuda.is_available():
 def _run(args: list[str], tmp_path) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("TRITON_INTERPRET", "FVKV_TRACEBACK", "FVKV_BACKEND")}
     args = [str(tmp_path / "out") if a == "OUT" else a for a in args]
-    return subprocess.run([sys.executable, "-m", "fvkv", *args], capture_output=True, text=True, env=env,
-                          cwd=tmp_path, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "fvkv", *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120
+    )
 
 
 @pytest.mark.parametrize("args", CASES, ids=[" ".join(c) for c in CASES])
@@ -46,7 +47,8 @@ def test_user_error_is_one_line_with_status_2(args, tmp_path):
 def test_traceback_on_request(tmp_path):
     env_args = ["demo", "--frames", "0"]
     env = {**os.environ, "FVKV_TRACEBACK": "1"}
-    result = subprocess.run([sys.executable, "-m", "fvkv", *env_args], capture_output=True, text=True, env=env,
-                            cwd=tmp_path, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-m", "fvkv", *env_args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120
+    )
     # SystemExit(message) is a refusal, not an exception: it stays one line even then.
     assert result.returncode == 2 and "Traceback" not in result.stderr

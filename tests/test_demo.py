@@ -10,8 +10,25 @@ from fvkv.cli import build_parser, main
 
 def test_demo_writes_csv_json_png(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--frames", "60", "--mid-capacity", "6", "--layers", "2", "--tokens", "16",
-                 "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "--frames",
+                "60",
+                "--mid-capacity",
+                "6",
+                "--layers",
+                "2",
+                "--tokens",
+                "16",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "constant over 60 frames" in printed and "places with kcenter" in printed
     rows = list(csv.DictReader((out / "demo.csv").open()))

@@ -32,8 +32,9 @@ def _unit(x):
 def _clustered_keys(gen, n_frames, per_frame, d, spread):
     """Keys of n_frames frames around random directions; frame labels [n]."""
     centres = torch.randn(n_frames, d, generator=gen, dtype=torch.float64)
-    keys = centres.repeat_interleave(per_frame, 0) + spread * torch.randn(n_frames * per_frame, d, generator=gen,
-                                                                          dtype=torch.float64)
+    keys = centres.repeat_interleave(per_frame, 0) + spread * torch.randn(
+        n_frames * per_frame, d, generator=gen, dtype=torch.float64
+    )
     return keys, torch.arange(n_frames).repeat_interleave(per_frame)
 
 
@@ -98,8 +99,9 @@ def test_a_r_identity_one_minus_half_the_mean_squared_distance_to_mu_r():
     gen = torch.Generator().manual_seed(11)
     for _ in range(50):
         n, d = int(torch.randint(3, 40, (1,), generator=gen)), int(torch.randint(2, 12, (1,), generator=gen))
-        keys = torch.randn(n, d, generator=gen, dtype=torch.float64) + torch.randn(d, generator=gen,
-                                                                                  dtype=torch.float64)
+        keys = torch.randn(n, d, generator=gen, dtype=torch.float64) + torch.randn(
+            d, generator=gen, dtype=torch.float64
+        )
         local = torch.rand(n, generator=gen) < 0.5
         local[0], local[1] = True, False
         a_r, _, _ = contrast_terms(keys, local, torch.zeros(n, dtype=torch.long))
@@ -114,12 +116,12 @@ def test_directional_contrast_and_bound_equal_the_direct_formula_on_random_sets(
     for _ in range(40):
         n = int(torch.randint(2, 30, (1,), generator=gen))
         keys = torch.randn(n, 5, generator=gen) * torch.rand(n, 1, generator=gen).add(0.05) * 4  # norms vary
-        keys = keys + torch.randn(5, generator=gen) * float(torch.rand(1, generator=gen)) * 2     # a common pull
+        keys = keys + torch.randn(5, generator=gen) * float(torch.rand(1, generator=gen)) * 2  # a common pull
         local = torch.rand(n, generator=gen) < 0.4
         local[0], local[1] = True, False
         frames = torch.randint(0, 4, (n,), generator=gen)
         a_r, a_n, bound = _paper_terms(keys, local, frames)
-        assert directional_contrast(keys, local) == pytest.approx(a_r - a_n, abs=1e-6)     # fp32 input
+        assert directional_contrast(keys, local) == pytest.approx(a_r - a_n, abs=1e-6)  # fp32 input
         assert contrast_bound(keys, local, frames) == pytest.approx(bound, abs=1e-6)
         assert directional_contrast(keys.double(), local) == pytest.approx(a_r - a_n, abs=1e-12)
         assert contrast_bound(keys.double(), local, frames) == pytest.approx(bound, abs=1e-12)
@@ -130,8 +132,13 @@ def test_paper_bound_holds_on_random_partitions():
     for seed in range(400):
         gen = torch.Generator().manual_seed(1000 + seed)
         n_frames = int(torch.randint(2, 8, (1,), generator=gen))
-        keys, frames = _clustered_keys(gen, n_frames, int(torch.randint(1, 12, (1,), generator=gen)),
-                                       int(torch.randint(2, 10, (1,), generator=gen)), spread=float(seed % 5) * 0.4)
+        keys, frames = _clustered_keys(
+            gen,
+            n_frames,
+            int(torch.randint(1, 12, (1,), generator=gen)),
+            int(torch.randint(2, 10, (1,), generator=gen)),
+            spread=float(seed % 5) * 0.4,
+        )
         if seed % 2:  # a random partition of the keys, not only a window of frames
             local = torch.rand(keys.shape[0], generator=gen) < float(torch.rand(1, generator=gen))
             local[0], local[-1] = True, False
@@ -193,17 +200,23 @@ def test_local_mask_window():
     assert local_mask(frames, 9, 10).tolist() == [True] * 5
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: local_mask(torch.tensor([0, 4]), 3, 2), "frames"),
-    (lambda: local_mask(torch.tensor([0, 1]), 3, 0), "window"),
-    (lambda: local_mask(torch.tensor([-1, 1]), 3, 2), "frames"),
-    (lambda: directional_contrast(torch.ones(3, 2), torch.ones(3, dtype=torch.bool)), "local"),
-    (lambda: directional_contrast(torch.ones(3, 2), torch.tensor([True, False])), "local"),
-    (lambda: directional_contrast(torch.ones(3, 2), torch.tensor([1, 0, 0])), "local"),
-    (lambda: directional_contrast(torch.ones(3), torch.tensor([True, False, False])), "keys"),
-    (lambda: directional_contrast(torch.tensor([[1.0, math.nan], [0.0, 1.0]]), torch.tensor([True, False])), "keys"),
-    (lambda: contrast_bound(torch.ones(2, 2), torch.tensor([True, False]), torch.tensor([0, -1])), "groups"),
-])
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: local_mask(torch.tensor([0, 4]), 3, 2), "frames"),
+        (lambda: local_mask(torch.tensor([0, 1]), 3, 0), "window"),
+        (lambda: local_mask(torch.tensor([-1, 1]), 3, 2), "frames"),
+        (lambda: directional_contrast(torch.ones(3, 2), torch.ones(3, dtype=torch.bool)), "local"),
+        (lambda: directional_contrast(torch.ones(3, 2), torch.tensor([True, False])), "local"),
+        (lambda: directional_contrast(torch.ones(3, 2), torch.tensor([1, 0, 0])), "local"),
+        (lambda: directional_contrast(torch.ones(3), torch.tensor([True, False, False])), "keys"),
+        (
+            lambda: directional_contrast(torch.tensor([[1.0, math.nan], [0.0, 1.0]]), torch.tensor([True, False])),
+            "keys",
+        ),
+        (lambda: contrast_bound(torch.ones(2, 2), torch.tensor([True, False]), torch.tensor([0, -1])), "groups"),
+    ],
+)
 def test_contrast_rejects_bad_input(call, match):
     with pytest.raises(ValueError, match=match):
         call()
@@ -237,13 +250,16 @@ def test_attention_entropy_shapes_dtypes_and_invariance():
     assert bool((s_eff >= 1 - 1e-9).all()) and bool((s_eff <= 9 + 1e-9).all())
 
 
-@pytest.mark.parametrize("scores, match", [
-    (torch.tensor([float("-inf"), float("-inf")]), "masked"),
-    (torch.tensor([0.0, math.nan]), "NaN"),
-    (torch.tensor([0.0, math.inf]), r"\+inf"),
-    (torch.tensor([1, 2]), "floating"),
-    (torch.zeros(3, 0), "non-empty"),
-])
+@pytest.mark.parametrize(
+    "scores, match",
+    [
+        (torch.tensor([float("-inf"), float("-inf")]), "masked"),
+        (torch.tensor([0.0, math.nan]), "NaN"),
+        (torch.tensor([0.0, math.inf]), r"\+inf"),
+        (torch.tensor([1, 2]), "floating"),
+        (torch.zeros(3, 0), "non-empty"),
+    ],
+)
 def test_attention_entropy_rejects_bad_scores(scores, match):
     with pytest.raises(ValueError, match=match):
         attention_entropy(scores)
@@ -282,8 +298,9 @@ def test_dispersion_hand_values():
 
 def test_dispersion_matches_brute_force_and_one_minus_mean_norm():
     gen = torch.Generator().manual_seed(6)
-    keys = torch.randn(60, 7, generator=gen, dtype=torch.float64) + 2 * torch.randn(7, generator=gen,
-                                                                                     dtype=torch.float64)
+    keys = torch.randn(60, 7, generator=gen, dtype=torch.float64) + 2 * torch.randn(
+        7, generator=gen, dtype=torch.float64
+    )
     groups = torch.randint(0, 5, (60,), generator=gen)
     out = dispersion(keys, groups)
     u = _unit(keys)
@@ -294,12 +311,15 @@ def test_dispersion_matches_brute_force_and_one_minus_mean_norm():
         assert float(out[g]) == pytest.approx(1 - float(mu.pow(2).sum()), abs=1e-12)
 
 
-@pytest.mark.parametrize("call, match", [
-    (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, -1, 0])), "groups"),
-    (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, 1])), "groups"),
-    (lambda: dispersion(torch.ones(3, 2), torch.tensor([0.0, 1.0, 1.0])), "groups"),
-    (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, 1, 2]), num_groups=2), "num_groups"),
-])
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, -1, 0])), "groups"),
+        (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, 1])), "groups"),
+        (lambda: dispersion(torch.ones(3, 2), torch.tensor([0.0, 1.0, 1.0])), "groups"),
+        (lambda: dispersion(torch.ones(3, 2), torch.tensor([0, 1, 2]), num_groups=2), "num_groups"),
+    ],
+)
 def test_dispersion_rejects_bad_input(call, match):
     with pytest.raises(ValueError, match=match):
         call()
@@ -308,9 +328,9 @@ def test_dispersion_rejects_bad_input(call, match):
 # ---------------------------------------------------------------------------------------------- coverage
 def test_covering_radius_hand_values_and_brute_force():
     history = torch.stack([E[0], E[1], -E[0]])
-    assert covering_radius(E[:1], history) == pytest.approx(2.0)          # -e0 is opposite e0
+    assert covering_radius(E[:1], history) == pytest.approx(2.0)  # -e0 is opposite e0
     assert covering_radius(torch.stack([E[0], -E[0]]), history) == pytest.approx(1.0)  # e1 is orthogonal
-    assert covering_radius(history, 5 * history) == 0.0                    # everything retained, any scale
+    assert covering_radius(history, 5 * history) == 0.0  # everything retained, any scale
     gen = torch.Generator().manual_seed(7)
     protos = torch.randn(30, 6, generator=gen, dtype=torch.float64)
     kept = protos[[0, 4, 9]]

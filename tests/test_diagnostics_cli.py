@@ -31,8 +31,23 @@ from tests.streams import write_image_folder
 PNG = b"\x89PNG\r\n\x1a\n"
 POLICIES = ("kcenter", "fifo", "token_diversity")
 FRAMES, M, N, LAYERS = 24, 4, 8, 2
-SMALL = ["--frames", str(FRAMES), "--mid-capacity", str(M), "--layers", str(LAYERS), "--heads", "2",
-         "--tokens", str(N), "--head-dim", "8", "--places", "4", "--no-progress"]
+SMALL = [
+    "--frames",
+    str(FRAMES),
+    "--mid-capacity",
+    str(M),
+    "--layers",
+    str(LAYERS),
+    "--heads",
+    "2",
+    "--tokens",
+    str(N),
+    "--head-dim",
+    "8",
+    "--places",
+    "4",
+    "--no-progress",
+]
 
 
 @pytest.fixture(scope="module")
@@ -59,14 +74,15 @@ def test_diagnose_writes_every_file_and_they_parse(diagnose_out):
     rows = _rows(out)
     assert list(rows[0]) == list(CSV_FIELDS)
     assert len(rows) == FRAMES * len(POLICIES) * LAYERS
-    assert {(int(r["frame"]), r["policy"], int(r["layer"])) for r in rows} == \
-        {(t, p, l) for t in range(FRAMES) for p in POLICIES for l in range(LAYERS)}
+    assert {(int(r["frame"]), r["policy"], int(r["layer"])) for r in rows} == {
+        (t, p, l) for t in range(FRAMES) for p in POLICIES for l in range(LAYERS)
+    }
     for r in rows:
         values = {k: float(r[k]) for k in CSV_FIELDS if k not in ("policy",)}  # every number parses
         assert 1.0 <= values["s_eff"] <= values["attended_tokens"] + 1e-6
         if not math.isnan(values["delta_k"]):
             assert values["delta_k"] <= values["bound"] + 1e-6
-            assert -1.0 <= values["delta_k"] <= 2.0   # A_R in [0, 1], A_N in [-1, 1]
+            assert -1.0 <= values["delta_k"] <= 2.0  # A_R in [0, 1], A_N in [-1, 1]
             assert values["delta_k"] == pytest.approx(values["a_r"] - values["a_n"], abs=2e-6)
         assert 0.0 <= values["covering_radius"] <= 2.0
     summary = json.loads((out / "summary.json").read_text())
@@ -77,8 +93,8 @@ def test_diagnose_writes_every_file_and_they_parse(diagnose_out):
 
 def test_diagnose_budgets_are_equal_and_token_diversity_keeps_exactly_the_budget(diagnose_out):
     rows = _rows(diagnose_out)
-    budget_after = (1 + M) * N          # first frame + M frames, once end_frame has evicted
-    budget_attended = (1 + M + 1) * N   # ... plus the current frame, while it attends
+    budget_after = (1 + M) * N  # first frame + M frames, once end_frame has evicted
+    budget_attended = (1 + M + 1) * N  # ... plus the current frame, while it attends
     assert len({r["cache_bytes"] for r in rows}) == 1  # one memory for every policy and frame
     for r in rows:
         t = int(r["frame"])
@@ -98,7 +114,7 @@ def test_token_diversity_never_drops_the_first_frame():
     result = diagnose_simulated(spec, policies=["token_diversity", "fifo"], mid_capacity=3, window=2, queries=4)
     heat = result.probes["token_diversity"].heatmap()
     assert heat.shape == (30, 30)
-    assert bool((heat[:, 0] > 0).all())       # some of frame 0 is always held (keep_first)
+    assert bool((heat[:, 0] > 0).all())  # some of frame 0 is always held (keep_first)
     assert bool((heat.sum(1) * N == torch.tensor([min(t + 1, 4) * N for t in range(30)])).all())
     fifo = result.probes["fifo"].heatmap()
     assert fifo[29].nonzero().flatten().tolist() == [0, 27, 28, 29]  # first frame + the 3 newest
@@ -107,8 +123,7 @@ def test_token_diversity_never_drops_the_first_frame():
 def test_probe_measurements_equal_the_public_functions():
     """attended_frames + the batched core reproduce directional_contrast on the cache's own keys, per head."""
     spec = SyntheticStreamSpec(frames=12, num_layers=1, num_heads=3, tokens_per_frame=4, head_dim=8, num_places=3)
-    cfg = FrameKVConfig(num_layers=1, num_heads=3, head_dim=8, tokens_per_frame=4, mid_capacity=3,
-                        dtype=torch.float32)
+    cfg = FrameKVConfig(num_layers=1, num_heads=3, head_dim=8, tokens_per_frame=4, mid_capacity=3, dtype=torch.float32)
     from fvkv.cache import FrameKVCache
     from fvkv.token_cache import TokenKVCache
 
@@ -152,18 +167,21 @@ def _usage_error(capsys, argv, match):
     assert match in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["--window", "0"], "--window"),
-    (["--policies", "fifo", "fifo"], "twice"),
-    (["--input", "x"], "--input needs --checkpoint"),
-    (["--probe-layers", "5"], "probe_layers"),
-    (["--heatmap-layer", "1", "--probe-layers", "0"], "heatmap_layer"),
-    (["--mid-capacity", "x"], "--mid-capacity"),
-    (["--policies", "lru"], "--policies"),
-    (["--noise", "-1"], "--noise"),
-    (["--bogus"], "unrecognized arguments: --bogus"),
-    (["--device", "tpu"], "--device"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--window", "0"], "--window"),
+        (["--policies", "fifo", "fifo"], "twice"),
+        (["--input", "x"], "--input needs --checkpoint"),
+        (["--probe-layers", "5"], "probe_layers"),
+        (["--heatmap-layer", "1", "--probe-layers", "0"], "heatmap_layer"),
+        (["--mid-capacity", "x"], "--mid-capacity"),
+        (["--policies", "lru"], "--policies"),
+        (["--noise", "-1"], "--noise"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--device", "tpu"], "--device"),
+    ],
+)
 def test_diagnose_rejects_bad_options_in_one_line_with_status_2(tmp_path, capsys, argv, match):
     _usage_error(capsys, [*SMALL, "--out", str(tmp_path / "o"), *argv], match)
 
@@ -175,13 +193,19 @@ def folder(tmp_path):
 
 def test_diagnose_names_what_is_missing_for_streamvggt(tmp_path, folder, monkeypatch, capsys):
     _usage_error(capsys, ["--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")], "needs --input")
-    _usage_error(capsys, ["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder),
-                          "--out", str(tmp_path / "o")], "checkpoint not found")
+    _usage_error(
+        capsys,
+        ["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder), "--out", str(tmp_path / "o")],
+        "checkpoint not found",
+    )
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"x")
     monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
-    _usage_error(capsys, ["--checkpoint", str(ckpt), "--input", str(folder), "--out", str(tmp_path / "o"),
-                          "--device", "cpu"], "StreamVGGT is not installed")
+    _usage_error(
+        capsys,
+        ["--checkpoint", str(ckpt), "--input", str(folder), "--out", str(tmp_path / "o"), "--device", "cpu"],
+        "StreamVGGT is not installed",
+    )
 
 
 def test_diagnose_a_stream_too_short_for_the_summary_window_says_so(tmp_path, capsys):
@@ -206,8 +230,29 @@ def test_diagnose_on_streamvggt_layout_runs_every_policy(tmp_path, folder, monke
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"stand-in")
     out = tmp_path / "out"
-    assert main(["diagnose", "--checkpoint", str(ckpt), "--input", str(folder), "--out", str(out),
-                 "--mid-capacity", "2", "--window", "2", "--queries", "8", "--device", "cpu", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "diagnose",
+                "--checkpoint",
+                str(ckpt),
+                "--input",
+                str(folder),
+                "--out",
+                str(out),
+                "--mid-capacity",
+                "2",
+                "--window",
+                "2",
+                "--queries",
+                "8",
+                "--device",
+                "cpu",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     rows = _rows(out)
     layers = len(model.aggregator.global_blocks)
     assert len(rows) == 4 * len(POLICIES) * layers
@@ -243,8 +288,9 @@ def test_streamvggt_queries_are_the_patched_attentions_queries(monkeypatch):
     torch.manual_seed(1)
     model = FakeStreamVGGT().eval()
     frames = torch.rand(4, 3, 28, 42)  # 2 x 3 patches + 3 special tokens = 9 tokens per frame
-    result = diagnose_streamvggt(model, frames, policies=["kcenter"], mid_capacity=2, window=1, queries=1000,
-                                 probe_layers=[1], heatmap_layer=1)
+    result = diagnose_streamvggt(
+        model, frames, policies=["kcenter"], mid_capacity=2, window=1, queries=1000, probe_layers=[1], heatmap_layer=1
+    )
     rows = result.probes["kcenter"].rows
     assert [r["frame"] for r in rows] == [0, 1, 2, 3]
     depth = len(model.aggregator.global_blocks)

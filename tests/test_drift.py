@@ -29,21 +29,34 @@ from tests.fake_streamvggt import FakeStreamVGGT
 
 STREAMVGGT = importlib.util.find_spec("streamvggt") is not None
 needs_streamvggt = pytest.mark.skipif(
-    not STREAMVGGT, reason="StreamVGGT is not importable (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH); "
-                           "the same checks run on the protocol test model and on the simulated stream")
+    not STREAMVGGT,
+    reason="StreamVGGT is not importable (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH); "
+    "the same checks run on the protocol test model and on the simulated stream",
+)
 FP32 = 1e-5  # fp32 tolerance: attention over the same keys in another order (pool slots vs. concatenation)
 
 
 def _spec(frames, **kw):
-    return SyntheticStreamSpec(frames=frames, **({"num_layers": 2, "num_heads": 2, "tokens_per_frame": 8,
-                                                  "head_dim": 16, "num_places": 4} | kw))
+    return SyntheticStreamSpec(
+        frames=frames,
+        **({"num_layers": 2, "num_heads": 2, "tokens_per_frame": 8, "head_dim": 16, "num_places": 4} | kw),
+    )
 
 
 # ---------------------------------------------------------------------------------------------- variants
 def test_variants_share_one_pool_and_name_the_anchor_variants():
     variants = drift_variants(RetentionOptions(mid_capacity=6), anchors=2)
-    assert list(variants) == ["kcenter", "kcenter+anchors", "fifo", "fifo+anchors", "random", "random+anchors",
-                              "temporal", "temporal+anchors", "token_diversity"]
+    assert list(variants) == [
+        "kcenter",
+        "kcenter+anchors",
+        "fifo",
+        "fifo+anchors",
+        "random",
+        "random+anchors",
+        "temporal",
+        "temporal+anchors",
+        "token_diversity",
+    ]
     for name, options in variants.items():
         assert int(options.keep_first) + options.num_anchors + options.mid_capacity == 7, name  # one budget
         assert options.num_anchors == (2 if name.endswith("+anchors") else 0)
@@ -52,14 +65,17 @@ def test_variants_share_one_pool_and_name_the_anchor_variants():
     assert list(drift_variants(RetentionOptions(), ["fifo"])) == ["fifo"]  # anchors=0: no anchor variant
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"retention": RetentionOptions(mid_capacity=4), "anchors": 4}, "anchors must be < mid_capacity"),
-    ({"retention": RetentionOptions.unbounded()}, "bounded"),
-    ({"policies": ["fifo", "fifo"]}, "twice"),
-    ({"policies": ["lru"]}, "not among"),
-    ({"policies": []}, "at least one"),
-    ({"anchors": -1}, "anchors"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"retention": RetentionOptions(mid_capacity=4), "anchors": 4}, "anchors must be < mid_capacity"),
+        ({"retention": RetentionOptions.unbounded()}, "bounded"),
+        ({"policies": ["fifo", "fifo"]}, "twice"),
+        ({"policies": ["lru"]}, "not among"),
+        ({"policies": []}, "at least one"),
+        ({"anchors": -1}, "anchors"),
+    ],
+)
 def test_variants_reject_bad_budgets(kwargs, match):
     with pytest.raises(ValueError, match=match):
         drift_variants(**kwargs)
@@ -135,11 +151,11 @@ def test_reference_is_plain_full_history_attention():
     for t in range(1, 12):
         q = frames[t]
         full = torch.cat(frames[: t + 1], dim=2)
-        window = torch.cat(frames[t - 1: t + 1], dim=2)
+        window = torch.cat(frames[t - 1 : t + 1], dim=2)
         expected = relative_error(attention(q, window, window), attention(q, full, full))
         row = next(r for r in result.attention_rows if r["frame"] == t)
         assert row["teacher_forced"] == pytest.approx(expected, rel=1e-5, abs=1e-6)
-    assert result.attention_rows[0]["teacher_forced"] <= FP32                   # frame 0 attends to itself only
+    assert result.attention_rows[0]["teacher_forced"] <= FP32  # frame 0 attends to itself only
 
 
 def _revisit(spec, *, visit=4, excursion=10, sharpness=12.0, seed=0):
@@ -192,7 +208,7 @@ def test_simulated_rows_summary_and_ranking():
         assert m["teacher_forced_final"] == pytest.approx(values[-1])
         assert m["teacher_forced_mean"] == pytest.approx(np.mean(values[5:]))
         assert len(m["teacher_forced_final_per_layer"]) == 2
-        assert all(v <= FP32 for v in values[:5])       # nothing evicted before the pool is full
+        assert all(v <= FP32 for v in values[:5])  # nothing evicted before the pool is full
     assert any(v > 0.01 for v in result.per_frame("fifo", "teacher_forced")[1][5:])
     text = result.summary_text()
     assert text.index(ranking[0]) < text.index(ranking[-1]) and "teacher-forced" in text
@@ -268,7 +284,7 @@ def test_streamvggt_tiny_random_weights_drift_on_cpu():
 def test_synthetic_video_pans_and_returns():
     video = synthetic_video(9, 28, 42, seed=1)
     assert video.shape == (9, 3, 28, 42) and float(video.min()) >= 0 and float(video.max()) <= 1
-    torch.testing.assert_close(video[0], video[-1])   # the pan comes back to where it started
+    torch.testing.assert_close(video[0], video[-1])  # the pan comes back to where it started
     assert float((video[4] - video[0]).abs().mean()) > 0.01
     with pytest.raises(ValueError, match="frames"):
         synthetic_video(0)

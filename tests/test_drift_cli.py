@@ -20,8 +20,23 @@ from tests.streams import write_image_folder
 
 PNG = b"\x89PNG\r\n\x1a\n"
 FRAMES, M, LAYERS = 20, 3, 2
-SMALL = ["--frames", str(FRAMES), "--mid-capacity", str(M), "--layers", str(LAYERS), "--heads", "2", "--tokens", "8",
-         "--head-dim", "8", "--places", "4", "--no-progress"]
+SMALL = [
+    "--frames",
+    str(FRAMES),
+    "--mid-capacity",
+    str(M),
+    "--layers",
+    str(LAYERS),
+    "--heads",
+    "2",
+    "--tokens",
+    "8",
+    "--head-dim",
+    "8",
+    "--places",
+    "4",
+    "--no-progress",
+]
 
 
 def _strict_json(path):
@@ -39,8 +54,9 @@ def _check_common_files(out, variants, frames, layers, *, free_running):
     rows = _csv(out / "drift_attention.csv")
     assert list(rows[0]) == list(ATTENTION_FIELDS)
     assert len(rows) == frames * len(variants) * layers
-    assert {(int(r["frame"]), r["variant"], int(r["layer"])) for r in rows} == \
-        {(t, v, l) for t in range(frames) for v in variants for l in range(layers)}
+    assert {(int(r["frame"]), r["variant"], int(r["layer"])) for r in rows} == {
+        (t, v, l) for t in range(frames) for v in variants for l in range(layers)
+    }
     for r in rows:
         tf, fr = float(r["teacher_forced"]), float(r["free_running"])
         assert 0.0 <= tf < 10.0
@@ -106,22 +122,77 @@ def test_drift_on_the_streamvggt_layout_writes_every_file(tmp_path, monkeypatch)
     ckpt.write_bytes(b"stand-in")
     folder = write_image_folder(tmp_path / "frames", 7)
     out = tmp_path / "out"
-    assert main(["drift", "--checkpoint", str(ckpt), "--input", str(folder), "--out", str(out), "--mid-capacity", "3",
-                 "--anchors", "1", "--queries", "16", "--device", "cpu", "--no-progress"]) == 0
-    variants = ["kcenter", "kcenter+anchors", "fifo", "fifo+anchors", "random", "random+anchors", "temporal",
-                "temporal+anchors", "token_diversity"]
+    assert (
+        main(
+            [
+                "drift",
+                "--checkpoint",
+                str(ckpt),
+                "--input",
+                str(folder),
+                "--out",
+                str(out),
+                "--mid-capacity",
+                "3",
+                "--anchors",
+                "1",
+                "--queries",
+                "16",
+                "--device",
+                "cpu",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    variants = [
+        "kcenter",
+        "kcenter+anchors",
+        "fifo",
+        "fifo+anchors",
+        "random",
+        "random+anchors",
+        "temporal",
+        "temporal+anchors",
+        "token_diversity",
+    ]
     _check_streamvggt_outputs(out, variants, 7, len(model.aggregator.global_blocks))
     assert adapter.patched_handle(model) is None
 
 
-@pytest.mark.skipif(importlib.util.find_spec("streamvggt") is None,
-                    reason="StreamVGGT is not importable (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH); "
-                           "the protocol test model covers the same path above")
+@pytest.mark.skipif(
+    importlib.util.find_spec("streamvggt") is None,
+    reason="StreamVGGT is not importable (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH); "
+    "the protocol test model covers the same path above",
+)
 def test_drift_random_weights_tiny_streamvggt_on_cpu(tmp_path):
     out = tmp_path / "tiny"
-    assert main(["drift", "--random-weights", "--model-size", "tiny", "--frames", "8", "--mid-capacity", "2",
-                 "--anchors", "1", "--policies", "kcenter", "fifo", "token_diversity", "--out", str(out),
-                 "--device", "cpu", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "drift",
+                "--random-weights",
+                "--model-size",
+                "tiny",
+                "--frames",
+                "8",
+                "--mid-capacity",
+                "2",
+                "--anchors",
+                "1",
+                "--policies",
+                "kcenter",
+                "fifo",
+                "token_diversity",
+                "--out",
+                str(out),
+                "--device",
+                "cpu",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     _check_streamvggt_outputs(out, ["kcenter", "kcenter+anchors", "fifo", "fifo+anchors", "token_diversity"], 8, 2)
 
 
@@ -134,23 +205,26 @@ def test_drift_help_documents_every_option():
         assert action.help, f"--{action.dest} has no help text"
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["--frames", "0"], "--frames must be >= 1"),
-    (["--queries", "0"], "--queries must be >= 1"),
-    (["--anchors", "-1"], "--anchors must be >= 0"),
-    (["--policies", "fifo", "fifo"], "twice"),
-    (["--input", "x"], "--input needs --checkpoint or --random-weights"),
-    (["--no-free-running"], "--no-free-running needs"),
-    (["--model-size", "tiny"], "--model-size needs"),
-    (["--noise", "nan"], "--noise"),
-    (["--mid-capacity", "x"], "--mid-capacity"),
-    (["--values", "zeros"], "--values"),
-    (["--bogus", "1"], "unrecognized arguments: --bogus 1"),
-    (["--checkpoint", "missing.pt", "--random-weights"], "not allowed with"),
-    (["--checkpoint", "missing.pt"], "--checkpoint needs --input"),
-    (["--random-weights", "--anchors", "3"], "anchors must be < mid_capacity"),
-    (["--device", "cuda:7"], "--device"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--frames", "0"], "--frames must be >= 1"),
+        (["--queries", "0"], "--queries must be >= 1"),
+        (["--anchors", "-1"], "--anchors must be >= 0"),
+        (["--policies", "fifo", "fifo"], "twice"),
+        (["--input", "x"], "--input needs --checkpoint or --random-weights"),
+        (["--no-free-running"], "--no-free-running needs"),
+        (["--model-size", "tiny"], "--model-size needs"),
+        (["--noise", "nan"], "--noise"),
+        (["--mid-capacity", "x"], "--mid-capacity"),
+        (["--values", "zeros"], "--values"),
+        (["--bogus", "1"], "unrecognized arguments: --bogus 1"),
+        (["--checkpoint", "missing.pt", "--random-weights"], "not allowed with"),
+        (["--checkpoint", "missing.pt"], "--checkpoint needs --input"),
+        (["--random-weights", "--anchors", "3"], "anchors must be < mid_capacity"),
+        (["--device", "cuda:7"], "--device"),
+    ],
+)
 def test_drift_user_errors_are_one_line_with_status_2(tmp_path, capsys, argv, match, monkeypatch):
     import fvkv.diagnostics.drift as drift
 
@@ -170,8 +244,10 @@ def test_drift_user_errors_are_one_line_with_status_2(tmp_path, capsys, argv, ma
 
 def test_drift_checkpoint_and_input_must_exist(tmp_path, capsys):
     folder = write_image_folder(tmp_path / "frames", 2)
-    for argv, match in ((["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder)], "checkpoint not found"),
-                        (["--random-weights", "--input", str(tmp_path / "nothing")], "input not found")):
+    for argv, match in (
+        (["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder)], "checkpoint not found"),
+        (["--random-weights", "--input", str(tmp_path / "nothing")], "input not found"),
+    ):
         with pytest.raises(SystemExit) as info:
             main(["drift", *argv, "--out", str(tmp_path / "o"), "--device", "cpu"])
         assert info.value.code == 2

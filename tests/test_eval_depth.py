@@ -13,13 +13,13 @@ from tests._optional import require
 def gt_depth(seed: int = 0, shape=(3, 12, 16)) -> np.ndarray:
     rng = np.random.default_rng(seed)
     gt = rng.uniform(0.5, 20.0, size=shape)
-    gt[rng.uniform(size=shape) < 0.1] = 0.0   # holes
+    gt[rng.uniform(size=shape) < 0.1] = 0.0  # holes
     return gt
 
 
 def test_depth_times_a_known_scale_gives_zero_error_and_the_scale():
     gt = gt_depth()
-    pred = np.where(gt > 0, gt / 3.2, 5.0)     # garbage where GT is invalid
+    pred = np.where(gt > 0, gt / 3.2, 5.0)  # garbage where GT is invalid
     out = depth_metrics(pred, gt)
     assert set(out) == {"abs_rel", "delta_1_25", "scale", "valid_pixels"}
     assert out["scale"] == pytest.approx(3.2, rel=1e-9)
@@ -32,7 +32,7 @@ def test_depth_times_a_known_scale_gives_zero_error_and_the_scale():
 def test_one_scale_for_all_frames_not_one_per_frame():
     gt = gt_depth(1)
     pred = gt.copy()
-    pred[1] *= 2.0                            # a per-frame scale would hide this; the sequence scale cannot
+    pred[1] *= 2.0  # a per-frame scale would hide this; the sequence scale cannot
     out = depth_metrics(torch.from_numpy(pred).float(), torch.from_numpy(gt).float())
     assert out["abs_rel"] > 0.1
 
@@ -75,7 +75,7 @@ def test_scale_and_shift_alignment():
 def test_prediction_of_another_size_is_resized_to_the_gt():
     require("cv2", what="opencv (cv2)")
     gt = np.full((2, 8, 10), 4.0)
-    pred = np.full((2, 4, 5), 1.0)            # bicubic resize of a constant stays constant
+    pred = np.full((2, 4, 5), 1.0)  # bicubic resize of a constant stays constant
     out = depth_metrics(pred, gt)
     assert out["scale"] == pytest.approx(4.0) and out["abs_rel"] == pytest.approx(0.0, abs=1e-6)
     assert out["valid_pixels"] == 160
@@ -101,14 +101,16 @@ def test_abs_rel_and_delta_by_hand():
 
 def test_delta_clamps_non_positive_predictions():
     gt = np.array([[[1.0, 2.0, 3.0, 4.0]]])
-    pred = np.array([[[1.0, 2.0, 3.0, -1.0]]])   # after scale&shift the last one stays negative
+    pred = np.array([[[1.0, 2.0, 3.0, -1.0]]])  # after scale&shift the last one stays negative
     out = depth_metrics(pred, gt, align="scale&shift")
     assert np.isfinite(out["delta_1_25"]) and out["delta_1_25"] < 1.0
 
 
 def test_dataset_average_is_weighted_by_valid_pixels():
-    rows = [{"abs_rel": 0.1, "delta_1_25": 0.9, "valid_pixels": 100},
-            {"abs_rel": 0.4, "delta_1_25": 0.5, "valid_pixels": 300}]
+    rows = [
+        {"abs_rel": 0.1, "delta_1_25": 0.9, "valid_pixels": 100},
+        {"abs_rel": 0.4, "delta_1_25": 0.5, "valid_pixels": 300},
+    ]
     out = average_depth_metrics(rows)
     assert out["abs_rel"] == pytest.approx(0.325) and out["delta_1_25"] == pytest.approx(0.6)
     assert out["valid_pixels"] == 400

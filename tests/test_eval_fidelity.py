@@ -30,12 +30,14 @@ from tests.test_eval_readers import write_bonn, write_nrgbd, write_raw_depth, wr
 # that the test does not read fvkv's constants: RGB focal 525, depth focal 585, both centred on the 640x480
 # image (that script's pixel centres sit at +0.5), and its depth-to-RGB transform.
 RGB_F, DEPTH_F, W, H = 525.0, 585.0, 640, 480
-D_TO_RGB = np.array([
-    [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
-    [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
-    [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
-    [0, 0, 0, 1],
-])
+D_TO_RGB = np.array(
+    [
+        [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+        [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+        [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+        [0, 0, 0, 1],
+    ]
+)
 # The corner of a room seen from inside: two walls tilted about both image axes, n_i . X = c_i in the first RGB
 # camera's coordinates (metres). A ray from the camera ends on the nearer wall.
 WALLS_N = np.array([[0.35, -0.25, 1.0], [-0.6, 0.1, 1.0]])
@@ -70,8 +72,8 @@ def raw_kinect_depth(c2w_rgb: np.ndarray) -> np.ndarray:
     """The raw depth (mm, uint16) the depth camera of an RGB camera at ``c2w_rgb`` records of the room."""
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     ray = np.stack([(u + 0.5 - W / 2) / DEPTH_F, (v + 0.5 - H / 2) / DEPTH_F, np.ones_like(u)], -1)
-    c2w_depth = c2w_rgb @ D_TO_RGB              # depth camera -> RGB camera -> world (= first RGB camera)
-    z = ray_depth(c2w_depth[:3, 3], ray @ c2w_depth[:3, :3].T)   # ray parameter = depth along the depth axis
+    c2w_depth = c2w_rgb @ D_TO_RGB  # depth camera -> RGB camera -> world (= first RGB camera)
+    z = ray_depth(c2w_depth[:3, 3], ray @ c2w_depth[:3, :3].T)  # ray parameter = depth along the depth axis
     return np.round(z * 1000).astype(np.uint16)
 
 
@@ -130,7 +132,7 @@ def test_7scenes_raw_depth_is_registered_to_the_rgb_camera(tmp_path):
     seq = load_dataset("7scenes", tmp_path, sequences=["chess"], depth_source="raw", stride=1)[0]
     _, gt = load_inputs(seq, EvalOptions(task="recon", depth_source="raw"))
     pts, valid = gt["points"].astype(np.float64), gt["valid"]
-    for t in range(len(poses)):                     # GT in the first camera's frame, where the walls are n.X = c
+    for t in range(len(poses)):  # GT in the first camera's frame, where the walls are n.X = c
         off = off_surface(pts[t][valid[t]])
         assert np.median(off) < 1e-3 and np.percentile(off, 99) < 3e-3, (t, np.median(off))
     # The depth camera's narrower view (585) fills the central ~574x431 of the 640x480 RGB image.
@@ -142,17 +144,22 @@ def test_7scenes_raw_registration_reproduces_simplerecons_depth_proj(tmp_path):
     from fvkv.eval.images import read_depth_png, register_depth
 
     raw = raw_kinect_depth(rgb_poses()[1])
-    raw[100:140, 200:260] = 65535                   # no measurement
+    raw[100:140, 200:260] = 65535  # no measurement
     raw[300:310, :] = 0
     write_raw_depth(tmp_path / "frame-000000.depth.png", raw)
     cameras = sevenscenes.DEPTH_INTRINSICS, sevenscenes.INTRINSICS, sevenscenes.DEPTH_TO_RGB
     np.testing.assert_array_equal(sevenscenes.DEPTH_TO_RGB, D_TO_RGB)
-    ours = register_depth(read_depth_png(tmp_path / "frame-000000.depth.png", 1000.0, min_depth=1e-3,
-                                         max_depth=10.0, invalid_raw=(0, 65535)), *cameras, (H, W))
+    ours = register_depth(
+        read_depth_png(
+            tmp_path / "frame-000000.depth.png", 1000.0, min_depth=1e-3, max_depth=10.0, invalid_raw=(0, 65535)
+        ),
+        *cameras,
+        (H, W),
+    )
     ref = simplerecon_depth_proj(raw)
     both = (ours > 0) & (ref > 0)
     np.testing.assert_array_equal(ours > 0, ref > 0)
-    assert np.abs(ours[both] * 1000 - ref[both]).max() <= 1.0      # the script truncates to whole mm
+    assert np.abs(ours[both] * 1000 - ref[both]).max() <= 1.0  # the script truncates to whole mm
 
 
 def test_7scenes_raw_perfect_prediction_scores_about_zero(tmp_path):
@@ -163,18 +170,19 @@ def test_7scenes_raw_perfect_prediction_scores_about_zero(tmp_path):
 
     poses = rgb_poses()
     write_7scenes_raw(tmp_path / "data", poses)
-    datasets = {"7scenes": load_dataset("7scenes", tmp_path / "data", sequences=["chess"], depth_source="raw",
-                                        stride=1)}
+    datasets = {
+        "7scenes": load_dataset("7scenes", tmp_path / "data", sequences=["chess"], depth_source="raw", stride=1)
+    }
     _, _, K = crop_resize_recon(np.zeros((H, W, 3), np.uint8), None, sevenscenes.INTRINSICS)
 
     def perfect(frames):
-        v, u = np.mgrid[0:frames[0].shape[1], 0:frames[0].shape[2]].astype(np.float64)
-        for c2w in poses:                           # each pixel's ray, cut with the walls, in camera-0 coordinates
+        v, u = np.mgrid[0 : frames[0].shape[1], 0 : frames[0].shape[2]].astype(np.float64)
+        for c2w in poses:  # each pixel's ray, cut with the walls, in camera-0 coordinates
             ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ c2w[:3, :3].T
             z = ray_depth(c2w[:3, 3], ray)
             yield {"world_points": torch.from_numpy(c2w[:3, 3] + z[..., None] * ray).float()[None]}
 
-    for icp in (True, False):                       # unregistered: 4.6 / 6.9 mm with ICP, 12 / 15 mm without
+    for icp in (True, False):  # unregistered: 4.6 / 6.9 mm with ICP, 12 / 15 mm without
         options = EvalOptions(task="recon", depth_source="raw", icp=icp)
         result = run_evaluation(options, datasets, perfect, tmp_path / f"out{icp}", progress=False)
         summary = result["datasets"]["7scenes"]
@@ -196,14 +204,29 @@ def test_bonn_accepts_the_official_archive_layout(tmp_path, capsys):
     from fvkv.cli import main
     from tests.test_eval_runner import read_csv, red_depth
 
-    write_bonn(tmp_path / "bonn" / "rgbd_bonn_dataset", names=("balloon2",), frames=3, hw=(378, 518),
-               depth_fn=red_depth)
+    write_bonn(
+        tmp_path / "bonn" / "rgbd_bonn_dataset", names=("balloon2",), frames=3, hw=(378, 518), depth_fn=red_depth
+    )
     roots = resolve_roots(tmp_path, "depth")
     seq = load_dataset("bonn", roots["bonn"], sequences=["balloon2"], start=0)[0]
     assert seq.image_paths[0].parent.parent.name == "rgbd_bonn_balloon2" and len(seq) == 3
-    rc = main(["eval", "depth", "--data", str(tmp_path), "--sequences", "balloon2", "--start", "0",
-               "--predictor", "tests.test_eval_runner:red_depth_predictor", "--out", str(tmp_path / "out"),
-               "--no-progress"])
+    rc = main(
+        [
+            "eval",
+            "depth",
+            "--data",
+            str(tmp_path),
+            "--sequences",
+            "balloon2",
+            "--start",
+            "0",
+            "--predictor",
+            "tests.test_eval_runner:red_depth_predictor",
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     values = {r["metric"]: float(r["value"]) for r in read_csv(tmp_path / "out" / "summary.csv")}
     assert values["abs_rel"] < 1e-5
@@ -214,8 +237,11 @@ def test_bonn_missing_sequence_lists_every_layout_tried(tmp_path):
     with pytest.raises(FileNotFoundError) as info:
         bonn.list_sequences(tmp_path, sequences=["crowd3"])
     message = str(info.value)
-    for path in (tmp_path / "rgbd_bonn_crowd3", tmp_path / "rgbd_bonn_dataset" / "rgbd_bonn_crowd3",
-                 tmp_path / "crowd3"):
+    for path in (
+        tmp_path / "rgbd_bonn_crowd3",
+        tmp_path / "rgbd_bonn_dataset" / "rgbd_bonn_crowd3",
+        tmp_path / "crowd3",
+    ):
         assert str(path) in message
 
 
@@ -224,7 +250,7 @@ def test_bonn_missing_sequence_lists_every_layout_tried(tmp_path):
 
 def test_partial_bonn_download_lists_every_missing_sequence(tmp_path):
     write_bonn(tmp_path, names=("balloon2", "crowd2"), frames=32)
-    with pytest.raises(FileNotFoundError) as info:                  # strict: all of them, not the first
+    with pytest.raises(FileNotFoundError) as info:  # strict: all of them, not the first
         bonn.list_sequences(tmp_path)
     for name in ("crowd3", "person_tracking2", "synchronous"):
         assert f"rgbd_bonn_{name}" in str(info.value)
@@ -237,7 +263,7 @@ def test_partial_bonn_download_lists_every_missing_sequence(tmp_path):
 
 def test_partial_7scenes_download_reports_missing_scenes_and_sequences(tmp_path):
     write_7scenes_raw(tmp_path, rgb_poses()[:1])
-    (tmp_path / "chess" / "TestSplit.txt").write_text("sequence1\nsequence2\n")       # seq-02 not unpacked
+    (tmp_path / "chess" / "TestSplit.txt").write_text("sequence1\nsequence2\n")  # seq-02 not unpacked
     missing: list = []
     seqs = load_dataset("7scenes", tmp_path, depth_source="raw", missing=missing)
     assert [s.name for s in seqs] == ["chess/seq-01"]
@@ -252,8 +278,17 @@ def test_cli_runs_what_is_there_warns_records_and_strict_fails(tmp_path, capsys)
     from tests.test_eval_runner import red_depth
 
     write_bonn(tmp_path / "bonn", names=("balloon2", "crowd2"), frames=3, hw=(378, 518), depth_fn=red_depth)
-    args = ["eval", "depth", "--data", str(tmp_path), "--start", "0", "--no-progress",
-            "--predictor", "tests.test_eval_runner:red_depth_predictor"]
+    args = [
+        "eval",
+        "depth",
+        "--data",
+        str(tmp_path),
+        "--start",
+        "0",
+        "--no-progress",
+        "--predictor",
+        "tests.test_eval_runner:red_depth_predictor",
+    ]
     assert main([*args, "--out", str(tmp_path / "out")]) == 0
     err = capsys.readouterr().err
     for name in ("crowd3", "person_tracking2", "synchronous"):
@@ -262,14 +297,25 @@ def test_cli_runs_what_is_there_warns_records_and_strict_fails(tmp_path, capsys)
     assert "Incomplete data: 3" in summary and "rgbd_bonn_synchronous" in summary
     config = json.loads((tmp_path / "out" / "config.json").read_text())
     assert config["complete"] is False and [m["name"] for m in config["missing"]] == [
-        "crowd3", "person_tracking2", "synchronous"]
+        "crowd3",
+        "person_tracking2",
+        "synchronous",
+    ]
     assert (tmp_path / "out" / "sequences.csv").read_text().count("\nbonn,") == 2
 
-    assert_user_error(capsys, [*args, "--strict", "--out", str(tmp_path / "strict")], r"(?s)--strict: 3 missing.*crowd3.*person_tracking2.*synchronous")
+    assert_user_error(
+        capsys,
+        [*args, "--strict", "--out", str(tmp_path / "strict")],
+        r"(?s)--strict: 3 missing.*crowd3.*person_tracking2.*synchronous",
+    )
     assert not (tmp_path / "strict").exists()
     # Nothing found: fail with the list of all five.
     (tmp_path / "empty" / "bonn").mkdir(parents=True)
-    assert_user_error(capsys, [*args[:2], "--data", str(tmp_path / "empty"), *args[4:]], r"(?s)nothing to evaluate.*5 missing.*balloon2.*synchronous")
+    assert_user_error(
+        capsys,
+        [*args[:2], "--data", str(tmp_path / "empty"), *args[4:]],
+        r"(?s)nothing to evaluate.*5 missing.*balloon2.*synchronous",
+    )
 
 
 def test_a_missing_dataset_of_the_task_is_recorded(tmp_path):
@@ -286,9 +332,9 @@ def test_nrgbd_nan_poses_dropped_or_kept_with_identity_as_streamvggt(tmp_path):
     write_nrgbd(tmp_path, frames=7, invalid=(2,))
     dropped = nrgbd.list_sequences(tmp_path, scenes=["kitchen"])[0]
     kept = nrgbd.list_sequences(tmp_path, scenes=["kitchen"], nan_poses="identity")[0]
-    assert dropped.frame_ids == ["0", "3", "5"]                     # stride 2 over the valid frames
-    assert kept.frame_ids == ["0", "2", "4", "6"]                   # stride 2 over every frame
-    np.testing.assert_array_equal(kept.c2w[1], np.diag([1.0, -1.0, -1.0, 1.0]))   # identity, OpenGL -> OpenCV
+    assert dropped.frame_ids == ["0", "3", "5"]  # stride 2 over the valid frames
+    assert kept.frame_ids == ["0", "2", "4", "6"]  # stride 2 over every frame
+    np.testing.assert_array_equal(kept.c2w[1], np.diag([1.0, -1.0, -1.0, 1.0]))  # identity, OpenGL -> OpenCV
     options = EvalOptions(task="recon")
     assert any("nan pose dropped before the stride" in n and "StreamVGGT" in n for n in options.notes("nrgbd"))
     assert "kept with an identity pose" in EvalOptions(task="recon", nan_poses="identity").describe("nrgbd")
@@ -301,7 +347,7 @@ def _depth_pair(seed=0, n=200):
     rng = np.random.default_rng(seed)
     g = rng.uniform(0.5, 8.0, n)
     p = (g - 0.3) / 1.7 + rng.laplace(scale=0.05, size=n)
-    p[:10] *= 3                                                      # outliers
+    p[:10] *= 3  # outliers
     return p, g
 
 
@@ -317,7 +363,7 @@ def test_scale_shift_l1_is_the_l1_minimum():
     best = np.abs(ps[:, None] * p + ts[:, None] - g).sum(1).min()
     assert np.abs(s * p + t - g).sum() == pytest.approx(best, rel=1e-9)
     ls = fit_scale_shift(p, g)
-    assert np.abs(ls[0] * p + ls[1] - g).sum() > best * 1.01      # least squares is not it
+    assert np.abs(ls[0] * p + ls[1] - g).sum() > best * 1.01  # least squares is not it
 
 
 def lower_median(x: np.ndarray) -> float:
@@ -335,16 +381,16 @@ def test_scale_shift_adam_is_streamvggts_adam_loop():
     for k in range(1, 1001):
         r = s * p + t - g
         loss, grad = np.abs(r).sum(), np.array([(np.sign(r) * p).sum(), np.sign(r).sum()])
-        m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad ** 2
-        step = 1e-4 * (m / (1 - 0.9 ** k)) / (np.sqrt(v / (1 - 0.999 ** k)) + 1e-8)
+        m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad**2
+        step = 1e-4 * (m / (1 - 0.9**k)) / (np.sqrt(v / (1 - 0.999**k)) + 1e-8)
         s, t = s - step[0], t - step[1]
         if prev is not None and abs(prev - loss) < 1e-6:
             break
         prev = loss
     ours = fit_scale_shift_adam(p, g)
-    assert ours == pytest.approx((s, t), abs=2e-4)                   # float32 in both StreamVGGT and fvkv
-    assert abs(ours[1]) <= 0.1 + 1e-6                                # lr 1e-4 x 1000 steps: far from ...
-    assert abs(fit_scale_shift_l1(p, g)[1] - ours[1]) > 0.05         # ... the L1 minimum's shift (~0.18)
+    assert ours == pytest.approx((s, t), abs=2e-4)  # float32 in both StreamVGGT and fvkv
+    assert abs(ours[1]) <= 0.1 + 1e-6  # lr 1e-4 x 1000 steps: far from ...
+    assert abs(fit_scale_shift_l1(p, g)[1] - ours[1]) > 0.05  # ... the L1 minimum's shift (~0.18)
 
 
 def test_depth_alignment_choice_is_printed_with_the_public_codes(tmp_path):
@@ -355,7 +401,7 @@ def test_depth_alignment_choice_is_printed_with_the_public_codes(tmp_path):
     for mode in ("scale&shift", "scale&shift-l1", "scale&shift-adam"):
         out = depth_metrics(p.reshape(1, 10, 12), g.reshape(1, 10, 12), align=mode)
         shifts.add(round(out["shift"], 6))
-    assert len(shifts) == 3                                          # three different fits
+    assert len(shifts) == 3  # three different fits
     note = " ".join(EvalOptions(task="depth", depth_align="scale&shift").notes("bonn"))
     assert "least squares" in note and "StreamVGGT" in note and "Adam" in note
 

@@ -28,7 +28,7 @@ def index_depth(height: int, width: int) -> np.ndarray:
 
 def source_pixels(depth_out: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
     idx = depth_out.astype(np.int64) - 1
-    return idx % width, idx // width   # u, v of the source pixel each output pixel took
+    return idx % width, idx // width  # u, v of the source pixel each output pixel took
 
 
 @pytest.mark.parametrize("K", [K_7SCENES, np.array([[554.26, 0, 330.0], [0, 554.26, 236.0], [0, 0, 1]])])
@@ -87,7 +87,7 @@ def test_rgb_reading_is_rgb_and_tensor_in_unit_range(tmp_path):
     import cv2
 
     rgb = np.zeros((4, 5, 3), np.uint8)
-    rgb[..., 0] = 255                       # pure red
+    rgb[..., 0] = 255  # pure red
     cv2.imwrite(str(tmp_path / "i.png"), rgb[..., ::-1])
     back = read_rgb(tmp_path / "i.png")
     np.testing.assert_array_equal(back, rgb)

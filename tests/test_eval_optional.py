@@ -37,9 +37,10 @@ def test_a_library_that_fails_to_load_names_the_extra_the_library_and_the_packag
     for call in (lambda: optional_import("open3d", "eval"), require_open3d):
         with pytest.raises(RuntimeError) as info:
             call()
-        assert str(info.value) == (f"open3d (the fvkv[eval] extra) failed to load: {LIBUSB}; "
-                                   "on Debian/Ubuntu: apt-get install libusb-1.0-0")
-        assert isinstance(info.value, ImportError)            # `except ImportError` fallbacks keep working
+        assert str(info.value) == (
+            f"open3d (the fvkv[eval] extra) failed to load: {LIBUSB}; on Debian/Ubuntu: apt-get install libusb-1.0-0"
+        )
+        assert isinstance(info.value, ImportError)  # `except ImportError` fallbacks keep working
         assert isinstance(info.value.__cause__, OSError)
 
 
@@ -70,11 +71,14 @@ def test_an_importerror_from_inside_the_package_and_not_installed(monkeypatch):
 
     monkeypatch.delitem(sys.modules, "cv2", raising=False)
     monkeypatch.setattr(builtins, "__import__", fake_import)
-    with pytest.raises(RuntimeError, match=r"opencv \(cv2\) \(the fvkv\[eval\] extra\) failed to load: libGL\.so\.1.*"
-                                           r"apt-get install libgl1"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"opencv \(cv2\) \(the fvkv\[eval\] extra\) failed to load: libGL\.so\.1.*"
+        r"apt-get install libgl1",
+    ):
         optional_import("cv2", "eval", what="opencv (cv2)")
     monkeypatch.setattr(builtins, "__import__", real_import)
-    monkeypatch.setitem(sys.modules, "open3d", None)         # not installed
+    monkeypatch.setitem(sys.modules, "open3d", None)  # not installed
     with pytest.raises(RuntimeError, match=r"open3d \(the fvkv\[eval\] extra\) is not installed: pip install"):
         optional_import("open3d", "eval")
 
@@ -90,15 +94,33 @@ def test_the_eval_suite_collects_and_skips_when_open3d_cannot_load(tmp_path):
     """pytest.importorskip errored at collection here ("2 errors", no test run); now the modules skip."""
     fake = tmp_path / "site" / "open3d"
     fake.mkdir(parents=True)
-    (fake / "__init__.py").write_text(textwrap.dedent(f"""\
+    (fake / "__init__.py").write_text(
+        textwrap.dedent(f"""\
         from ctypes import CDLL
         raise OSError({LIBUSB!r})
-        """))
+        """)
+    )
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": f"{fake.parent}{os.pathsep}{repo}"}
-    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
-                          "tests/test_eval_recon.py", "tests/test_eval_runner.py", "tests/test_eval_depth.py"],
-                         capture_output=True, text=True, env=env, timeout=300, cwd=repo)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-rs",
+            "-p",
+            "no:cacheprovider",
+            "tests/test_eval_recon.py",
+            "tests/test_eval_runner.py",
+            "tests/test_eval_depth.py",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=repo,
+    )
     out = run.stdout + run.stderr
     assert run.returncode == 0, out
     assert re.search(r"\d+ passed, 2 skipped in", out) and not re.search(r"\d+ errors?\b", out), out

@@ -162,7 +162,7 @@ def test_ate_is_bounded_by_the_unaligned_error_of_one_moved_camera():
     gt = random_trajectory(rng, 12)
     pred = gt.copy()
     pred[3, :3, 3] += [0.1, 0.0, 0.0]
-    unaligned = math.sqrt(0.1 ** 2 / 12)
+    unaligned = math.sqrt(0.1**2 / 12)
     assert 0 < ate(pred, gt) <= unaligned + 1e-12
 
 
@@ -235,8 +235,10 @@ def test_ate_rpe_equal_evo_on_random_trajectories(seed):
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
     results = {}
-    for name, relation in (("trans", metrics.PoseRelation.translation_part),
-                           ("rot", metrics.PoseRelation.rotation_angle_deg)):
+    for name, relation in (
+        ("trans", metrics.PoseRelation.translation_part),
+        ("rot", metrics.PoseRelation.rotation_angle_deg),
+    ):
         metric = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
         metric.process_data((ref, est))
         results[name] = metric.get_statistic(metrics.StatisticsType.rmse)

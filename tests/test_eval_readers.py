@@ -37,7 +37,7 @@ def write_raw_depth(path: Path, raw: np.ndarray) -> None:
 
 def surface_depth(hw, t: int = 0) -> np.ndarray:
     """A smooth non-planar depth map in metres (1.5 .. 2.5 m)."""
-    v, u = np.mgrid[0:hw[0], 0:hw[1]].astype(np.float64)
+    v, u = np.mgrid[0 : hw[0], 0 : hw[1]].astype(np.float64)
     return 2.0 + 0.3 * np.sin(u / 60.0 + 0.2 * t) + 0.2 * np.cos(v / 45.0)
 
 
@@ -70,7 +70,7 @@ def write_7scenes(root: Path, *, scene="chess", seqs=(2, 5), frames=6, hw=(48, 6
             raw = np.round(surface_depth(hw, i) * 1000)
             if i == 1:
                 raw[0, 0] = 65535
-            write_raw_depth(Path(f"{stem}.depth.png"), raw + 7)       # raw: distinguishable from proj
+            write_raw_depth(Path(f"{stem}.depth.png"), raw + 7)  # raw: distinguishable from proj
             if proj:
                 write_raw_depth(Path(f"{stem}.depth.proj.png"), raw)
             np.savetxt(f"{stem}.pose.txt", c2w[i])
@@ -82,7 +82,7 @@ def write_nrgbd(root: Path, *, scene="kitchen", frames=6, hw=(48, 64), invalid=(
     rng = np.random.default_rng(seed)
     c2w_cv = camera_path(frames, seed)
     gl = c2w_cv.copy()
-    gl[:, :3, 1:3] *= -1                       # OpenCV -> OpenGL (the inverse is the same flip)
+    gl[:, :3, 1:3] *= -1  # OpenCV -> OpenGL (the inverse is the same flip)
     lines = []
     for i in range(frames):
         mat = np.full((4, 4), np.nan) if i in invalid else gl[i]
@@ -93,8 +93,17 @@ def write_nrgbd(root: Path, *, scene="kitchen", frames=6, hw=(48, 64), invalid=(
     return c2w_cv
 
 
-def write_bonn(root: Path, *, names=("balloon2",), frames=40, hw=(16, 20), depth_fn=None, seed=0,
-               folder_prefix="rgbd_bonn_", extra_depth=0):
+def write_bonn(
+    root: Path,
+    *,
+    names=("balloon2",),
+    frames=40,
+    hw=(16, 20),
+    depth_fn=None,
+    seed=0,
+    folder_prefix="rgbd_bonn_",
+    extra_depth=0,
+):
     """Bonn layout: ``rgb/<t>.png`` at 30 Hz, ``depth/<t'>.png`` offset by 5 ms (16-bit, /5000).
 
     ``extra_depth`` adds depth frames at the start (so index pairing is off by that many frames).
@@ -112,7 +121,7 @@ def write_bonn(root: Path, *, names=("balloon2",), frames=40, hw=(16, 20), depth
                 write_raw_depth(base / "depth" / f"{t_depth[i + extra_depth]:.6f}.png", depth_fn(rgb))
         if depth_fn is None:
             for j, t in enumerate(t_depth):
-                write_raw_depth(base / "depth" / f"{t:.6f}.png", np.full(hw, 1000 + j))   # 0.2 m + j/5000
+                write_raw_depth(base / "depth" / f"{t:.6f}.png", np.full(hw, 1000 + j))  # 0.2 m + j/5000
         out[name] = (t_rgb, t_depth)
     return out
 
@@ -178,7 +187,7 @@ def test_associate_is_one_to_one_and_nearest_first():
 
 def test_7scenes_reads_test_split_poses_and_both_depth_sources(tmp_path):
     poses = write_7scenes(tmp_path, frames=7)
-    seqs = sevenscenes.list_sequences(tmp_path, scenes=["chess"])          # stride 2 by default
+    seqs = sevenscenes.list_sequences(tmp_path, scenes=["chess"])  # stride 2 by default
     assert [s.name for s in seqs] == ["chess/seq-02", "chess/seq-05"]
     seq = seqs[0]
     assert [p.name for p in seq.image_paths] == [f"frame-{i:06d}.color.png" for i in (0, 2, 4, 6)]
@@ -197,9 +206,14 @@ def test_7scenes_depth_decoding_drops_65535(tmp_path):
 
     write_7scenes(tmp_path, seqs=(1,), frames=2)
     seq = sevenscenes.list_sequences(tmp_path, scenes=["chess"], stride=1)[0]
-    d = read_depth_png(seq.depth_paths[1], seq.depth_scale, min_depth=seq.depth_min, max_depth=seq.depth_max,
-                       invalid_raw=seq.invalid_raw)
-    assert d[0, 0] == 0.0                    # 65535 = no measurement
+    d = read_depth_png(
+        seq.depth_paths[1],
+        seq.depth_scale,
+        min_depth=seq.depth_min,
+        max_depth=seq.depth_max,
+        invalid_raw=seq.invalid_raw,
+    )
+    assert d[0, 0] == 0.0  # 65535 = no measurement
     np.testing.assert_allclose(d[1:], np.round(surface_depth((48, 64), 1) * 1000)[1:] / 1000, rtol=1e-6)
 
 
@@ -228,7 +242,7 @@ def test_nrgbd_converts_opengl_poses_and_drops_nan_poses(tmp_path):
     assert [p.name for p in seq.image_paths][:3] == ["img0.png", "img1.png", "img3.png"]
     np.testing.assert_allclose(seq.c2w, c2w[[0, 1, 3, 4, 5, 6]], atol=1e-12)
     np.testing.assert_allclose(seq.intrinsics[0, 0], 554.2562584220408)
-    strided = nrgbd.list_sequences(tmp_path, scenes=["kitchen"])[0]      # stride 2 over the valid frames
+    strided = nrgbd.list_sequences(tmp_path, scenes=["kitchen"])[0]  # stride 2 over the valid frames
     assert strided.frame_ids == ["0", "3", "5"]
 
 
@@ -267,7 +281,7 @@ def test_bonn_timestamp_pairing_fixes_an_index_shift(tmp_path):
     t_rgb, t_depth = stamps["balloon2"]
     by_index = bonn.list_sequences(tmp_path, sequences=["balloon2"], start=0)[0]
     by_time = bonn.list_sequences(tmp_path, sequences=["balloon2"], start=0, pairing="timestamp")[0]
-    assert by_index.depth_paths[0].name == f"{t_depth[0]:.6f}.png"          # 3 frames early: the pitfall
+    assert by_index.depth_paths[0].name == f"{t_depth[0]:.6f}.png"  # 3 frames early: the pitfall
     assert [p.name for p in by_time.depth_paths] == [f"{t:.6f}.png" for t in t_depth[3:]]
     with pytest.raises(ValueError, match="pairing"):
         bonn.list_sequences(tmp_path, sequences=["balloon2"], pairing="nearest")
@@ -287,9 +301,9 @@ def test_tum_associates_by_timestamp_and_drops_unmatched_frames(tmp_path):
     truth = write_tum(tmp_path, frames=8, gap=(3,))
     seq = tum.list_sequences(tmp_path, sequences=["walking_xyz"])[0]
     t_keep, c2w, _ = truth["walking_xyz"]
-    assert len(seq) == 7                                     # frame 3 has no free GT within 0.02 s
+    assert len(seq) == 7  # frame 3 has no free GT within 0.02 s
     assert [p.name for p in seq.image_paths] == [f"{t:.6f}.png" for t in t_keep]
-    np.testing.assert_allclose(seq.c2w, c2w, atol=1e-8)    # each frame got the pose 0.015 s after it
+    np.testing.assert_allclose(seq.c2w, c2w, atol=1e-8)  # each frame got the pose 0.015 s after it
     capped = tum.list_sequences(tmp_path, sequences=["walking_xyz"], max_frames=3)[0]
     assert len(capped) == 3
 

@@ -34,20 +34,20 @@ def wavy_surface(n: int = 60, seed: int = 0) -> np.ndarray:
 
 
 def test_offset_plane_gives_the_offset_as_acc_and_comp():
-    gt = grid(12, 12)                       # z = 0, spacing 1
-    pred = gt + [0.0, 0.0, 0.3]             # nearest neighbour: the point straight below, 0.3 away
+    gt = grid(12, 12)  # z = 0, spacing 1
+    pred = gt + [0.0, 0.0, 0.3]  # nearest neighbour: the point straight below, 0.3 away
     out = recon_metrics(pred, gt, icp=False)
     for key in ("acc", "acc_med", "comp", "comp_med"):
         assert out[key] == pytest.approx(0.3, abs=1e-12), key
-    assert out["nc"] == pytest.approx(1.0, abs=1e-9)      # both planes have normals +-z
+    assert out["nc"] == pytest.approx(1.0, abs=1e-9)  # both planes have normals +-z
     assert out["nc_med"] == pytest.approx(1.0, abs=1e-9)
     assert set(out) == {"acc", "acc_med", "comp", "comp_med", "nc", "nc_med"}
     assert all(isinstance(v, float) for v in out.values())
 
 
 def test_partial_prediction_gives_exact_completion():
-    gt = grid(5, 5, 5)                      # layers x = 0..4 of 25 points
-    pred = gt[gt[:, 0] < 2]                 # only layers x = 0, 1
+    gt = grid(5, 5, 5)  # layers x = 0..4 of 25 points
+    pred = gt[gt[:, 0] < 2]  # only layers x = 0, 1
     out = recon_metrics(torch.from_numpy(pred), gt, icp=False)
     assert out["acc"] == 0.0 and out["acc_med"] == 0.0
     # GT layers x = 2, 3, 4 are 1, 2, 3 away: mean (0 + 0 + 1 + 2 + 3) / 5, median 1.
@@ -92,7 +92,7 @@ def test_median_alignment_undoes_scale_and_depth_shift_and_ignores_invalid_pixel
     gt = rng.normal(size=(2, 6, 7, 3)) + [0, 0, 4]
     valid = rng.uniform(size=(2, 6, 7)) > 0.2
     pred = 2.5 * gt + [0.0, 0.0, 7.0]
-    pred[~valid] = np.nan                   # garbage outside the mask must not matter
+    pred[~valid] = np.nan  # garbage outside the mask must not matter
     p, g = align_points(pred, gt, valid)
     expected_g = gt.copy()
     expected_g[..., 2] -= np.median(gt[valid][:, 2])
@@ -102,7 +102,7 @@ def test_median_alignment_undoes_scale_and_depth_shift_and_ignores_invalid_pixel
 
 def test_median_alignment_scale_is_clipped():
     gt = np.random.default_rng(3).normal(size=(50, 3))
-    pred = gt * 1e-6                        # sigma_pred = 1e-6 * sigma_gt, clipped to 1e-3
+    pred = gt * 1e-6  # sigma_pred = 1e-6 * sigma_gt, clipped to 1e-3
     p, g = align_points(pred, gt)
     sigma = lambda x: np.median(np.linalg.norm(x - np.median(x, 0), axis=1))  # noqa: E731
     pz = pred.copy()
@@ -172,7 +172,7 @@ def test_long3d_scores_zero_for_a_translated_copy():
 def test_long3d_rescales_the_prediction_and_subsamples():
     cloud = wavy_surface(80, seed=6)
     out = long3d_metrics(1.7 * cloud, cloud, pred_fraction=0.5)
-    assert out["acc"] < 0.02 and out["comp"] < 0.02   # scale recovered up to voxel/subsampling noise
+    assert out["acc"] < 0.02 and out["comp"] < 0.02  # scale recovered up to voxel/subsampling noise
     with pytest.raises(ValueError, match="pred_fraction"):
         long3d_metrics(cloud, cloud, pred_fraction=0.0)
 

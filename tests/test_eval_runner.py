@@ -55,7 +55,7 @@ def read_csv(path) -> list[dict]:
 def w2c_pose_enc(c2w: np.ndarray, quat_c2w: np.ndarray, fov=(1.0, 1.2)) -> np.ndarray:
     """StreamVGGT's encoding of a camera-to-world pose whose rotation is the quaternion ``quat_c2w``."""
     rot = c2w[:3, :3]
-    conj = np.r_[-quat_c2w[:3], quat_c2w[3]]          # world-to-camera rotation R^T
+    conj = np.r_[-quat_c2w[:3], quat_c2w[3]]  # world-to-camera rotation R^T
     return np.r_[-rot.T @ c2w[:3, 3], conj, fov]
 
 
@@ -76,7 +76,7 @@ def kabsch_sim3(src, dst):
     u, d, vt = np.linalg.svd(b.T @ a / len(src))
     fix = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
     rot = u @ fix @ vt
-    scale = np.trace(np.diag(d) @ fix) / (a ** 2).sum(1).mean()
+    scale = np.trace(np.diag(d) @ fix) / (a**2).sum(1).mean()
     return scale, rot, mu_d - scale * rot @ mu_s
 
 
@@ -92,8 +92,14 @@ def brute_force_recon(pred, gt):
     acc, comp = dist.min(1), dist.min(0)
     nc1 = np.abs((normals[1][dist.argmin(1)] * normals[0]).sum(1))
     nc2 = np.abs((normals[0][dist.argmin(0)] * normals[1]).sum(1))
-    return {"acc": acc.mean(), "acc_med": np.median(acc), "comp": comp.mean(), "comp_med": np.median(comp),
-            "nc": (nc1.mean() + nc2.mean()) / 2, "nc_med": (np.median(nc1) + np.median(nc2)) / 2}
+    return {
+        "acc": acc.mean(),
+        "acc_med": np.median(acc),
+        "comp": comp.mean(),
+        "comp_med": np.median(comp),
+        "nc": (nc1.mean() + nc2.mean()) / 2,
+        "nc_med": (np.median(nc1) + np.median(nc2)) / 2,
+    }
 
 
 # --- reconstruction --------------------------------------------------------------------------------------------
@@ -106,8 +112,10 @@ def recon_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("recon")
     write_7scenes(root / "7scenes", seqs=(1,), frames=3, hw=(480, 640))
     write_nrgbd(root / "neural_rgbd", frames=4, hw=(480, 640), invalid=(1,), seed=1)
-    datasets = {"7scenes": load_dataset("7scenes", root / "7scenes", sequences=["chess"], stride=1),
-                "nrgbd": load_dataset("nrgbd", root / "neural_rgbd", sequences=["kitchen"], stride=1)}
+    datasets = {
+        "7scenes": load_dataset("7scenes", root / "7scenes", sequences=["chess"], stride=1),
+        "nrgbd": load_dataset("nrgbd", root / "neural_rgbd", sequences=["kitchen"], stride=1),
+    }
     return root, datasets
 
 
@@ -127,10 +135,10 @@ def test_recon_runner_with_ground_truth_predictor_scores_zero(recon_data, tmp_pa
         assert summary["acc"] < 1e-6 and summary["comp"] < 1e-6, name
         assert summary["nc"] > 1 - 1e-6 and summary["nc_med"] > 1 - 1e-6, name
     assert [r["sequence"] for r in result["sequences"]] == ["chess/seq-01", "kitchen"]
-    assert result["sequences"][1]["frames"] == 3            # the nan-pose frame is not streamed
+    assert result["sequences"][1]["frames"] == 3  # the nan-pose frame is not streamed
     md = (tmp_path / "summary.md").read_text()
     assert "7-Scenes Acc↓" in md and "NRGBD NC↑" in md and "FrameVGGT paper (M=16)" in md
-    assert "0.033" in md and "0.663" in md                   # the paper's M=16 numbers, beside ours
+    assert "0.033" in md and "0.663" in md  # the paper's M=16 numbers, beside ours
     assert "median z + sigma scale" in md and "central 224x224 crop" in md
     # Where the public codes differ, the results say which one this run follows.
     assert "frames with a nan pose dropped before the stride (StreamVGGT/CUT3R keep every frame" in md
@@ -148,8 +156,9 @@ def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:
     tr = np.trace(rot)
     if tr > 0:
         w = math.sqrt(1 + tr) / 2
-        return np.array([(rot[2, 1] - rot[1, 2]) / (4 * w), (rot[0, 2] - rot[2, 0]) / (4 * w),
-                         (rot[1, 0] - rot[0, 1]) / (4 * w), w])
+        return np.array(
+            [(rot[2, 1] - rot[1, 2]) / (4 * w), (rot[0, 2] - rot[2, 0]) / (4 * w), (rot[1, 0] - rot[0, 1]) / (4 * w), w]
+        )
     i = int(np.argmax(np.diag(rot)))
     j, k = (i + 1) % 3, (i + 2) % 3
     r = math.sqrt(1 + rot[i, i] - rot[j, j] - rot[k, k])
@@ -167,21 +176,26 @@ def test_recon_runner_long3d_and_depth_head_points_on_ground_truth(recon_data, t
     frames, gt = load_inputs(seq, EvalOptions(task="recon"))
     rel = np.linalg.inv(seq.c2w[0]) @ seq.c2w
     for t, frame in enumerate(frames):
-        cam = (gt["points"][t] - rel[t, :3, 3]) @ rel[t, :3, :3]      # back into camera t: R^T (X - t)
+        cam = (gt["points"][t] - rel[t, :3, 3]) @ rel[t, :3, :3]  # back into camera t: R^T (X - t)
         depth = np.where(gt["valid"][t], cam[..., 2], 0.0)
         K = gt["K"][t]
         fov = (2 * math.atan(196 / K[1, 1]), 2 * math.atan(259 / K[0, 0]))
         q = rotmat_to_quat(rel[t, :3, :3])
-        oracle.add(frame, world_points=gt["points"][t], depth=depth,
-                   pose_enc=w2c_pose_enc(rel[t], q, fov))
-    long3d = run_evaluation(EvalOptions(task="recon", variant="long3d", long3d_every=3), datasets, oracle,
-                            tmp_path / "long3d", progress=False)["datasets"]["7scenes"]
+        oracle.add(frame, world_points=gt["points"][t], depth=depth, pose_enc=w2c_pose_enc(rel[t], q, fov))
+    long3d = run_evaluation(
+        EvalOptions(task="recon", variant="long3d", long3d_every=3),
+        datasets,
+        oracle,
+        tmp_path / "long3d",
+        progress=False,
+    )["datasets"]["7scenes"]
     assert long3d["acc"] < 1e-6 and long3d["nc"] > 1 - 1e-6
     assert "Long3D: one frame in 3" in (tmp_path / "long3d" / "summary.md").read_text()
     # Depth head + decoded cameras: the encoding puts the principal point at the image centre, while the
     # GT intrinsics after convention (a) have it 0.4 px off, so the result is close to, not exactly, zero.
-    heads = run_evaluation(EvalOptions(task="recon", points="depth"), datasets, oracle, tmp_path / "depth",
-                           progress=False)["datasets"]["7scenes"]
+    heads = run_evaluation(
+        EvalOptions(task="recon", points="depth"), datasets, oracle, tmp_path / "depth", progress=False
+    )["datasets"]["7scenes"]
     assert heads["acc"] < 1e-3 and heads["nc"] > 0.95
 
 
@@ -198,7 +212,7 @@ def test_recon_runner_with_known_noise_matches_an_independent_computation(recon_
             pred = 1.3 * (pts + rng.normal(scale=0.01, size=pts.shape)) + [0.0, 0.0, 0.5]
             for frame, p in zip(frames, pred, strict=True):
                 oracle.add(frame, world_points=p)
-            pred = pred.astype(np.float32).astype(np.float64)     # what the runner receives
+            pred = pred.astype(np.float32).astype(np.float64)  # what the runner receives
             valid = gt["valid"]
             g = pts.copy()
             g[..., 2] -= np.median(pts[valid][:, 2])
@@ -220,7 +234,7 @@ def test_recon_runner_with_known_noise_matches_an_independent_computation(recon_
         assert 0.005 < row["acc"] < 0.05
     mean_acc = np.mean([e["acc"] for name, e in expected.items() if name == "kitchen"])
     assert result["datasets"]["nrgbd"]["acc"] == pytest.approx(mean_acc, rel=1e-6)
-    assert "0.054" in (tmp_path / "summary.md").read_text()     # paper, NRGBD M=12
+    assert "0.054" in (tmp_path / "summary.md").read_text()  # paper, NRGBD M=12
 
 
 # --- video depth -----------------------------------------------------------------------------------------------
@@ -247,7 +261,7 @@ def test_depth_runner_with_known_noise_matches_an_independent_computation(tmp_pa
     oracle, expected = Oracle(), []
     for seq in datasets["bonn"]:
         frames, gt = load_inputs(seq, options)
-        assert tuple(frames[0].shape) == (3, 378, 518)      # floor rounding: 518x378
+        assert tuple(frames[0].shape) == (3, 378, 518)  # floor rounding: 518x378
         depth = np.stack([read_depth_png(p, 5000.0) for p in seq.depth_paths]).astype(np.float64)
         np.testing.assert_array_equal(gt["depth"], depth)
         pred = 0.5 * depth * (1 + 0.05 * rng.normal(size=depth.shape)) + 0.01
@@ -257,8 +271,14 @@ def test_depth_runner_with_known_noise_matches_an_independent_computation(tmp_pa
         valid = (depth > 0) & (depth < 70)
         s = irls_scale(pred[valid], depth[valid])
         a = np.maximum(s * pred[valid], 1e-5)
-        expected.append((np.mean(np.abs(s * pred[valid] - depth[valid]) / depth[valid]),
-                         np.mean(np.maximum(a / depth[valid], depth[valid] / a) < 1.25), s, valid.sum()))
+        expected.append(
+            (
+                np.mean(np.abs(s * pred[valid] - depth[valid]) / depth[valid]),
+                np.mean(np.maximum(a / depth[valid], depth[valid] / a) < 1.25),
+                s,
+                valid.sum(),
+            )
+        )
     result = run_evaluation(options, datasets, oracle, tmp_path / "out", mid_capacity=24, progress=False)
     for row, (abs_rel, delta, s, n) in zip(result["sequences"], expected, strict=True):
         assert row["abs_rel"] == pytest.approx(abs_rel, rel=1e-7)
@@ -266,8 +286,9 @@ def test_depth_runner_with_known_noise_matches_an_independent_computation(tmp_pa
         assert row["scale"] == pytest.approx(s, rel=1e-7) and row["valid_pixels"] == n
     weights = np.array([e[3] for e in expected], dtype=float)
     assert result["datasets"]["bonn"]["abs_rel"] == pytest.approx(
-        np.sum(weights * [e[0] for e in expected]) / weights.sum(), rel=1e-7)
-    assert "0.0512" in (tmp_path / "out" / "summary.md").read_text()   # paper, M=24
+        np.sum(weights * [e[0] for e in expected]) / weights.sum(), rel=1e-7
+    )
+    assert "0.0512" in (tmp_path / "out" / "summary.md").read_text()  # paper, M=24
 
 
 # --- camera pose ------------------------------------------------------------------------------------------------
@@ -306,8 +327,9 @@ def test_pose_runner_ground_truth_and_known_noise(tum_data, tmp_path):
     assert exact["datasets"]["tum"]["ate"] < 1e-6 and exact["datasets"]["tum"]["rpe_rot"] < 1e-3
 
     oracle, expected = pose_oracle(truth, datasets, noise=0.05)
-    noisy = run_evaluation(EvalOptions(task="pose"), datasets, oracle, tmp_path / "noisy", mid_capacity=16,
-                           progress=False)
+    noisy = run_evaluation(
+        EvalOptions(task="pose"), datasets, oracle, tmp_path / "noisy", mid_capacity=16, progress=False
+    )
     for row in noisy["sequences"]:
         assert row["ate"] == pytest.approx(expected[row["sequence"]], rel=1e-5)
     assert noisy["datasets"]["tum"]["ate"] == pytest.approx(np.mean(list(expected.values())), rel=1e-5)
@@ -316,10 +338,10 @@ def test_pose_runner_ground_truth_and_known_noise(tum_data, tmp_path):
 
 
 def _shard_worker(rank: int, world: int, port: int, datasets, oracle, out_dir) -> None:
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
-                      LOCAL_RANK=str(rank))
-    run_evaluation(EvalOptions(task="pose"), datasets, oracle, out_dir, label="oracle", mid_capacity=16,
-                   progress=False)
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
+    )
+    run_evaluation(EvalOptions(task="pose"), datasets, oracle, out_dir, label="oracle", mid_capacity=16, progress=False)
 
 
 def test_sharded_runner_on_two_gloo_ranks_writes_the_one_rank_tables(tum_data, tmp_path):
@@ -327,8 +349,9 @@ def test_sharded_runner_on_two_gloo_ranks_writes_the_one_rank_tables(tum_data, t
 
     _, truth, datasets = tum_data
     oracle, _ = pose_oracle(truth, datasets, noise=0.03)
-    run_evaluation(EvalOptions(task="pose"), datasets, oracle, tmp_path / "one", label="oracle", mid_capacity=16,
-                   progress=False)
+    run_evaluation(
+        EvalOptions(task="pose"), datasets, oracle, tmp_path / "one", label="oracle", mid_capacity=16, progress=False
+    )
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -336,7 +359,7 @@ def test_sharded_runner_on_two_gloo_ranks_writes_the_one_rank_tables(tum_data, t
     for name in ("summary.md", "summary.csv", "sequences.md", "sequences.csv"):
         assert (tmp_path / "two" / name).read_text() == (tmp_path / "one" / name).read_text(), name
     log = read_csv(tmp_path / "two" / "log.csv")
-    assert [r["rank"] for r in log] == ["0", "1", "0"]        # round-robin over the 3 sequences
+    assert [r["rank"] for r in log] == ["0", "1", "0"]  # round-robin over the 3 sequences
     assert '"world_size": 2' in (tmp_path / "two" / "config.json").read_text()
 
 
@@ -377,16 +400,30 @@ def test_cli_depth_with_a_stand_in_predictor(tmp_path, capsys):
     from fvkv.cli import main
 
     write_bonn(tmp_path / "data" / "bonn", names=("balloon2",), frames=3, hw=(378, 518), depth_fn=red_depth)
-    rc = main(["eval", "depth", "--data", str(tmp_path / "data"), "--sequences", "balloon2", "--start", "0",
-               "--predictor", "tests.test_eval_runner:red_depth_predictor", "--out", str(tmp_path / "out"),
-               "--no-progress"])
+    rc = main(
+        [
+            "eval",
+            "depth",
+            "--data",
+            str(tmp_path / "data"),
+            "--sequences",
+            "balloon2",
+            "--start",
+            "0",
+            "--predictor",
+            "tests.test_eval_runner:red_depth_predictor",
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "protocol variant: Bonn | frames [0::1][:500]" in printed and "align scale per sequence" in printed
     rows = read_csv(tmp_path / "out" / "summary.csv")
     values = {r["metric"]: float(r["value"]) for r in rows}
     assert values["abs_rel"] < 1e-5 and values["delta_1_25"] == 1.0
-    assert {r["metric"]: r["paper"] for r in rows}["abs_rel"] == "0.0525"   # default M = 16
+    assert {r["metric"]: r["paper"] for r in rows}["abs_rel"] == "0.0525"  # default M = 16
     seq_rows = read_csv(tmp_path / "out" / "sequences.csv")
     assert float(seq_rows[0]["scale"]) == pytest.approx(0.5, rel=1e-5)
 
@@ -395,9 +432,13 @@ def test_cli_requires_a_model_and_names_missing_data(tmp_path, capsys):
 
     assert_user_error(capsys, ["eval", "pose", "--data", str(tmp_path)], "--checkpoint")
     stand_in = ["--predictor", "tests.test_eval_runner:red_depth_predictor"]
-    assert_user_error(capsys, ["eval", "pose", "--data", str(tmp_path), *stand_in], "rgbd_dataset_freiburg3_sitting_static")
+    assert_user_error(
+        capsys, ["eval", "pose", "--data", str(tmp_path), *stand_in], "rgbd_dataset_freiburg3_sitting_static"
+    )
     assert_user_error(capsys, ["eval", "recon", "--data", str(tmp_path), *stand_in], r"(?s)7scenes.*neural_rgbd")
-    assert_user_error(capsys, ["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in], r"data directory .*absent")
+    assert_user_error(
+        capsys, ["eval", "recon", "--data", str(tmp_path / "absent"), *stand_in], r"data directory .*absent"
+    )
 
 
 def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
@@ -417,12 +458,15 @@ def _fake_integration(calls: list, oracle: Oracle) -> types.ModuleType:
     return module
 
 
-@pytest.mark.parametrize("extra, label, cache", [
-    (["--mid-capacity", "12", "--anchors", "2"], "fvkv M=12 num_anchors=2", {"mid_capacity": 12, "num_anchors": 2}),
-    # Unbounded: M = the sequence's length (6 frames), so nothing is ever evicted.
-    (["--unbounded"], "StreamVGGT (unbounded)", {"mid_capacity": 6}),
-    (["--cuda-graph"], "fvkv M=16", {"mid_capacity": 16, "cuda_graph": True}),
-])
+@pytest.mark.parametrize(
+    "extra, label, cache",
+    [
+        (["--mid-capacity", "12", "--anchors", "2"], "fvkv M=12 num_anchors=2", {"mid_capacity": 12, "num_anchors": 2}),
+        # Unbounded: M = the sequence's length (6 frames), so nothing is ever evicted.
+        (["--unbounded"], "StreamVGGT (unbounded)", {"mid_capacity": 6}),
+        (["--cuda-graph"], "fvkv M=16", {"mid_capacity": 16, "cuda_graph": True}),
+    ],
+)
 def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path, monkeypatch, extra, label, cache):
     from fvkv import RetentionOptions
     from fvkv.cli import main
@@ -431,8 +475,24 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
     oracle, _ = pose_oracle(truth, datasets, noise=0.0)
     calls = []
     monkeypatch.setitem(sys.modules, "fvkv.integrations.streamvggt", _fake_integration(calls, oracle))
-    rc = main(["eval", "pose", "--data", str(root), "--sequences", "sitting_xyz", "--checkpoint", "w.pt",
-               "--device", "cpu", "--out", str(tmp_path), "--no-progress", *extra])
+    rc = main(
+        [
+            "eval",
+            "pose",
+            "--data",
+            str(root),
+            "--sequences",
+            "sitting_xyz",
+            "--checkpoint",
+            "w.pt",
+            "--device",
+            "cpu",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            *extra,
+        ]
+    )
     assert rc == 0
     assert calls[0] == ("load", "w.pt", "cpu")
     # The retention options reach stream() as one RetentionOptions (resolved for the sequence), the rest as
@@ -445,9 +505,9 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
     if "--unbounded" in extra:
         assert "no numbers for an unbounded run" in md
     elif "--cuda-graph" in extra:
-        assert "0.0386" in md                                 # paper, TUM ATE at M=16
+        assert "0.0386" in md  # paper, TUM ATE at M=16
     else:
-        assert "0.0387" in md                                 # paper, TUM ATE at M=12
+        assert "0.0387" in md  # paper, TUM ATE at M=12
     # GT poses through bf16 (8 mantissa bits, positions ~1 m): the ATE stays at bf16's resolution.
     assert float(read_csv(tmp_path / "summary.csv")[0]["value"]) < 0.01
 
@@ -455,7 +515,7 @@ def test_cli_checkpoint_path_builds_the_streamvggt_predictor(tum_data, tmp_path,
 def test_missing_extras_name_the_eval_extra(monkeypatch):
     from fvkv.eval._util import require_cv2, require_open3d
 
-    monkeypatch.setitem(sys.modules, "open3d", None)      # makes `import open3d` raise ImportError
+    monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
     monkeypatch.setitem(sys.modules, "cv2", None)
     with pytest.raises(ImportError, match=r"open3d.*fvkv\[eval\]"):
         require_open3d()
@@ -466,8 +526,10 @@ def test_missing_extras_name_the_eval_extra(monkeypatch):
 def test_importing_the_cli_module_stays_light():
     import subprocess
 
-    code = ("import sys, fvkv.cli.eval; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
-            " assert not heavy, heavy")
+    code = (
+        "import sys, fvkv.cli.eval; heavy = [m for m in ('torch', 'numpy', 'open3d', 'cv2') if m in sys.modules];"
+        " assert not heavy, heavy"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
@@ -490,8 +552,27 @@ def test_real_stream_with_the_test_model_unbounded_equals_unpatched(tum_data, tm
 
     scores = {}
     for name, extra in (("unbounded", ["--unbounded"]), ("m2", ["--mid-capacity", "2"])):
-        assert main(["eval", "pose", "--data", str(root), "--sequences", "sitting_xyz", "--checkpoint", "w.pt",
-                     "--device", "cpu", "--out", str(tmp_path / name), "--no-progress", *extra]) == 0
+        assert (
+            main(
+                [
+                    "eval",
+                    "pose",
+                    "--data",
+                    str(root),
+                    "--sequences",
+                    "sitting_xyz",
+                    "--checkpoint",
+                    "w.pt",
+                    "--device",
+                    "cpu",
+                    "--out",
+                    str(tmp_path / name),
+                    "--no-progress",
+                    *extra,
+                ]
+            )
+            == 0
+        )
         scores[name] = float(read_csv(tmp_path / name / "sequences.csv")[0]["ate"])
     assert scores["unbounded"] == pytest.approx(unpatched, rel=1e-6)
-    assert scores["m2"] != scores["unbounded"]                 # M = 2 < 6 frames: the cache evicted
+    assert scores["m2"] != scores["unbounded"]  # M = 2 < 6 frames: the cache evicted

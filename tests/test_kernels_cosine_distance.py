@@ -62,9 +62,9 @@ def check_duplicates(device, G, C, D):
     from fvkv.kernels.cosine_distance import cosine_distance
 
     a = _protos(G, C, D, "fp32", device, 3)
-    a[:, C - 3:] = a[:, :3]
+    a[:, C - 3 :] = a[:, :3]
     out = cosine_distance(a)
-    assert torch.equal(out[:, :3], out[:, C - 3:]) and torch.equal(out[:, :, :3], out[:, :, C - 3:])
+    assert torch.equal(out[:, :3], out[:, C - 3 :]) and torch.equal(out[:, :, :3], out[:, :, C - 3 :])
     row = cosine_distance(a, a[:, :1])
     assert torch.equal(row[:, 0, 0], row[:, C - 3, 0])
 
@@ -124,9 +124,11 @@ def check_rejects(device):
 
     via_ops = partial(ops.cosine_distance, backend="triton")  # ops validates dtypes before it dispatches
     a = torch.zeros(2, 3, 8, device=device)
-    for fn, args, match in ((cosine_distance, (torch.zeros(3, 8, device=device),), "3 dimensions"),
-                            (cosine_distance, (a, torch.zeros(2, 3, 4, device=device)), "b must have shape"),
-                            (via_ops, (a.long(),), "dtype")):
+    for fn, args, match in (
+        (cosine_distance, (torch.zeros(3, 8, device=device),), "3 dimensions"),
+        (cosine_distance, (a, torch.zeros(2, 3, 4, device=device)), "b must have shape"),
+        (via_ops, (a.long(),), "dtype"),
+    ):
         try:
             fn(*args)
         except ValueError as err:
@@ -174,8 +176,13 @@ CASES.add_gpu("square-C128-D256", check_square, device="cuda", G=8, C=128, D=256
 CASES.add_gpu("duplicates-bit-equal", check_duplicates, device="cuda", G=24, C=25, D=64)
 CASES.add_gpu("strided", check_strided, device="cuda")
 
-CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
-                      meta_only=check_meta_only, rejects=check_rejects)
+CASES.add_op_contract(
+    ops_dispatch=check_ops_dispatch,
+    compile=check_compile,
+    opcheck=check_opcheck,
+    meta_only=check_meta_only,
+    rejects=check_rejects,
+)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

@@ -25,8 +25,16 @@ def check_stream_parity(device, L, H, N, D, M, B, frames, dtype="fp32", **opts):
     from tests.streams import random_stats
 
     torch_dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=M, batch_size=B,
-                        dtype=torch_dtype, **opts)
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=M,
+        batch_size=B,
+        dtype=torch_dtype,
+        **opts,
+    )
     caches = [FrameKVCache(cfg.replace(backend=b), device=device) for b in ("torch", "triton")]
     assert caches[1].backend == "triton"
     rng = np.random.default_rng(0)
@@ -61,8 +69,12 @@ def check_launches(device):
 
     from fvkv import FrameKVCache, FrameKVConfig
 
-    cache = FrameKVCache(FrameKVConfig(num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041,
-                                       mid_capacity=24, backend="triton"), device=device)
+    cache = FrameKVCache(
+        FrameKVConfig(
+            num_layers=24, num_heads=16, head_dim=64, tokens_per_frame=1041, mid_capacity=24, backend="triton"
+        ),
+        device=device,
+    )
     k = torch.randn(1, 16, 1041, 64, device=device, dtype=torch.bfloat16)
     for _ in range(30):
         for l in range(24):
@@ -85,8 +97,16 @@ def check_launcher_on_a_bare_state(device, L, B, H, N, D, M, frames, **opts):
     from fvkv.cache import FrameSelector
     from fvkv.kernels.end_frame import end_frame
 
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=M, batch_size=B,
-                        dtype=torch.float32, **opts)
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=M,
+        batch_size=B,
+        dtype=torch.float32,
+        **opts,
+    )
     P = cfg.num_slots
     torch_step = FrameSelector(cfg, device, "torch")
     states = [SelectionState.empty(L, B, P, D, device) for _ in range(2)]
@@ -123,14 +143,17 @@ def check_launcher_rejects(device):
     k_pool = torch.zeros(2, 2, 1, cfg.num_slots, 3, 8, device=device)
     promote = torch.zeros(2, dtype=torch.bool, device=device)
     dropped = torch.full((2,), -1, device=device)
-    cases = ((lambda: end_frame(k_pool[:, :1], state, rule, promote[:1], dropped[:1]), "state must have shape"),
-             (lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=None), promote, dropped),
-              "policy_code"),
-             (lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=99), promote, dropped),
-              "policy_code"),
-             (lambda: end_frame(k_pool, state, rule, promote.long(), dropped), "promote"),
-             (lambda: end_frame(k_pool, state, rule, promote, dropped[:1]), "dropped"),
-             (lambda: end_frame(k_pool[0], state, rule, promote, dropped), "k_pool"))
+    cases = (
+        (lambda: end_frame(k_pool[:, :1], state, rule, promote[:1], dropped[:1]), "state must have shape"),
+        (
+            lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=None), promote, dropped),
+            "policy_code",
+        ),
+        (lambda: end_frame(k_pool, state, dataclasses.replace(rule, policy_code=99), promote, dropped), "policy_code"),
+        (lambda: end_frame(k_pool, state, rule, promote.long(), dropped), "promote"),
+        (lambda: end_frame(k_pool, state, rule, promote, dropped[:1]), "dropped"),
+        (lambda: end_frame(k_pool[0], state, rule, promote, dropped), "k_pool"),
+    )
     for fn, match in cases:
         try:
             fn()
@@ -141,28 +164,91 @@ def check_launcher_rejects(device):
     assert int(state.step) == 0 and int(state.slot_frame.max()) == -1  # nothing ran
 
 
-POLICIES = [dict(policy="kcenter"), dict(policy="kcenter", recent=2), dict(policy="fifo"),
-            dict(policy="random", seed=5), dict(policy="temporal"), dict(policy="kcenter", keep_first=False),
-            dict(policy="kcenter", num_anchors=2, anchor_gap=3, tau_conf=0.1, tau_novel=0.01)]
+POLICIES = [
+    dict(policy="kcenter"),
+    dict(policy="kcenter", recent=2),
+    dict(policy="fifo"),
+    dict(policy="random", seed=5),
+    dict(policy="temporal"),
+    dict(policy="kcenter", keep_first=False),
+    dict(policy="kcenter", num_anchors=2, anchor_gap=3, tau_conf=0.1, tau_novel=0.01),
+]
 for i, opts in enumerate(POLICIES):
     name = "-".join(f"{k}={v}" for k, v in opts.items())
-    CASES.add_cpu(f"parity-{name}", check_stream_parity, device="cpu", L=2, H=2, N=5, D=8, M=3, B=2,
-                  frames=14 if i else 20, **opts)
-CASES.add_cpu("launcher-bare-state", check_launcher_on_a_bare_state, device="cpu", L=2, H=2, N=5, D=8, M=3, B=2,
-              frames=12, recent=1)
-CASES.add_cpu("launcher-bare-state-temporal", check_launcher_on_a_bare_state, device="cpu", L=1, H=1, N=3, D=8, M=3,
-              B=3, frames=10, policy="temporal", keep_first=False)
+    CASES.add_cpu(
+        f"parity-{name}",
+        check_stream_parity,
+        device="cpu",
+        L=2,
+        H=2,
+        N=5,
+        D=8,
+        M=3,
+        B=2,
+        frames=14 if i else 20,
+        **opts,
+    )
+CASES.add_cpu(
+    "launcher-bare-state",
+    check_launcher_on_a_bare_state,
+    device="cpu",
+    L=2,
+    H=2,
+    N=5,
+    D=8,
+    M=3,
+    B=2,
+    frames=12,
+    recent=1,
+)
+CASES.add_cpu(
+    "launcher-bare-state-temporal",
+    check_launcher_on_a_bare_state,
+    device="cpu",
+    L=1,
+    H=1,
+    N=3,
+    D=8,
+    M=3,
+    B=3,
+    frames=10,
+    policy="temporal",
+    keep_first=False,
+)
 CASES.add_cpu("launcher-rejects", check_launcher_rejects, device="cpu")
 CASES.add_gpu("launcher-rejects", check_launcher_rejects, device="cuda")
 CASES.add_cpu("parity-odd-shapes", check_stream_parity, device="cpu", L=3, H=1, N=37, D=48, M=4, B=1, frames=10)
 for B in (1, 4):
     for M in (12, 16, 24):
-        CASES.add_gpu(f"parity-streamvggt-B{B}-M{M}", check_stream_parity, device="cuda", L=24 if B == 1 else 6,
-                      H=16, N=1041, D=64, M=M, B=B, frames=M + 12, dtype="bf16")
+        CASES.add_gpu(
+            f"parity-streamvggt-B{B}-M{M}",
+            check_stream_parity,
+            device="cuda",
+            L=24 if B == 1 else 6,
+            H=16,
+            N=1041,
+            D=64,
+            M=M,
+            B=B,
+            frames=M + 12,
+            dtype="bf16",
+        )
 for opts in POLICIES[1:]:
     name = "-".join(f"{k}={v}" for k, v in opts.items())
-    CASES.add_gpu(f"parity-{name}", check_stream_parity, device="cuda", L=24, H=16, N=1041, D=64, M=12, B=1,
-                  frames=30, dtype="bf16", **opts)
+    CASES.add_gpu(
+        f"parity-{name}",
+        check_stream_parity,
+        device="cuda",
+        L=24,
+        H=16,
+        N=1041,
+        D=64,
+        M=12,
+        B=1,
+        frames=30,
+        dtype="bf16",
+        **opts,
+    )
 CASES.add_gpu("three-launches", check_launches, device="cuda")
 
 test_interpreter, test_gpu = CASES.pytest_tests()

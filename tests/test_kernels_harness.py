@@ -66,9 +66,13 @@ def interpreted_kernels_loaded() -> list[str]:
         return []
     from triton.runtime.interpreter import InterpretedFunction
 
-    return sorted(name for name, mod in list(sys.modules.items())
-                  if name.startswith("fvkv.kernels.") and mod is not None
-                  and any(isinstance(v, InterpretedFunction) for v in vars(mod).values()))
+    return sorted(
+        name
+        for name, mod in list(sys.modules.items())
+        if name.startswith("fvkv.kernels.")
+        and mod is not None
+        and any(isinstance(v, InterpretedFunction) for v in vars(mod).values())
+    )
 
 
 class Skip(Exception):
@@ -116,8 +120,9 @@ class CaseSet:
             raise ValueError(f"duplicate GPU case {name!r}")
         self.gpu[name] = lambda: fn(**kwargs)
 
-    def add_op_contract(self, *, ops_dispatch: Callable, compile: Callable, opcheck: Callable,
-                        meta_only: Callable, rejects: Callable) -> None:
+    def add_op_contract(
+        self, *, ops_dispatch: Callable, compile: Callable, opcheck: Callable, meta_only: Callable, rejects: Callable
+    ) -> None:
         """Register the cases every kernel op has, on the CPU and the GPU.
 
         ``ops_dispatch(device, backend)`` (``fvkv.ops`` picks the kernel: explicitly in the interpreter, by
@@ -169,7 +174,7 @@ class CaseSet:
         if outcome is None:
             return
         if outcome.startswith("SKIP: "):
-            _skip(outcome[len("SKIP: "):])
+            _skip(outcome[len("SKIP: ") :])
         raise AssertionError(f"CPU case {name!r} failed in the Triton interpreter:\n{outcome}")
 
     def check_gpu(self, name: str) -> None:
@@ -178,8 +183,10 @@ class CaseSet:
         if reason:
             _skip(reason)
         interpreted = interpreted_kernels_loaded()
-        assert not interpreted, (f"{interpreted} were imported in interpreter mode earlier in this process: "
-                                 "run the GPU cases in a process that never set TRITON_INTERPRET=1")
+        assert not interpreted, (
+            f"{interpreted} were imported in interpreter mode earlier in this process: "
+            "run the GPU cases in a process that never set TRITON_INTERPRET=1"
+        )
         try:
             self.gpu[name]()
         except Skip as skip:
@@ -208,8 +215,11 @@ class CaseSet:
         parser.add_argument("--worker", help=argparse.SUPPRESS)
         parser.add_argument("--cpu-only", action="store_true", help="only the interpreter cases")
         parser.add_argument("--gpu-only", action="store_true", help="only the GPU cases")
-        parser.add_argument("--require-gpu", action="store_true",
-                            help="fail instead of skipping the GPU cases when they cannot run here")
+        parser.add_argument(
+            "--require-gpu",
+            action="store_true",
+            help="fail instead of skipping the GPU cases when they cannot run here",
+        )
         args = parser.parse_args(argv)
         if args.worker:
             if not interpreting():

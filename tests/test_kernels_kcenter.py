@@ -18,8 +18,9 @@ except ImportError:  # run as a script: python tests/test_kernels_kcenter.py
 CASES = CaseSet(__file__)
 
 
-def make_instance(G, C, seed, *, kind="dup", p_valid=0.75, p_forced=0.0, tie="perm", device="cpu",
-                  dist_dtype=torch.float32):
+def make_instance(
+    G, C, seed, *, kind="dup", p_valid=0.75, p_forced=0.0, tie="perm", device="cpu", dist_dtype=torch.float32
+):
     """A random k-center instance: ``(dist, start, valid, tie_key, forced)`` (optional parts None)."""
     gen = torch.Generator().manual_seed(seed)
     if kind == "dup":  # cosine distances of prototypes, a third of them duplicated
@@ -84,7 +85,8 @@ def check_parity(device, G, C, ks, seeds, **instance):
             got = greedy_kcenter(dist, k, start, valid, tie_key, forced)
             want = reference.greedy_kcenter(dist, k, start, valid, tie_key, forced)
             assert torch.equal(got, want), (
-                f"seed {seed} k {k}: selections differ\nkernel    {got.tolist()}\nreference {want.tolist()}")
+                f"seed {seed} k {k}: selections differ\nkernel    {got.tolist()}\nreference {want.tolist()}"
+            )
             assert_kcenter_invariants(got, k, start, valid, C)
 
 
@@ -147,9 +149,13 @@ def check_meta_only(device):
     from fvkv.kernels.kcenter import greedy_kcenter
 
     m = "meta"
-    sel = greedy_kcenter(torch.empty(96, 25, 25, device=m), 24, torch.empty(96, dtype=torch.long, device=m),
-                         torch.empty(96, 25, dtype=torch.bool, device=m), torch.empty(96, 25, dtype=torch.long,
-                                                                                       device=m))
+    sel = greedy_kcenter(
+        torch.empty(96, 25, 25, device=m),
+        24,
+        torch.empty(96, dtype=torch.long, device=m),
+        torch.empty(96, 25, dtype=torch.bool, device=m),
+        torch.empty(96, 25, dtype=torch.long, device=m),
+    )
     assert sel.shape == (96, 24) and sel.dtype == torch.long
 
 
@@ -163,15 +169,16 @@ def check_rejects(device):
     via_ops = partial(ops.greedy_kcenter, backend="triton")  # ops validates dtypes before it dispatches
     dist = torch.zeros(2, 4, 4, device=device)
     start = torch.zeros(2, dtype=torch.long, device=device)
-    cases = ((greedy_kcenter, (torch.zeros(2, 4, 3, device=device), 2, start), ValueError, "square"),
-             (greedy_kcenter, (torch.zeros(2, 1025, 1025, device=device), 2, start), ValueError, "candidates"),
-             (greedy_kcenter, (dist, 0, start), ValueError, "k must be >= 1"),
-             (greedy_kcenter, (dist, 2.0, start), TypeError, "k must be an int"),
-             (greedy_kcenter, (dist, 2, start[:1]), ValueError, "start must have shape"),
-             (via_ops, (dist, 2, start.float()), ValueError, "dtype"),
-             (greedy_kcenter, (dist, 2, start, torch.ones(2, 3, dtype=torch.bool, device=device)), ValueError,
-              "valid must"),
-             (via_ops, (dist, 2, start, None, torch.zeros(2, 4, device=device)), ValueError, "tie_key"))
+    cases = (
+        (greedy_kcenter, (torch.zeros(2, 4, 3, device=device), 2, start), ValueError, "square"),
+        (greedy_kcenter, (torch.zeros(2, 1025, 1025, device=device), 2, start), ValueError, "candidates"),
+        (greedy_kcenter, (dist, 0, start), ValueError, "k must be >= 1"),
+        (greedy_kcenter, (dist, 2.0, start), TypeError, "k must be an int"),
+        (greedy_kcenter, (dist, 2, start[:1]), ValueError, "start must have shape"),
+        (via_ops, (dist, 2, start.float()), ValueError, "dtype"),
+        (greedy_kcenter, (dist, 2, start, torch.ones(2, 3, dtype=torch.bool, device=device)), ValueError, "valid must"),
+        (via_ops, (dist, 2, start, None, torch.zeros(2, 4, device=device)), ValueError, "tie_key"),
+    )
     for fn, args, error, match in cases:
         try:
             fn(*args)
@@ -206,23 +213,60 @@ def check_no_sync_and_graph(device, B, M):
 
 # -- CPU cases: G <= 7, C <= 33 (plus one C = 128), deliberate ties ------------------------------------------
 CASES.add_cpu("dup-valid-perm", check_parity, device="cpu", G=7, C=33, ks=(1, 5, 24, 33, 36), seeds=(0, 1))
-CASES.add_cpu("levels-valid-perm", check_parity, device="cpu", G=7, C=33, ks=(5, 24), seeds=(2, 3),
-              kind="levels")
-CASES.add_cpu("levels-forced-perm32", check_parity, device="cpu", G=7, C=33, ks=(4, 24, 34), seeds=(4, 5),
-              kind="levels", p_forced=0.25, tie="perm32")
-CASES.add_cpu("dup-forced-allvalid", check_parity, device="cpu", G=5, C=17, ks=(16,), seeds=(6, 7),
-              p_valid=1.0, p_forced=0.3)
-CASES.add_cpu("levels-default-key", check_parity, device="cpu", G=6, C=25, ks=(24,), seeds=(8,),
-              kind="levels", p_valid=0.9, tie=None)
-CASES.add_cpu("levels-expanded-key-fp16", check_parity, device="cpu", G=6, C=25, ks=(24,), seeds=(9,),
-              kind="levels", tie="expanded", dist_dtype=torch.float16)
-CASES.add_cpu("sparse-valid-fewer-than-k", check_parity, device="cpu", G=7, C=33, ks=(24,), seeds=(10, 11),
-              p_valid=0.3, p_forced=0.2)
+CASES.add_cpu("levels-valid-perm", check_parity, device="cpu", G=7, C=33, ks=(5, 24), seeds=(2, 3), kind="levels")
+CASES.add_cpu(
+    "levels-forced-perm32",
+    check_parity,
+    device="cpu",
+    G=7,
+    C=33,
+    ks=(4, 24, 34),
+    seeds=(4, 5),
+    kind="levels",
+    p_forced=0.25,
+    tie="perm32",
+)
+CASES.add_cpu(
+    "dup-forced-allvalid", check_parity, device="cpu", G=5, C=17, ks=(16,), seeds=(6, 7), p_valid=1.0, p_forced=0.3
+)
+CASES.add_cpu(
+    "levels-default-key",
+    check_parity,
+    device="cpu",
+    G=6,
+    C=25,
+    ks=(24,),
+    seeds=(8,),
+    kind="levels",
+    p_valid=0.9,
+    tie=None,
+)
+CASES.add_cpu(
+    "levels-expanded-key-fp16",
+    check_parity,
+    device="cpu",
+    G=6,
+    C=25,
+    ks=(24,),
+    seeds=(9,),
+    kind="levels",
+    tie="expanded",
+    dist_dtype=torch.float16,
+)
+CASES.add_cpu(
+    "sparse-valid-fewer-than-k",
+    check_parity,
+    device="cpu",
+    G=7,
+    C=33,
+    ks=(24,),
+    seeds=(10, 11),
+    p_valid=0.3,
+    p_forced=0.2,
+)
 CASES.add_cpu("tiny-C1-C2", check_parity, device="cpu", G=3, C=1, ks=(1, 3), seeds=(12,))
-CASES.add_cpu("tiny-C2", check_parity, device="cpu", G=3, C=2, ks=(1, 2, 3), seeds=(13,), kind="levels",
-              p_forced=0.5)
-CASES.add_cpu("C128", check_parity, device="cpu", G=2, C=128, ks=(20,), seeds=(14,), kind="levels",
-              p_forced=0.05)
+CASES.add_cpu("tiny-C2", check_parity, device="cpu", G=3, C=2, ks=(1, 2, 3), seeds=(13,), kind="levels", p_forced=0.5)
+CASES.add_cpu("C128", check_parity, device="cpu", G=2, C=128, ks=(20,), seeds=(14,), kind="levels", p_forced=0.05)
 CASES.add_cpu("forced-first", check_forced_first, device="cpu")
 CASES.add_cpu("ties-to-smallest-key", check_ties_to_smallest_key, device="cpu")
 
@@ -231,19 +275,43 @@ for B in (1, 4):
     for M in (12, 16, 24):
         seeds = tuple(range(100 * M + B, 100 * M + B + 20))
         CASES.add_gpu(f"dup-B{B}-M{M}", check_parity, device="cuda", G=24 * B, C=M + 1, ks=(M,), seeds=seeds)
-        CASES.add_gpu(f"levels-forced-B{B}-M{M}", check_parity, device="cuda", G=24 * B, C=M + 1, ks=(M, M - 4),
-                      seeds=seeds, kind="levels", p_forced=0.2)
-        CASES.add_gpu(f"warmup-valid-B{B}-M{M}", check_parity, device="cuda", G=24 * B, C=M + 1, ks=(M,),
-                      seeds=seeds, p_valid=0.5, tie=None)
+        CASES.add_gpu(
+            f"levels-forced-B{B}-M{M}",
+            check_parity,
+            device="cuda",
+            G=24 * B,
+            C=M + 1,
+            ks=(M, M - 4),
+            seeds=seeds,
+            kind="levels",
+            p_forced=0.2,
+        )
+        CASES.add_gpu(
+            f"warmup-valid-B{B}-M{M}",
+            check_parity,
+            device="cuda",
+            G=24 * B,
+            C=M + 1,
+            ks=(M,),
+            seeds=seeds,
+            p_valid=0.5,
+            tie=None,
+        )
     CASES.add_gpu(f"no-sync-cuda-graph-B{B}", check_no_sync_and_graph, device="cuda", B=B, M=24)
-CASES.add_gpu("C64-C128", check_parity, device="cuda", G=24, C=128, ks=(64, 127), seeds=(1, 2), kind="levels",
-              p_forced=0.05)
+CASES.add_gpu(
+    "C64-C128", check_parity, device="cuda", G=24, C=128, ks=(64, 127), seeds=(1, 2), kind="levels", p_forced=0.05
+)
 CASES.add_gpu("C1024", check_parity, device="cuda", G=4, C=1024, ks=(40,), seeds=(3,), kind="levels")
 CASES.add_gpu("forced-first", check_forced_first, device="cuda")
 CASES.add_gpu("ties-to-smallest-key", check_ties_to_smallest_key, device="cuda")
 
-CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
-                      meta_only=check_meta_only, rejects=check_rejects)
+CASES.add_op_contract(
+    ops_dispatch=check_ops_dispatch,
+    compile=check_compile,
+    opcheck=check_opcheck,
+    meta_only=check_meta_only,
+    rejects=check_rejects,
+)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

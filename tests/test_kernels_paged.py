@@ -15,8 +15,13 @@ except ImportError:  # run as a script: python tests/test_kernels_paged.py
     from test_kernels_harness import CaseSet
 
 CASES = CaseSet(__file__)
-DTYPES = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16, "bool": torch.bool,
-          "int64": torch.int64}
+DTYPES = {
+    "fp32": torch.float32,
+    "fp16": torch.float16,
+    "bf16": torch.bfloat16,
+    "bool": torch.bool,
+    "int64": torch.int64,
+}
 
 
 def _rand(shape, dtype, gen):
@@ -50,8 +55,7 @@ def check_gather(device, S, block, G, n, dtype, seed=0, table_dtype=torch.int64,
     assert torch.equal(out, reference.paged_gather(pool, table.long()))
 
 
-def check_write(device, S, block, G, n, dtype, seed=0, table_dtype=torch.int64, strided_src=False,
-                permuted=False):
+def check_write(device, S, block, G, n, dtype, seed=0, table_dtype=torch.int64, strided_src=False, permuted=False):
     from fvkv import reference
     from fvkv.kernels.paged import paged_write
 
@@ -165,16 +169,20 @@ def check_rejects(device):
     kpool = torch.zeros(1, 2, 3, 5, 8, device=device)
     k_new = torch.zeros(1, 2, 5, 8, device=device)
     slots = torch.zeros(1, dtype=torch.long, device=device)
-    cases = ((lambda: ops.paged_gather(pool, table.float(), backend="triton"), "dtype"),
-             (lambda: paged_gather(pool, table[0]), "2 dimensions"),
-             (lambda: paged_gather(four_strided, table), "strided dimensions"),
-             (lambda: ops.paged_write(pool, table, torch.zeros(1, 2, 2, 3, device=device).half(), backend="triton"),
-              "dtype"),
-             (lambda: paged_write(pool, table, torch.zeros(1, 3, 2, 3, device=device)), "src must have shape"),
-             (lambda: write_frame(kpool, kpool[..., :4], slots, k_new, k_new), "vpool_l must have the shape"),
-             (lambda: write_frame(kpool, kpool, slots[:0], k_new, k_new), "slots_l must have shape"),
-             (lambda: write_frame(kpool, kpool, slots, k_new[:, :1], k_new), "k_new must have shape"),
-             (lambda: write_frame(kpool, kpool, slots, k_new, k_new.half()), "v_new must have dtype"))
+    cases = (
+        (lambda: ops.paged_gather(pool, table.float(), backend="triton"), "dtype"),
+        (lambda: paged_gather(pool, table[0]), "2 dimensions"),
+        (lambda: paged_gather(four_strided, table), "strided dimensions"),
+        (
+            lambda: ops.paged_write(pool, table, torch.zeros(1, 2, 2, 3, device=device).half(), backend="triton"),
+            "dtype",
+        ),
+        (lambda: paged_write(pool, table, torch.zeros(1, 3, 2, 3, device=device)), "src must have shape"),
+        (lambda: write_frame(kpool, kpool[..., :4], slots, k_new, k_new), "vpool_l must have the shape"),
+        (lambda: write_frame(kpool, kpool, slots[:0], k_new, k_new), "slots_l must have shape"),
+        (lambda: write_frame(kpool, kpool, slots, k_new[:, :1], k_new), "k_new must have shape"),
+        (lambda: write_frame(kpool, kpool, slots, k_new, k_new.half()), "v_new must have dtype"),
+    )
     for fn, match in cases:
         try:
             fn()
@@ -307,16 +315,47 @@ def check_frame_writer(device):
 for dt in DTYPES:
     CASES.add_cpu(f"gather-{dt}", check_gather, device="cpu", S=9, block=(3, 37, 48), G=4, n=5, dtype=dt)
     CASES.add_cpu(f"write-{dt}", check_write, device="cpu", S=9, block=(3, 37, 48), G=2, n=3, dtype=dt)
-CASES.add_cpu("gather-permuted-int32-table", check_gather, device="cpu", S=7, block=(3, 37, 64), G=3, n=4,
-              dtype="bf16", permuted=True, table_dtype=torch.int32)
+CASES.add_cpu(
+    "gather-permuted-int32-table",
+    check_gather,
+    device="cpu",
+    S=7,
+    block=(3, 37, 64),
+    G=3,
+    n=4,
+    dtype="bf16",
+    permuted=True,
+    table_dtype=torch.int32,
+)
 CASES.add_cpu("gather-1d-blocks", check_gather, device="cpu", S=11, block=(37,), G=3, n=7, dtype="fp16")
-CASES.add_cpu("write-permuted-strided-src", check_write, device="cpu", S=7, block=(3, 37, 64), G=3, n=2,
-              dtype="bf16", permuted=True, strided_src=True, table_dtype=torch.int32)
+CASES.add_cpu(
+    "write-permuted-strided-src",
+    check_write,
+    device="cpu",
+    S=7,
+    block=(3, 37, 64),
+    G=3,
+    n=2,
+    dtype="bf16",
+    permuted=True,
+    strided_src=True,
+    table_dtype=torch.int32,
+)
 CASES.add_cpu("write-out-of-range", check_write_out_of_range, device="cpu")
 for B, D in ((1, 48), (3, 64)):
     CASES.add_cpu(f"write_frame-B{B}-D{D}", check_write_frame, device="cpu", B=B, H=2, P=4, N=37, D=D)
-CASES.add_cpu("write_frame-qkv-layout-int32-slots", check_write_frame, device="cpu", B=2, H=3, P=4, N=37, D=48,
-              qkv_layout=True, slot_dtype=torch.int32)
+CASES.add_cpu(
+    "write_frame-qkv-layout-int32-slots",
+    check_write_frame,
+    device="cpu",
+    B=2,
+    H=3,
+    P=4,
+    N=37,
+    D=48,
+    qkv_layout=True,
+    slot_dtype=torch.int32,
+)
 CASES.add_cpu("write_frame-fp32", check_write_frame, device="cpu", B=2, H=2, P=3, N=37, D=64, dtype="fp32")
 CASES.add_cpu("write_frame-layer-views", check_write_frame_layer_views, device="cpu")
 CASES.add_cpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cpu")
@@ -328,24 +367,50 @@ for B in (1, 4):
     for M in (12, 16, 24):
         P = M + 2
         CASES.add_gpu(f"write_frame-B{B}-M{M}", check_write_frame, device="cuda", B=B, H=16, P=P, N=1041, D=64)
-        CASES.add_gpu(f"gather-stream-view-B{B}-M{M}", check_gather, device="cuda", S=P, block=(16, 1041, 64),
-                      G=B, n=P, dtype="bf16", permuted=True)
-    CASES.add_gpu(f"write_frame-qkv-layout-B{B}", check_write_frame, device="cuda", B=B, H=16, P=26, N=1041,
-                  D=64, qkv_layout=True)
+        CASES.add_gpu(
+            f"gather-stream-view-B{B}-M{M}",
+            check_gather,
+            device="cuda",
+            S=P,
+            block=(16, 1041, 64),
+            G=B,
+            n=P,
+            dtype="bf16",
+            permuted=True,
+        )
+    CASES.add_gpu(
+        f"write_frame-qkv-layout-B{B}", check_write_frame, device="cuda", B=B, H=16, P=26, N=1041, D=64, qkv_layout=True
+    )
     CASES.add_gpu(f"no-sync-cuda-graph-B{B}", check_no_sync_and_graph, device="cuda", B=B, P=26)
 for dt in DTYPES:
     CASES.add_gpu(f"gather-{dt}", check_gather, device="cuda", S=64, block=(16, 1041, 64), G=24, n=4, dtype=dt)
     CASES.add_gpu(f"write-{dt}", check_write, device="cuda", S=64, block=(16, 1041, 64), G=24, n=2, dtype=dt)
-CASES.add_gpu("write-permuted-strided-src", check_write, device="cuda", S=26, block=(16, 1041, 64), G=4, n=3,
-              dtype="bf16", permuted=True, strided_src=True, table_dtype=torch.int32)
+CASES.add_gpu(
+    "write-permuted-strided-src",
+    check_write,
+    device="cuda",
+    S=26,
+    block=(16, 1041, 64),
+    G=4,
+    n=3,
+    dtype="bf16",
+    permuted=True,
+    strided_src=True,
+    table_dtype=torch.int32,
+)
 CASES.add_gpu("write-out-of-range", check_write_out_of_range, device="cuda")
 CASES.add_gpu("write_frame-layer-views", check_write_frame_layer_views, device="cuda")
 CASES.add_gpu("write_frame-out-of-range", check_write_frame_out_of_range, device="cuda")
 CASES.add_gpu("frame-writer", check_frame_writer, device="cuda")
 CASES.add_gpu("nan-payload", check_nan_payload, device="cuda")
 
-CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
-                      meta_only=check_meta_only, rejects=check_rejects)
+CASES.add_op_contract(
+    ops_dispatch=check_ops_dispatch,
+    compile=check_compile,
+    opcheck=check_opcheck,
+    meta_only=check_meta_only,
+    rejects=check_rejects,
+)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

@@ -58,8 +58,9 @@ def _poison(t, valid, N, value):
     slots[~valid.to(t.device)] = value
 
 
-def make_inputs(B, H, Nq, P, N, D, dtype, device="cpu", seed=0, valid="random", layout="contiguous",
-                q_layout="contiguous"):
+def make_inputs(
+    B, H, Nq, P, N, D, dtype, device="cpu", seed=0, valid="random", layout="contiguous", q_layout="contiguous"
+):
     """(q, k, v, slot_valid, clean): k, v poisoned in empty slots; ``clean`` = (q, k, v) before poisoning."""
     gen = torch.Generator().manual_seed(seed)
     dt = DTYPES[dtype]
@@ -93,8 +94,22 @@ def assert_close_to_reference(out, clean, slot_valid, N, scale=None, what=""):
     return err
 
 
-def check_against_reference(device, B, H, Nq, P, N, D, dtype, splits=(0, 1, 2), valid="random",
-                            layout="contiguous", q_layout="contiguous", scale=None, seed=0):
+def check_against_reference(
+    device,
+    B,
+    H,
+    Nq,
+    P,
+    N,
+    D,
+    dtype,
+    splits=(0, 1, 2),
+    valid="random",
+    layout="contiguous",
+    q_layout="contiguous",
+    scale=None,
+    seed=0,
+):
     from fvkv.kernels.pool_attention import pool_attention
 
     q, k, v, slot_valid, clean = make_inputs(B, H, Nq, P, N, D, dtype, device, seed, valid, layout, q_layout)
@@ -117,7 +132,7 @@ def check_tail_in_loop(device):
     q, k, v, slot_valid, clean = make_inputs(2, 2, 19, 4, N, 32, "bf16", device, seed=13)
     cfg = dict(tile_config(32, q.dtype, q.device.type != "cuda"), TAIL_IN_LOOP=True)
     for splits in (1, 3):
-        out = launch(q, k, v, slot_valid, N, 32 ** -0.5, splits, cfg)
+        out = launch(q, k, v, slot_valid, N, 32**-0.5, splits, cfg)
         assert_close_to_reference(out, clean, slot_valid, N, what=f"tail in loop, splits={splits}")
 
 
@@ -152,17 +167,27 @@ def check_rejects(device):
     q = torch.zeros(2, 3, 5, 16, device=device)
     k = torch.zeros(2, 3, 12, 16, device=device)
     sv = torch.ones(2, 3, dtype=torch.bool, device=device)
-    cases = ((lambda: pool_attention(q[0], k, k, sv, 4), "q must have 4 dimensions"),
-             (lambda: pool_attention(q.long(), k, k, sv, 4), "q must have dtype"),
-             (lambda: pool_attention(q, k.half(), k, sv, 4), "k must have dtype"),
-             (lambda: pool_attention(q, k, k[:, :, :8], sv, 4), "v must have the shape of k"),
-             (lambda: pool_attention(q, k[:, :2], k[:, :2], sv, 4), "k must have shape"),
-             (lambda: pool_attention(q, k, k, sv, 5), "tokens_per_slot=5"),
-             (lambda: pool_attention(q, k, k, sv, 0), "tokens_per_slot must be a positive int"),
-             (lambda: pool_attention(q, k, k, sv.int(), 4), "slot_valid must have dtype"),
-             (lambda: pool_attention(q, k, k, sv[:, :2], 4), "slot_valid must have shape"),
-             (lambda: pool_attention(torch.zeros(1, 1, 2, 512, device=device), torch.zeros(1, 1, 4, 512, device=device),
-                                     torch.zeros(1, 1, 4, 512, device=device), sv[:1, :1], 4), "head dim"))
+    cases = (
+        (lambda: pool_attention(q[0], k, k, sv, 4), "q must have 4 dimensions"),
+        (lambda: pool_attention(q.long(), k, k, sv, 4), "q must have dtype"),
+        (lambda: pool_attention(q, k.half(), k, sv, 4), "k must have dtype"),
+        (lambda: pool_attention(q, k, k[:, :, :8], sv, 4), "v must have the shape of k"),
+        (lambda: pool_attention(q, k[:, :2], k[:, :2], sv, 4), "k must have shape"),
+        (lambda: pool_attention(q, k, k, sv, 5), "tokens_per_slot=5"),
+        (lambda: pool_attention(q, k, k, sv, 0), "tokens_per_slot must be a positive int"),
+        (lambda: pool_attention(q, k, k, sv.int(), 4), "slot_valid must have dtype"),
+        (lambda: pool_attention(q, k, k, sv[:, :2], 4), "slot_valid must have shape"),
+        (
+            lambda: pool_attention(
+                torch.zeros(1, 1, 2, 512, device=device),
+                torch.zeros(1, 1, 4, 512, device=device),
+                torch.zeros(1, 1, 4, 512, device=device),
+                sv[:1, :1],
+                4,
+            ),
+            "head dim",
+        ),
+    )
     for fn, match in cases:
         try:
             fn()
@@ -302,20 +327,92 @@ SMALL = {  # (B, H, Nq, P, N, D): odd query counts and slot sizes; N < 16, N = 3
 }
 for dt in DTYPES:
     for name, (B, H, Nq, P, N, D) in SMALL.items():
-        CASES.add_cpu(f"{dt}-{name}", check_against_reference, device="cpu", B=B, H=H, Nq=Nq, P=P, N=N, D=D,
-                      dtype=dt, splits=(0, 1, 2, P))
-CASES.add_cpu("bf16-all-valid", check_against_reference, device="cpu", B=2, H=3, Nq=19, P=3, N=11, D=32,
-              dtype="bf16", valid="all", splits=(1, 3))
-CASES.add_cpu("bf16-prefix-valid", check_against_reference, device="cpu", B=2, H=2, Nq=9, P=5, N=9, D=32,
-              dtype="bf16", valid="prefix", splits=(1, 2))
+        CASES.add_cpu(
+            f"{dt}-{name}",
+            check_against_reference,
+            device="cpu",
+            B=B,
+            H=H,
+            Nq=Nq,
+            P=P,
+            N=N,
+            D=D,
+            dtype=dt,
+            splits=(0, 1, 2, P),
+        )
+CASES.add_cpu(
+    "bf16-all-valid",
+    check_against_reference,
+    device="cpu",
+    B=2,
+    H=3,
+    Nq=19,
+    P=3,
+    N=11,
+    D=32,
+    dtype="bf16",
+    valid="all",
+    splits=(1, 3),
+)
+CASES.add_cpu(
+    "bf16-prefix-valid",
+    check_against_reference,
+    device="cpu",
+    B=2,
+    H=2,
+    Nq=9,
+    P=5,
+    N=9,
+    D=32,
+    dtype="bf16",
+    valid="prefix",
+    splits=(1, 2),
+)
 for layout in ("pool-slice", "token-major", "strided-d"):
-    CASES.add_cpu(f"bf16-{layout}", check_against_reference, device="cpu", B=2, H=3, Nq=11, P=4, N=13, D=32,
-                  dtype="bf16", layout=layout, splits=(1, 2))
-CASES.add_cpu("fp32-qkv-query-scale", check_against_reference, device="cpu", B=2, H=2, Nq=10, P=3, N=21, D=32,
-              dtype="fp32", q_layout="qkv", scale=0.3, splits=(1, 3))
+    CASES.add_cpu(
+        f"bf16-{layout}",
+        check_against_reference,
+        device="cpu",
+        B=2,
+        H=3,
+        Nq=11,
+        P=4,
+        N=13,
+        D=32,
+        dtype="bf16",
+        layout=layout,
+        splits=(1, 2),
+    )
+CASES.add_cpu(
+    "fp32-qkv-query-scale",
+    check_against_reference,
+    device="cpu",
+    B=2,
+    H=2,
+    Nq=10,
+    P=3,
+    N=21,
+    D=32,
+    dtype="fp32",
+    q_layout="qkv",
+    scale=0.3,
+    splits=(1, 3),
+)
 for scale in (-0.4, 0.0):  # a negative scale negates q in the kernel; zero: a uniform average
-    CASES.add_cpu(f"fp32-scale{scale}", check_against_reference, device="cpu", B=2, H=2, Nq=7, P=3, N=19, D=16,
-                  dtype="fp32", scale=scale, splits=(1, 2))
+    CASES.add_cpu(
+        f"fp32-scale{scale}",
+        check_against_reference,
+        device="cpu",
+        B=2,
+        H=2,
+        Nq=7,
+        P=3,
+        N=19,
+        D=16,
+        dtype="fp32",
+        scale=scale,
+        splits=(1, 2),
+    )
 CASES.add_cpu("tail-in-loop", check_tail_in_loop, device="cpu")
 CASES.add_cpu("empty-row-zeros", check_empty_row, device="cpu")
 CASES.add_cpu("split-heuristic", check_split_heuristic, device="cpu")
@@ -324,23 +421,98 @@ CASES.add_cpu("split-heuristic", check_split_heuristic, device="cpu")
 SVGGT = {"H": 16, "Nq": 1041, "P": 26, "N": 1041, "D": 64}
 for B in (1, 4):
     for valid in ("all", "random", "prefix"):
-        CASES.add_gpu(f"streamvggt-B{B}-{valid}", check_against_reference, device="cuda", B=B, **SVGGT,
-                      dtype="bf16", valid=valid, splits=(0, 1, 4))
+        CASES.add_gpu(
+            f"streamvggt-B{B}-{valid}",
+            check_against_reference,
+            device="cuda",
+            B=B,
+            **SVGGT,
+            dtype="bf16",
+            valid=valid,
+            splits=(0, 1, 4),
+        )
 for layout in ("pool-slice", "token-major"):
-    CASES.add_gpu(f"streamvggt-{layout}", check_against_reference, device="cuda", B=2, **SVGGT, dtype="bf16",
-                  layout=layout, splits=(0, 3))
+    CASES.add_gpu(
+        f"streamvggt-{layout}",
+        check_against_reference,
+        device="cuda",
+        B=2,
+        **SVGGT,
+        dtype="bf16",
+        layout=layout,
+        splits=(0, 3),
+    )
 for dt in DTYPES:
     for D in (32, 64, 128):
-        CASES.add_gpu(f"{dt}-D{D}", check_against_reference, device="cuda", B=2, H=4, Nq=300, P=6, N=257, D=D,
-                      dtype=dt, splits=(0, 1, 3))
-CASES.add_gpu("bf16-D256", check_against_reference, device="cuda", B=1, H=2, Nq=200, P=5, N=129, D=256,
-              dtype="bf16", splits=(0, 2))
-CASES.add_gpu("fp16-D48-strided-d", check_against_reference, device="cuda", B=2, H=3, Nq=77, P=4, N=61, D=48,
-              dtype="fp16", layout="strided-d", splits=(1, 2))
-CASES.add_gpu("fp32-qkv-query-scale", check_against_reference, device="cuda", B=2, H=2, Nq=100, P=3, N=121,
-              D=64, dtype="fp32", q_layout="qkv", scale=0.3, splits=(1, 3))
-CASES.add_gpu("bf16-scale-0.4", check_against_reference, device="cuda", B=1, H=2, Nq=100, P=3, N=121, D=64,
-              dtype="bf16", scale=-0.4, splits=(1, 2))
+        CASES.add_gpu(
+            f"{dt}-D{D}",
+            check_against_reference,
+            device="cuda",
+            B=2,
+            H=4,
+            Nq=300,
+            P=6,
+            N=257,
+            D=D,
+            dtype=dt,
+            splits=(0, 1, 3),
+        )
+CASES.add_gpu(
+    "bf16-D256",
+    check_against_reference,
+    device="cuda",
+    B=1,
+    H=2,
+    Nq=200,
+    P=5,
+    N=129,
+    D=256,
+    dtype="bf16",
+    splits=(0, 2),
+)
+CASES.add_gpu(
+    "fp16-D48-strided-d",
+    check_against_reference,
+    device="cuda",
+    B=2,
+    H=3,
+    Nq=77,
+    P=4,
+    N=61,
+    D=48,
+    dtype="fp16",
+    layout="strided-d",
+    splits=(1, 2),
+)
+CASES.add_gpu(
+    "fp32-qkv-query-scale",
+    check_against_reference,
+    device="cuda",
+    B=2,
+    H=2,
+    Nq=100,
+    P=3,
+    N=121,
+    D=64,
+    dtype="fp32",
+    q_layout="qkv",
+    scale=0.3,
+    splits=(1, 3),
+)
+CASES.add_gpu(
+    "bf16-scale-0.4",
+    check_against_reference,
+    device="cuda",
+    B=1,
+    H=2,
+    Nq=100,
+    P=3,
+    N=121,
+    D=64,
+    dtype="bf16",
+    scale=-0.4,
+    splits=(1, 2),
+)
 CASES.add_gpu("tail-in-loop", check_tail_in_loop, device="cuda")
 CASES.add_gpu("empty-row-zeros", check_empty_row, device="cuda")
 for B in (1, 2):
@@ -350,8 +522,13 @@ CASES.add_gpu("compile-reduce-overhead", check_compile_reduce_overhead, device="
 for B in (1, 4):
     CASES.add_gpu(f"empty-slots-cost-nothing-B{B}", check_empty_slots_cost_nothing, device="cuda", B=B)
 
-CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
-                      meta_only=check_meta_only, rejects=check_rejects)
+CASES.add_op_contract(
+    ops_dispatch=check_ops_dispatch,
+    compile=check_compile,
+    opcheck=check_opcheck,
+    meta_only=check_meta_only,
+    rejects=check_rejects,
+)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 
@@ -378,22 +555,28 @@ def test_ops_rejects_naming_the_argument():
     q = torch.zeros(2, 3, 5, 16)
     k = torch.zeros(2, 3, 12, 16)
     sv = torch.ones(2, 3, dtype=torch.bool)
-    cases = (((q[0], k, k, sv, 4), {}, ValueError, "q must have 4 dimensions"),
-             ((q.int(), k, k, sv, 4), {}, ValueError, "q must have dtype"),
-             ((q, k.double(), k, sv, 4), {}, ValueError, "k must have dtype"),
-             ((q, k, k.half(), sv, 4), {}, ValueError, "v must have dtype"),
-             ((q, k[:, :, :, :8], k, sv, 4), {}, ValueError, "k must have shape [2, 3, *, 16]"),
-             ((q, k, k[:, :, :8], sv, 4), {}, ValueError, "v must have the shape of k"),
-             ((q, k, k, sv, 5), {}, ValueError, "tokens_per_slot=5"),
-             ((q, k, k, sv, 0), {}, ValueError, "tokens_per_slot must be >= 1"),
-             ((q, k, k, sv, 4.0), {}, TypeError, "tokens_per_slot must be an int"),
-             ((q, k, k, sv.float(), 4), {}, ValueError, "slot_valid must have dtype"),
-             ((q, k, k, sv[:, :2], 4), {}, ValueError, "slot_valid must have shape [2, 3]"),
-             ((q, k, k, sv, 4, "x"), {}, TypeError, "scale must be a float"),
-             ((q, k, k, sv, 4, float("nan")), {}, ValueError, "scale must be finite"),
-             ((q, k, k, sv, 4), {"backend": "cuda"}, ValueError, "backend must be one of"),
-             ((q, k, k, torch.tensor([[True, False, False], [False, False, False]]), 4), {}, ValueError,
-              "slot_valid: batch rows [1] have no valid slot"))
+    cases = (
+        ((q[0], k, k, sv, 4), {}, ValueError, "q must have 4 dimensions"),
+        ((q.int(), k, k, sv, 4), {}, ValueError, "q must have dtype"),
+        ((q, k.double(), k, sv, 4), {}, ValueError, "k must have dtype"),
+        ((q, k, k.half(), sv, 4), {}, ValueError, "v must have dtype"),
+        ((q, k[:, :, :, :8], k, sv, 4), {}, ValueError, "k must have shape [2, 3, *, 16]"),
+        ((q, k, k[:, :, :8], sv, 4), {}, ValueError, "v must have the shape of k"),
+        ((q, k, k, sv, 5), {}, ValueError, "tokens_per_slot=5"),
+        ((q, k, k, sv, 0), {}, ValueError, "tokens_per_slot must be >= 1"),
+        ((q, k, k, sv, 4.0), {}, TypeError, "tokens_per_slot must be an int"),
+        ((q, k, k, sv.float(), 4), {}, ValueError, "slot_valid must have dtype"),
+        ((q, k, k, sv[:, :2], 4), {}, ValueError, "slot_valid must have shape [2, 3]"),
+        ((q, k, k, sv, 4, "x"), {}, TypeError, "scale must be a float"),
+        ((q, k, k, sv, 4, float("nan")), {}, ValueError, "scale must be finite"),
+        ((q, k, k, sv, 4), {"backend": "cuda"}, ValueError, "backend must be one of"),
+        (
+            (q, k, k, torch.tensor([[True, False, False], [False, False, False]]), 4),
+            {},
+            ValueError,
+            "slot_valid: batch rows [1] have no valid slot",
+        ),
+    )
     for args, kwargs, err, match in cases:
         with pytest.raises(err) as info:
             ops.pool_attention(*args, **kwargs)

@@ -159,14 +159,17 @@ def check_rejects(device):
     from fvkv.kernels.segment_mean import segment_mean, segment_mean_slots
 
     via_ops = partial(ops.segment_mean, backend="triton")  # ops validates dtypes before it dispatches
-    for fn, bad, match in ((segment_mean, torch.zeros(2, 3, 4, device=device), "4 dimensions"),
-                           (via_ops, torch.zeros(2, 1, 3, 4, dtype=torch.int32, device=device), "dtype"),
-                           (segment_mean, torch.zeros(2, 1, 3, 300, device=device), "head dim"),
-                           (segment_mean, torch.zeros(2, 0, 3, 4, device=device), "empty")):
+    for fn, bad, match in (
+        (segment_mean, torch.zeros(2, 3, 4, device=device), "4 dimensions"),
+        (via_ops, torch.zeros(2, 1, 3, 4, dtype=torch.int32, device=device), "dtype"),
+        (segment_mean, torch.zeros(2, 1, 3, 300, device=device), "head dim"),
+        (segment_mean, torch.zeros(2, 0, 3, 4, device=device), "empty"),
+    ):
         _expect_value_error(lambda f=fn, b=bad: f(b), match)
     pool = torch.zeros(2, 1, 1, 3, 4, 8, device=device)
-    _expect_value_error(lambda: segment_mean_slots(pool, torch.zeros(2, 2, dtype=torch.long, device=device)),
-                        "slots must have shape")
+    _expect_value_error(
+        lambda: segment_mean_slots(pool, torch.zeros(2, 2, dtype=torch.long, device=device)), "slots must have shape"
+    )
     _expect_value_error(lambda: segment_mean_slots(pool, torch.zeros(2, 1, device=device)), "dtype")
 
 
@@ -205,17 +208,16 @@ def check_no_sync_and_graph(device, L, B, P):
 for dt in DTYPES:
     for G, H, N, D in ((7, 3, 37, 48), (4, 2, 37, 64), (1, 1, 1, 64), (2, 2, 37, 200)):
         CASES.add_cpu(f"parity-G{G}-H{H}-N{N}-D{D}-{dt}", check_parity, device="cpu", G=G, H=H, N=N, D=D, dtype=dt)
-    CASES.add_cpu(f"slots-L3-B2-P4-N37-D48-{dt}", check_slots, device="cpu", L=3, B=2, H=2, P=4, N=37, D=48,
-                  dtype=dt)
+    CASES.add_cpu(f"slots-L3-B2-P4-N37-D48-{dt}", check_slots, device="cpu", L=3, B=2, H=2, P=4, N=37, D=48, dtype=dt)
 # More tokens than one program sums (256 rows at D <= 64, 64 rows at D = 256): several partials per head,
 # the last one partial.
 CASES.add_cpu("parity-multichunk-N300-D64", check_parity, device="cpu", G=2, H=2, N=300, D=64, dtype="bf16")
 CASES.add_cpu("parity-multichunk-N137-D256", check_parity, device="cpu", G=2, H=2, N=137, D=256, dtype="fp16")
 CASES.add_cpu("slots-multichunk-N300", check_slots, device="cpu", L=2, B=2, H=2, P=3, N=300, D=48, dtype="bf16")
-CASES.add_cpu("parity-transposed-D64", check_parity, device="cpu", G=3, H=3, N=37, D=64, dtype="bf16",
-              transposed=True)
-CASES.add_cpu("slots-int32-D64", check_slots, device="cpu", L=2, B=3, H=2, P=5, N=37, D=64, dtype="bf16",
-              slot_dtype=torch.int32)
+CASES.add_cpu("parity-transposed-D64", check_parity, device="cpu", G=3, H=3, N=37, D=64, dtype="bf16", transposed=True)
+CASES.add_cpu(
+    "slots-int32-D64", check_slots, device="cpu", L=2, B=3, H=2, P=5, N=37, D=64, dtype="bf16", slot_dtype=torch.int32
+)
 CASES.add_cpu("zero-segment", check_zero_segment, device="cpu", D=48)
 CASES.add_cpu("deterministic", check_deterministic, device="cpu", G=3, H=2, N=37, D=64)
 CASES.add_cpu("slots-out-of-range-nan", check_slots_out_of_range, device="cpu")
@@ -223,21 +225,25 @@ CASES.add_cpu("slots-out-of-range-nan", check_slots_out_of_range, device="cpu")
 # -- GPU cases: StreamVGGT shapes (24 layers x batch, H=16, N=1041, D=64; P = keep_first + M + 1) -----------
 for B in (1, 4):
     for dt in DTYPES:
-        CASES.add_gpu(f"parity-G{24 * B}-{dt}", check_parity, device="cuda", G=24 * B, H=16, N=1041, D=64,
-                      dtype=dt)
+        CASES.add_gpu(f"parity-G{24 * B}-{dt}", check_parity, device="cuda", G=24 * B, H=16, N=1041, D=64, dtype=dt)
     for M in (12, 16, 24):
-        CASES.add_gpu(f"slots-B{B}-M{M}", check_slots, device="cuda", L=24, B=B, H=16, P=M + 2, N=1041, D=64,
-                      dtype="bf16")
+        CASES.add_gpu(
+            f"slots-B{B}-M{M}", check_slots, device="cuda", L=24, B=B, H=16, P=M + 2, N=1041, D=64, dtype="bf16"
+        )
     CASES.add_gpu(f"no-sync-cuda-graph-B{B}", check_no_sync_and_graph, device="cuda", L=24, B=B, P=26)
-CASES.add_gpu("parity-transposed", check_parity, device="cuda", G=24, H=16, N=1041, D=64, dtype="bf16",
-              transposed=True)
+CASES.add_gpu("parity-transposed", check_parity, device="cuda", G=24, H=16, N=1041, D=64, dtype="bf16", transposed=True)
 CASES.add_gpu("parity-D256-fp32", check_parity, device="cuda", G=8, H=16, N=1041, D=256, dtype="fp32")
 CASES.add_gpu("zero-segment", check_zero_segment, device="cuda", D=64)
 CASES.add_gpu("deterministic", check_deterministic, device="cuda", G=24, H=16, N=1041, D=64)
 CASES.add_gpu("slots-out-of-range-nan", check_slots_out_of_range, device="cuda")
 
-CASES.add_op_contract(ops_dispatch=check_ops_dispatch, compile=check_compile, opcheck=check_opcheck,
-                      meta_only=check_meta_only, rejects=check_rejects)
+CASES.add_op_contract(
+    ops_dispatch=check_ops_dispatch,
+    compile=check_compile,
+    opcheck=check_opcheck,
+    meta_only=check_meta_only,
+    rejects=check_rejects,
+)
 
 test_interpreter, test_gpu = CASES.pytest_tests()
 

@@ -69,18 +69,21 @@ def test_paged_gather_and_write():
     assert pool[0, 0, 0].item() == 0
 
 
-@pytest.mark.parametrize("call,name", [
-    (lambda: ops.segment_mean(torch.randn(2, 3, 4)), "keys"),
-    (lambda: ops.segment_mean(torch.randint(0, 3, (1, 2, 3, 4))), "keys"),
-    (lambda: ops.cosine_distance(torch.randn(2, 3, 4), torch.randn(2, 3, 5)), "b"),
-    (lambda: ops.greedy_kcenter(torch.rand(1, 3, 4), 2, torch.tensor([0])), "dist"),
-    (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 0, torch.tensor([0])), "k"),
-    (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 2, torch.tensor([0, 1])), "start"),
-    (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 2, torch.tensor([0]), torch.ones(1, 3)), "valid"),
-    (lambda: ops.paged_gather(torch.rand(3, 2), torch.tensor([0, 1])), "table"),
-    (lambda: ops.paged_write(torch.rand(3, 2), torch.tensor([[0]]), torch.rand(1, 1, 3)), "src"),
-    (lambda: ops.paged_write(torch.rand(3, 2), torch.tensor([[0]]), torch.rand(1, 1, 2).double()), "src"),
-])
+@pytest.mark.parametrize(
+    "call,name",
+    [
+        (lambda: ops.segment_mean(torch.randn(2, 3, 4)), "keys"),
+        (lambda: ops.segment_mean(torch.randint(0, 3, (1, 2, 3, 4))), "keys"),
+        (lambda: ops.cosine_distance(torch.randn(2, 3, 4), torch.randn(2, 3, 5)), "b"),
+        (lambda: ops.greedy_kcenter(torch.rand(1, 3, 4), 2, torch.tensor([0])), "dist"),
+        (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 0, torch.tensor([0])), "k"),
+        (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 2, torch.tensor([0, 1])), "start"),
+        (lambda: ops.greedy_kcenter(torch.rand(1, 3, 3), 2, torch.tensor([0]), torch.ones(1, 3)), "valid"),
+        (lambda: ops.paged_gather(torch.rand(3, 2), torch.tensor([0, 1])), "table"),
+        (lambda: ops.paged_write(torch.rand(3, 2), torch.tensor([[0]]), torch.rand(1, 1, 3)), "src"),
+        (lambda: ops.paged_write(torch.rand(3, 2), torch.tensor([[0]]), torch.rand(1, 1, 2).double()), "src"),
+    ],
+)
 def test_ops_reject_bad_input_by_name(call, name):
     with pytest.raises((ValueError, TypeError), match=name):
         call()

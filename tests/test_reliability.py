@@ -54,8 +54,16 @@ def same_state(a: dict, b: dict) -> bool:
 
 
 def _cfg(**opts) -> FrameKVConfig:
-    base = dict(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, batch_size=B, dtype=torch.float32,
-                backend="torch", **ANCHORS)
+    base = dict(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        batch_size=B,
+        dtype=torch.float32,
+        backend="torch",
+        **ANCHORS,
+    )
     base.update(opts)
     return FrameKVConfig(**base)
 
@@ -105,8 +113,21 @@ def _skip_stream(cfg: FrameKVConfig, frames: int, poison) -> tuple[FrameKVCache,
     """A stream whose frame ``t`` statistics go through ``poison(t, stats)``; the cache checked against the oracle."""
     rng = np.random.default_rng(3)
     cache = FrameKVCache(cfg)
-    opts = {k: getattr(cfg, k) for k in ("mid_capacity", "num_anchors", "recent", "keep_first", "policy",
-                                           "anchor_gap", "tau_conf", "tau_novel", "anchor_window", "seed")}
+    opts = {
+        k: getattr(cfg, k)
+        for k in (
+            "mid_capacity",
+            "num_anchors",
+            "recent",
+            "keep_first",
+            "policy",
+            "anchor_gap",
+            "tau_conf",
+            "tau_novel",
+            "anchor_window",
+            "seed",
+        )
+    }
     oracle = SkippingOracle(layers=cfg.num_layers, batch=cfg.batch_size, **opts)
     for t in range(frames):
         keys = frame_keys(rng, L, cfg.batch_size, H, N, D)
@@ -114,8 +135,7 @@ def _skip_stream(cfg: FrameKVConfig, frames: int, poison) -> tuple[FrameKVCache,
         for l in range(L):
             cache.update(keys[l], keys[l], l)
         cache.end_frame(stats)
-        oracle.step([k.numpy() for k in keys], (stats.confidence.numpy(), stats.image.numpy(),
-                                                 stats.pose_enc.numpy()))
+        oracle.step([k.numpy() for k in keys], (stats.confidence.numpy(), stats.image.numpy(), stats.pose_enc.numpy()))
         for l in range(L):
             ids = cache.frame_ids(l)
             for b in range(cfg.batch_size):
@@ -126,7 +146,8 @@ def _skip_stream(cfg: FrameKVConfig, frames: int, poison) -> tuple[FrameKVCache,
 
 @pytest.mark.parametrize("how", [dict(nonfinite_stats="skip"), dict(check_finite="never")])
 def test_nonfinite_stats_unchecked_on_the_host_are_dropped_per_stream_on_the_device(how):
-    """"skip", and wherever the host does not look (check_finite="never", CUDA once full, graph capture)."""
+    """ "skip", and wherever the host does not look (check_finite="never", CUDA once full, graph capture)."""
+
     def poison(t, stats):
         if t == 0:  # issue 16: one NaN in frame 0's pose disabled the anchor tier for the whole stream
             return _poison(stats, "pose_enc", float("nan"), stream=0)
@@ -191,57 +212,78 @@ def _token_source_and_target():
 def _set(key, value):
     def edit(sd):
         sd[key] = value(sd) if callable(value) else value
+
     return edit
 
 
 def _drop(key):
     def edit(sd):
         del sd[key]
+
     return edit
 
 
 def _tensor(key, fn):
     def edit(sd):
         sd[key] = fn(sd[key])
+
     return edit
 
 
 def _config(key, value):
     def edit(sd):
         sd["config"] = {**sd["config"], key: value(sd["config"][key])}
+
     return edit
 
 
 COMMON_BAD = [
-    ("config", _drop("config")), ("config", _set("config", "kcenter")),
+    ("config", _drop("config")),
+    ("config", _set("config", "kcenter")),
     ("mid_capacity", _config("mid_capacity", lambda m: m + 1)),
-    ("frames_seen", _drop("frames_seen")), ("frames_seen", _set("frames_seen", -1)),
-    ("frames_seen", _set("frames_seen", 2.0)), ("frames_seen", _set("frames_seen", True)),
-    ("frames_seen", _set("frames_seen", "7")), ("frames_seen", _set("frames_seen", None)),
+    ("frames_seen", _drop("frames_seen")),
+    ("frames_seen", _set("frames_seen", -1)),
+    ("frames_seen", _set("frames_seen", 2.0)),
+    ("frames_seen", _set("frames_seen", True)),
+    ("frames_seen", _set("frames_seen", "7")),
+    ("frames_seen", _set("frames_seen", None)),
     ("frames_seen", _set("frames_seen", lambda sd: sd["frames_seen"] + 1)),  # disagrees with the device step
-    ("full", _drop("full")), ("full", _set("full", 1)), ("full", _set("full", "no")), ("full", _set("full", None)),
+    ("full", _drop("full")),
+    ("full", _set("full", 1)),
+    ("full", _set("full", "no")),
+    ("full", _set("full", None)),
     ("full", _set("full", lambda sd: not sd["full"])),
-    ("updated", _drop("updated")), ("updated", _set("updated", lambda sd: sd["updated"] + [False])),
+    ("updated", _drop("updated")),
+    ("updated", _set("updated", lambda sd: sd["updated"] + [False])),
     ("updated", _set("updated", [0, 1])),
-    ("updated", _set("updated", "ab")), ("updated", _set("updated", None)),
-    ("k_pool", _drop("k_pool")), ("k_pool", _tensor("k_pool", lambda t: t[None])),
-    ("k_pool", _tensor("k_pool", lambda t: t.double())), ("k_pool", _tensor("k_pool", lambda t: t.numpy())),
+    ("updated", _set("updated", "ab")),
+    ("updated", _set("updated", None)),
+    ("k_pool", _drop("k_pool")),
+    ("k_pool", _tensor("k_pool", lambda t: t[None])),
+    ("k_pool", _tensor("k_pool", lambda t: t.double())),
+    ("k_pool", _tensor("k_pool", lambda t: t.numpy())),
     ("k_pool", _tensor("k_pool", lambda t: torch.empty_like(t, device="meta"))),
     ("v_pool", _tensor("v_pool", lambda t: t.to_sparse())),
-    ("step", _tensor("step", lambda t: t.view(1))), ("slot_frame", _tensor("slot_frame", lambda t: t.int())),
+    ("step", _tensor("step", lambda t: t.view(1))),
+    ("slot_frame", _tensor("slot_frame", lambda t: t.int())),
     ("unexpected", _set("unexpected", 1)),
 ]
 FRAME_BAD = COMMON_BAD + [
-    ("proto", _drop("proto")), ("dist", _tensor("dist", lambda t: t[..., :-1])),
-    ("slot_tier", _tensor("slot_tier", lambda t: t.long())), ("slot_tier", _tensor("slot_tier", lambda t: t + 7)),
-    ("slot_frame", _tensor("slot_frame", lambda t: t + 1000)), ("write_slot", _tensor("write_slot", lambda t: t + 99)),
+    ("proto", _drop("proto")),
+    ("dist", _tensor("dist", lambda t: t[..., :-1])),
+    ("slot_tier", _tensor("slot_tier", lambda t: t.long())),
+    ("slot_tier", _tensor("slot_tier", lambda t: t + 7)),
+    ("slot_frame", _tensor("slot_frame", lambda t: t + 1000)),
+    ("write_slot", _tensor("write_slot", lambda t: t + 99)),
     ("proto", _tensor("proto", lambda t: t.index_fill(0, torch.tensor([0]), float("nan")))),
-    ("anchor_frame", _drop("anchor_frame")), ("anchor_conf_window", _tensor("anchor_conf_window", lambda t: t[:, :-1])),
+    ("anchor_frame", _drop("anchor_frame")),
+    ("anchor_conf_window", _tensor("anchor_conf_window", lambda t: t[:, :-1])),
     ("anchor_stats_seen", _tensor("anchor_stats_seen", lambda t: t + 1000)),
     ("anchor_signature", _tensor("anchor_signature", lambda t: t.half())),
 ]
 TOKEN_BAD = COMMON_BAD + [
-    ("write_idx", _drop("write_idx")), ("write_idx", _tensor("write_idx", lambda t: t + 1000)),
+    ("write_idx", _drop("write_idx")),
+    ("write_idx", _tensor("write_idx", lambda t: t + 1000)),
     ("slot_token", _tensor("slot_token", lambda t: t[..., :-1])),
 ]
 
@@ -292,8 +334,12 @@ def test_inputs_that_require_grad_never_join_autograd(kind):
         cache.end_frame(stats)
         del leaf, k_all, v_all, stats
     other = type(cache)(cache.cfg)
-    other.load_state_dict({k: v.requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
-                           for k, v in cache.state_dict().items()})
+    other.load_state_dict(
+        {
+            k: v.requires_grad_() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+            for k, v in cache.state_dict().items()
+        }
+    )
     for c in (cache, other):
         for name, t in c._state_tensors().items():
             assert t.grad_fn is None and not t.requires_grad, f"{name} joined autograd"
@@ -334,8 +380,9 @@ def test_cuda_device_without_cuda_is_a_clear_error(device, kind):
         kind(cfg, device=device)
 
 
-@pytest.mark.parametrize("device,error", [("gpu", ValueError), ("cuda:x", ValueError), ("", ValueError),
-                                          (1.5, TypeError), (None, TypeError)])
+@pytest.mark.parametrize(
+    "device,error", [("gpu", ValueError), ("cuda:x", ValueError), ("", ValueError), (1.5, TypeError), (None, TypeError)]
+)
 def test_unknown_device_is_a_clear_error(device, error):
     with pytest.raises(error, match="device"):
         FrameKVCache(_cfg(), device=device)

@@ -47,7 +47,7 @@ def test_every_named_mode_op_and_provider_exists():
     providers = _tuple_constant(ROOT / "benchmarks" / "bench_kernels.py", "PROVIDERS")
     ops = _bench_names(ROOT / "benchmarks" / "bench_kernels.py")
     assert ops, "no @bench registrations found"
-    for listed in re.findall(r'MODES:[-=]([\w,-]+)\}', text):
+    for listed in re.findall(r"MODES:[-=]([\w,-]+)\}", text):
         assert set(listed.split(",")) <= modes, listed
     for listed in re.findall(r"--ops ([\w,]+)", text):
         assert set(listed.split(",")) <= ops, listed

@@ -13,9 +13,24 @@ SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "soak_grad.py"
 
 
 def test_soak_grad_smoke_on_cpu(tmp_path):
-    done = subprocess.run([sys.executable, str(SCRIPT), "--frames", "300", "--sample-every", "100",
-                           "--baseline-frame", "100", "--out", str(tmp_path), "--strict"],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            "--frames",
+            "300",
+            "--sample-every",
+            "100",
+            "--baseline-frame",
+            "100",
+            "--out",
+            str(tmp_path),
+            "--strict",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     [path] = tmp_path.glob("soak_grad_cpu_*.json")
     assert len(list(tmp_path.glob("soak_grad_cpu_*.csv"))) == 1
@@ -32,7 +47,11 @@ def test_soak_grad_smoke_on_cpu(tmp_path):
 
 
 def test_soak_grad_rejects_bad_arguments(tmp_path):
-    done = subprocess.run([sys.executable, str(SCRIPT), "--frames", "10", "--baseline-frame", "20", "--out",
-                           str(tmp_path)], capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--frames", "10", "--baseline-frame", "20", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 2 and "--baseline-frame" in done.stderr
     assert not list(tmp_path.iterdir())

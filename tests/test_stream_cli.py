@@ -28,8 +28,26 @@ def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"stand-in")
     out = tmp_path / "out"
-    assert main(["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(out), "--mid-capacity", "2",
-                 "--device", "cpu", "--cloud-every", "2", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "stream",
+                str(folder),
+                "--checkpoint",
+                str(ckpt),
+                "--out",
+                str(out),
+                "--mid-capacity",
+                "2",
+                "--device",
+                "cpu",
+                "--cloud-every",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert len(list((out / "depth").glob("*.npy"))) == 6 and len(list((out / "conf").glob("*.npy"))) == 6
     assert np.load(out / "depth" / "000005.npy").shape == (392, 518)
     lines = (out / "poses_tum.txt").read_text().splitlines()
@@ -43,11 +61,19 @@ def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
 
 
 def test_stream_cli_names_what_is_missing(tmp_path, folder, monkeypatch, capsys):
-    assert_user_error(capsys, ["stream", str(folder), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")], "checkpoint not found")
+    assert_user_error(
+        capsys,
+        ["stream", str(folder), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")],
+        "checkpoint not found",
+    )
     ckpt = tmp_path / "model.pt"
     ckpt.write_bytes(b"x")
     monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
-    assert_user_error(capsys, ["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--device", "cpu"], "StreamVGGT is not installed")
+    assert_user_error(
+        capsys,
+        ["stream", str(folder), "--checkpoint", str(ckpt), "--out", str(tmp_path / "o"), "--device", "cpu"],
+        "StreamVGGT is not installed",
+    )
 
 
 def test_rotmat_to_quat_round_trip():

@@ -60,8 +60,11 @@ def test_no_eviction_equals_unpatched_inference():
 def test_stream_equals_unpatched_inference():
     model, frames = _model(), _frames(9)
     ref = _inference(model, frames)
-    got = list(stream(model, frames, mid_capacity=9, progress=False,
-                      outputs=("depth", "depth_conf", "pose_enc", "world_points")))
+    got = list(
+        stream(
+            model, frames, mid_capacity=9, progress=False, outputs=("depth", "depth_conf", "pose_enc", "world_points")
+        )
+    )
     assert patched_handle(model) is None  # stream() reverts what it patched
     assert [r["frame"] for r in got] == list(range(9))
     for a, b in zip(ref, got):
@@ -80,8 +83,9 @@ def test_bf16_error_within_the_unpatched_models_own_bf16_error():
             got16 = _inference(model, frames)
 
     def err(run):
-        return max((y.float() - x).abs().max().item() for a, b in zip(ref32, run)
-                   for x, y in zip(a["tokens"], b["tokens"]))
+        return max(
+            (y.float() - x).abs().max().item() for a, b in zip(ref32, run) for x, y in zip(a["tokens"], b["tokens"])
+        )
 
     assert err(got16) <= 1.5 * err(ref16) + 1e-3
 
@@ -98,8 +102,7 @@ def _independent_qkv(attn, x, pos):
 
 def test_with_eviction_attention_equals_attention_over_reported_frames():
     model, frames = _model(), _frames(14)
-    handle = apply_fvkv_to_streamvggt(model, mid_capacity=3, num_anchors=1, anchor_gap=3, tau_conf=0.0,
-                                      tau_novel=0.0)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=3, num_anchors=1, anchor_gap=3, tau_conf=0.0, tau_novel=0.0)
     L = len(model.aggregator.global_blocks)
     keys, values, checked = {}, {}, {"global": 0, "camera": 0}
     frame = {"t": -1}
@@ -119,6 +122,7 @@ def test_with_eviction_attention_equals_attention_over_reported_frames():
             out = F.scaled_dot_product_attention(q, K, V).transpose(1, 2).reshape(x.shape)
             torch.testing.assert_close(output[0], module.proj(out), rtol=1e-5, atol=1e-5)
             checked["global"] += 1
+
         return hook
 
     def camera_hook(block):
@@ -134,12 +138,16 @@ def test_with_eviction_attention_equals_attention_over_reported_frames():
             out = F.scaled_dot_product_attention(q, K, V).transpose(1, 2).reshape(args[0].shape)
             torch.testing.assert_close(output[0], module.proj(out), rtol=1e-5, atol=1e-5)
             checked["camera"] += 1
+
         return hook
 
-    hooks = [b.attn.register_forward_hook(global_hook(l), with_kwargs=True)
-             for l, b in enumerate(model.aggregator.global_blocks)]
-    hooks += [b.attn.register_forward_hook(camera_hook(i), with_kwargs=True)
-              for i, b in enumerate(model.camera_head.trunk)]
+    hooks = [
+        b.attn.register_forward_hook(global_hook(l), with_kwargs=True)
+        for l, b in enumerate(model.aggregator.global_blocks)
+    ]
+    hooks += [
+        b.attn.register_forward_hook(camera_hook(i), with_kwargs=True) for i, b in enumerate(model.camera_head.trunk)
+    ]
     results = list(stream(model, frames, progress=False, outputs=("pose_enc",)))
     for h in hooks:
         h.remove()
@@ -227,8 +235,11 @@ def test_stream_reads_a_folder_and_a_video(tmp_path):
     writer.release()
     model = _model()
     for source, count in ((folder, 4), (video, 2)):
-        out = list(stream(model, source, mid_capacity=2, progress=False, outputs=("depth",), stride=2 if
-                          source == video else 1))
+        out = list(
+            stream(
+                model, source, mid_capacity=2, progress=False, outputs=("depth",), stride=2 if source == video else 1
+            )
+        )
         assert len(out) == count
         assert out[0]["depth"].shape == (1, 392, 518)  # 80x60 -> width 518, height 388.5 -> 392
 
@@ -251,8 +262,11 @@ def _stream_with_ids(model, handle, frames, **kwargs):
     return results
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device (CPU sibling: "
-                    "test_cuda_graph_needs_a_cuda_device and test_cache_state's replayed() bookkeeping)")
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="CUDA graphs need a CUDA device (CPU sibling: "
+    "test_cuda_graph_needs_a_cuda_device and test_cache_state's replayed() bookkeeping)",
+)
 @pytest.mark.parametrize("num_anchors", [0, 2])
 def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors):
     model, frames = _model().cuda(), _frames(16).cuda()
@@ -267,8 +281,11 @@ def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors)
     revert_fvkv(model)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device (CPU sibling: "
-                    "test_attention_hook_sees_what_sdpa_gets_once_per_global_layer_per_frame)")
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="CUDA graphs need a CUDA device (CPU sibling: "
+    "test_attention_hook_sees_what_sdpa_gets_once_per_global_layer_per_frame)",
+)
 def test_cuda_graph_stream_with_an_attention_hook_runs_eagerly_and_calls_it():
     model, frames = _model().cuda(), _frames(8).cuda()
     L = len(model.aggregator.global_blocks)
@@ -287,8 +304,10 @@ def test_cuda_graph_stream_with_an_attention_hook_runs_eagerly_and_calls_it():
     revert_fvkv(model)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (CPU sibling: "
-                    "test_frame_step_reads_the_normalisation_constants_once)")
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="needs a CUDA device (CPU sibling: test_frame_step_reads_the_normalisation_constants_once)",
+)
 def test_cuda_graph_stream_of_a_model_built_on_the_gpu():
     # Built under a default CUDA device, as bench_stream does: StreamVGGT's normalisation buffers stay on the CPU.
     torch.manual_seed(0)
@@ -413,8 +432,11 @@ def test_unbounded_and_unknown_options_raise_clearly():
     assert patched_handle(model) is None
     # a stream whose length is unknown cannot resolve "keep everything"
     with pytest.raises(ValueError, match="length"):
-        next(stream(model, iter(_frames(3)), retention=RetentionOptions.unbounded(), progress=False,
-                    outputs=("pose_enc",)))
+        next(
+            stream(
+                model, iter(_frames(3)), retention=RetentionOptions.unbounded(), progress=False, outputs=("pose_enc",)
+            )
+        )
     assert patched_handle(model) is None
 
 
@@ -423,8 +445,9 @@ def test_unbounded_stream_keeps_every_frame_and_equals_unpatched_inference():
     ref = _inference(model, frames)
     capacities = []
     got = []
-    for out in stream(model, frames, retention=RetentionOptions.unbounded(), progress=False,
-                      outputs=("pose_enc", "depth")):
+    for out in stream(
+        model, frames, retention=RetentionOptions.unbounded(), progress=False, outputs=("pose_enc", "depth")
+    ):
         capacities.append(patched_handle(model).retention.mid_capacity)
         got.append(out)
     assert capacities == [7] * 7 and patched_handle(model) is None
@@ -433,8 +456,9 @@ def test_unbounded_stream_keeps_every_frame_and_equals_unpatched_inference():
         torch.testing.assert_close(b["depth"], a["depth"][..., 0], rtol=1e-5, atol=1e-5)
     # an iterator of unknown length is bounded by max_frames; stride and max_frames count as iter_frames does
     lengths = []
-    for _ in stream(model, iter(frames), retention=RetentionOptions.unbounded(), max_frames=3, progress=False,
-                    outputs=("pose_enc",)):
+    for _ in stream(
+        model, iter(frames), retention=RetentionOptions.unbounded(), max_frames=3, progress=False, outputs=("pose_enc",)
+    ):
         lengths.append(patched_handle(model).retention.mid_capacity)
     assert lengths == [3, 3, 3]
 

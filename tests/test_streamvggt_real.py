@@ -15,7 +15,8 @@ from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, 
 
 aggregator_mod = pytest.importorskip(
     "streamvggt.models.aggregator",
-    reason="StreamVGGT is not installed (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH to run these)")
+    reason="StreamVGGT is not installed (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH to run these)",
+)
 camera_mod = pytest.importorskip("streamvggt.heads.camera_head", reason="StreamVGGT's camera head is missing")
 dpt_mod = pytest.importorskip("streamvggt.heads.dpt_head", reason="StreamVGGT's DPT head is missing")
 
@@ -30,11 +31,19 @@ def _model():
         m.camera_head = camera_mod.CameraHead(dim_in=2048)
         m.depth_head = dpt_mod.DPTHead(dim_in=2048, output_dim=2, activation="exp", conf_activation="expp1")
         return m.cuda().eval(), (392, 518)
-    m.aggregator = aggregator_mod.Aggregator(img_size=56, patch_size=14, embed_dim=64, depth=2, num_heads=4,
-                                             patch_embed="conv")
+    m.aggregator = aggregator_mod.Aggregator(
+        img_size=56, patch_size=14, embed_dim=64, depth=2, num_heads=4, patch_embed="conv"
+    )
     m.camera_head = camera_mod.CameraHead(dim_in=128, trunk_depth=2, num_heads=4)
-    m.depth_head = dpt_mod.DPTHead(dim_in=128, output_dim=2, features=16, out_channels=[8, 16, 32, 32],
-                                   intermediate_layer_idx=[0, 1, 1, 1], activation="exp", conf_activation="expp1")
+    m.depth_head = dpt_mod.DPTHead(
+        dim_in=128,
+        output_dim=2,
+        features=16,
+        out_channels=[8, 16, 32, 32],
+        intermediate_layer_idx=[0, 1, 1, 1],
+        activation="exp",
+        conf_activation="expp1",
+    )
     return m.eval(), (56, 70)
 
 
@@ -45,8 +54,9 @@ def _loop(model, frames, amp):
     with torch.no_grad():
         for t, f in enumerate(frames):
             with torch.autocast(device, dtype=torch.bfloat16, enabled=amp):
-                tokens, start, past = model.aggregator(f[None, None], past_key_values=past, use_cache=True,
-                                                       past_frame_idx=t)
+                tokens, start, past = model.aggregator(
+                    f[None, None], past_key_values=past, use_cache=True, past_frame_idx=t
+                )
             with torch.autocast(device, enabled=False):
                 poses, past_cam = model.camera_head(tokens, past_key_values_camera=past_cam, use_cache=True)
                 depth, conf = model.depth_head(tokens, images=f[None, None], patch_start_idx=start)

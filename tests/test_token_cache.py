@@ -14,6 +14,7 @@ L, H, N, D, M = 2, 3, 4, 5, 3
 
 def _oracle_keep(cands: list[tuple[int, int]], keys: dict, per_head: bool, heads: int, budget: int):
     """InfiniteVGGT's rule from its description: keep the `budget` keys least similar to the mean key."""
+
     def unit(x):
         return x / max(np.linalg.norm(x), 1e-12)
 
@@ -35,8 +36,17 @@ def _oracle_keep(cands: list[tuple[int, int]], keys: dict, per_head: bool, heads
 @pytest.mark.parametrize("batch", [1, 2])
 def test_token_diversity_matches_oracle_and_budget(per_head, batch):
     rng = np.random.default_rng(7)
-    cfg = FrameKVConfig(num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=M, batch_size=batch,
-                        policy="token_diversity", token_per_head=per_head, dtype=torch.float32)
+    cfg = FrameKVConfig(
+        num_layers=L,
+        num_heads=H,
+        head_dim=D,
+        tokens_per_frame=N,
+        mid_capacity=M,
+        batch_size=batch,
+        policy="token_diversity",
+        token_per_head=per_head,
+        dtype=torch.float32,
+    )
     cache = TokenKVCache(cfg)
     T = cfg.num_slots * N
     S = H if per_head else 1
@@ -81,8 +91,9 @@ def test_token_diversity_matches_oracle_and_budget(per_head, batch):
 
 def test_token_mode_validation():
     with pytest.raises(ValueError, match="num_anchors"):
-        FrameKVConfig(num_layers=1, num_heads=1, head_dim=2, tokens_per_frame=2, policy="token_diversity",
-                      num_anchors=1)
+        FrameKVConfig(
+            num_layers=1, num_heads=1, head_dim=2, tokens_per_frame=2, policy="token_diversity", num_anchors=1
+        )
     from fvkv import FrameKVCache
 
     cfg = FrameKVConfig(num_layers=1, num_heads=1, head_dim=2, tokens_per_frame=2, policy="token_diversity")

@@ -10,8 +10,14 @@ from __future__ import annotations
 import importlib
 
 
-def streamvggt_predictor(checkpoint, *, device=None, outputs=("depth", "depth_conf", "world_points", "pose_enc"),
-                         retention=None, stream_options: dict | None = None):
+def streamvggt_predictor(
+    checkpoint,
+    *,
+    device=None,
+    outputs=("depth", "depth_conf", "world_points", "pose_enc"),
+    retention=None,
+    stream_options: dict | None = None,
+):
     """A predictor ``frames -> iterator of per-frame dicts`` backed by StreamVGGT.
 
     The model is loaded once with ``load_streamvggt(checkpoint, device)``; every call streams one

@@ -18,15 +18,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from fvkv.policies import FRAME_POLICIES
 
     p = subparsers.add_parser(
-        "demo", help="simulated long stream: constant memory, per-frame cost, coverage vs FIFO",
-        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        "demo",
+        help="simulated long stream: constant memory, per-frame cost, coverage vs FIFO",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("--frames", type=int, default=800, help="stream length")
-    add_retention_arguments(p, which=("mid_capacity", "recent", "policy", "seed", "backend"),
-                            frame_policies_only=True,
-                            helps={"policy": "mid-term policy of the main cache",
-                                   "seed": "seed of the simulated stream and of the random policy"})
-    p.add_argument("--compare", default="fifo", choices=FRAME_POLICIES,
-                   help="policy of the comparison cache (same budget)")
+    add_retention_arguments(
+        p,
+        which=("mid_capacity", "recent", "policy", "seed", "backend"),
+        frame_policies_only=True,
+        helps={
+            "policy": "mid-term policy of the main cache",
+            "seed": "seed of the simulated stream and of the random policy",
+        },
+    )
+    p.add_argument(
+        "--compare", default="fifo", choices=FRAME_POLICIES, help="policy of the comparison cache (same budget)"
+    )
     p.add_argument("--layers", type=int, default=4, help="layers of the simulated model")
     p.add_argument("--heads", type=int, default=4, help="attention heads")
     p.add_argument("--tokens", type=int, default=64, help="tokens per frame")
@@ -55,19 +64,31 @@ def run(args: argparse.Namespace) -> int:
         # The cache's ops are tiny; intra-op threads only add wake-up latency (and stall when the cores are
         # shared), so the CPU demo runs them on one thread.
         torch.set_num_threads(1)
-    spec = SyntheticStreamSpec(frames=args.frames, num_layers=args.layers, num_heads=args.heads,
-                               tokens_per_frame=args.tokens, head_dim=args.head_dim, num_places=args.places,
-                               seed=retention.seed)
+    spec = SyntheticStreamSpec(
+        frames=args.frames,
+        num_layers=args.layers,
+        num_heads=args.heads,
+        tokens_per_frame=args.tokens,
+        head_dim=args.head_dim,
+        num_places=args.places,
+        seed=retention.seed,
+    )
     result = compare_policies(spec, retention, compare=args.compare, device=device, progress=not args.no_progress)
     written = write_comparison(result, args.out, plot=not args.no_plot)
 
     s, policy, compare = result.summary, result.policy, result.compare
-    print(f"memory: {s['cache_bytes'] / 2**20:.2f} MiB of K/V for {s['budget_frames']} frames, constant over "
-          f"{s['frames']} frames (an unbounded cache would hold {s['unbounded_bytes_at_end'] / 2**20:.1f} MiB)")
-    print(f"cost:   {s['median_ms_per_frame']:.3f} ms per frame (median, {args.layers} layers, "
-          f"{s['device']}, backend {s['backend']})")
-    print(f"memory covers {s[f'places_{policy}']} of {s['places_seen']} places with {policy}, "
-          f"{s[f'places_{compare}']} with {compare} (same budget; mean over the stream "
-          f"{s['mean_places'][policy]:.1f} vs {s['mean_places'][compare]:.1f})")
+    print(
+        f"memory: {s['cache_bytes'] / 2**20:.2f} MiB of K/V for {s['budget_frames']} frames, constant over "
+        f"{s['frames']} frames (an unbounded cache would hold {s['unbounded_bytes_at_end'] / 2**20:.1f} MiB)"
+    )
+    print(
+        f"cost:   {s['median_ms_per_frame']:.3f} ms per frame (median, {args.layers} layers, "
+        f"{s['device']}, backend {s['backend']})"
+    )
+    print(
+        f"memory covers {s[f'places_{policy}']} of {s['places_seen']} places with {policy}, "
+        f"{s[f'places_{compare}']} with {compare} (same budget; mean over the stream "
+        f"{s['mean_places'][policy]:.1f} vs {s['mean_places'][compare]:.1f})"
+    )
     print("wrote " + ", ".join(str(p) for p in written))
     return 0

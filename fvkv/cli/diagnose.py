@@ -52,6 +52,7 @@ def one_line_errors(parser: argparse.ArgumentParser, command: str) -> argparse.A
     Covers argparse's own errors (a bad type or choice, a missing value) and arguments it does not know,
     which the top-level parser would otherwise report with its usage.
     """
+
     def error(message: str) -> NoReturn:
         usage_error(command, f"{message} (see fvkv {command} --help)")
 
@@ -82,8 +83,9 @@ def add_simulation_arguments(p) -> None:
     p.add_argument("--tokens", type=int, default=32, help="tokens per frame of the simulated model")
     p.add_argument("--head-dim", type=int, default=32, help="head dimension of the simulated model")
     p.add_argument("--places", type=int, default=12, help="distinct places on the simulated route")
-    p.add_argument("--noise", type=float, default=0.6,
-                   help="token noise of the simulated keys relative to their place direction")
+    p.add_argument(
+        "--noise", type=float, default=0.6, help="token noise of the simulated keys relative to their place direction"
+    )
 
 
 def check_simulation_arguments(args: argparse.Namespace, command: str) -> None:
@@ -97,9 +99,16 @@ def check_simulation_arguments(args: argparse.Namespace, command: str) -> None:
 def simulation_spec(args: argparse.Namespace, frames: int, seed: int):
     from fvkv.synthetic import SyntheticStreamSpec
 
-    return SyntheticStreamSpec(frames=frames, num_layers=args.layers, num_heads=args.heads,
-                               tokens_per_frame=args.tokens, head_dim=args.head_dim, num_places=args.places,
-                               noise=args.noise, seed=seed)
+    return SyntheticStreamSpec(
+        frames=frames,
+        num_layers=args.layers,
+        num_heads=args.heads,
+        tokens_per_frame=args.tokens,
+        head_dim=args.head_dim,
+        num_places=args.places,
+        noise=args.noise,
+        seed=seed,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- fvkv diagnose
@@ -109,31 +118,58 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from fvkv.policies import POLICIES
 
     p = subparsers.add_parser(
-        "diagnose", help="directional contrast, attention entropy, coverage and memory of several policies "
-                         "under one budget (CSV + PNG)",
-        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        "diagnose",
+        help="directional contrast, attention entropy, coverage and memory of several policies "
+        "under one budget (CSV + PNG)",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     one_line_errors(p, "diagnose")
-    p.add_argument("--frames", type=int, default=300,
-                   help="stream length (simulated stream), or the most frames read from --input")
+    p.add_argument(
+        "--frames", type=int, default=300, help="stream length (simulated stream), or the most frames read from --input"
+    )
     add_retention_arguments(
-        p, which=("mid_capacity", "seed", "backend"),
-        helps={"mid_capacity": "M: each cache holds first frame + M frames + the current frame, in tokens",
-               "seed": "seed of the simulated stream, of the query sample and of the random policy",
-               "backend": "op backend of the frame-level caches (token_diversity runs on torch)"})
-    p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES), choices=list(POLICIES),
-                   help="policies to compare under the same budget")
-    p.add_argument("--window", type=int, default=4,
-                   help="w: R = keys of the last w frames (the query's own frame included), N = the rest")
-    p.add_argument("--queries", type=int, default=16,
-                   help="queries sampled from the new frame's tokens per frame (the same for every policy)")
-    p.add_argument("--probe-layers", type=int, nargs="+", default=None,
-                   help="global layers to measure (omitted: every layer)")
+        p,
+        which=("mid_capacity", "seed", "backend"),
+        helps={
+            "mid_capacity": "M: each cache holds first frame + M frames + the current frame, in tokens",
+            "seed": "seed of the simulated stream, of the query sample and of the random policy",
+            "backend": "op backend of the frame-level caches (token_diversity runs on torch)",
+        },
+    )
+    p.add_argument(
+        "--policies",
+        nargs="+",
+        default=list(DEFAULT_POLICIES),
+        choices=list(POLICIES),
+        help="policies to compare under the same budget",
+    )
+    p.add_argument(
+        "--window",
+        type=int,
+        default=4,
+        help="w: R = keys of the last w frames (the query's own frame included), N = the rest",
+    )
+    p.add_argument(
+        "--queries",
+        type=int,
+        default=16,
+        help="queries sampled from the new frame's tokens per frame (the same for every policy)",
+    )
+    p.add_argument(
+        "--probe-layers", type=int, nargs="+", default=None, help="global layers to measure (omitted: every layer)"
+    )
     p.add_argument("--heatmap-layer", type=int, default=0, help="layer whose retention the heatmaps show")
     add_simulation_arguments(p)
-    p.add_argument("--checkpoint", type=Path, default=None,
-                   help="StreamVGGT checkpoint: diagnose StreamVGGT's global attention instead of the simulation")
-    p.add_argument("--input", type=Path, default=None,
-                   help="with --checkpoint: folder of images, a video file, or one image")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="StreamVGGT checkpoint: diagnose StreamVGGT's global attention instead of the simulation",
+    )
+    p.add_argument(
+        "--input", type=Path, default=None, help="with --checkpoint: folder of images, a video file, or one image"
+    )
     p.add_argument("--stride", type=int, default=1, help="with --checkpoint: keep every n-th input frame")
     add_device_argument(p)
     p.add_argument("--out", type=Path, default=Path("fvkv-diagnose"), help="output folder")
@@ -180,8 +216,15 @@ def _run(args: argparse.Namespace) -> int:
     if device.type == "cpu":
         # The per-frame work is many tiny ops; intra-op threads only add wake-up latency (see fvkv demo).
         torch.set_num_threads(1)
-    common = dict(policies=args.policies, retention=retention, window=args.window, queries=args.queries,
-                  probe_layers=args.probe_layers, heatmap_layer=args.heatmap_layer, progress=not args.no_progress)
+    common = dict(
+        policies=args.policies,
+        retention=retention,
+        window=args.window,
+        queries=args.queries,
+        probe_layers=args.probe_layers,
+        heatmap_layer=args.heatmap_layer,
+        progress=not args.no_progress,
+    )
     try:
         if args.checkpoint is None:
             result = diagnose_simulated(simulation_spec(args, args.frames, retention.seed), device=device, **common)
@@ -193,8 +236,9 @@ def _run(args: argparse.Namespace) -> int:
                 model = adapter.load_streamvggt(args.checkpoint, device=device)
             except ImportError as err:
                 usage_error("diagnose", err)
-            result = diagnose_streamvggt(model, args.input, device=device, stride=args.stride,
-                                         max_frames=args.frames, **common)
+            result = diagnose_streamvggt(
+                model, args.input, device=device, stride=args.stride, max_frames=args.frames, **common
+            )
     except ValueError as err:
         usage_error("diagnose", err)
     written = write_outputs(result, args.out, plot=not args.no_plot)

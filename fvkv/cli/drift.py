@@ -47,47 +47,91 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from fvkv.policies import POLICIES
 
     p = subparsers.add_parser(
-        "drift", help="drift of each bounded policy from the unbounded model: attention, depth, points, poses "
-                      "(no ground truth; CSV + PNG)",
-        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        "drift",
+        help="drift of each bounded policy from the unbounded model: attention, depth, points, poses "
+        "(no ground truth; CSV + PNG)",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     one_line_errors(p, "drift")
-    p.add_argument("--frames", type=int, default=None,
-                   help=f"stream length (default {SIMULATED_FRAMES} simulated, {STREAMVGGT_FRAMES} for StreamVGGT: "
-                        "the unbounded reference keeps every frame, about 102 MB each at 518x392 in bf16); the most "
-                        "frames read from --input")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help=f"stream length (default {SIMULATED_FRAMES} simulated, {STREAMVGGT_FRAMES} for StreamVGGT: "
+        "the unbounded reference keeps every frame, about 102 MB each at 518x392 in bf16); the most "
+        "frames read from --input",
+    )
     add_retention_arguments(
-        p, which=("mid_capacity", "anchor_gap", "tau_conf", "tau_novel", "anchor_window", "seed", "backend"),
-        helps={"mid_capacity": "M: every cache holds first frame + M frames + the current frame",
-               "seed": "seed of the simulated stream or the random weights, of the query sample and of the random "
-                       "policy",
-               "backend": "op backend of the frame-level caches (token_diversity runs on torch)"})
-    p.add_argument("--policies", nargs="+", default=list(DRIFT_POLICIES), choices=list(POLICIES),
-                   help="policies to compare under the same budget")
-    p.add_argument("--anchors", type=int, default=4,
-                   help="B: StreamVGGT also runs each frame-level policy as '<policy>+anchors' (B anchors + M - B "
-                        "mid-term frames, fed by the depth confidence, image and pose); 0: no anchor variants. The "
-                        "simulated stream has no such statistics and runs none")
-    p.add_argument("--queries", type=int, default=256,
-                   help="query tokens sampled per frame for the attention errors (the same for every variant)")
+        p,
+        which=("mid_capacity", "anchor_gap", "tau_conf", "tau_novel", "anchor_window", "seed", "backend"),
+        helps={
+            "mid_capacity": "M: every cache holds first frame + M frames + the current frame",
+            "seed": "seed of the simulated stream or the random weights, of the query sample and of the random policy",
+            "backend": "op backend of the frame-level caches (token_diversity runs on torch)",
+        },
+    )
+    p.add_argument(
+        "--policies",
+        nargs="+",
+        default=list(DRIFT_POLICIES),
+        choices=list(POLICIES),
+        help="policies to compare under the same budget",
+    )
+    p.add_argument(
+        "--anchors",
+        type=int,
+        default=4,
+        help="B: StreamVGGT also runs each frame-level policy as '<policy>+anchors' (B anchors + M - B "
+        "mid-term frames, fed by the depth confidence, image and pose); 0: no anchor variants. The "
+        "simulated stream has no such statistics and runs none",
+    )
+    p.add_argument(
+        "--queries",
+        type=int,
+        default=256,
+        help="query tokens sampled per frame for the attention errors (the same for every variant)",
+    )
     add_simulation_arguments(p)
-    p.add_argument("--values", choices=("keys", "stream"), default="keys",
-                   help="simulated stream: the attention values (the keys, which carry the route's places, or the "
-                        "stream's white-noise values)")
+    p.add_argument(
+        "--values",
+        choices=("keys", "stream"),
+        default="keys",
+        help="simulated stream: the attention values (the keys, which carry the route's places, or the "
+        "stream's white-noise values)",
+    )
     source = p.add_mutually_exclusive_group()
-    source.add_argument("--checkpoint", type=Path, default=None,
-                        help="StreamVGGT checkpoint: measure StreamVGGT (needs --input) instead of the simulation")
-    source.add_argument("--random-weights", action="store_true",
-                        help="measure a StreamVGGT with random weights (built from the installed streamvggt "
-                             "package's classes)")
-    p.add_argument("--model-size", choices=("full", "tiny"), default="full",
-                   help="with --random-weights: StreamVGGT's architecture (frames 518x392), or a 2-block model "
-                        "for a quick CPU run (frames 70x56)")
-    p.add_argument("--input", type=Path, default=None,
-                   help="frames (a folder of images, a video or an image); needed with --checkpoint, optional with "
-                        "--random-weights (default: a synthetic pan over a texture and back)")
+    source.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="StreamVGGT checkpoint: measure StreamVGGT (needs --input) instead of the simulation",
+    )
+    source.add_argument(
+        "--random-weights",
+        action="store_true",
+        help="measure a StreamVGGT with random weights (built from the installed streamvggt package's classes)",
+    )
+    p.add_argument(
+        "--model-size",
+        choices=("full", "tiny"),
+        default="full",
+        help="with --random-weights: StreamVGGT's architecture (frames 518x392), or a 2-block model "
+        "for a quick CPU run (frames 70x56)",
+    )
+    p.add_argument(
+        "--input",
+        type=Path,
+        default=None,
+        help="frames (a folder of images, a video or an image); needed with --checkpoint, optional with "
+        "--random-weights (default: a synthetic pan over a texture and back)",
+    )
     p.add_argument("--stride", type=int, default=1, help="keep every n-th input frame")
-    p.add_argument("--no-free-running", action="store_true",
-                   help="StreamVGGT: teacher-forced only (skip each variant's own stream)")
+    p.add_argument(
+        "--no-free-running",
+        action="store_true",
+        help="StreamVGGT: teacher-forced only (skip each variant's own stream)",
+    )
     add_device_argument(p)
     p.add_argument("--out", type=Path, default=Path("fvkv-drift"), help="output folder")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
@@ -106,11 +150,15 @@ def _check_args(args: argparse.Namespace) -> None:
         usage_error("drift", f"--policies lists a policy twice: {args.policies}")
     model = args.checkpoint is not None or args.random_weights
     if not model:
-        for flag, given in (("--input", args.input is not None), ("--no-free-running", args.no_free_running),
-                            ("--model-size", args.model_size != "full")):
+        for flag, given in (
+            ("--input", args.input is not None),
+            ("--no-free-running", args.no_free_running),
+            ("--model-size", args.model_size != "full"),
+        ):
             if given:
-                usage_error("drift", f"{flag} needs --checkpoint or --random-weights (without them the stream is "
-                                     "simulated)")
+                usage_error(
+                    "drift", f"{flag} needs --checkpoint or --random-weights (without them the stream is simulated)"
+                )
     if args.checkpoint is not None:
         if args.input is None:
             usage_error("drift", "--checkpoint needs --input (a folder of images, a video or an image)")
@@ -151,8 +199,11 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as err:
         usage_error("drift", err)
     except torch.cuda.OutOfMemoryError:
-        usage_error("drift", f"out of GPU memory on {device}: the unbounded reference keeps all "
-                             f"{args.frames or STREAMVGGT_FRAMES} frames; lower --frames (or --queries)")
+        usage_error(
+            "drift",
+            f"out of GPU memory on {device}: the unbounded reference keeps all "
+            f"{args.frames or STREAMVGGT_FRAMES} frames; lower --frames (or --queries)",
+        )
     written = write_drift_outputs(result, args.out, plot=not args.no_plot)
     print(result.summary_text())
     print("wrote " + ", ".join(str(p) for p in written))
@@ -179,5 +230,13 @@ def _run_streamvggt(args, retention, device, common):
         frames = args.input
     else:
         frames = synthetic_video(frames_cap, *VIDEO_SIZES[args.model_size], seed=retention.seed)
-    return drift_streamvggt(model, frames, anchors=args.anchors, free_running=not args.no_free_running,
-                            device=device, stride=args.stride, max_frames=frames_cap, **common)
+    return drift_streamvggt(
+        model,
+        frames,
+        anchors=args.anchors,
+        free_running=not args.no_free_running,
+        device=device,
+        stride=args.stride,
+        max_frames=frames_cap,
+        **common,
+    )

@@ -32,31 +32,52 @@ _non_negative_int = int_at_least(0)
 
 def _common(parser: argparse.ArgumentParser, task: str) -> None:
     data = parser.add_argument_group("data")
-    data.add_argument("--data", required=True, metavar="ROOT",
-                      help="folder holding the datasets (7scenes/, neural_rgbd/, bonn/, tum/) or, with one "
-                           "--dataset, that dataset's own folder")
-    data.add_argument("--dataset", action="append", choices=_TASK_DATASETS[task],
-                      help="evaluate only this dataset (repeatable; default: every one present)")
-    data.add_argument("--sequences", nargs="+", metavar="NAME",
-                      help="only these sequences or scenes (needs a single --dataset)")
+    data.add_argument(
+        "--data",
+        required=True,
+        metavar="ROOT",
+        help="folder holding the datasets (7scenes/, neural_rgbd/, bonn/, tum/) or, with one "
+        "--dataset, that dataset's own folder",
+    )
+    data.add_argument(
+        "--dataset",
+        action="append",
+        choices=_TASK_DATASETS[task],
+        help="evaluate only this dataset (repeatable; default: every one present)",
+    )
+    data.add_argument(
+        "--sequences", nargs="+", metavar="NAME", help="only these sequences or scenes (needs a single --dataset)"
+    )
     data.add_argument("--start", type=_non_negative_int, help="first frame (default: the protocol's)")
     data.add_argument("--stride", type=_positive_int, help="frame stride (default: the protocol's)")
     data.add_argument("--max-frames", type=_positive_int, help="frame cap after the stride (default: the protocol's)")
-    data.add_argument("--strict", action="store_true",
-                      help="fail, listing them, when any dataset, scene or sequence of the protocol is missing "
-                           "(default: evaluate what is there, warn and record what is missing)")
+    data.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail, listing them, when any dataset, scene or sequence of the protocol is missing "
+        "(default: evaluate what is there, warn and record what is missing)",
+    )
 
     model = parser.add_argument_group("model")
     model.add_argument("--checkpoint", metavar="PATH", help="StreamVGGT checkpoint")
-    model.add_argument("--predictor", metavar="MODULE:NAME",
-                       help="instead of --checkpoint: a callable predictor(frames) -> per-frame dicts")
+    model.add_argument(
+        "--predictor",
+        metavar="MODULE:NAME",
+        help="instead of --checkpoint: a callable predictor(frames) -> per-frame dicts",
+    )
     add_device_argument(model)
     # The camera head's cache follows frame slots: token-level policies do not apply to StreamVGGT.
     add_retention_arguments(
-        model, which=(*DEFAULT_WHICH, "unbounded"), frame_policies_only=True, show_defaults=True,
-        helps={"mid_capacity": "M, frames in each layer's mid-term bank (the paper reports 12, 16, 24)",
-               "unbounded": "no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
-                            "cache (short sequences only)"})
+        model,
+        which=(*DEFAULT_WHICH, "unbounded"),
+        frame_policies_only=True,
+        show_defaults=True,
+        helps={
+            "mid_capacity": "M, frames in each layer's mid-term bank (the paper reports 12, 16, 24)",
+            "unbounded": "no eviction: each sequence runs with M = its length, i.e. StreamVGGT's full KV "
+            "cache (short sequences only)",
+        },
+    )
     model.add_argument("--cuda-graph", action="store_true", help="replay the frame step as a CUDA graph")
 
     out = parser.add_argument_group("output")
@@ -68,55 +89,92 @@ def _common(parser: argparse.ArgumentParser, task: str) -> None:
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``fvkv eval`` with its ``recon``, ``depth`` and ``pose`` sub-commands."""
     parser = subparsers.add_parser(
-        "eval", help="the FrameVGGT paper's evaluation protocol (recon | depth | pose)",
+        "eval",
+        help="the FrameVGGT paper's evaluation protocol (recon | depth | pose)",
         description="Stream each sequence through StreamVGGT with fvkv's bounded cache and write the paper's "
-                    "tables (CSV + markdown) with the paper's numbers beside. Under torchrun, sequences are "
-                    "sharded over ranks.")
+        "tables (CSV + markdown) with the paper's numbers beside. Under torchrun, sequences are "
+        "sharded over ranks.",
+    )
     tasks = parser.add_subparsers(dest="eval_task", metavar="TASK")
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
     recon = tasks.add_parser("recon", help=_TASK_HELP["recon"], description=_TASK_HELP["recon"])
     _common(recon, "recon")
     group = recon.add_argument_group("protocol variant")
-    group.add_argument("--depth-source", choices=("proj", "raw"), default="proj",
-                       help="7-Scenes GT depth: frame-*.depth.proj.png (default; made by SimpleRecon's "
-                            "data_scripts/7scenes_preprocessing.py) or the raw frame-*.depth.png, registered to "
-                            "the RGB camera on load the same way")
-    group.add_argument("--nrgbd-nan-poses", choices=("drop", "identity"), default="drop",
-                       help="NRGBD frames with a nan pose: drop them before the stride (default) or keep them with "
-                            "an identity pose as StreamVGGT/CUT3R do")
-    group.add_argument("--align", choices=("median", "umeyama"), default="median",
-                       help="median z + sigma scale (default, StreamVGGT/CUT3R) or Umeyama Sim(3) first")
+    group.add_argument(
+        "--depth-source",
+        choices=("proj", "raw"),
+        default="proj",
+        help="7-Scenes GT depth: frame-*.depth.proj.png (default; made by SimpleRecon's "
+        "data_scripts/7scenes_preprocessing.py) or the raw frame-*.depth.png, registered to "
+        "the RGB camera on load the same way",
+    )
+    group.add_argument(
+        "--nrgbd-nan-poses",
+        choices=("drop", "identity"),
+        default="drop",
+        help="NRGBD frames with a nan pose: drop them before the stride (default) or keep them with "
+        "an identity pose as StreamVGGT/CUT3R do",
+    )
+    group.add_argument(
+        "--align",
+        choices=("median", "umeyama"),
+        default="median",
+        help="median z + sigma scale (default, StreamVGGT/CUT3R) or Umeyama Sim(3) first",
+    )
     group.add_argument("--no-icp", action="store_true", help="skip the point-to-point ICP refinement")
     group.add_argument("--crop", type=_positive_int, default=224, help="central crop evaluated (default 224)")
-    group.add_argument("--points", choices=("head", "depth"), default="head",
-                       help="point head (default) or depth head unprojected with the predicted cameras")
-    group.add_argument("--variant", choices=("standard", "long3d"), default="standard",
-                       help="standard protocol or the Long3D variant")
+    group.add_argument(
+        "--points",
+        choices=("head", "depth"),
+        default="head",
+        help="point head (default) or depth head unprojected with the predicted cameras",
+    )
+    group.add_argument(
+        "--variant", choices=("standard", "long3d"), default="standard", help="standard protocol or the Long3D variant"
+    )
     group.add_argument("--long3d-every", type=_positive_int, default=10, help="Long3D: every n-th frame")
-    group.add_argument("--long3d-pred-fraction", type=float,
-                       help="Long3D: keep this random fraction of predicted points first (paper: 0.02)")
+    group.add_argument(
+        "--long3d-pred-fraction",
+        type=float,
+        help="Long3D: keep this random fraction of predicted points first (paper: 0.02)",
+    )
     recon.set_defaults(func=run_cli, eval_task="recon")
 
     depth = tasks.add_parser("depth", help=_TASK_HELP["depth"], description=_TASK_HELP["depth"])
     _common(depth, "depth")
     group = depth.add_argument_group("protocol variant")
-    group.add_argument("--align", choices=("scale", "scale&shift", "scale&shift-l1", "scale&shift-adam"),
-                       default="scale",
-                       help="one scale per sequence by an L1 fit (default); scale and shift by least squares, by "
-                            "the exact L1 minimum, or by StreamVGGT's Adam L1 fit (lr 1e-4, 1000 steps; slow)")
+    group.add_argument(
+        "--align",
+        choices=("scale", "scale&shift", "scale&shift-l1", "scale&shift-adam"),
+        default="scale",
+        help="one scale per sequence by an L1 fit (default); scale and shift by least squares, by "
+        "the exact L1 minimum, or by StreamVGGT's Adam L1 fit (lr 1e-4, 1000 steps; slow)",
+    )
     group.add_argument("--max-depth", type=float, default=70.0, help="GT depth cap in metres (default 70)")
-    group.add_argument("--height-rounding", choices=("floor", "round"), default="floor",
-                       help="model height for 640x480: floor -> 518x378 (default, the depth loader), round -> 518x392")
-    group.add_argument("--pairing", choices=("index", "timestamp"), default="index",
-                       help="RGB-depth pairing: by list index (default, the common preparation) or timestamp")
+    group.add_argument(
+        "--height-rounding",
+        choices=("floor", "round"),
+        default="floor",
+        help="model height for 640x480: floor -> 518x378 (default, the depth loader), round -> 518x392",
+    )
+    group.add_argument(
+        "--pairing",
+        choices=("index", "timestamp"),
+        default="index",
+        help="RGB-depth pairing: by list index (default, the common preparation) or timestamp",
+    )
     depth.set_defaults(func=run_cli, eval_task="depth")
 
     pose = tasks.add_parser("pose", help=_TASK_HELP["pose"], description=_TASK_HELP["pose"])
     _common(pose, "pose")
     group = pose.add_argument_group("protocol variant")
-    group.add_argument("--height-rounding", choices=("floor", "round"), default="round",
-                       help="model height for 640x480: round -> 518x392 (default, the pose loader), floor -> 518x378")
+    group.add_argument(
+        "--height-rounding",
+        choices=("floor", "round"),
+        default="round",
+        help="model height for 640x480: round -> 518x392 (default, the pose loader), floor -> 518x378",
+    )
     group.add_argument("--max-diff", type=float, default=0.02, help="RGB-GT timestamp association limit (s)")
     pose.set_defaults(func=run_cli, eval_task="pose")
     return parser
@@ -129,13 +187,26 @@ def options_from_args(args):
     task = args.eval_task
     common = {"task": task, "start": args.start, "stride": args.stride, "max_frames": args.max_frames}
     if task == "recon":
-        return EvalOptions(**common, depth_source=args.depth_source, nan_poses=args.nrgbd_nan_poses,
-                           align=args.align, icp=not args.no_icp,
-                           crop=args.crop, points=args.points, variant=args.variant,
-                           long3d_every=args.long3d_every, long3d_pred_fraction=args.long3d_pred_fraction)
+        return EvalOptions(
+            **common,
+            depth_source=args.depth_source,
+            nan_poses=args.nrgbd_nan_poses,
+            align=args.align,
+            icp=not args.no_icp,
+            crop=args.crop,
+            points=args.points,
+            variant=args.variant,
+            long3d_every=args.long3d_every,
+            long3d_pred_fraction=args.long3d_pred_fraction,
+        )
     if task == "depth":
-        return EvalOptions(**common, depth_align=args.align, max_depth=args.max_depth,
-                           height_rounding=args.height_rounding, pairing=args.pairing)
+        return EvalOptions(
+            **common,
+            depth_align=args.align,
+            max_depth=args.max_depth,
+            height_rounding=args.height_rounding,
+            pairing=args.pairing,
+        )
     return EvalOptions(**common, height_rounding=args.height_rounding, max_diff=args.max_diff)
 
 
@@ -162,17 +233,33 @@ def run_cli(args) -> int:
         label = args.label or args.predictor
     else:
         device = resolve_device(args.device, command=f"eval {task}")
-        predictor = streamvggt_predictor(args.checkpoint, device=device, outputs=options.outputs(), retention=retention,
-                                         stream_options={"cuda_graph": True} if args.cuda_graph else None)
+        predictor = streamvggt_predictor(
+            args.checkpoint,
+            device=device,
+            outputs=options.outputs(),
+            retention=retention,
+            stream_options={"cuda_graph": True} if args.cuda_graph else None,
+        )
         default_label = "StreamVGGT (unbounded)" if retention.is_unbounded else f"fvkv {retention_label(retention)}"
         label = args.label or default_label
     mid = None if retention.is_unbounded else retention.mid_capacity
-    run_evaluation(options, datasets, predictor, args.out or f"fvkv_eval/{task}", label=label, mid_capacity=mid,
-                   progress=not args.no_progress,
-                   run_info={"data": str(args.data), "checkpoint": args.checkpoint, "predictor": args.predictor,
-                             "strict": args.strict,
-                             "retention": retention.to_dict() if args.predictor is None else None},
-                   missing=missing)
+    run_evaluation(
+        options,
+        datasets,
+        predictor,
+        args.out or f"fvkv_eval/{task}",
+        label=label,
+        mid_capacity=mid,
+        progress=not args.no_progress,
+        run_info={
+            "data": str(args.data),
+            "checkpoint": args.checkpoint,
+            "predictor": args.predictor,
+            "strict": args.strict,
+            "retention": retention.to_dict() if args.predictor is None else None,
+        },
+        missing=missing,
+    )
     return 0
 
 
@@ -189,9 +276,19 @@ def find_data(args, task: str, options):
     roots = resolve_roots(args.data, task, args.dataset, missing=missing)
     if args.sequences and len(roots) != 1:
         raise ValueError(f"--sequences needs a single --dataset (found {', '.join(roots)})")
-    datasets = {name: load_dataset(name, root, sequences=args.sequences, start=args.start, stride=args.stride,
-                                   max_frames=args.max_frames, missing=missing, **options.reader_options(name))
-                for name, root in roots.items()}
+    datasets = {
+        name: load_dataset(
+            name,
+            root,
+            sequences=args.sequences,
+            start=args.start,
+            stride=args.stride,
+            max_frames=args.max_frames,
+            missing=missing,
+            **options.reader_options(name),
+        )
+        for name, root in roots.items()
+    }
     datasets = {name: seqs for name, seqs in datasets.items() if seqs}
     listing = "\n".join(f"  {item}" for item in missing)
     if not datasets:

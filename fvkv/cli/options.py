@@ -24,20 +24,44 @@ RETENTION_FLAGS = {
     "anchor_gap": ("--anchor-gap", "anchor_gap", "G, minimum frames between two promoted anchors"),
     "tau_conf": ("--tau-conf", "tau_conf", "anchor reliability threshold on confidence x sharpness"),
     "tau_novel": ("--tau-novel", "tau_novel", "anchor novelty threshold on the pose-signature distance"),
-    "anchor_window": ("--anchor-window", "anchor_window",
-                      "W, frames over which confidence and sharpness are min-max normalised"),
+    "anchor_window": (
+        "--anchor-window",
+        "anchor_window",
+        "W, frames over which confidence and sharpness are min-max normalised",
+    ),
     "seed": ("--seed", "seed", "seed of the random policy"),
     "backend": ("--backend", "backend", "op backend of the caches"),
-    "unbounded": ("--unbounded", "is_unbounded",
-                  "keep every frame: each stream runs with M = its length (not with --mid-capacity)"),
+    "unbounded": (
+        "--unbounded",
+        "is_unbounded",
+        "keep every frame: each stream runs with M = its length (not with --mid-capacity)",
+    ),
 }
 #: The flags a command gets when it does not choose (``--unbounded`` only where a stream's length is known).
-DEFAULT_WHICH = ("mid_capacity", "anchors", "recent", "policy", "anchor_gap", "tau_conf", "tau_novel",
-                 "anchor_window", "seed", "backend")
+DEFAULT_WHICH = (
+    "mid_capacity",
+    "anchors",
+    "recent",
+    "policy",
+    "anchor_gap",
+    "tau_conf",
+    "tau_novel",
+    "anchor_window",
+    "seed",
+    "backend",
+)
 
 _INT_FLAGS = {"mid_capacity": 1, "anchors": 0, "recent": 0, "anchor_gap": 1, "anchor_window": 1, "seed": 0}
-_METAVARS = {"mid_capacity": "M", "anchors": "B", "recent": "K", "anchor_gap": "G", "anchor_window": "W",
-             "seed": "N", "tau_conf": "X", "tau_novel": "X"}
+_METAVARS = {
+    "mid_capacity": "M",
+    "anchors": "B",
+    "recent": "K",
+    "anchor_gap": "G",
+    "anchor_window": "W",
+    "seed": "N",
+    "tau_conf": "X",
+    "tau_novel": "X",
+}
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
@@ -69,8 +93,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
-def add_retention_arguments(parser, *, defaults=None, which=DEFAULT_WHICH, frame_policies_only: bool = False,
-                            helps: dict[str, str] | None = None, show_defaults: bool = False):
+def add_retention_arguments(
+    parser,
+    *,
+    defaults=None,
+    which=DEFAULT_WHICH,
+    frame_policies_only: bool = False,
+    helps: dict[str, str] | None = None,
+    show_defaults: bool = False,
+):
     """Add the shared retention flags to ``parser`` (or an argument group).
 
     Parameters
@@ -147,8 +178,7 @@ def retention_from_args(args: argparse.Namespace, *, command: str | None = None)
     from fvkv.options import RetentionOptions
 
     base = getattr(args, "_retention_defaults", None) or RetentionOptions()
-    changes = {name[len("retention_"):]: value for name, value in vars(args).items()
-               if name.startswith("retention_")}
+    changes = {name[len("retention_") :]: value for name, value in vars(args).items() if name.startswith("retention_")}
     try:
         return base.replace(**changes)
     except (TypeError, ValueError) as err:
@@ -165,8 +195,11 @@ def retention_label(options) -> str:
     else:
         head = f"M={options.mid_capacity}"
     default = RetentionOptions().to_dict()
-    extras = "".join(f" {k}={v}" for k, v in options.to_dict().items()
-                     if k not in ("mid_capacity", "is_unbounded") and v != default[k])
+    extras = "".join(
+        f" {k}={v}"
+        for k, v in options.to_dict().items()
+        if k not in ("mid_capacity", "is_unbounded") and v != default[k]
+    )
     return head + extras
 
 
@@ -179,9 +212,15 @@ def _device_text(text: str) -> str:
 
 def add_device_argument(parser, *, default: str = "auto", help: str | None = None):
     """Add ``--device`` (``auto`` | ``cpu`` | ``cuda`` | ``cuda:N``); read it back with :func:`resolve_device`."""
-    parser.add_argument("--device", type=_device_text, default=default, metavar="DEVICE",
-                        help=help or "'auto' (CUDA if available, the torchrun rank's GPU under torchrun; else the "
-                                     "CPU), 'cpu', 'cuda' or 'cuda:N'")
+    parser.add_argument(
+        "--device",
+        type=_device_text,
+        default=default,
+        metavar="DEVICE",
+        help=help
+        or "'auto' (CUDA if available, the torchrun rank's GPU under torchrun; else the "
+        "CPU), 'cpu', 'cuda' or 'cuda:N'",
+    )
     return parser
 
 

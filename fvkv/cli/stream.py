@@ -16,8 +16,12 @@ from fvkv.cli.options import add_device_argument, add_retention_arguments, resol
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``fvkv stream``."""
-    p = subparsers.add_parser("stream", help="run StreamVGGT with fvkv's bounded cache on a folder or video",
-                              description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = subparsers.add_parser(
+        "stream",
+        help="run StreamVGGT with fvkv's bounded cache on a folder or video",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("input", type=Path, help="folder of images, a video file, or one image")
     p.add_argument("--checkpoint", type=Path, required=True, help="StreamVGGT checkpoint (torch state dict)")
     p.add_argument("--out", type=Path, default=Path("fvkv-stream"), help="output folder")
@@ -28,8 +32,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_device_argument(p)
     p.add_argument("--cuda-graph", action="store_true", help="replay the frame step as a CUDA graph once full")
     p.add_argument("--cloud-every", type=int, default=5, help="fuse the points of every n-th frame")
-    p.add_argument("--cloud-quantile", type=float, default=0.5,
-                   help="keep points whose confidence is above this quantile of their frame")
+    p.add_argument(
+        "--cloud-quantile",
+        type=float,
+        default=0.5,
+        help="keep points whose confidence is above this quantile of their frame",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
     return p
@@ -71,9 +79,13 @@ def run(args: argparse.Namespace) -> int:
 
     poses, log, cloud_pts, cloud_rgb = [], [], [], []
     start = time.perf_counter()
-    results = adapter.stream(model, frames(), outputs=("depth", "depth_conf", "world_points", "world_points_conf",
-                                                       "pose_enc"),
-                             cuda_graph=args.cuda_graph, progress=not args.no_progress)
+    results = adapter.stream(
+        model,
+        frames(),
+        outputs=("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc"),
+        cuda_graph=args.cuda_graph,
+        progress=not args.no_progress,
+    )
     for r in results:
         i = r["frame"]
         if device.type == "cuda":
@@ -88,19 +100,28 @@ def run(args: argparse.Namespace) -> int:
             keep = (conf > np.quantile(conf, args.cloud_quantile)) & np.isfinite(pts).all(-1)
             cloud_pts.append(pts[keep])
             cloud_rgb.append((current["image"].permute(1, 2, 0).numpy()[keep] * 255).astype(np.uint8))
-        log.append({"frame": i, "ms": round((now - start) * 1e3, 3),
-                    "gpu_allocated_bytes": torch.cuda.memory_allocated(device) if device.type == "cuda" else None,
-                    "cache_bytes": handle.cache.nbytes()})
+        log.append(
+            {
+                "frame": i,
+                "ms": round((now - start) * 1e3, 3),
+                "gpu_allocated_bytes": torch.cuda.memory_allocated(device) if device.type == "cuda" else None,
+                "cache_bytes": handle.cache.nbytes(),
+            }
+        )
         start = time.perf_counter()
     if not poses:
         raise SystemExit(f"fvkv stream: no frames in {args.input}")
     c2w, _ = pose_enc_to_c2w(np.stack(poses), tuple(current["image"].shape[1:]))
     write_tum(out / "poses_tum.txt", [i * args.stride for i in range(len(poses))], c2w)
     write_ply(out / "points.ply", np.concatenate(cloud_pts), np.concatenate(cloud_rgb))
-    summary = {"frames": len(poses), "retention": retention.to_dict(), "cache": handle.cache.cfg.to_dict(),
-               "cache_bytes": handle.cache.nbytes(),
-               "peak_gpu_bytes": torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None,
-               "per_frame": log}
+    summary = {
+        "frames": len(poses),
+        "retention": retention.to_dict(),
+        "cache": handle.cache.cfg.to_dict(),
+        "cache_bytes": handle.cache.nbytes(),
+        "peak_gpu_bytes": torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None,
+        "per_frame": log,
+    }
     (out / "log.json").write_text(json.dumps(summary, indent=1, default=str))
     print(f"wrote {len(poses)} frames to {out} (depth/, conf/, poses_tum.txt, points.ply, log.json)")
     return 0

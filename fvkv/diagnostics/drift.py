@@ -57,8 +57,9 @@ PLOT_FLOOR = 1e-6
 
 
 # ---------------------------------------------------------------------------------------------- variants
-def drift_variants(retention: RetentionOptions | None = None, policies: Sequence[str] = DRIFT_POLICIES, *,
-                   anchors: int = 0) -> dict[str, RetentionOptions]:
+def drift_variants(
+    retention: RetentionOptions | None = None, policies: Sequence[str] = DRIFT_POLICIES, *, anchors: int = 0
+) -> dict[str, RetentionOptions]:
     """The bounded memories a drift run compares, all holding the same number of frames per layer.
 
     Parameters
@@ -81,8 +82,10 @@ def drift_variants(retention: RetentionOptions | None = None, policies: Sequence
     """
     retention = resolve_retention(retention)
     if retention.is_unbounded:
-        raise ValueError("retention must be bounded: the drift is measured against the unbounded model, under "
-                         "a budget of mid_capacity frames")
+        raise ValueError(
+            "retention must be bounded: the drift is measured against the unbounded model, under "
+            "a budget of mid_capacity frames"
+        )
     policies = list(policies)
     if not policies:
         raise ValueError("policies must name at least one policy")
@@ -95,8 +98,10 @@ def drift_variants(retention: RetentionOptions | None = None, policies: Sequence
         raise ValueError(f"anchors must be an int >= 0, got {anchors!r}")
     M = retention.mid_capacity
     if anchors and anchors >= M:
-        raise ValueError(f"anchors must be < mid_capacity ({M}): the anchor variants keep B_A anchors and M - B_A "
-                         f"mid-term frames, the same pool as M mid-term frames; got anchors={anchors}")
+        raise ValueError(
+            f"anchors must be < mid_capacity ({M}): the anchor variants keep B_A anchors and M - B_A "
+            f"mid-term frames, the same pool as M mid-term frames; got anchors={anchors}"
+        )
     if anchors and retention.recent > M - anchors:
         raise ValueError(f"recent ({retention.recent}) must be <= mid_capacity - anchors ({M - anchors})")
     out: dict[str, RetentionOptions] = {}
@@ -107,8 +112,9 @@ def drift_variants(retention: RetentionOptions | None = None, policies: Sequence
             continue
         out[policy] = retention.replace(policy=policy, num_anchors=0)
         if anchors:
-            out[policy + ANCHORS_SUFFIX] = retention.replace(policy=policy, num_anchors=anchors,
-                                                             mid_capacity=M - anchors)
+            out[policy + ANCHORS_SUFFIX] = retention.replace(
+                policy=policy, num_anchors=anchors, mid_capacity=M - anchors
+            )
     return out
 
 
@@ -169,8 +175,9 @@ class TeacherForcedDrift:
         self.device = torch.device(device)
         self.caches: dict[str, object] = {}
 
-    def layer(self, layer: int, q: torch.Tensor, k_new: torch.Tensor, v_new: torch.Tensor,
-              o_full: torch.Tensor) -> dict[str, float]:
+    def layer(
+        self, layer: int, q: torch.Tensor, k_new: torch.Tensor, v_new: torch.Tensor, o_full: torch.Tensor
+    ) -> dict[str, float]:
         """Store the new frame of ``layer`` in every cache; return each variant's relative attention error.
 
         Parameters
@@ -186,8 +193,15 @@ class TeacherForcedDrift:
         if not self.caches:
             B, H, N, D = k_new.shape
             for name, options in self.variants.items():
-                cfg = FrameKVConfig.from_retention(options, num_layers=self.num_layers, num_heads=H, head_dim=D,
-                                                   tokens_per_frame=N, batch_size=B, dtype=k_new.dtype)
+                cfg = FrameKVConfig.from_retention(
+                    options,
+                    num_layers=self.num_layers,
+                    num_heads=H,
+                    head_dim=D,
+                    tokens_per_frame=N,
+                    batch_size=B,
+                    dtype=k_new.dtype,
+                )
                 self.caches[name] = _make_cache(cfg, self.device)
         errors = {}
         for name, cache in self.caches.items():
@@ -323,8 +337,10 @@ class DriftResult:
 
     def per_layer(self, variant: str, measure: str, frame: int) -> list[float]:
         """One measure at one frame, layer by layer."""
-        rows = sorted((r for r in self.attention_rows if r["variant"] == variant and r["frame"] == frame),
-                      key=lambda r: r["layer"])
+        rows = sorted(
+            (r for r in self.attention_rows if r["variant"] == variant and r["frame"] == frame),
+            key=lambda r: r["layer"],
+        )
         return [r[measure] for r in rows]
 
     def summary(self) -> dict:
@@ -333,14 +349,26 @@ class DriftResult:
         NaN (a measure not taken) is written as None.
         """
         last, start = self.frames - 1, self.steady_from
-        out = {"source": self.source, "frames": self.frames, "global_layers": self.num_layers,
-               "queries_per_frame": self.queries, "budget_frames_per_layer": self.budget_frames,
-               "steady_state_from_frame": start, "evicted": self.budget_frames < self.frames,
-               "device": self.device, "free_running": self.free_running, "notes": list(self.notes),
-               "ranked_by": "teacher_forced_final", "variants": {}}
+        out = {
+            "source": self.source,
+            "frames": self.frames,
+            "global_layers": self.num_layers,
+            "queries_per_frame": self.queries,
+            "budget_frames_per_layer": self.budget_frames,
+            "steady_state_from_frame": start,
+            "evicted": self.budget_frames < self.frames,
+            "device": self.device,
+            "free_running": self.free_running,
+            "notes": list(self.notes),
+            "ranked_by": "teacher_forced_final",
+            "variants": {},
+        }
         for name, options in self.variants.items():
-            m: dict = {"policy": options.policy, "mid_capacity": options.mid_capacity,
-                       "num_anchors": options.num_anchors}
+            m: dict = {
+                "policy": options.policy,
+                "mid_capacity": options.mid_capacity,
+                "num_anchors": options.num_anchors,
+            }
             for measure in ("teacher_forced", "free_running"):
                 frames, values = self.per_frame(name, measure)
                 final = values[-1] if frames and frames[-1] == last else math.nan
@@ -350,8 +378,9 @@ class DriftResult:
             for measure in OUTPUT_MEASURES:
                 frames, values = self.per_frame(name, measure)
                 m[f"{measure}_final"] = values[-1] if frames else math.nan
-                m[f"{measure}_mean"] = finite_mean(v for t, v in zip(frames, values) if t >= start) if frames \
-                    else math.nan
+                m[f"{measure}_mean"] = (
+                    finite_mean(v for t, v in zip(frames, values) if t >= start) if frames else math.nan
+                )
             out["variants"][name] = m
 
         def key(name):
@@ -369,17 +398,23 @@ class DriftResult:
             return f"{'-':>{width}}" if value is None else f"{value:>{width}{fmt}}"
 
         example = next(iter(self.variants.values()))
-        lines = [f"fvkv drift: {s['source']}, {s['frames']} frames, {s['global_layers']} global layers, "
-                 f"{s['queries_per_frame']} queries per frame, {s['device']}",
-                 f"budget: {s['budget_frames_per_layer']} frames per layer (first frame + M={example.mid_capacity} + "
-                 "the current frame; '+anchors': B_A anchors + M - B_A mid-term frames, the same pool)"]
+        lines = [
+            f"fvkv drift: {s['source']}, {s['frames']} frames, {s['global_layers']} global layers, "
+            f"{s['queries_per_frame']} queries per frame, {s['device']}",
+            f"budget: {s['budget_frames_per_layer']} frames per layer (first frame + M={example.mid_capacity} + "
+            "the current frame; '+anchors': B_A anchors + M - B_A mid-term frames, the same pool)",
+        ]
         if s["evicted"]:
-            lines.append(f"errors ||o - o_full|| / ||o_full|| of the new frame's attention output, mean over layers: "
-                         f"at the last frame (final) and over frames {s['steady_state_from_frame']}-{s['frames'] - 1} "
-                         "(mean); ranked by the final teacher-forced error")
+            lines.append(
+                f"errors ||o - o_full|| / ||o_full|| of the new frame's attention output, mean over layers: "
+                f"at the last frame (final) and over frames {s['steady_state_from_frame']}-{s['frames'] - 1} "
+                "(mean); ranked by the final teacher-forced error"
+            )
         else:
-            lines.append(f"the stream ends before any cache evicts (a pool of {s['budget_frames_per_layer']} frames "
-                         f"holds all {s['frames']}): every variant attends to every frame and every error is 0")
+            lines.append(
+                f"the stream ends before any cache evicts (a pool of {s['budget_frames_per_layer']} frames "
+                f"holds all {s['frames']}): every variant attends to every frame and every error is 0"
+            )
         header = f"{'rank':<5}{'variant':<26}{'TF final':>10}{'TF mean':>10}"
         if s["free_running"]:
             header += f"{'FR final':>10}{'FR mean':>10}{'depth':>10}{'points':>10}{'ATE':>10}{'RPE t':>10}{'RPE r':>9}"
@@ -388,16 +423,20 @@ class DriftResult:
             m = s["variants"][name]
             line = f"{rank:<5}{name:<26}{num(m['teacher_forced_final'], 10)}{num(m['teacher_forced_mean'], 10)}"
             if s["free_running"]:
-                line += (f"{num(m['free_running_final'], 10)}{num(m['free_running_mean'], 10)}"
-                         f"{num(m['depth_rel_final'], 10)}{num(m['points_rel_final'], 10)}{num(m['ate_final'], 10)}"
-                         f"{num(m['rpe_trans_final'], 10)}{num(m['rpe_rot_final'], 9, '.3f')}")
+                line += (
+                    f"{num(m['free_running_final'], 10)}{num(m['free_running_mean'], 10)}"
+                    f"{num(m['depth_rel_final'], 10)}{num(m['points_rel_final'], 10)}{num(m['ate_final'], 10)}"
+                    f"{num(m['rpe_trans_final'], 10)}{num(m['rpe_rot_final'], 9, '.3f')}"
+                )
             lines.append(line)
         legend = "TF = teacher-forced (each cache fed the unbounded run's own K/V and queries)"
         if s["free_running"]:
-            legend += ("; FR = free-running (each variant's own stream); depth = AbsRel after median scaling, "
-                       "points = mean |p - p_ref| / mean |p_ref|, at the last frame; ATE, RPE t (the reference's "
-                       "units) and RPE r (degrees) of the whole trajectory after Sim(3) alignment to the unbounded "
-                       "model's poses")
+            legend += (
+                "; FR = free-running (each variant's own stream); depth = AbsRel after median scaling, "
+                "points = mean |p - p_ref| / mean |p_ref|, at the last frame; ATE, RPE t (the reference's "
+                "units) and RPE r (degrees) of the whole trajectory after Sim(3) alignment to the unbounded "
+                "model's poses"
+            )
         lines.append(legend + ".")
         lines += [f"note: {n}" for n in s["notes"]]
         return "\n".join(lines)
@@ -408,10 +447,19 @@ def _budget_frames(options: RetentionOptions) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- simulated stream
-def drift_simulated(spec, *, policies: Sequence[str] = DRIFT_POLICIES, retention: RetentionOptions | None = None,
-                    queries: int | None = 256, values: str = "keys", seed: int | None = None,
-                    device: torch.device | str = "cpu", progress: bool = False, stream=None,
-                    **overrides) -> DriftResult:
+def drift_simulated(
+    spec,
+    *,
+    policies: Sequence[str] = DRIFT_POLICIES,
+    retention: RetentionOptions | None = None,
+    queries: int | None = 256,
+    values: str = "keys",
+    seed: int | None = None,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+    stream=None,
+    **overrides,
+) -> DriftResult:
     """Teacher-forced drift of every policy on the simulated camera route (fp32, no model).
 
     The reference is plain full-history attention over every frame's keys and values so far (concatenated;
@@ -472,24 +520,42 @@ def drift_simulated(spec, *, policies: Sequence[str] = DRIFT_POLICIES, retention
                 k = keys[l].to(device, torch.float32)
                 v = k if values == "keys" else vals[l].to(device, torch.float32)
                 q = k[:, :, idx] if qs is None else qs[l].to(device, torch.float32)
-                ref_k[l, :, :, t * N:(t + 1) * N] = k
-                ref_v[l, :, :, t * N:(t + 1) * N] = v
-                o_full = attention(q, ref_k[l, :, :, :(t + 1) * N], ref_v[l, :, :, :(t + 1) * N])
+                ref_k[l, :, :, t * N : (t + 1) * N] = k
+                ref_v[l, :, :, t * N : (t + 1) * N] = v
+                o_full = attention(q, ref_k[l, :, :, : (t + 1) * N], ref_v[l, :, :, : (t + 1) * N])
                 for name, err in teacher.layer(l, q, k, v, o_full).items():
                     rows.append(_attention_row(t, name, variants[name], l, err))
             teacher.end_frame(None)
-    notes = ["anchor variants need per-frame statistics (confidence, image, pose), which the simulated stream "
-             "does not have; free-running needs a model (the simulated keys do not depend on the memory)"]
+    notes = [
+        "anchor variants need per-frame statistics (confidence, image, pose), which the simulated stream "
+        "does not have; free-running needs a model (the simulated keys do not depend on the memory)"
+    ]
     source = "simulated camera route (queries = the new frame's keys" + (
-        ", values = the keys)" if values == "keys" else ", values = the stream's white-noise values)")
-    return DriftResult(source=source, frames=seen, num_layers=L, queries=min(queries or N, N),
-                       budget_frames=_budget_frames(next(iter(variants.values()))), variants=variants,
-                       attention_rows=rows, notes=notes, device=str(device))
+        ", values = the keys)" if values == "keys" else ", values = the stream's white-noise values)"
+    )
+    return DriftResult(
+        source=source,
+        frames=seen,
+        num_layers=L,
+        queries=min(queries or N, N),
+        budget_frames=_budget_frames(next(iter(variants.values()))),
+        variants=variants,
+        attention_rows=rows,
+        notes=notes,
+        device=str(device),
+    )
 
 
 def _attention_row(t, name, options, layer, teacher_forced, free_running=math.nan) -> dict:
-    return {"frame": t, "variant": name, "policy": options.policy, "anchors": options.num_anchors, "layer": layer,
-            "teacher_forced": teacher_forced, "free_running": free_running}
+    return {
+        "frame": t,
+        "variant": name,
+        "policy": options.policy,
+        "anchors": options.num_anchors,
+        "layer": layer,
+        "teacher_forced": teacher_forced,
+        "free_running": free_running,
+    }
 
 
 def _check_queries(queries) -> None:
@@ -525,8 +591,10 @@ def random_streamvggt(size: str = "full", *, device: torch.device | str = "cpu",
         from streamvggt.heads.dpt_head import DPTHead
         from streamvggt.models.aggregator import Aggregator
     except ImportError as err:
-        raise ImportError("StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
-                          "src/) on PYTHONPATH or pip-install it; fvkv does not ship it") from err
+        raise ImportError(
+            "StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
+            "src/) on PYTHONPATH or pip-install it; fvkv does not ship it"
+        ) from err
     torch.manual_seed(seed)
     model = torch.nn.Module()
     with torch.device(device):
@@ -536,11 +604,17 @@ def random_streamvggt(size: str = "full", *, device: torch.device | str = "cpu",
             model.depth_head = DPTHead(dim_in=2048, output_dim=2, activation="exp", conf_activation="expp1")
             model.point_head = DPTHead(dim_in=2048, output_dim=4, activation="inv_log", conf_activation="expp1")
         else:
-            model.aggregator = Aggregator(img_size=56, patch_size=14, embed_dim=64, depth=2, num_heads=4,
-                                          patch_embed="conv")
+            model.aggregator = Aggregator(
+                img_size=56, patch_size=14, embed_dim=64, depth=2, num_heads=4, patch_embed="conv"
+            )
             model.camera_head = CameraHead(dim_in=128, trunk_depth=2, num_heads=4)
-            dpt = dict(dim_in=128, features=16, out_channels=[8, 16, 32, 32], intermediate_layer_idx=[0, 1, 1, 1],
-                       conf_activation="expp1")
+            dpt = dict(
+                dim_in=128,
+                features=16,
+                out_channels=[8, 16, 32, 32],
+                intermediate_layer_idx=[0, 1, 1, 1],
+                conf_activation="expp1",
+            )
             model.depth_head = DPTHead(output_dim=2, activation="exp", **dpt)
             model.point_head = DPTHead(output_dim=4, activation="inv_log", **dpt)
     return model.eval()
@@ -571,15 +645,27 @@ def synthetic_video(frames: int, height: int = 392, width: int = 518, *, seed: i
     for t in range(frames):
         phase = t / max(frames - 1, 1)
         offset = round((width - 1) * (1 - math.cos(2 * math.pi * phase)) / 2)  # 0 -> width - 1 -> 0
-        out[t] = texture[0, :, :, offset:offset + width]
+        out[t] = texture[0, :, :, offset : offset + width]
     return out
 
 
-def drift_streamvggt(model, frames, *, policies: Sequence[str] = DRIFT_POLICIES,
-                     retention: RetentionOptions | None = None, anchors: int = 4, queries: int | None = 256,
-                     free_running: bool = True, device: torch.device | str | None = None,
-                     dtype: torch.dtype | None = None, stride: int = 1, max_frames: int | None = None,
-                     seed: int | None = None, progress: bool = False, **overrides) -> DriftResult:
+def drift_streamvggt(
+    model,
+    frames,
+    *,
+    policies: Sequence[str] = DRIFT_POLICIES,
+    retention: RetentionOptions | None = None,
+    anchors: int = 4,
+    queries: int | None = 256,
+    free_running: bool = True,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    seed: int | None = None,
+    progress: bool = False,
+    **overrides,
+) -> DriftResult:
     """Drift of every policy variant from the unbounded StreamVGGT on ``frames``: teacher-forced and free-running.
 
     First the unbounded model runs (``RetentionOptions.unbounded()`` through :func:`stream`: its pool holds
@@ -621,16 +707,19 @@ def drift_streamvggt(model, frames, *, policies: Sequence[str] = DRIFT_POLICIES,
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
 
     if hasattr(frames, "__next__"):
-        raise ValueError("frames must be re-readable (a path, a list or a tensor), not an iterator: it is read "
-                         "once per pass")
+        raise ValueError(
+            "frames must be re-readable (a path, a list or a tensor), not an iterator: it is read once per pass"
+        )
     _check_queries(queries)
     retention = resolve_retention(retention, **overrides)
     variants = drift_variants(retention, policies, anchors=anchors)
     seed = retention.seed if seed is None else seed
     n = count_frames(frames, stride=stride, max_frames=max_frames)
     if n is None:
-        raise ValueError("the number of frames is unknown (a video or an iterator): pass max_frames, the unbounded "
-                         "reference allocates a pool for every frame")
+        raise ValueError(
+            "the number of frames is unknown (a video or an iterator): pass max_frames, the unbounded "
+            "reference allocates a pool for every frame"
+        )
     if n < 1:
         raise ValueError(f"frames holds no frame: {frames}")
     device = torch.device(device) if device is not None else next(model.parameters()).device
@@ -641,7 +730,7 @@ def drift_streamvggt(model, frames, *, policies: Sequence[str] = DRIFT_POLICIES,
     # ---- pass 1: the unbounded reference, and every variant teacher-forced on its inputs
     teacher = TeacherForcedDrift(variants, num_layers, device)
     state = {"t": -1, "n": None}
-    o_ref: list[list[torch.Tensor]] = []       # [frame][layer] -> [B, H, Q, D] fp32 on the CPU
+    o_ref: list[list[torch.Tensor]] = []  # [frame][layer] -> [B, H, Q, D] fp32 on the CPU
     rows: dict[tuple[int, str, int], dict] = {}
 
     def reference_hook(layer, q, k_all, v_all, mask):
@@ -691,26 +780,50 @@ def drift_streamvggt(model, frames, *, policies: Sequence[str] = DRIFT_POLICIES,
     output_rows: list[dict] = []
     if free_running:
         if "token_diversity" in variants:
-            notes.append("token_diversity: teacher-forced only; no free run, since the StreamVGGT adapter bounds "
-                         "only its aggregator and stream() runs the camera head, whose cache follows frame slots")
+            notes.append(
+                "token_diversity: teacher-forced only; no free run, since the StreamVGGT adapter bounds "
+                "only its aggregator and stream() runs the camera head, whose cache follows frame slots"
+            )
         for name, options in variants.items():
             if options.policy == "token_diversity":
                 continue
-            output_rows += _free_run(model, frames, name, options, o_ref, ref_out, ref_c2w, image_hw, rows,
-                                     queries=queries, seed=seed, run=run, progress=progress, total=frames_run)
+            output_rows += _free_run(
+                model,
+                frames,
+                name,
+                options,
+                o_ref,
+                ref_out,
+                ref_c2w,
+                image_hw,
+                rows,
+                queries=queries,
+                seed=seed,
+                run=run,
+                progress=progress,
+                total=frames_run,
+            )
     else:
         notes.append("free-running not run (free_running=False)")
     ordered = [rows[key] for key in sorted(rows, key=lambda k: (k[0], list(variants).index(k[1]), k[2]))]
     tokens = state["n"] or 0
-    return DriftResult(source=f"StreamVGGT ({num_layers} global layers, {tokens} tokens per frame)",
-                       frames=frames_run, num_layers=num_layers, queries=min(queries or tokens, tokens),
-                       budget_frames=_budget_frames(next(iter(variants.values()))), variants=variants,
-                       attention_rows=ordered, output_rows=output_rows, notes=notes,
-                       device=_device_name(device))
+    return DriftResult(
+        source=f"StreamVGGT ({num_layers} global layers, {tokens} tokens per frame)",
+        frames=frames_run,
+        num_layers=num_layers,
+        queries=min(queries or tokens, tokens),
+        budget_frames=_budget_frames(next(iter(variants.values()))),
+        variants=variants,
+        attention_rows=ordered,
+        output_rows=output_rows,
+        notes=notes,
+        device=_device_name(device),
+    )
 
 
-def _free_run(model, frames, name, options, o_ref, ref_out, ref_c2w, image_hw, rows, *, queries, seed, run,
-              progress, total) -> list[dict]:
+def _free_run(
+    model, frames, name, options, o_ref, ref_out, ref_c2w, image_hw, rows, *, queries, seed, run, progress, total
+) -> list[dict]:
     """One variant's own stream: its attention errors (into ``rows``) and its output errors (returned)."""
     from tqdm import tqdm
 
@@ -731,14 +844,25 @@ def _free_run(model, frames, name, options, o_ref, ref_out, ref_c2w, image_hw, r
     removable = handle.register_attention_hook(hook)
     out_rows, poses = [], []
     try:
-        for t, out in enumerate(tqdm(stream(model, frames, outputs=("depth", "world_points", "pose_enc"), **run),
-                                     total=total, desc=f"fvkv drift: {name}", unit="frame", disable=not progress)):
+        for t, out in enumerate(
+            tqdm(
+                stream(model, frames, outputs=("depth", "world_points", "pose_enc"), **run),
+                total=total,
+                desc=f"fvkv drift: {name}",
+                unit="frame",
+                disable=not progress,
+            )
+        ):
             ref = ref_out[t]
             poses.append(out["pose_enc"][0].float().cpu())
-            row = {"frame": t, "variant": name,
-                   "depth_rel": depth_relative_error(out["depth"][0], ref["depth"].to(out["depth"].device)),
-                   "points_rel": point_relative_error(out["world_points"][0],
-                                                      ref["world_points"].to(out["world_points"].device))}
+            row = {
+                "frame": t,
+                "variant": name,
+                "depth_rel": depth_relative_error(out["depth"][0], ref["depth"].to(out["depth"].device)),
+                "points_rel": point_relative_error(
+                    out["world_points"][0], ref["world_points"].to(out["world_points"].device)
+                ),
+            }
             if t >= 1:
                 c2w = _c2w(torch.stack(poses), image_hw)
                 row |= trajectory_errors(c2w, ref_c2w[: t + 1])
@@ -820,31 +944,69 @@ def _plot(result: DriftResult, out: Path) -> list[Path]:
 
     styles = _styles(result)
     names = list(result.variants)
-    tail = (f"{result.source}; budget {result.budget_frames} frames per layer; log scale, values below "
-            f"{PLOT_FLOOR:g} (fp32 rounding, before the first eviction) not drawn")
-    panels = [("teacher-forced: each cache fed the unbounded run's K/V and queries", "relative error, mean over layers",
-               {n: result.per_frame(n, "teacher_forced") for n in names})]
+    tail = (
+        f"{result.source}; budget {result.budget_frames} frames per layer; log scale, values below "
+        f"{PLOT_FLOOR:g} (fp32 rounding, before the first eviction) not drawn"
+    )
+    panels = [
+        (
+            "teacher-forced: each cache fed the unbounded run's K/V and queries",
+            "relative error, mean over layers",
+            {n: result.per_frame(n, "teacher_forced") for n in names},
+        )
+    ]
     if result.free_running:
-        panels.append(("free-running: each variant's own stream", "relative error, mean over layers",
-                       {n: result.per_frame(n, "free_running") for n in names
-                        if not all(math.isnan(v) for v in result.per_frame(n, "free_running")[1])}))
+        panels.append(
+            (
+                "free-running: each variant's own stream",
+                "relative error, mean over layers",
+                {
+                    n: result.per_frame(n, "free_running")
+                    for n in names
+                    if not all(math.isnan(v) for v in result.per_frame(n, "free_running")[1])
+                },
+            )
+        )
     paths = [out / "drift_attention.png"]
-    plot_drift(paths[0], panels, styles=styles, floor=PLOT_FLOOR,
-               suptitle=f"attention drift ||o - o_full|| / ||o_full|| from the unbounded model ({tail})")
+    plot_drift(
+        paths[0],
+        panels,
+        styles=styles,
+        floor=PLOT_FLOOR,
+        suptitle=f"attention drift ||o - o_full|| / ||o_full|| from the unbounded model ({tail})",
+    )
     last = result.frames - 1
     layer_series = {n: (list(range(result.num_layers)), result.per_layer(n, "teacher_forced", last)) for n in names}
     paths.append(out / "drift_layers.png")
-    plot_drift(paths[1], [(f"teacher-forced error per global layer at the last frame ({last})", "relative error",
-                           layer_series, "global layer")], styles=styles, floor=PLOT_FLOOR, suptitle=tail)
+    plot_drift(
+        paths[1],
+        [
+            (
+                f"teacher-forced error per global layer at the last frame ({last})",
+                "relative error",
+                layer_series,
+                "global layer",
+            )
+        ],
+        styles=styles,
+        floor=PLOT_FLOOR,
+        suptitle=tail,
+    )
     if result.output_rows:
         fr = sorted({r["variant"] for r in result.output_rows}, key=names.index)
-        labels = {"depth_rel": ("depth (AbsRel after median scaling)", "AbsRel"),
-                  "points_rel": ("point map: mean |p - p_ref| / mean |p_ref|", "relative error"),
-                  "ate": ("ATE over the frames so far (Sim(3)-aligned)", "ATE (reference's units)"),
-                  "rpe_trans": ("RPE translation over the frames so far", "RPE (reference's units)"),
-                  "rpe_rot": ("RPE rotation over the frames so far", "degrees")}
+        labels = {
+            "depth_rel": ("depth (AbsRel after median scaling)", "AbsRel"),
+            "points_rel": ("point map: mean |p - p_ref| / mean |p_ref|", "relative error"),
+            "ate": ("ATE over the frames so far (Sim(3)-aligned)", "ATE (reference's units)"),
+            "rpe_trans": ("RPE translation over the frames so far", "RPE (reference's units)"),
+            "rpe_rot": ("RPE rotation over the frames so far", "degrees"),
+        }
         paths.append(out / "drift_outputs.png")
-        plot_drift(paths[-1], [(title, ylabel, {n: result.per_frame(n, m) for n in fr})
-                               for m, (title, ylabel) in labels.items()], styles=styles, floor=PLOT_FLOOR,
-                   suptitle=f"free-running outputs against the unbounded model's ({tail})")
+        plot_drift(
+            paths[-1],
+            [(title, ylabel, {n: result.per_frame(n, m) for n in fr}) for m, (title, ylabel) in labels.items()],
+            styles=styles,
+            floor=PLOT_FLOOR,
+            suptitle=f"free-running outputs against the unbounded model's ({tail})",
+        )
     return paths

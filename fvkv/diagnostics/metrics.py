@@ -139,8 +139,10 @@ def local_mask(frames: torch.Tensor, query_frame: int, window: int) -> torch.Ten
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ValueError(f"window must be an int >= 1, got {window!r}")
     if frames.numel() and (bool((frames < 0).any()) or bool((frames > query_frame).any())):
-        raise ValueError(f"frames must lie in [0, query_frame={query_frame}] (a key cannot come from a later "
-                         f"frame; pass only occupied slots), got range [{int(frames.min())}, {int(frames.max())}]")
+        raise ValueError(
+            f"frames must lie in [0, query_frame={query_frame}] (a key cannot come from a later "
+            f"frame; pass only occupied slots), got range [{int(frames.min())}, {int(frames.max())}]"
+        )
     return query_frame - frames < window
 
 
@@ -166,8 +168,9 @@ def directional_contrast(keys: torch.Tensor, local: torch.Tensor) -> float:
     _check_index("local", local, keys.shape[0], dtype=torch.bool, device=keys.device)
     n_r = int(local.sum())
     if n_r == 0 or n_r == keys.shape[0]:
-        raise ValueError(f"local must mark at least one key True (R) and one False (N); got {n_r} of "
-                         f"{keys.shape[0]} True")
+        raise ValueError(
+            f"local must mark at least one key True (R) and one False (N); got {n_r} of {keys.shape[0]} True"
+        )
     a_r, a_n, _ = contrast_terms(keys, local, torch.zeros_like(local, dtype=torch.long))
     return float(a_r - a_n)
 
@@ -195,14 +198,16 @@ def contrast_bound(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor
         raise ValueError("groups must be >= 0")
     n_r = int(local.sum())
     if n_r == 0 or n_r == keys.shape[0]:
-        raise ValueError(f"local must mark at least one key True (R) and one False (N); got {n_r} of "
-                         f"{keys.shape[0]} True")
+        raise ValueError(
+            f"local must mark at least one key True (R) and one False (N); got {n_r} of {keys.shape[0]} True"
+        )
     _, a_n, spread = contrast_terms(keys, local, torch.unique(groups, return_inverse=True)[1])
     return float(1.0 - 0.5 * spread - a_n)
 
 
-def contrast_terms(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor,
-                   valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def contrast_terms(
+    keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor, valid: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Batched core of the contrast diagnostics: ``A_R``, ``A_N`` and ``sum_t w_t sigma_t^2`` over R.
 
     Unvalidated (callers validate); used per head and layer on whole caches, where a Python loop over
@@ -232,9 +237,9 @@ def contrast_terms(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor
     in_r = (local.expand(shape) & valid).to(u.dtype)
     in_n = (~local.expand(shape) & valid).to(u.dtype)
     n_r, n_n = in_r.sum(-1), in_n.sum(-1)
-    m_r = (in_r[..., None] * u).sum(-2) / n_r[..., None]                 # mean of R's unit keys
+    m_r = (in_r[..., None] * u).sum(-2) / n_r[..., None]  # mean of R's unit keys
     m_n = (in_n[..., None] * u).sum(-2) / n_n[..., None]
-    mu_r = m_r / m_r.norm(dim=-1, keepdim=True).clamp_min(_EPS)          # the common reference direction
+    mu_r = m_r / m_r.norm(dim=-1, keepdim=True).clamp_min(_EPS)  # the common reference direction
     # mean_i cos(u_i, mu_R) = <mean_i u_i, mu_R>: cos with a unit key is a dot product, a zero key scores 0.
     a_r = (m_r * mu_r).sum(-1)
     a_n = (m_n * mu_r).sum(-1)
@@ -244,8 +249,9 @@ def contrast_terms(keys: torch.Tensor, local: torch.Tensor, groups: torch.Tensor
     return a_r, a_n, spread
 
 
-def group_dispersion(keys: torch.Tensor, groups: torch.Tensor, valid: torch.Tensor | None = None,
-                     num_groups: int | None = None) -> torch.Tensor:
+def group_dispersion(
+    keys: torch.Tensor, groups: torch.Tensor, valid: torch.Tensor | None = None, num_groups: int | None = None
+) -> torch.Tensor:
     """Batched :func:`dispersion`: ``sigma_t^2`` of every group, for every leading index (unvalidated).
 
     Parameters
@@ -265,7 +271,7 @@ def group_dispersion(keys: torch.Tensor, groups: torch.Tensor, valid: torch.Tens
     """
     u = normalize_keys(keys)
     shape = u.shape[:-1]
-    weight = (torch.ones(shape, dtype=torch.bool, device=u.device) if valid is None else valid.expand(shape))
+    weight = torch.ones(shape, dtype=torch.bool, device=u.device) if valid is None else valid.expand(shape)
     count, sums, sq = _group_sums(u, groups.expand(shape), weight.to(u.dtype), num_groups)
     # mean |u - mu|^2 = mean |u|^2 - |mu|^2 (exact for any key, zero keys included); clamp the rounding.
     return (sq / count - (sums / count[..., None]).pow(2).sum(-1)).clamp_min(0.0)
@@ -277,7 +283,8 @@ def _group_sums(u: torch.Tensor, groups: torch.Tensor, weight: torch.Tensor, num
     lead = u.shape[:-2]
     count = torch.zeros(*lead, G, dtype=u.dtype, device=u.device).scatter_add_(-1, groups, weight)
     sums = torch.zeros(*lead, G, u.shape[-1], dtype=u.dtype, device=u.device).scatter_add_(
-        -2, groups[..., None].expand(u.shape), u * weight[..., None])
+        -2, groups[..., None].expand(u.shape), u * weight[..., None]
+    )
     sq = torch.zeros(*lead, G, dtype=u.dtype, device=u.device).scatter_add_(-1, groups, weight * u.pow(2).sum(-1))
     return count, sums, sq
 
@@ -382,11 +389,15 @@ def covering_radius(retained_protos: torch.Tensor, all_protos: torch.Tensor) -> 
     _check_keys("retained_protos", retained_protos)
     _check_keys("all_protos", all_protos)
     if retained_protos.shape[0] < 1 or all_protos.shape[0] < 1:
-        raise ValueError(f"retained_protos and all_protos must each hold at least one row, got "
-                         f"{retained_protos.shape[0]} and {all_protos.shape[0]}")
+        raise ValueError(
+            f"retained_protos and all_protos must each hold at least one row, got "
+            f"{retained_protos.shape[0]} and {all_protos.shape[0]}"
+        )
     if retained_protos.shape[1] != all_protos.shape[1]:
-        raise ValueError(f"retained_protos and all_protos must have the same dimension d, got "
-                         f"{retained_protos.shape[1]} and {all_protos.shape[1]}")
+        raise ValueError(
+            f"retained_protos and all_protos must have the same dimension d, got "
+            f"{retained_protos.shape[1]} and {all_protos.shape[1]}"
+        )
     check.same_device(retained_protos=retained_protos, all_protos=all_protos)
     dist = 1.0 - normalize_keys(all_protos) @ normalize_keys(retained_protos).to(_float(all_protos).dtype).T
     # Clamp the rounding of 1 - <v, v> for retained frames (it can print as -0.0 or -1e-8).
@@ -433,8 +444,7 @@ def retention_timeline(retained: Sequence[Sequence[int]], num_frames: int | None
     if num_frames is None:
         num_frames = max(largest, len(rows))
     elif isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < largest:
-        raise ValueError(f"num_frames must be an int >= the largest retained index + 1 = {largest}, "
-                         f"got {num_frames!r}")
+        raise ValueError(f"num_frames must be an int >= the largest retained index + 1 = {largest}, got {num_frames!r}")
     out = torch.zeros(len(rows), num_frames, dtype=torch.bool)
     for s, r in enumerate(rows):
         out[s, r] = True

@@ -17,9 +17,24 @@ import torch
 
 from fvkv.diagnostics import metrics as dx
 
-CSV_FIELDS = ("frame", "policy", "layer", "delta_k", "bound", "a_r", "a_n", "dispersion", "entropy", "s_eff",
-              "attended_tokens", "retained_frames", "retained_tokens", "covering_radius", "cache_bytes",
-              "unbounded_bytes")
+CSV_FIELDS = (
+    "frame",
+    "policy",
+    "layer",
+    "delta_k",
+    "bound",
+    "a_r",
+    "a_n",
+    "dispersion",
+    "entropy",
+    "s_eff",
+    "attended_tokens",
+    "retained_frames",
+    "retained_tokens",
+    "covering_radius",
+    "cache_bytes",
+    "unbounded_bytes",
+)
 
 
 def attended_frames(cache, layer: int, frame: int) -> torch.Tensor:
@@ -46,8 +61,10 @@ def attended_frames(cache, layer: int, frame: int) -> torch.Tensor:
     current = (frames == frame) | attended_free
     counts = current.sum(dim=2)
     if bool((counts != cache.cfg.tokens_per_frame).any()):
-        raise RuntimeError(f"could not locate the new frame's {cache.cfg.tokens_per_frame} tokens in layer {layer} "
-                           f"(found {counts.flatten().tolist()}): was update() called for this layer?")
+        raise RuntimeError(
+            f"could not locate the new frame's {cache.cfg.tokens_per_frame} tokens in layer {layer} "
+            f"(found {counts.flatten().tolist()}): was update() called for this layer?"
+        )
     return torch.where(current, frame, frames)
 
 
@@ -104,20 +121,20 @@ class PolicyProbe:
             The K the cache's ``update`` just returned (its ``attn_mask()`` describes it).
         """
         t, w = self.frame, self.window
-        frames = attended_frames(self.cache, layer, t)[0]               # [S, T]
-        k = keys[0]                                                     # [H, T, D]
+        frames = attended_frames(self.cache, layer, t)[0]  # [S, T]
+        k = keys[0]  # [H, T, D]
         valid = frames >= 0
         local = valid & (t - frames < w)
         groups = torch.unique(frames.clamp_min(0), return_inverse=True)[1]
-        a_r, a_n, spread = dx.contrast_terms(k, local, groups, valid)   # [H] each
+        a_r, a_n, spread = dx.contrast_terms(k, local, groups, valid)  # [H] each
         # Per-frame spread of the retained keys, averaged over the frames (and heads) attention sees.
         disp = dx.group_dispersion(k, groups, valid)
         dispersion = float(disp[~disp.isnan()].mean())
         q = queries[0].float()
         scale = 1.0 / math.sqrt(k.shape[-1])
-        scores = (q @ k.float().transpose(-1, -2)) * scale             # [H, Q, T]
+        scores = (q @ k.float().transpose(-1, -2)) * scale  # [H, Q, T]
         scores = scores.masked_fill(~valid[:, None, :], float("-inf"))
-        entropy = dx.attention_entropy(scores)                          # [H, Q]
+        entropy = dx.attention_entropy(scores)  # [H, Q]
         current = frames == t
         new_keys = torch.stack([k[h][current[h % current.shape[0]]] for h in range(k.shape[0])])  # [H, N, D]
         self._protos.setdefault(layer, []).append(dx.frame_prototypes(new_keys))
@@ -125,8 +142,11 @@ class PolicyProbe:
         self._current[layer] = {
             "delta_k": float((a_r - a_n).mean()) if has_n else float("nan"),
             "bound": float((1.0 - 0.5 * spread - a_n).mean()) if has_n else float("nan"),
-            "a_r": float(a_r.mean()), "a_n": float(a_n.mean()) if has_n else float("nan"),
-            "dispersion": dispersion, "entropy": float(entropy.mean()), "s_eff": float(entropy.exp().mean()),
+            "a_r": float(a_r.mean()),
+            "a_n": float(a_n.mean()) if has_n else float("nan"),
+            "dispersion": dispersion,
+            "entropy": float(entropy.mean()),
+            "s_eff": float(entropy.exp().mean()),
             "attended_tokens": float(valid.sum(dim=1).float().mean()),
         }
 
@@ -140,17 +160,26 @@ class PolicyProbe:
         for layer in self.layers:
             ids = cache.frame_ids(layer)[0]
             ids = ids[ids >= 0]
-            token_frames = cache.token_frames(layer)[0]                     # [S, T]
+            token_frames = cache.token_frames(layer)[0]  # [S, T]
             retained_tokens = float((token_frames >= 0).sum(dim=1).float().mean())
             share = dx.token_retention(token_frames, t + 1, N)
             history = torch.stack(self._protos[layer])
             radius = dx.covering_radius(history[ids.to(history.device)], history) if ids.numel() else float("nan")
             if layer == self.heatmap_layer:
                 self.retention.append(share)
-            self.rows.append({"frame": t, "policy": self.policy, "layer": layer, **self._current[layer],
-                              "retained_frames": int(ids.numel()), "retained_tokens": retained_tokens,
-                              "covering_radius": radius, "cache_bytes": cache.nbytes(),
-                              "unbounded_bytes": unbounded_bytes})
+            self.rows.append(
+                {
+                    "frame": t,
+                    "policy": self.policy,
+                    "layer": layer,
+                    **self._current[layer],
+                    "retained_frames": int(ids.numel()),
+                    "retained_tokens": retained_tokens,
+                    "covering_radius": radius,
+                    "cache_bytes": cache.nbytes(),
+                    "unbounded_bytes": unbounded_bytes,
+                }
+            )
 
     def heatmap(self) -> torch.Tensor:
         """Retention heatmap of the heatmap layer: Tensor[frames, frames], share of frame f held after step s."""
@@ -202,17 +231,40 @@ class DiagnoseResult:
         the window; a stream of at most ``window`` frames has none).
         """
         start = self.steady_from()
-        out = {"source": self.source, "frames": self.frames, "budget_tokens_per_layer": self.budget_tokens,
-               "tokens_per_frame": self.tokens_per_frame, "mid_capacity": self.mid_capacity, "window": self.window,
-               "queries_per_frame": self.queries, "layers": self.layers, "steady_state_from_frame": start,
-               "caches_filled": self.filled, "policies": {}}
+        out = {
+            "source": self.source,
+            "frames": self.frames,
+            "budget_tokens_per_layer": self.budget_tokens,
+            "tokens_per_frame": self.tokens_per_frame,
+            "mid_capacity": self.mid_capacity,
+            "window": self.window,
+            "queries_per_frame": self.queries,
+            "layers": self.layers,
+            "steady_state_from_frame": start,
+            "caches_filled": self.filled,
+            "policies": {},
+        }
         for policy, probe in self.probes.items():
             rows = [r for r in probe.rows if r["frame"] >= start]
-            means = {name: finite_mean(r[name] for r in rows)
-                     for name in ("delta_k", "bound", "a_r", "a_n", "dispersion", "entropy", "s_eff",
-                                  "covering_radius", "retained_frames", "retained_tokens", "attended_tokens")}
+            means = {
+                name: finite_mean(r[name] for r in rows)
+                for name in (
+                    "delta_k",
+                    "bound",
+                    "a_r",
+                    "a_n",
+                    "dispersion",
+                    "entropy",
+                    "s_eff",
+                    "covering_radius",
+                    "retained_frames",
+                    "retained_tokens",
+                    "attended_tokens",
+                )
+            }
             out["policies"][policy] = {k: (None if math.isnan(v) else v) for k, v in means.items()} | {
-                "cache_bytes": probe.rows[-1]["cache_bytes"]}
+                "cache_bytes": probe.rows[-1]["cache_bytes"]
+            }
         return out
 
     def summary_text(self) -> str:
@@ -222,8 +274,10 @@ class DiagnoseResult:
         if s["caches_filled"]:
             span = f"means over frames {start}-{frames - 1} (every cache full) and the measured layers:"
         else:
-            span = (f"means over all {frames} frames and the measured layers; the stream ends before the caches fill "
-                    f"(at frame {fill_frame}): nothing was evicted, so every policy holds every frame")
+            span = (
+                f"means over all {frames} frames and the measured layers; the stream ends before the caches fill "
+                f"(at frame {fill_frame}): nothing was evicted, so every policy holds every frame"
+            )
         lines = [
             f"fvkv diagnose: {s['source']}, {frames} frames, layers {s['layers']}",
             f"budget per layer: {s['budget_tokens_per_layer']} tokens = first frame + M={s['mid_capacity']} frames "
@@ -238,17 +292,23 @@ class DiagnoseResult:
             return f"{'n/a':>{width}}" if value is None else f"{value:>{width}.{digits}f}"
 
         for policy, m in s["policies"].items():
-            lines.append(f"{policy:<16}{num(m['delta_k'], 9, 3)}{num(m['bound'], 8, 3)}{num(m['a_r'], 7, 3)}"
-                         f"{num(m['a_n'], 8, 3)}{num(m['s_eff'], 9, 1)}{num(m['attended_tokens'], 9, 0)}"
-                         f"{num(m['dispersion'], 8, 3)}{num(m['covering_radius'], 9, 3)}"
-                         f"{num(m['retained_frames'], 8, 1)}{m['cache_bytes'] / 2**20:>8.2f}")
+            lines.append(
+                f"{policy:<16}{num(m['delta_k'], 9, 3)}{num(m['bound'], 8, 3)}{num(m['a_r'], 7, 3)}"
+                f"{num(m['a_n'], 8, 3)}{num(m['s_eff'], 9, 1)}{num(m['attended_tokens'], 9, 0)}"
+                f"{num(m['dispersion'], 8, 3)}{num(m['covering_radius'], 9, 3)}"
+                f"{num(m['retained_frames'], 8, 1)}{m['cache_bytes'] / 2**20:>8.2f}"
+            )
         if all(m["delta_k"] is None for m in s["policies"].values()):
-            lines.append(f"Delta_k, its bound and A_N: n/a, they need keys older than the window (w={s['window']}), "
-                         f"which a stream of {frames} frames does not have.")
-        lines.append("Delta_k = A_R - A_N, A_R (A_N) = mean cosine of the last w frames' keys (of the older keys) to "
-                     "the normalised mean direction mu_R of the last w frames' keys; bound = 1 - (1/2) sum_t w_t "
-                     "sigma_t^2 - A_N; s_eff = exp(attention entropy), keys effectively read; disp. = mean "
-                     "per-frame spread sigma_t^2 of the retained keys; cover r = k-center covering radius of the "
-                     "retained frames over all frames seen (lower covers history better); frames = frames with a "
-                     "retained token.")
+            lines.append(
+                f"Delta_k, its bound and A_N: n/a, they need keys older than the window (w={s['window']}), "
+                f"which a stream of {frames} frames does not have."
+            )
+        lines.append(
+            "Delta_k = A_R - A_N, A_R (A_N) = mean cosine of the last w frames' keys (of the older keys) to "
+            "the normalised mean direction mu_R of the last w frames' keys; bound = 1 - (1/2) sum_t w_t "
+            "sigma_t^2 - A_N; s_eff = exp(attention entropy), keys effectively read; disp. = mean "
+            "per-frame spread sigma_t^2 of the retained keys; cover r = k-center covering radius of the "
+            "retained frames over all frames seen (lower covers history better); frames = frames with a "
+            "retained token."
+        )
         return "\n".join(lines)

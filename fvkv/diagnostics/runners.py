@@ -70,10 +70,20 @@ def _resolve(retention, overrides, policies) -> RetentionOptions:
     return retention
 
 
-def diagnose_simulated(spec, *, policies: Sequence[str] = DEFAULT_POLICIES, retention: RetentionOptions | None = None,
-                       window: int = 4, queries: int = 16, probe_layers: Sequence[int] | None = None,
-                       heatmap_layer: int = 0, seed: int | None = None, device: torch.device | str = "cpu",
-                       progress: bool = False, **overrides) -> DiagnoseResult:
+def diagnose_simulated(
+    spec,
+    *,
+    policies: Sequence[str] = DEFAULT_POLICIES,
+    retention: RetentionOptions | None = None,
+    window: int = 4,
+    queries: int = 16,
+    probe_layers: Sequence[int] | None = None,
+    heatmap_layer: int = 0,
+    seed: int | None = None,
+    device: torch.device | str = "cpu",
+    progress: bool = False,
+    **overrides,
+) -> DiagnoseResult:
     """Diagnose every policy on the simulated camera-route stream (the new frame's keys act as its queries).
 
     Parameters
@@ -109,15 +119,20 @@ def diagnose_simulated(spec, *, policies: Sequence[str] = DEFAULT_POLICIES, rete
     layers = _check_common(policies, window, queries, spec.num_layers, probe_layers, heatmap_layer)
     device = torch.device(device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
-    shapes = dict(num_layers=spec.num_layers, num_heads=spec.num_heads, head_dim=spec.head_dim,
-                  tokens_per_frame=spec.tokens_per_frame, dtype=dtype)
-    caches = {p: _make_cache(FrameKVConfig.from_retention(_for_policy(retention, p), **shapes), device)
-              for p in policies}
+    shapes = dict(
+        num_layers=spec.num_layers,
+        num_heads=spec.num_heads,
+        head_dim=spec.head_dim,
+        tokens_per_frame=spec.tokens_per_frame,
+        dtype=dtype,
+    )
+    caches = {
+        p: _make_cache(FrameKVConfig.from_retention(_for_policy(retention, p), **shapes), device) for p in policies
+    }
     probes = {p: PolicyProbe(p, window, layers, heatmap_layer, cache=caches[p]) for p in policies}
     frame_bytes = 2 * spec.num_layers * spec.num_heads * spec.tokens_per_frame * spec.head_dim * dtype.itemsize
     stream = SyntheticStream(spec, device=device, dtype=dtype)
-    for t, keys, values, _ in tqdm(stream, total=len(stream), desc="fvkv diagnose", unit="frame",
-                                   disable=not progress):
+    for t, keys, values, _ in tqdm(stream, total=len(stream), desc="fvkv diagnose", unit="frame", disable=not progress):
         idx = query_index(t, spec.tokens_per_frame, queries, seed).to(device)
         for policy, cache in caches.items():
             probe = probes[policy]
@@ -129,16 +144,36 @@ def diagnose_simulated(spec, *, policies: Sequence[str] = DEFAULT_POLICIES, rete
             cache.end_frame()
             probe.end_frame((t + 1) * frame_bytes)
     num_slots = next(iter(caches.values())).cfg.num_slots
-    return DiagnoseResult(probes, source="simulated camera route (queries = the new frame's keys)",
-                          budget_tokens=num_slots * spec.tokens_per_frame, tokens_per_frame=spec.tokens_per_frame,
-                          mid_capacity=retention.mid_capacity, window=window, queries=queries, layers=layers)
+    return DiagnoseResult(
+        probes,
+        source="simulated camera route (queries = the new frame's keys)",
+        budget_tokens=num_slots * spec.tokens_per_frame,
+        tokens_per_frame=spec.tokens_per_frame,
+        mid_capacity=retention.mid_capacity,
+        window=window,
+        queries=queries,
+        layers=layers,
+    )
 
 
-def diagnose_streamvggt(model, frames, *, policies: Sequence[str] = DEFAULT_POLICIES,
-                        retention: RetentionOptions | None = None, window: int = 4, queries: int = 16,
-                        probe_layers: Sequence[int] | None = None, heatmap_layer: int = 0, seed: int | None = None,
-                        device: torch.device | str | None = None, stride: int = 1, max_frames: int | None = None,
-                        dtype: torch.dtype | None = None, progress: bool = False, **overrides) -> DiagnoseResult:
+def diagnose_streamvggt(
+    model,
+    frames,
+    *,
+    policies: Sequence[str] = DEFAULT_POLICIES,
+    retention: RetentionOptions | None = None,
+    window: int = 4,
+    queries: int = 16,
+    probe_layers: Sequence[int] | None = None,
+    heatmap_layer: int = 0,
+    seed: int | None = None,
+    device: torch.device | str | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    dtype: torch.dtype | None = None,
+    progress: bool = False,
+    **overrides,
+) -> DiagnoseResult:
     """Diagnose every policy on StreamVGGT's global attention (one pass over ``frames`` per policy).
 
     Parameters
@@ -165,12 +200,15 @@ def diagnose_streamvggt(model, frames, *, policies: Sequence[str] = DEFAULT_POLI
     DiagnoseResult
     """
     if hasattr(frames, "__next__"):
-        raise ValueError("frames must be re-readable (a path, a list or a tensor), not an iterator: it is read "
-                         "once per policy")
+        raise ValueError(
+            "frames must be re-readable (a path, a list or a tensor), not an iterator: it is read once per policy"
+        )
     retention = _resolve(retention, overrides, policies)
     if retention.is_unbounded:
-        raise ValueError("retention must be bounded for diagnose_streamvggt (the stream's length is not known "
-                         "before it is read): give a mid_capacity")
+        raise ValueError(
+            "retention must be bounded for diagnose_streamvggt (the stream's length is not known "
+            "before it is read): give a mid_capacity"
+        )
     seed = retention.seed if seed is None else seed
     num_layers = len(model.aggregator.global_blocks)
     layers = _check_common(policies, window, queries, num_layers, probe_layers, heatmap_layer)
@@ -179,18 +217,50 @@ def diagnose_streamvggt(model, frames, *, policies: Sequence[str] = DEFAULT_POLI
     probes: dict[str, PolicyProbe] = {}
     cfg = None
     for policy in policies:
-        probes[policy], cfg = _streamvggt_pass(model, frames, _for_policy(retention, policy), window=window,
-                                               queries=queries, layers=layers, heatmap_layer=heatmap_layer,
-                                               seed=seed, device=device, stride=stride, max_frames=max_frames,
-                                               amp_dtype=amp_dtype, progress=progress)
+        probes[policy], cfg = _streamvggt_pass(
+            model,
+            frames,
+            _for_policy(retention, policy),
+            window=window,
+            queries=queries,
+            layers=layers,
+            heatmap_layer=heatmap_layer,
+            seed=seed,
+            device=device,
+            stride=stride,
+            max_frames=max_frames,
+            amp_dtype=amp_dtype,
+            progress=progress,
+        )
     tokens_per_frame = cfg.tokens_per_frame
-    return DiagnoseResult(probes, source="StreamVGGT global attention (queries = the new frame's queries)",
-                          budget_tokens=cfg.num_slots * tokens_per_frame, tokens_per_frame=tokens_per_frame,
-                          mid_capacity=retention.mid_capacity, window=window, queries=queries, layers=layers)
+    return DiagnoseResult(
+        probes,
+        source="StreamVGGT global attention (queries = the new frame's queries)",
+        budget_tokens=cfg.num_slots * tokens_per_frame,
+        tokens_per_frame=tokens_per_frame,
+        mid_capacity=retention.mid_capacity,
+        window=window,
+        queries=queries,
+        layers=layers,
+    )
 
 
-def _streamvggt_pass(model, frames, retention: RetentionOptions, *, window, queries, layers, heatmap_layer, seed,
-                     device, stride, max_frames, amp_dtype, progress) -> tuple[PolicyProbe, FrameKVConfig]:
+def _streamvggt_pass(
+    model,
+    frames,
+    retention: RetentionOptions,
+    *,
+    window,
+    queries,
+    layers,
+    heatmap_layer,
+    seed,
+    device,
+    stride,
+    max_frames,
+    amp_dtype,
+    progress,
+) -> tuple[PolicyProbe, FrameKVConfig]:
     """One pass of ``frames`` through the aggregator patched with ``retention``; a hook feeds a PolicyProbe."""
     from tqdm import tqdm
 
@@ -214,24 +284,32 @@ def _streamvggt_pass(model, frames, retention: RetentionOptions, *, window, quer
     step = None
     try:
         with torch.no_grad():
-            bar = tqdm(iter_frames(frames, stride=stride, max_frames=max_frames),
-                       desc=f"fvkv diagnose {retention.policy}", unit="frame", disable=not progress)
+            bar = tqdm(
+                iter_frames(frames, stride=stride, max_frames=max_frames),
+                desc=f"fvkv diagnose {retention.policy}",
+                unit="frame",
+                disable=not progress,
+            )
             for t, image in enumerate(bar):
                 image = image.to(device)[None]
                 if step is None:
                     step = FrameStep(model, handle, tuple(image.shape), device, amp_dtype, heads=())
                     step.new_stream()
                 elif tuple(image.shape[2:]) != step.image_hw:
-                    raise ValueError(f"frame {t} has shape {list(image.shape[1:])}, the stream started with "
-                                     f"{[3, *step.image_hw]}: every frame of a stream must have one size")
+                    raise ValueError(
+                        f"frame {t} has shape {list(image.shape[1:])}, the stream started with "
+                        f"{[3, *step.image_hw]}: every frame of a stream must have one size"
+                    )
                 probe.begin_frame(t)
-                with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None,
-                                    cache_enabled=False):
+                with torch.autocast(
+                    device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None, cache_enabled=False
+                ):
                     step.aggregate(image[:, None])
                 handle.end_frame(None)
                 cfg = handle.cache.cfg
-                frame_bytes = 2 * cfg.num_layers * cfg.num_heads * cfg.tokens_per_frame * cfg.head_dim * \
-                    cfg.dtype.itemsize
+                frame_bytes = (
+                    2 * cfg.num_layers * cfg.num_heads * cfg.tokens_per_frame * cfg.head_dim * cfg.dtype.itemsize
+                )
                 probe.end_frame((t + 1) * frame_bytes)
             bar.close()
     finally:
@@ -276,20 +354,32 @@ def _plot(result: DiagnoseResult, out: Path) -> list[Path]:
 
     probes = result.probes
     paths = [out / "delta_k.png", out / "s_eff.png", out / "memory.png"]
-    plot_policy_series(paths[0], {p: _per_frame(pr, "delta_k") for p, pr in probes.items()},
-                       f"directional contrast Delta_k = A_R - A_N (w = {result.window}, mean over layers)", "Delta_k",
-                       dashed={p: _per_frame(pr, "bound") for p, pr in probes.items()}, dashed_label="bound")
+    plot_policy_series(
+        paths[0],
+        {p: _per_frame(pr, "delta_k") for p, pr in probes.items()},
+        f"directional contrast Delta_k = A_R - A_N (w = {result.window}, mean over layers)",
+        "Delta_k",
+        dashed={p: _per_frame(pr, "bound") for p, pr in probes.items()},
+        dashed_label="bound",
+    )
     # Equal budgets give s_eff lines within a few keys of each other: the second panel shows each policy's
     # difference to FIFO (the recent-only window; else the first policy), where they separate.
-    plot_policy_series(paths[1], {p: _per_frame(pr, "s_eff") for p, pr in probes.items()},
-                       f"effective memory size s_eff = exp(H) of the new frame's queries "
-                       f"(budget {result.budget_tokens} tokens)", "keys effectively attended",
-                       reference="fifo" if "fifo" in probes else next(iter(probes)))
+    plot_policy_series(
+        paths[1],
+        {p: _per_frame(pr, "s_eff") for p, pr in probes.items()},
+        f"effective memory size s_eff = exp(H) of the new frame's queries (budget {result.budget_tokens} tokens)",
+        "keys effectively attended",
+        reference="fifo" if "fifo" in probes else next(iter(probes)),
+    )
     first = next(iter(probes.values()))
     frames = [r["frame"] for r in first.rows if r["layer"] == result.layers[0]]
     unbounded = [r["unbounded_bytes"] for r in first.rows if r["layer"] == result.layers[0]]
-    plot_memory(paths[2], frames, {p: [r["cache_bytes"] for r in pr.rows if r["layer"] == result.layers[0]]
-                                   for p, pr in probes.items()}, unbounded)
+    plot_memory(
+        paths[2],
+        frames,
+        {p: [r["cache_bytes"] for r in pr.rows if r["layer"] == result.layers[0]] for p, pr in probes.items()},
+        unbounded,
+    )
     for policy, probe in probes.items():
         path = out / f"retention_{policy}.png"
         plot_retention_heatmap(path, probe.heatmap().numpy(), policy, probe.heatmap_layer)

@@ -56,13 +56,13 @@ def optional_import(name: str, extra: str = "eval", *, what: str | None = None):
     except ModuleNotFoundError as err:
         if err.name is not None and err.name != name and not name.startswith(f"{err.name}."):
             # The module is there but one of its own imports is not: a broken installation.
-            raise OptionalDependencyError(f"{label} failed to load: {err}; reinstall it: pip install "
-                                          f"--force-reinstall 'fvkv[{extra}]'", name=name) from err
+            raise OptionalDependencyError(
+                f"{label} failed to load: {err}; reinstall it: pip install --force-reinstall 'fvkv[{extra}]'", name=name
+            ) from err
         raise OptionalDependencyError(f"{label} is not installed: pip install 'fvkv[{extra}]'", name=name) from err
     except (ImportError, OSError) as err:
         message = str(err) or type(err).__name__
-        raise OptionalDependencyError(f"{label} failed to load: {message}{_system_hint(message)}",
-                                      name=name) from err
+        raise OptionalDependencyError(f"{label} failed to load: {message}{_system_hint(message)}", name=name) from err
 
 
 def _system_hint(message: str) -> str:

@@ -52,8 +52,16 @@ def sequence_dir(root: Path, name: str) -> Path:
     raise FileNotFoundError(f"expected Bonn sequence directory {' or '.join(map(str, candidates))} (not found)")
 
 
-def list_sequences(root, *, sequences=SEQUENCES, pairing: str = "index", start: int = 30, stride: int = 1,
-                   max_frames: int | None = 500, missing: list | None = None) -> list[Sequence]:
+def list_sequences(
+    root,
+    *,
+    sequences=SEQUENCES,
+    pairing: str = "index",
+    start: int = 30,
+    stride: int = 1,
+    max_frames: int | None = 500,
+    missing: list | None = None,
+) -> list[Sequence]:
     """The Bonn sequences under ``root`` with paired RGB and depth, frames ``[start::stride][:max_frames]``.
 
     Parameters
@@ -89,8 +97,15 @@ def list_sequences(root, *, sequences=SEQUENCES, pairing: str = "index", start: 
         chosen = [pairs[k] for k in select_frames(len(pairs), start=start, stride=stride, max_frames=max_frames)]
         if not chosen:
             raise ValueError(f"Bonn {name}: no frame left after start={start} (it has {len(pairs)} pairs)")
-        out.append(Sequence(
-            dataset=NAME, name=name, image_paths=[rgb[i] for i, _ in chosen],
-            depth_paths=[depth[j] for _, j in chosen], depth_scale=5000.0, invalid_raw=(0,),
-            frame_ids=[rgb[i].stem for i, _ in chosen]))
+        out.append(
+            Sequence(
+                dataset=NAME,
+                name=name,
+                image_paths=[rgb[i] for i, _ in chosen],
+                depth_paths=[depth[j] for _, j in chosen],
+                depth_scale=5000.0,
+                invalid_raw=(0,),
+                frame_ids=[rgb[i].stem for i, _ in chosen],
+            )
+        )
     return report_missing("Bonn", root, out, problems, missing)

@@ -35,14 +35,34 @@ class DatasetInfo:
 
 
 DATASETS = {
-    "7scenes": DatasetInfo("7scenes", "7-Scenes", "recon", "fvkv.eval.sevenscenes",
-                           ("7scenes", "7-scenes", "7Scenes", "seven_scenes"), 0, 2, 1000, "scenes"),
-    "nrgbd": DatasetInfo("nrgbd", "NRGBD", "recon", "fvkv.eval.nrgbd",
-                         ("neural_rgbd", "nrgbd", "NRGBD", "neural_rgbd_data"), 0, 2, 1000, "scenes"),
-    "bonn": DatasetInfo("bonn", "Bonn", "depth", "fvkv.eval.bonn",
-                        ("bonn", "rgbd_bonn_dataset", "Bonn"), 30, 1, 500, "sequences"),
-    "tum": DatasetInfo("tum", "TUM-dynamics", "pose", "fvkv.eval.tum",
-                       ("tum", "tum_dynamics", "TUM"), 0, 1, 300, "sequences"),
+    "7scenes": DatasetInfo(
+        "7scenes",
+        "7-Scenes",
+        "recon",
+        "fvkv.eval.sevenscenes",
+        ("7scenes", "7-scenes", "7Scenes", "seven_scenes"),
+        0,
+        2,
+        1000,
+        "scenes",
+    ),
+    "nrgbd": DatasetInfo(
+        "nrgbd",
+        "NRGBD",
+        "recon",
+        "fvkv.eval.nrgbd",
+        ("neural_rgbd", "nrgbd", "NRGBD", "neural_rgbd_data"),
+        0,
+        2,
+        1000,
+        "scenes",
+    ),
+    "bonn": DatasetInfo(
+        "bonn", "Bonn", "depth", "fvkv.eval.bonn", ("bonn", "rgbd_bonn_dataset", "Bonn"), 30, 1, 500, "sequences"
+    ),
+    "tum": DatasetInfo(
+        "tum", "TUM-dynamics", "pose", "fvkv.eval.tum", ("tum", "tum_dynamics", "TUM"), 0, 1, 300, "sequences"
+    ),
 }
 TASKS = {"recon": ("7scenes", "nrgbd"), "depth": ("bonn",), "pose": ("tum",)}
 
@@ -107,8 +127,17 @@ def resolve_roots(root, task: str, datasets=None, *, missing: list | None = None
     return found
 
 
-def load_dataset(name: str, root, *, sequences=None, start: int | None = None, stride: int | None = None,
-                 max_frames: int | None = None, missing: list | None = None, **reader_options) -> list[Sequence]:
+def load_dataset(
+    name: str,
+    root,
+    *,
+    sequences=None,
+    start: int | None = None,
+    stride: int | None = None,
+    max_frames: int | None = None,
+    missing: list | None = None,
+    **reader_options,
+) -> list[Sequence]:
     """Read the sequences of dataset ``name`` with the protocol's frame selection unless overridden.
 
     Parameters
@@ -145,8 +174,9 @@ def load_dataset(name: str, root, *, sequences=None, start: int | None = None, s
         gone = [m for m in local if m.name in wanted or m.name.split("/")[0] in wanted]
         if gone and missing is None:
             lines = "\n".join(f"  {m.name}: {m.reason}" for m in gone)
-            raise FileNotFoundError(f"{info.title} under {root}: {len(gone)} of the sequences asked for missing:\n"
-                                    f"{lines}")
+            raise FileNotFoundError(
+                f"{info.title} under {root}: {len(gone)} of the sequences asked for missing:\n{lines}"
+            )
         if missing is not None:
             missing.extend(gone)
         if not keep and not gone:

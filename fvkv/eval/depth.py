@@ -108,7 +108,7 @@ def fit_scale_shift_l1(pred, gt, *, tol: float = 1e-9, max_iters: int = 200) -> 
     step = max(abs(s0), 1e-6) * 0.1
     lo, mid, hi = s0 - step, s0, s0 + step
     f_lo, f_mid, f_hi = cost(lo), cost(mid), cost(hi)
-    for _ in range(max_iters):           # widen until F(mid) is below both ends (F is convex)
+    for _ in range(max_iters):  # widen until F(mid) is below both ends (F is convex)
         if f_mid <= f_lo and f_mid <= f_hi:
             break
         if f_lo < f_hi:
@@ -138,8 +138,9 @@ def fit_scale_shift_l1(pred, gt, *, tol: float = 1e-9, max_iters: int = 200) -> 
     return float(scale), float(np.median(g - scale * p))
 
 
-def fit_scale_shift_adam(pred, gt, *, lr: float = 1e-4, max_iters: int = 1000, tol: float = 1e-6,
-                         device=None) -> tuple[float, float]:
+def fit_scale_shift_adam(
+    pred, gt, *, lr: float = 1e-4, max_iters: int = 1000, tol: float = 1e-6, device=None
+) -> tuple[float, float]:
     """StreamVGGT's ``scale&shift`` fit: Adam on ``sum |s p + t - g|`` (its ``absolute_value_scaling2``).
 
     ``s`` starts at ``median(g) / median(p)`` and ``t`` at 0, both float32; ``torch.optim.Adam(lr)`` with
@@ -164,8 +165,9 @@ def fit_scale_shift_adam(pred, gt, *, lr: float = 1e-4, max_iters: int = 1000, t
     if p.numel() == 0:
         raise ValueError("pred must hold at least one value")
     with torch.enable_grad():
-        s = torch.tensor([(torch.median(g) / torch.median(p)).item()], dtype=p.dtype, device=p.device,
-                         requires_grad=True)
+        s = torch.tensor(
+            [(torch.median(g) / torch.median(p)).item()], dtype=p.dtype, device=p.device, requires_grad=True
+        )
         t = torch.tensor([0.0], dtype=p.dtype, device=p.device, requires_grad=True)
         optimizer = torch.optim.Adam([s, t], lr=lr)
         prev = None

@@ -46,8 +46,9 @@ def _imread(path, flags: int, kind: str) -> np.ndarray:
     return data
 
 
-def read_depth_png(path, scale: float, *, min_depth: float = 0.0, max_depth: float = float("inf"),
-                   invalid_raw: tuple[int, ...] = (0,)) -> np.ndarray:
+def read_depth_png(
+    path, scale: float, *, min_depth: float = 0.0, max_depth: float = float("inf"), invalid_raw: tuple[int, ...] = (0,)
+) -> np.ndarray:
     """Read a 16-bit depth png as metres: ``raw / scale``; invalid pixels are 0.
 
     Parameters
@@ -117,7 +118,7 @@ def register_depth(depth, K_depth, K_rgb, depth_to_rgb, hw: tuple[int, int] | No
     zr = cam[2, inside]
     out = np.zeros(height * width, dtype=np.float64)
     if index.size:
-        order = np.lexsort((zr, index))            # by pixel, nearest first
+        order = np.lexsort((zr, index))  # by pixel, nearest first
         index, zr = index[order], zr[order]
         first = np.r_[True, index[1:] != index[:-1]]
         out[index[first]] = zr[first]
@@ -177,8 +178,8 @@ def crop_resize_recon(rgb: np.ndarray, depth: np.ndarray | None, K, size: tuple[
     if half_w <= 0 or half_h <= 0:
         raise ValueError(f"K puts the principal point ({K[0, 2]}, {K[1, 2]}) outside the {width}x{height} image")
     left, top = cx - half_w, cy - half_h
-    rgb = rgb[top:top + 2 * half_h, left:left + 2 * half_w]
-    depth = None if depth is None else depth[top:top + 2 * half_h, left:left + 2 * half_w]
+    rgb = rgb[top : top + 2 * half_h, left : left + 2 * half_w]
+    depth = None if depth is None else depth[top : top + 2 * half_h, left : left + 2 * half_w]
     K = crop_intrinsics(K, left, top)
     # 2. Resize so that both sides cover the target.
     height, width = rgb.shape[:2]
@@ -192,8 +193,8 @@ def crop_resize_recon(rgb: np.ndarray, depth: np.ndarray | None, K, size: tuple[
     K = resize_intrinsics(K, (width, height), (new_w, new_h))
     # 3. Centre crop to the target.
     left, top = (new_w - size[0]) // 2, (new_h - size[1]) // 2
-    rgb = rgb[top:top + size[1], left:left + size[0]]
-    depth = None if depth is None else depth[top:top + size[1], left:left + size[0]]
+    rgb = rgb[top : top + size[1], left : left + size[0]]
+    depth = None if depth is None else depth[top : top + size[1], left : left + size[0]]
     return np.ascontiguousarray(rgb), depth, crop_intrinsics(K, left, top)
 
 

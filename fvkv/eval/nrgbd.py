@@ -23,8 +23,17 @@ from fvkv.eval._util import choice
 from fvkv.eval.sequence import Missing, Sequence, report_missing, require_dir, require_file, select_frames
 
 NAME = "nrgbd"
-SCENES = ("breakfast_room", "complete_kitchen", "green_room", "grey_white_room", "kitchen",
-          "morning_apartment", "staircase", "thin_geometry", "whiteroom")
+SCENES = (
+    "breakfast_room",
+    "complete_kitchen",
+    "green_room",
+    "grey_white_room",
+    "kitchen",
+    "morning_apartment",
+    "staircase",
+    "thin_geometry",
+    "whiteroom",
+)
 FOCAL = 554.2562584220408
 INTRINSICS = np.array([[FOCAL, 0.0, 320.0], [0.0, FOCAL, 240.0], [0.0, 0.0, 1.0]])
 NAN_POSES = ("drop", "identity")
@@ -59,8 +68,16 @@ def read_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return c2w, valid
 
 
-def list_sequences(root, *, scenes=None, start: int = 0, stride: int = 2, max_frames: int | None = 1000,
-                   nan_poses: str = "drop", missing: list | None = None) -> list[Sequence]:
+def list_sequences(
+    root,
+    *,
+    scenes=None,
+    start: int = 0,
+    stride: int = 2,
+    max_frames: int | None = 1000,
+    nan_poses: str = "drop",
+    missing: list | None = None,
+) -> list[Sequence]:
     """The NRGBD scenes under ``root``, frames selected ``[start::stride][:max_frames]``.
 
     Parameters
@@ -107,6 +124,15 @@ def _sequence(root: Path, scene: str, start: int, stride: int, max_frames: int |
     images = [require_file(root / scene / "images" / f"img{i}.png", "NRGBD image") for i in chosen]
     depths = [require_file(root / scene / "depth" / f"depth{i}.png", "NRGBD depth") for i in chosen]
     return Sequence(
-        dataset=NAME, name=scene, image_paths=images, depth_paths=depths, c2w=c2w[chosen],
-        intrinsics=INTRINSICS.copy(), depth_scale=1000.0, depth_min=1e-3, depth_max=10.0,
-        invalid_raw=(0,), frame_ids=[str(i) for i in chosen])
+        dataset=NAME,
+        name=scene,
+        image_paths=images,
+        depth_paths=depths,
+        c2w=c2w[chosen],
+        intrinsics=INTRINSICS.copy(),
+        depth_scale=1000.0,
+        depth_min=1e-3,
+        depth_max=10.0,
+        invalid_raw=(0,),
+        frame_ids=[str(i) for i in chosen],
+    )

@@ -33,11 +33,20 @@ def quat_to_rotmat(quat) -> np.ndarray:
     if np.any(norm == 0):
         raise ValueError("quat contains a zero quaternion")
     x, y, z, w = np.moveaxis(q / norm, -1, 0)
-    rot = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], axis=-1)
+    rot = np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
     return rot.reshape(*q.shape[:-1], 3, 3)
 
 
@@ -101,7 +110,7 @@ def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.nd
         raise ValueError(f"src must hold at least 2 points, got {src.shape[0]}")
     mu_s, mu_d = src.mean(0), dst.mean(0)
     src_c, dst_c = src - mu_s, dst - mu_d
-    var_s = float((src_c ** 2).sum(1).mean())
+    var_s = float((src_c**2).sum(1).mean())
     if var_s == 0.0:
         raise ValueError("src points are all identical: the alignment is undefined")
     sigma = dst_c.T @ src_c / src.shape[0]
@@ -203,7 +212,7 @@ def ate(pred_c2w, gt_c2w) -> float:
     pred, gt = _trajectories(pred_c2w, gt_c2w)
     aligned = align_trajectory(pred, gt)
     err = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
-    return float(np.sqrt(np.mean(err ** 2)))
+    return float(np.sqrt(np.mean(err**2)))
 
 
 def rotation_angle(rot) -> np.ndarray:
@@ -213,8 +222,9 @@ def rotation_angle(rot) -> np.ndarray:
     """
     rot = np.asarray(rot, dtype=np.float64)
     cos = (np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0
-    vee = np.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
-                    rot[..., 1, 0] - rot[..., 0, 1]], axis=-1)
+    vee = np.stack(
+        [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], axis=-1
+    )
     sin = np.linalg.norm(vee, axis=-1) / 2.0
     return np.arctan2(sin, cos)
 
@@ -251,7 +261,7 @@ def rpe(pred_c2w, gt_c2w) -> tuple[float, float]:
     err = _se3_inv(rel_gt) @ rel_pred
     trans = np.linalg.norm(err[:, :3, 3], axis=1)
     angle = np.degrees(rotation_angle(err[:, :3, :3]))
-    return float(np.sqrt(np.mean(trans ** 2))), float(np.sqrt(np.mean(angle ** 2)))
+    return float(np.sqrt(np.mean(trans**2))), float(np.sqrt(np.mean(angle**2)))
 
 
 def pose_metrics(pred_c2w, gt_c2w) -> dict:

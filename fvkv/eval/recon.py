@@ -79,7 +79,7 @@ def center_crop(x, size: int = 224) -> np.ndarray:
     if size > height or size > width:
         raise ValueError(f"size {size} is larger than the frames ({height}x{width})")
     top, left = (height - size) // 2, (width - size) // 2
-    return arr[:, top:top + size, left:left + size]
+    return arr[:, top : top + size, left : left + size]
 
 
 def _sigma(pts: np.ndarray) -> float:
@@ -164,9 +164,12 @@ def cloud_metrics(pred_pts, gt_pts, pred_normals, gt_normals) -> dict:
     nc1 = np.abs(np.sum(gn[idx_pg] * pn, axis=1))
     nc2 = np.abs(np.sum(pn[idx_gp] * gn, axis=1))
     return {
-        "acc": float(acc.mean()), "acc_med": float(np.median(acc)),
-        "comp": float(comp.mean()), "comp_med": float(np.median(comp)),
-        "nc": float((nc1.mean() + nc2.mean()) / 2), "nc_med": float((np.median(nc1) + np.median(nc2)) / 2),
+        "acc": float(acc.mean()),
+        "acc_med": float(np.median(acc)),
+        "comp": float(comp.mean()),
+        "comp_med": float(np.median(comp)),
+        "nc": float((nc1.mean() + nc2.mean()) / 2),
+        "nc_med": float((np.median(nc1) + np.median(nc2)) / 2),
     }
 
 
@@ -178,17 +181,23 @@ def _register_and_score(o3d, pcd_p, pcd_g, estimation, threshold: float, max_ite
     """Rigid ICP of the prediction onto the GT (skipped when ``estimation`` is None), normals, metrics."""
     if estimation is not None:
         reg = o3d.pipelines.registration
-        result = reg.registration_icp(pcd_p, pcd_g, float(threshold), np.eye(4), estimation,
-                                      reg.ICPConvergenceCriteria(max_iteration=int(max_iter)))
+        result = reg.registration_icp(
+            pcd_p,
+            pcd_g,
+            float(threshold),
+            np.eye(4),
+            estimation,
+            reg.ICPConvergenceCriteria(max_iteration=int(max_iter)),
+        )
         pcd_p.transform(result.transformation)
     pcd_p.estimate_normals()
     pcd_g.estimate_normals()
-    return cloud_metrics(np.asarray(pcd_p.points), np.asarray(pcd_g.points),
-                         np.asarray(pcd_p.normals), np.asarray(pcd_g.normals))
+    return cloud_metrics(
+        np.asarray(pcd_p.points), np.asarray(pcd_g.points), np.asarray(pcd_p.normals), np.asarray(pcd_g.normals)
+    )
 
 
-def recon_metrics(pred_pts, gt_pts, *, icp: bool = True, icp_threshold: float = 0.1,
-                  icp_max_iter: int = 30) -> dict:
+def recon_metrics(pred_pts, gt_pts, *, icp: bool = True, icp_threshold: float = 0.1, icp_max_iter: int = 30) -> dict:
     """Acc, Acc_med, Comp, Comp_med, NC, NC_med of a predicted cloud against the GT cloud.
 
     With ``icp`` the prediction is first registered rigidly to the GT (Open3D point-to-point ICP,
@@ -226,9 +235,18 @@ def _centre_and_scale(p: np.ndarray, g: np.ndarray) -> np.ndarray:
     return p * (spread_g / max(np.linalg.norm(p, axis=1).mean(), 1e-12))
 
 
-def long3d_metrics(pred_pts, gt_pts, *, voxel_size: float = 0.015, outlier_neighbors: int = 100,
-                   outlier_std: float = 1.0, seed: int = 42, icp_threshold: float = 0.05,
-                   icp_max_iter: int = 200, pred_fraction: float | None = None) -> dict:
+def long3d_metrics(
+    pred_pts,
+    gt_pts,
+    *,
+    voxel_size: float = 0.015,
+    outlier_neighbors: int = 100,
+    outlier_std: float = 1.0,
+    seed: int = 42,
+    icp_threshold: float = 0.05,
+    icp_max_iter: int = 200,
+    pred_fraction: float | None = None,
+) -> dict:
     """The Long3D variant of :func:`recon_metrics`.
 
     Steps: optionally keep a random ``pred_fraction`` of the predicted points (the paper quotes 2% to
@@ -316,15 +334,18 @@ def write_ply(path, pts, colors) -> None:
         cloud.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
         o3d.io.write_point_cloud(str(path), cloud)
         return
-    vertex = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
-                                       ("green", "u1"), ("blue", "u1")])
+    vertex = np.empty(
+        len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
     for i, name in enumerate("xyz"):
         vertex[name] = pts[:, i]
     for i, name in enumerate(("red", "green", "blue")):
         vertex[name] = colors[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
     with Path(path).open("wb") as f:
         f.write(header.encode())
         f.write(vertex.tobytes())

@@ -27,8 +27,18 @@ from fvkv.eval.sequence import Sequence
 from fvkv.eval.tables import TITLES
 from fvkv.eval.tasks import EvalOptions, collect, load_inputs, score
 
-LOG_FIELDS = ("dataset", "sequence", "frames", "rank", "load_s", "predict_s", "score_s", "predict_fps",
-              "peak_gpu_mib", "peak_rss_mib")
+LOG_FIELDS = (
+    "dataset",
+    "sequence",
+    "frames",
+    "rank",
+    "load_s",
+    "predict_s",
+    "score_s",
+    "predict_fps",
+    "peak_gpu_mib",
+    "peak_rss_mib",
+)
 
 
 def init_distributed() -> tuple[int, int, bool]:
@@ -50,7 +60,7 @@ def _peak_memory() -> tuple[float | None, float | None]:
     """Peak CUDA memory allocated since the last reset (MiB, None without CUDA) and peak RSS (MiB)."""
     import torch
 
-    gpu = torch.cuda.max_memory_allocated() / 2 ** 20 if torch.cuda.is_initialized() else None
+    gpu = torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_initialized() else None
     try:
         import resource
 
@@ -60,8 +70,9 @@ def _peak_memory() -> tuple[float | None, float | None]:
     return gpu, rss
 
 
-def evaluate_sequence(seq: Sequence, predictor, options: EvalOptions, *, progress: bool = True,
-                      rank: int = 0) -> tuple[dict, dict]:
+def evaluate_sequence(
+    seq: Sequence, predictor, options: EvalOptions, *, progress: bool = True, rank: int = 0
+) -> tuple[dict, dict]:
     """Load, predict and score one sequence.
 
     Returns
@@ -78,18 +89,31 @@ def evaluate_sequence(seq: Sequence, predictor, options: EvalOptions, *, progres
     t1 = time.perf_counter()
     if torch.cuda.is_initialized():
         torch.cuda.reset_peak_memory_stats()
-    pred = collect(predictor(frames), options.outputs(), len(frames), desc=f"{seq.dataset}/{seq.name}",
-                   progress=progress, position=rank)
+    pred = collect(
+        predictor(frames),
+        options.outputs(),
+        len(frames),
+        desc=f"{seq.dataset}/{seq.name}",
+        progress=progress,
+        position=rank,
+    )
     t2 = time.perf_counter()
     metrics = score(seq, options, gt, pred)
     t3 = time.perf_counter()
     gpu, rss = _peak_memory()
     row = {"dataset": seq.dataset, "sequence": seq.name, "frames": len(frames), **metrics}
-    log = {"dataset": seq.dataset, "sequence": seq.name, "frames": len(frames), "rank": rank,
-           "load_s": round(t1 - t0, 3), "predict_s": round(t2 - t1, 3), "score_s": round(t3 - t2, 3),
-           "predict_fps": round(len(frames) / max(t2 - t1, 1e-9), 3),
-           "peak_gpu_mib": None if gpu is None else round(gpu, 1),
-           "peak_rss_mib": None if rss is None else round(rss, 1)}
+    log = {
+        "dataset": seq.dataset,
+        "sequence": seq.name,
+        "frames": len(frames),
+        "rank": rank,
+        "load_s": round(t1 - t0, 3),
+        "predict_s": round(t2 - t1, 3),
+        "score_s": round(t3 - t2, 3),
+        "predict_fps": round(len(frames) / max(t2 - t1, 1e-9), 3),
+        "peak_gpu_mib": None if gpu is None else round(gpu, 1),
+        "peak_rss_mib": None if rss is None else round(rss, 1),
+    }
     return row, log
 
 
@@ -115,9 +139,18 @@ def _gather(results, error, world: int):
     return gathered
 
 
-def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], predictor, out_dir, *,
-                   label: str = "fvkv", mid_capacity=None, progress: bool = True,
-                   run_info: dict | None = None, missing: list | None = None) -> dict | None:
+def run_evaluation(
+    options: EvalOptions,
+    datasets: dict[str, list[Sequence]],
+    predictor,
+    out_dir,
+    *,
+    label: str = "fvkv",
+    mid_capacity=None,
+    progress: bool = True,
+    run_info: dict | None = None,
+    missing: list | None = None,
+) -> dict | None:
     """Evaluate every sequence of ``datasets`` and write the tables under ``out_dir``.
 
     Parameters
@@ -153,8 +186,10 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         if not jobs:
             raise ValueError("datasets holds no sequence to evaluate")
         # Describe the frame selection the sequences were actually read with.
-        variants = {name: options.describe(name, next((s.selection for s in seqs if s.selection), None))
-                    for name, seqs in datasets.items()}
+        variants = {
+            name: options.describe(name, next((s.selection for s in seqs if s.selection), None))
+            for name, seqs in datasets.items()
+        }
         notes = {name: options.notes(name) for name in datasets}
         missing = list(missing or [])
         if rank == 0:
@@ -163,10 +198,12 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
                 for note in notes[name]:
                     print(f"[fvkv eval {options.task}] note ({name}): {note}", flush=True)
             for item in missing:
-                print(f"[fvkv eval {options.task}] warning: not evaluated (missing): {item}", file=sys.stderr,
-                      flush=True)
-            print(f"[fvkv eval {options.task}] {len(jobs)} sequences over {world} rank(s); predictor: {label}",
-                  flush=True)
+                print(
+                    f"[fvkv eval {options.task}] warning: not evaluated (missing): {item}", file=sys.stderr, flush=True
+                )
+            print(
+                f"[fvkv eval {options.task}] {len(jobs)} sequences over {world} rank(s); predictor: {label}", flush=True
+            )
         results, error = [], None
         for index, (name, seq) in enumerate(jobs):
             if index % world != rank:
@@ -178,10 +215,12 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
                     raise
                 error = f"rank {rank}, {name}/{seq.name}: {err!r}\n{traceback.format_exc()}"
                 break
-            print(f"[fvkv eval {options.task}] rank {rank} {name}/{seq.name}: {log['frames']} frames, "
-                  f"load {log['load_s']} s, predict {log['predict_s']} s ({log['predict_fps']} fps), "
-                  f"score {log['score_s']} s, peak GPU {log['peak_gpu_mib']} MiB, peak RSS {log['peak_rss_mib']} MiB",
-                  flush=True)
+            print(
+                f"[fvkv eval {options.task}] rank {rank} {name}/{seq.name}: {log['frames']} frames, "
+                f"load {log['load_s']} s, predict {log['predict_s']} s ({log['predict_fps']} fps), "
+                f"score {log['score_s']} s, peak GPU {log['peak_gpu_mib']} MiB, peak RSS {log['peak_rss_mib']} MiB",
+                flush=True,
+            )
             results.append((index, row, log))
         gathered = _gather(results, error, world)
         errors = [err for _, err in gathered if err is not None]
@@ -192,12 +231,24 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
         done = sorted((item for part, _ in gathered for item in part), key=lambda item: item[0])
         rows = [row for _, row, _ in done]
         logs = [log for _, _, log in done]
-        summaries = {name: dataset_summary(options.task, [r for r in rows if r["dataset"] == name])
-                     for name in datasets if any(r["dataset"] == name for r in rows)}
-        info = {"task": options.task, "label": label, "mid_capacity": mid_capacity, "world_size": world,
-                "options": options.as_dict(), "variants": variants, "protocol_notes": notes,
-                "missing": [m.as_dict() for m in missing], "complete": not missing, "environment": _environment(),
-                **(run_info or {})}
+        summaries = {
+            name: dataset_summary(options.task, [r for r in rows if r["dataset"] == name])
+            for name in datasets
+            if any(r["dataset"] == name for r in rows)
+        }
+        info = {
+            "task": options.task,
+            "label": label,
+            "mid_capacity": mid_capacity,
+            "world_size": world,
+            "options": options.as_dict(),
+            "variants": variants,
+            "protocol_notes": notes,
+            "missing": [m.as_dict() for m in missing],
+            "complete": not missing,
+            "environment": _environment(),
+            **(run_info or {}),
+        }
         write_outputs(Path(out_dir), options.task, list(summaries), rows, logs, summaries, info)
         return {"datasets": summaries, "sequences": rows, "log": logs}
     finally:
@@ -207,8 +258,15 @@ def run_evaluation(options: EvalOptions, datasets: dict[str, list[Sequence]], pr
             dist.destroy_process_group()
 
 
-def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], logs: list[dict],
-                  summaries: dict[str, dict], info: dict) -> None:
+def write_outputs(
+    out_dir: Path,
+    task: str,
+    names: list[str],
+    rows: list[dict],
+    logs: list[dict],
+    summaries: dict[str, dict],
+    info: dict,
+) -> None:
     """Write the summary/sequence tables (CSV + markdown), the time/memory log and the run config."""
     out_dir.mkdir(parents=True, exist_ok=True)
     label, mid = info["label"], info["mid_capacity"]
@@ -222,22 +280,28 @@ def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], 
     missing = info.get("missing", [])
     if missing:
         lines = "\n".join(f"- {m['dataset']} {m['name']}: {m['reason']}" for m in missing)
-        text += (f"**Incomplete data: {len(missing)} dataset(s)/sequence(s) of the protocol were not found and not "
-                 f"evaluated; the scores below are over what was found.**\n{lines}\n\n")
+        text += (
+            f"**Incomplete data: {len(missing)} dataset(s)/sequence(s) of the protocol were not found and not "
+            f"evaluated; the scores below are over what was found.**\n{lines}\n\n"
+        )
     (out_dir / "summary.md").write_text(text + summary_md)
     summary_rows = []
     for name in names:
         ref = tables.paper_numbers(name, mid) or {}
         for key, _ in tables.COLUMNS[name]:
-            summary_rows.append([name, key, summaries[name][key], ref.get(key), mid, label,
-                                 summaries[name]["sequences"]])
-    tables.write_csv(out_dir / "summary.csv", ["dataset", "metric", "value", "paper", "mid_capacity", "label",
-                                               "sequences"], summary_rows)
+            summary_rows.append(
+                [name, key, summaries[name][key], ref.get(key), mid, label, summaries[name]["sequences"]]
+            )
+    tables.write_csv(
+        out_dir / "summary.csv",
+        ["dataset", "metric", "value", "paper", "mid_capacity", "label", "sequences"],
+        summary_rows,
+    )
     md_parts, csv_rows, csv_header = [], [], None
     for name in names:
         header, body = tables.sequence_rows(name, [r for r in rows if r["dataset"] == name])
         mean_row = ["mean", sum(r[1] for r in body), *[summaries[name].get(k) for k, _ in tables.COLUMNS[name]]]
-        mean_row += [summaries[name].get(k) for k in header[len(mean_row):]]
+        mean_row += [summaries[name].get(k) for k in header[len(mean_row) :]]
         md_parts.append(f"## {tables.TITLES[name]}\n\n" + tables.markdown_table(header, [*body, mean_row]))
         csv_header = ["dataset", "sequence", "frames", *[k for k, _ in tables.COLUMNS[name]]]
         csv_header += [k for k in ("valid_pixels", "scale") if name == "bonn"]
@@ -248,10 +312,17 @@ def write_outputs(out_dir: Path, task: str, names: list[str], rows: list[dict], 
     (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
     print(summary_md, flush=True)
     if missing:
-        print(f"[fvkv eval {task}] warning: incomplete data, {len(missing)} missing (listed in summary.md and "
-              "config.json); the scores are over what was found", file=sys.stderr, flush=True)
-    print(f"[fvkv eval {task}] wrote {out_dir}/summary.md, summary.csv, sequences.md, sequences.csv, log.csv, "
-          "config.json", flush=True)
+        print(
+            f"[fvkv eval {task}] warning: incomplete data, {len(missing)} missing (listed in summary.md and "
+            "config.json); the scores are over what was found",
+            file=sys.stderr,
+            flush=True,
+        )
+    print(
+        f"[fvkv eval {task}] wrote {out_dir}/summary.md, summary.csv, sequences.md, sequences.csv, log.csv, "
+        "config.json",
+        flush=True,
+    )
 
 
 def _environment() -> dict:
@@ -263,9 +334,14 @@ def _environment() -> dict:
 
     import fvkv
 
-    env = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "python": platform.python_version(), "torch": torch.__version__, "fvkv": fvkv.__version__,
-           "numpy": np.__version__, "gpu": torch.cuda.get_device_name() if torch.cuda.is_initialized() else None}
+    env = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "fvkv": fvkv.__version__,
+        "numpy": np.__version__,
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_initialized() else None,
+    }
     for name in ("open3d", "cv2"):
         module = sys.modules.get(name)
         env[name] = getattr(module, "__version__", None)

@@ -87,8 +87,9 @@ class Missing:
         return {"dataset": self.dataset, "name": self.name, "reason": self.reason}
 
 
-def report_missing(title: str, root, found: list, problems: list[Missing], missing: list | None,
-                   unit: str = "sequences") -> list:
+def report_missing(
+    title: str, root, found: list, problems: list[Missing], missing: list | None, unit: str = "sequences"
+) -> list:
     """End a reader's scan: return ``found``; record ``problems`` in ``missing``, or raise if it is None.
 
     With ``missing=None`` (strict) any problem raises one FileNotFoundError that lists every missing
@@ -108,8 +109,7 @@ def select_frames(n: int, *, start: int = 0, stride: int = 1, max_frames: int | 
     for name, value, low in (("start", start, 0), ("stride", stride, 1)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int)
-                                   or max_frames < 1):
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
         raise ValueError(f"max_frames must be an int >= 1 or None, got {max_frames!r}")
     return list(range(n))[start::stride][:max_frames]
 

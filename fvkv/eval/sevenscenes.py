@@ -34,16 +34,20 @@ INTRINSICS = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]
 DEPTH_INTRINSICS = np.array([[585.0, 0.0, 319.5], [0.0, 585.0, 239.5], [0.0, 0.0, 1.0]])
 # Depth-camera to RGB-camera transform (metres) used by SimpleRecon's data_scripts/7scenes_preprocessing.py
 # (from DSAC*'s 7-Scenes setup; Kinect calibration of the LIRIS activities dataset): ~2.6 cm along x.
-DEPTH_TO_RGB = np.array([
-    [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
-    [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
-    [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
-    [0.0, 0.0, 0.0, 1.0],
-])
+DEPTH_TO_RGB = np.array(
+    [
+        [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+        [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+        [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 DEPTH_SOURCES = {"proj": ".depth.proj.png", "raw": ".depth.png"}
-PROJ_HINT = ("frame-*.depth.proj.png is not shipped with 7-Scenes: make it with SimpleRecon's "
-             "data_scripts/7scenes_preprocessing.py, or read the raw frame-*.depth.png (--depth-source raw), "
-             "which fvkv registers to the RGB camera the same way")
+PROJ_HINT = (
+    "frame-*.depth.proj.png is not shipped with 7-Scenes: make it with SimpleRecon's "
+    "data_scripts/7scenes_preprocessing.py, or read the raw frame-*.depth.png (--depth-source raw), "
+    "which fvkv registers to the RGB camera the same way"
+)
 _FRAME = re.compile(r"^frame-(\d+)\.color\.png$")
 
 
@@ -72,8 +76,16 @@ def read_pose(path: Path) -> np.ndarray:
     return pose
 
 
-def list_sequences(root, *, depth_source: str = "proj", scenes=None, start: int = 0, stride: int = 2,
-                   max_frames: int | None = 1000, missing: list | None = None) -> list[Sequence]:
+def list_sequences(
+    root,
+    *,
+    depth_source: str = "proj",
+    scenes=None,
+    start: int = 0,
+    stride: int = 2,
+    max_frames: int | None = 1000,
+    missing: list | None = None,
+) -> list[Sequence]:
     """The test sequences of 7-Scenes under ``root``, frames selected ``[start::stride][:max_frames]``.
 
     Parameters
@@ -114,8 +126,16 @@ def list_sequences(root, *, depth_source: str = "proj", scenes=None, start: int 
     return report_missing("7-Scenes", root, out, problems, missing)
 
 
-def _sequence(root: Path, scene: str, seq_name: str, suffix: str, depth_source: str, start: int, stride: int,
-              max_frames: int | None) -> Sequence:
+def _sequence(
+    root: Path,
+    scene: str,
+    seq_name: str,
+    suffix: str,
+    depth_source: str,
+    start: int,
+    stride: int,
+    max_frames: int | None,
+) -> Sequence:
     seq_dir = require_dir(root / scene / seq_name, f"7-Scenes sequence {scene}/{seq_name}")
     frames = sorted((int(m.group(1)), p.name) for p in seq_dir.iterdir() if (m := _FRAME.match(p.name)))
     if not frames:
@@ -135,7 +155,17 @@ def _sequence(root: Path, scene: str, seq_name: str, suffix: str, depth_source: 
         raise ValueError(f"7-Scenes {scene}/{seq_name}: non-finite pose in {bad[0]}.pose.txt")
     raw = depth_source == "raw"
     return Sequence(
-        dataset=NAME, name=f"{scene}/{seq_name}", image_paths=[seq_dir / n for _, n in chosen],
-        depth_paths=depth_paths, c2w=poses, intrinsics=INTRINSICS.copy(), depth_scale=1000.0,
-        depth_min=1e-3, depth_max=10.0, invalid_raw=(0, 65535), frame_ids=[str(i) for i, _ in chosen],
-        depth_intrinsics=DEPTH_INTRINSICS.copy() if raw else None, depth_to_rgb=DEPTH_TO_RGB.copy() if raw else None)
+        dataset=NAME,
+        name=f"{scene}/{seq_name}",
+        image_paths=[seq_dir / n for _, n in chosen],
+        depth_paths=depth_paths,
+        c2w=poses,
+        intrinsics=INTRINSICS.copy(),
+        depth_scale=1000.0,
+        depth_min=1e-3,
+        depth_max=10.0,
+        invalid_raw=(0, 65535),
+        frame_ids=[str(i) for i, _ in chosen],
+        depth_intrinsics=DEPTH_INTRINSICS.copy() if raw else None,
+        depth_to_rgb=DEPTH_TO_RGB.copy() if raw else None,
+    )

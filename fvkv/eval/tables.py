@@ -8,8 +8,14 @@ from pathlib import Path
 
 # Columns of each dataset's table: (metric key, header). Arrows: lower / higher is better.
 COLUMNS = {
-    "7scenes": (("acc", "Acc↓"), ("acc_med", "Acc med↓"), ("comp", "Comp↓"), ("comp_med", "Comp med↓"),
-                ("nc", "NC↑"), ("nc_med", "NC med↑")),
+    "7scenes": (
+        ("acc", "Acc↓"),
+        ("acc_med", "Acc med↓"),
+        ("comp", "Comp↓"),
+        ("comp_med", "Comp med↓"),
+        ("nc", "NC↑"),
+        ("nc_med", "NC med↑"),
+    ),
     "bonn": (("abs_rel", "Abs Rel↓"), ("delta_1_25", "δ<1.25↑")),
     "tum": (("ate", "ATE↓"), ("rpe_trans", "RPE trans↓"), ("rpe_rot", "RPE rot (deg)↓")),
 }
@@ -18,15 +24,26 @@ TITLES = {"7scenes": "7-Scenes", "nrgbd": "NRGBD", "bonn": "Bonn", "tum": "TUM-d
 
 # The FrameVGGT paper's tables, by mid-term capacity M (see docs/eval.md). It reports no medians.
 PAPER = {
-    "7scenes": {12: {"acc": 0.035, "comp": 0.020, "nc": 0.562}, 16: {"acc": 0.033, "comp": 0.019, "nc": 0.564},
-                24: {"acc": 0.028, "comp": 0.019, "nc": 0.564}},
-    "nrgbd": {12: {"acc": 0.054, "comp": 0.031, "nc": 0.656}, 16: {"acc": 0.053, "comp": 0.030, "nc": 0.663},
-              24: {"acc": 0.054, "comp": 0.030, "nc": 0.670}},
-    "bonn": {12: {"abs_rel": 0.0526, "delta_1_25": 0.9793}, 16: {"abs_rel": 0.0525, "delta_1_25": 0.9801},
-             24: {"abs_rel": 0.0512, "delta_1_25": 0.9799}},
-    "tum": {12: {"ate": 0.0387, "rpe_trans": 0.0140, "rpe_rot": 0.346},
-            16: {"ate": 0.0386, "rpe_trans": 0.0137, "rpe_rot": 0.342},
-            24: {"ate": 0.0385, "rpe_trans": 0.0133, "rpe_rot": 0.336}},
+    "7scenes": {
+        12: {"acc": 0.035, "comp": 0.020, "nc": 0.562},
+        16: {"acc": 0.033, "comp": 0.019, "nc": 0.564},
+        24: {"acc": 0.028, "comp": 0.019, "nc": 0.564},
+    },
+    "nrgbd": {
+        12: {"acc": 0.054, "comp": 0.031, "nc": 0.656},
+        16: {"acc": 0.053, "comp": 0.030, "nc": 0.663},
+        24: {"acc": 0.054, "comp": 0.030, "nc": 0.670},
+    },
+    "bonn": {
+        12: {"abs_rel": 0.0526, "delta_1_25": 0.9793},
+        16: {"abs_rel": 0.0525, "delta_1_25": 0.9801},
+        24: {"abs_rel": 0.0512, "delta_1_25": 0.9799},
+    },
+    "tum": {
+        12: {"ate": 0.0387, "rpe_trans": 0.0140, "rpe_rot": 0.346},
+        16: {"ate": 0.0386, "rpe_trans": 0.0137, "rpe_rot": 0.342},
+        24: {"ate": 0.0385, "rpe_trans": 0.0133, "rpe_rot": 0.336},
+    },
 }
 
 
@@ -77,8 +94,7 @@ def sequence_rows(dataset: str, rows: list[dict]) -> tuple[list[str], list[list]
     keys = [key for key, _ in COLUMNS[dataset]]
     extra = ["valid_pixels", "scale"] if dataset == "bonn" else []
     header = ["sequence", "frames", *[t for _, t in COLUMNS[dataset]], *extra]
-    body = [[row["sequence"], row["frames"], *[row.get(k) for k in keys], *[row.get(k) for k in extra]]
-            for row in rows]
+    body = [[row["sequence"], row["frames"], *[row.get(k) for k in keys], *[row.get(k) for k in extra]] for row in rows]
     return header, body
 
 

@@ -113,8 +113,12 @@ class EvalOptions:
 
     def reader_options(self, dataset: str) -> dict:
         """Keyword options of the dataset's reader."""
-        return {"7scenes": {"depth_source": self.depth_source}, "nrgbd": {"nan_poses": self.nan_poses},
-                "bonn": {"pairing": self.pairing}, "tum": {"max_diff": self.max_diff}}.get(dataset, {})
+        return {
+            "7scenes": {"depth_source": self.depth_source},
+            "nrgbd": {"nan_poses": self.nan_poses},
+            "bonn": {"pairing": self.pairing},
+            "tum": {"max_diff": self.max_diff},
+        }.get(dataset, {})
 
     def notes(self, dataset: str) -> list[str]:
         """Where this run follows one public evaluation code and not another, for ``dataset``.
@@ -125,34 +129,47 @@ class EvalOptions:
         if self.task == "recon":
             if dataset == "7scenes":
                 if self.depth_source == "proj":
-                    out.append("GT depth frame-*.depth.proj.png: the raw depth registered to the RGB camera by "
-                               "SimpleRecon's data_scripts/7scenes_preprocessing.py (not shipped with 7-Scenes)")
+                    out.append(
+                        "GT depth frame-*.depth.proj.png: the raw depth registered to the RGB camera by "
+                        "SimpleRecon's data_scripts/7scenes_preprocessing.py (not shipped with 7-Scenes)"
+                    )
                 else:
-                    out.append("GT depth: raw frame-*.depth.png registered to the RGB camera on load as SimpleRecon's "
-                               "7scenes_preprocessing.py makes depth.proj.png (585 -> 525, its depth-to-colour "
-                               "extrinsic, nearest point per pixel), in float metres instead of its mm truncation")
+                    out.append(
+                        "GT depth: raw frame-*.depth.png registered to the RGB camera on load as SimpleRecon's "
+                        "7scenes_preprocessing.py makes depth.proj.png (585 -> 525, its depth-to-colour "
+                        "extrinsic, nearest point per pixel), in float metres instead of its mm truncation"
+                    )
             if dataset == "nrgbd":
                 if self.nan_poses == "drop":
-                    out.append("frames with a nan pose dropped before the stride (StreamVGGT/CUT3R keep every frame, "
-                               "a nan pose read as the identity: --nrgbd-nan-poses identity)")
+                    out.append(
+                        "frames with a nan pose dropped before the stride (StreamVGGT/CUT3R keep every frame, "
+                        "a nan pose read as the identity: --nrgbd-nan-poses identity)"
+                    )
                 else:
-                    out.append("frames with a nan pose kept with an identity pose, as StreamVGGT/CUT3R's loader "
-                               "(their GT is placed at that pose)")
+                    out.append(
+                        "frames with a nan pose kept with an identity pose, as StreamVGGT/CUT3R's loader "
+                        "(their GT is placed at that pose)"
+                    )
             if self.variant == "long3d":
-                out.append("Long3D: the prediction is centred and scaled to the GT (mean distance to the centroid) "
-                           "before the voxel grid and again after cleaning, so the score does not depend on the "
-                           "prediction's scale; the GT keeps metres")
+                out.append(
+                    "Long3D: the prediction is centred and scaled to the GT (mean distance to the centroid) "
+                    "before the voxel grid and again after cleaning, so the score does not depend on the "
+                    "prediction's scale; the GT keeps metres"
+                )
         elif self.task == "depth":
-            out.append({
-                "scale": "one scale per sequence, IRLS L1 (10 it), as StreamVGGT/CUT3R's 'scale'",
-                "scale&shift": "scale&shift by least squares (CUT3R's lstsq reading; StreamVGGT's 'scale&shift' is an "
-                               "L1 fit by Adam: --align scale&shift-adam, or its converged minimum: scale&shift-l1)",
-                "scale&shift-l1": "scale&shift minimising the L1 error (exactly); StreamVGGT's Adam "
-                                  "(lr 1e-4, 1000 steps) stops short of this minimum: --align scale&shift-adam",
-                "scale&shift-adam": "scale&shift as StreamVGGT's code: Adam on the L1 error from "
-                                    "median(gt)/median(pred) and 0, lr 1e-4, at most 1000 steps (not its minimum: "
-                                    "scale&shift-l1)",
-            }[self.depth_align])
+            out.append(
+                {
+                    "scale": "one scale per sequence, IRLS L1 (10 it), as StreamVGGT/CUT3R's 'scale'",
+                    "scale&shift": "scale&shift by least squares (CUT3R's lstsq reading; "
+                    "StreamVGGT's 'scale&shift' is an L1 fit by Adam: --align scale&shift-adam, "
+                    "or its converged minimum: scale&shift-l1)",
+                    "scale&shift-l1": "scale&shift minimising the L1 error (exactly); StreamVGGT's Adam "
+                    "(lr 1e-4, 1000 steps) stops short of this minimum: --align scale&shift-adam",
+                    "scale&shift-adam": "scale&shift as StreamVGGT's code: Adam on the L1 error from "
+                    "median(gt)/median(pred) and 0, lr 1e-4, at most 1000 steps (not its minimum: "
+                    "scale&shift-l1)",
+                }[self.depth_align]
+            )
         return out
 
     def describe(self, dataset: str, selection: tuple | None = None) -> str:
@@ -165,29 +182,45 @@ class EvalOptions:
 
         info = DATASETS[dataset]
         if selection is None:
-            selection = (info.start if self.start is None else self.start,
-                         info.stride if self.stride is None else self.stride,
-                         info.max_frames if self.max_frames is None else self.max_frames)
+            selection = (
+                info.start if self.start is None else self.start,
+                info.stride if self.stride is None else self.stride,
+                info.max_frames if self.max_frames is None else self.max_frames,
+            )
         start, stride, cap = selection
         parts = [f"{info.title}", f"frames [{start}::{stride}][:{cap}]"]
         if self.task == "recon":
-            parts.append("images (a): principal-point crop, cover-resize, centre crop 518x392 "
-                         "(Lanczos RGB, nearest depth)")
+            parts.append(
+                "images (a): principal-point crop, cover-resize, centre crop 518x392 (Lanczos RGB, nearest depth)"
+            )
             if dataset == "7scenes":
-                parts.append("GT depth frame-*.depth.proj.png" if self.depth_source == "proj"
-                             else "GT depth frame-*.depth.png registered to the RGB camera (585 -> 525)")
+                parts.append(
+                    "GT depth frame-*.depth.proj.png"
+                    if self.depth_source == "proj"
+                    else "GT depth frame-*.depth.png registered to the RGB camera (585 -> 525)"
+                )
             if dataset == "nrgbd":
-                parts.append("nan-pose frames " + ("dropped before the stride" if self.nan_poses == "drop"
-                                                   else "kept with an identity pose"))
+                parts.append(
+                    "nan-pose frames "
+                    + ("dropped before the stride" if self.nan_poses == "drop" else "kept with an identity pose")
+                )
             parts.append("points " + ("point head" if self.points == "head" else "depth head + predicted cameras"))
             if self.variant == "long3d":
                 frac = "all" if self.long3d_pred_fraction is None else f"{self.long3d_pred_fraction:g}"
-                parts.append(f"Long3D: one frame in {self.long3d_every}, pred fraction {frac}, pred scaled to GT, "
-                             "voxel 0.015, SOR 100/1.0, equal counts (seed 42), centre+scale, point-to-plane ICP "
-                             "0.05/200")
+                parts.append(
+                    f"Long3D: one frame in {self.long3d_every}, pred fraction {frac}, pred scaled to GT, "
+                    "voxel 0.015, SOR 100/1.0, equal counts (seed 42), centre+scale, point-to-plane ICP "
+                    "0.05/200"
+                )
             else:
-                parts.append("align " + ("median z + sigma scale (StreamVGGT/CUT3R)" if self.align == "median"
-                                         else "Umeyama Sim(3), then median z + sigma scale"))
+                parts.append(
+                    "align "
+                    + (
+                        "median z + sigma scale (StreamVGGT/CUT3R)"
+                        if self.align == "median"
+                        else "Umeyama Sim(3), then median z + sigma scale"
+                    )
+                )
                 parts.append(f"central {self.crop}x{self.crop} crop, GT-valid mask")
                 parts.append("ICP point-to-point 0.1 m/30 it" if self.icp else "no ICP")
             parts.append("normals Open3D KNN30")
@@ -195,9 +228,12 @@ class EvalOptions:
             h = "378" if self.rounding == "floor" else "392"
             parts.append(f"images (b): 518x{h} for 640x480 (height {self.rounding}ed to 14)")
             parts.append(f"RGB-depth pairing by {self.pairing}")
-            how = {"scale": "IRLS L1, 10 it", "scale&shift": "least squares",
-                   "scale&shift-l1": "L1 minimum",
-                   "scale&shift-adam": "L1 by Adam, lr 1e-4, <= 1000 steps"}[self.depth_align]
+            how = {
+                "scale": "IRLS L1, 10 it",
+                "scale&shift": "least squares",
+                "scale&shift-l1": "L1 minimum",
+                "scale&shift-adam": "L1 by Adam, lr 1e-4, <= 1000 steps",
+            }[self.depth_align]
             parts.append(f"align {self.depth_align} per sequence ({how})")
             parts.append(f"0 < GT < {self.max_depth:g} m, pred resized bicubic to GT, pixel-weighted mean")
         else:
@@ -229,14 +265,20 @@ def load_inputs(seq: Sequence, options: EvalOptions):
             raise ValueError(f"{seq.dataset}/{seq.name}: reconstruction needs depth, poses and intrinsics")
         depths, intr = [], []
         for img_path, depth_path in zip(seq.image_paths, seq.depth_paths, strict=True):
-            depth = images.read_depth_png(depth_path, seq.depth_scale, min_depth=seq.depth_min,
-                                          max_depth=seq.depth_max, invalid_raw=seq.invalid_raw)
+            depth = images.read_depth_png(
+                depth_path,
+                seq.depth_scale,
+                min_depth=seq.depth_min,
+                max_depth=seq.depth_max,
+                invalid_raw=seq.invalid_raw,
+            )
             rgb = images.read_rgb(img_path)
             if seq.depth_to_rgb is not None:
                 # Raw depth of a separate depth camera (7-Scenes): into the RGB camera first, then the same
                 # validity range as a registered file.
-                depth = images.register_depth(depth, seq.depth_intrinsics, seq.intrinsics, seq.depth_to_rgb,
-                                              rgb.shape[:2])
+                depth = images.register_depth(
+                    depth, seq.depth_intrinsics, seq.intrinsics, seq.depth_to_rgb, rgb.shape[:2]
+                )
                 depth[(depth < seq.depth_min) | (depth > seq.depth_max)] = 0.0
             rgb, depth, K = images.crop_resize_recon(rgb, depth, seq.intrinsics)
             frames.append(images.to_tensor(rgb))
@@ -255,8 +297,15 @@ def load_inputs(seq: Sequence, options: EvalOptions):
         for img_path, depth_path in zip(seq.image_paths, seq.depth_paths, strict=True):
             rgb, _ = images.resize_video(images.read_rgb(img_path), rounding=options.rounding)
             frames.append(images.to_tensor(rgb))
-            depths.append(images.read_depth_png(depth_path, seq.depth_scale, min_depth=seq.depth_min,
-                                                max_depth=seq.depth_max, invalid_raw=seq.invalid_raw))
+            depths.append(
+                images.read_depth_png(
+                    depth_path,
+                    seq.depth_scale,
+                    min_depth=seq.depth_min,
+                    max_depth=seq.depth_max,
+                    invalid_raw=seq.invalid_raw,
+                )
+            )
         gt = {"depth": np.stack(depths)}
     else:
         if seq.c2w is None:
@@ -279,13 +328,15 @@ def _per_frame(key: str, value, index: int) -> np.ndarray:
     ok = arr.ndim == want_ndim and arr.shape[0] == 1
     ok = ok and (key != "world_points" or arr.shape[-1] == 3) and (key != "pose_enc" or arr.shape[-1] == 9)
     if not ok:
-        raise ValueError(f"prediction {key!r} of frame {index} must be {PREDICTION_SHAPES[key]}, "
-                         f"got shape {list(arr.shape)}")
+        raise ValueError(
+            f"prediction {key!r} of frame {index} must be {PREDICTION_SHAPES[key]}, got shape {list(arr.shape)}"
+        )
     return arr[0]
 
 
-def collect(outputs, keys: tuple[str, ...], num_frames: int, *, desc: str = "", progress: bool = True,
-            position: int = 0) -> dict[str, np.ndarray]:
+def collect(
+    outputs, keys: tuple[str, ...], num_frames: int, *, desc: str = "", progress: bool = True, position: int = 0
+) -> dict[str, np.ndarray]:
     """Drain per-frame prediction dicts into stacked arrays ``{key: [T, ...]}`` with a progress bar.
 
     Raises ValueError when the predictor yields another number of frames than it was given, or a frame
@@ -295,8 +346,7 @@ def collect(outputs, keys: tuple[str, ...], num_frames: int, *, desc: str = "", 
 
     stacks: dict[str, list] = {key: [] for key in keys}
     count = 0
-    with tqdm(total=num_frames, desc=desc, disable=not progress, position=position, leave=True,
-              unit="frame") as bar:
+    with tqdm(total=num_frames, desc=desc, disable=not progress, position=position, leave=True, unit="frame") as bar:
         for count, frame in enumerate(outputs, 1):
             if count > num_frames:
                 raise ValueError(f"the predictor yielded more than the {num_frames} frames it was given")
@@ -330,13 +380,16 @@ def score(seq: Sequence, options: EvalOptions, gt: dict, pred: dict) -> dict:
 
         pts = predicted_points(pred, options)
         if pts.shape != gt["points"].shape:
-            raise ValueError(f"{seq.dataset}/{seq.name}: predicted points {list(pts.shape)} do not match the "
-                             f"GT grid {list(gt['points'].shape)}")
+            raise ValueError(
+                f"{seq.dataset}/{seq.name}: predicted points {list(pts.shape)} do not match the "
+                f"GT grid {list(gt['points'].shape)}"
+            )
         valid = gt["valid"] & np.isfinite(pts).all(-1)
         if options.variant == "long3d":
             every = slice(None, None, options.long3d_every)
-            return recon.long3d_metrics(pts[every][valid[every]], gt["points"][every][valid[every]],
-                                        pred_fraction=options.long3d_pred_fraction)
+            return recon.long3d_metrics(
+                pts[every][valid[every]], gt["points"][every][valid[every]], pred_fraction=options.long3d_pred_fraction
+            )
         p, g = recon.align_points(pts, gt["points"], valid, mode=options.align)
         p, g, v = (recon.center_crop(x, options.crop) for x in (p, g, valid))
         return recon.recon_metrics(p[v], g[v], icp=options.icp)

@@ -26,8 +26,16 @@ from fvkv.eval.sequence import (
 )
 
 NAME = "tum"
-SEQUENCES = ("sitting_static", "sitting_xyz", "sitting_halfsphere", "sitting_rpy",
-             "walking_static", "walking_xyz", "walking_halfsphere", "walking_rpy")
+SEQUENCES = (
+    "sitting_static",
+    "sitting_xyz",
+    "sitting_halfsphere",
+    "sitting_rpy",
+    "walking_static",
+    "walking_xyz",
+    "walking_halfsphere",
+    "walking_rpy",
+)
 
 
 def sequence_dir(root: Path, name: str) -> Path:
@@ -36,7 +44,8 @@ def sequence_dir(root: Path, name: str) -> Path:
         if candidate.is_dir():
             return candidate
     raise FileNotFoundError(
-        f"expected TUM sequence directory {root / f'rgbd_dataset_freiburg3_{name}'} (or {root / name})")
+        f"expected TUM sequence directory {root / f'rgbd_dataset_freiburg3_{name}'} (or {root / name})"
+    )
 
 
 def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -79,8 +88,16 @@ def _rgb_list(seq_dir: Path) -> list[tuple[float, Path]]:
     return sorted(out)
 
 
-def list_sequences(root, *, sequences=SEQUENCES, max_diff: float = 0.02, start: int = 0, stride: int = 1,
-                   max_frames: int | None = 300, missing: list | None = None) -> list[Sequence]:
+def list_sequences(
+    root,
+    *,
+    sequences=SEQUENCES,
+    max_diff: float = 0.02,
+    start: int = 0,
+    stride: int = 1,
+    max_frames: int | None = 300,
+    missing: list | None = None,
+) -> list[Sequence]:
     """The TUM-dynamics sequences under ``root`` with GT poses associated by timestamp.
 
     Parameters
@@ -108,15 +125,22 @@ def list_sequences(root, *, sequences=SEQUENCES, max_diff: float = 0.02, start: 
         chosen = [pairs[k] for k in select_frames(len(pairs), start=start, stride=stride, max_frames=max_frames)]
         if len(chosen) < 2:
             raise ValueError(
-                f"TUM {name}: {len(chosen)} RGB frames associate to a GT pose within {max_diff} s; need >= 2")
+                f"TUM {name}: {len(chosen)} RGB frames associate to a GT pose within {max_diff} s; need >= 2"
+            )
         try:
             images = [require_file(rgb[i][1], "TUM image") for i, _ in chosen]
         except FileNotFoundError as err:
             problems.append(Missing(NAME, name, str(err)))
             continue
-        out.append(Sequence(
-            dataset=NAME, name=name, image_paths=images, c2w=gt_c2w[[j for _, j in chosen]],
-            frame_ids=[f"{rgb[i][0]:.6f}" for i, _ in chosen]))
+        out.append(
+            Sequence(
+                dataset=NAME,
+                name=name,
+                image_paths=images,
+                c2w=gt_c2w[[j for _, j in chosen]],
+                frame_ids=[f"{rgb[i][0]:.6f}" for i, _ in chosen],
+            )
+        )
     return report_missing("TUM-dynamics", root, out, problems, missing)
 
 
