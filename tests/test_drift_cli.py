@@ -78,6 +78,14 @@ def _check_common_files(out, variants, frames, layers, *, free_running):
     return summary
 
 
+def _exit_status(argv: list[str]) -> int:
+    """``fvkv argv``'s exit status, whether the command returns it or raises ``SystemExit``."""
+    try:
+        return main(argv)
+    except SystemExit as err:
+        return err.code
+
+
 def test_drift_simulated_writes_every_file_and_they_parse(tmp_path, capsys):
     out = tmp_path / "drift"
     assert main(["drift", *SMALL, "--out", str(out)]) == 0
@@ -234,9 +242,7 @@ def test_drift_user_errors_are_one_line_with_status_2(tmp_path, capsys, argv, ma
     monkeypatch.setattr(drift, "random_streamvggt", no_model)
     if argv[:2] == ["--device", "cuda:7"] and torch.cuda.device_count() > 7:
         pytest.skip("this machine has a cuda:7")
-    with pytest.raises(SystemExit) as info:
-        main(["drift", *SMALL, "--out", str(tmp_path / "o"), *argv])
-    assert info.value.code == 2
+    assert _exit_status(["drift", *SMALL, "--out", str(tmp_path / "o"), *argv]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("fvkv drift: "), err
     assert match in err and "Traceback" not in err
@@ -248,9 +254,7 @@ def test_drift_checkpoint_and_input_must_exist(tmp_path, capsys):
         (["--checkpoint", str(tmp_path / "none.pt"), "--input", str(folder)], "checkpoint not found"),
         (["--random-weights", "--input", str(tmp_path / "nothing")], "input not found"),
     ):
-        with pytest.raises(SystemExit) as info:
-            main(["drift", *argv, "--out", str(tmp_path / "o"), "--device", "cpu"])
-        assert info.value.code == 2
+        assert _exit_status(["drift", *argv, "--out", str(tmp_path / "o"), "--device", "cpu"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and match in err
 
@@ -259,8 +263,11 @@ def test_drift_without_streamvggt_installed_is_one_line(tmp_path, capsys, monkey
     import sys
 
     monkeypatch.setitem(sys.modules, "streamvggt.models.aggregator", None)
-    with pytest.raises(SystemExit) as info:
-        main(["drift", "--random-weights", "--model-size", "tiny", "--out", str(tmp_path / "o"), "--device", "cpu"])
-    assert info.value.code == 2
+    assert (
+        _exit_status(
+            ["drift", "--random-weights", "--model-size", "tiny", "--out", str(tmp_path / "o"), "--device", "cpu"]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "StreamVGGT is not installed" in err

@@ -69,13 +69,6 @@ def one_line_errors(parser: argparse.ArgumentParser, command: str) -> argparse.A
     return parser
 
 
-def one_line_system_exit(command: str, err: SystemExit) -> NoReturn:
-    """Re-raise a ``SystemExit`` carrying a message (a shared helper's usage error) as a one-line status-2 exit."""
-    if isinstance(err.code, str):
-        usage_error(command, err.code)
-    raise err
-
-
 def add_simulation_arguments(p) -> None:
     """The flags of the simulated camera-route stream (:class:`fvkv.synthetic.SyntheticStreamSpec`)."""
     p.add_argument("--layers", type=int, default=2, help="layers of the simulated model")
@@ -198,14 +191,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``fvkv diagnose`` for parsed arguments; returns the exit status (usage errors: one line, status 2)."""
-    try:
-        return _run(args)
-    except SystemExit as err:
-        one_line_system_exit("diagnose", err)
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run ``fvkv diagnose`` for parsed arguments; returns the exit status (user errors: see fvkv.cli.main)."""
     import torch
 
     from fvkv.diagnostics.runners import diagnose_simulated, diagnose_streamvggt, write_outputs

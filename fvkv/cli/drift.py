@@ -32,7 +32,6 @@ from fvkv.cli.diagnose import (
     add_simulation_arguments,
     check_simulation_arguments,
     one_line_errors,
-    one_line_system_exit,
     simulation_spec,
     usage_error,
 )
@@ -171,14 +170,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``fvkv drift`` for parsed arguments; returns the exit status (usage errors: one line, status 2)."""
-    try:
-        return _run(args)
-    except SystemExit as err:
-        one_line_system_exit("drift", err)
-
-
-def _run(args: argparse.Namespace) -> int:
+    """Run ``fvkv drift`` for parsed arguments; returns the exit status (user errors: see fvkv.cli.main)."""
     import torch
 
     from fvkv.diagnostics.drift import drift_simulated, write_drift_outputs
