@@ -35,6 +35,9 @@ class PooledKVCache:
         self.backend = resolve_backend(cfg.backend, device, self._triton_unsupported(cfg))
         self._frames_seen = 0
         self._full = False
+        # Host frame count at the last reset of any lane: the host's fill level counts from there (a lower
+        # bound on every lane's own frame count, which the device keeps in the per-lane `step`).
+        self._fill_origin = 0
         self._updated = [False] * cfg.num_layers
         # Subclasses allocate _k_pool, _v_pool, _k_views, _v_views, _mask and set self.device.
 
@@ -63,7 +66,9 @@ class PooledKVCache:
 
     @property
     def frames_seen(self) -> int:
-        """Frames ended so far (host count; a replayed CUDA graph advances only the device counter)."""
+        """Frame steps ended since the last full :meth:`reset` (host count; a replayed CUDA graph advances only
+        the device counters). Each lane's own frame index is the device tensor ``step`` [B], which a lane
+        reset (``reset(lanes=...)``) restarts at 0 for that lane alone."""
         return self._frames_seen
 
     @property
@@ -199,6 +204,9 @@ class PooledKVCache:
     def _clear(self) -> None:
         raise NotImplementedError
 
+    def _clear_lanes(self, lanes: torch.Tensor) -> None:
+        raise NotImplementedError
+
     # ------------------------------------------------------------------ validation
     def _check_update(self, key_states, value_states, layer_idx) -> None:
         cfg = self.cfg
@@ -247,12 +255,78 @@ class PooledKVCache:
         return out
 
     # ------------------------------------------------------------------ state
-    def reset(self) -> None:
-        """Start a new stream: everything empty, counters at zero (the pool is kept, not reallocated)."""
-        self._clear()
-        self._frames_seen = 0
+    def reset(self, lanes=None) -> None:
+        """Start a new stream in every lane, or in some lanes only (the pool is kept, not reallocated).
+
+        Parameters
+        ----------
+        lanes : None, BoolTensor[B] or sequence of int
+            None: everything empty, counters at zero (a new stream in every lane). Otherwise the lanes
+            (batch rows) to restart, as a bool tensor on the cache's device (True: restart) or lane indices
+            (converted to such a tensor once). Those lanes' slot tables, tiers, write slots, prototypes,
+            distances, anchor tier and frame counter go back to a new stream's, on the device without a host
+            sync (a bool tensor's reset can be captured in a CUDA graph); the other lanes are untouched.
+            Their K/V are not zeroed: their slots are empty, so the attention mask hides them. The host's
+            ``frames_seen`` keeps counting frame steps; the pool is no longer full for the host (the masked
+            program runs) until the reset lanes fill again.
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming ``lanes`` (wrong type, dtype, shape or device, an index out of range); nothing changes.
+        RuntimeError
+            A lane reset inside an open frame (some layer updated since the last ``end_frame``).
+        """
+        if lanes is None:
+            self._clear()
+            self._frames_seen = 0
+            self._full = False
+            self._fill_origin = 0
+            self._updated = [False] * self.cfg.num_layers
+            return
+        mask = self._lane_mask(lanes)
+        if any(self._updated):
+            raise RuntimeError(
+                "reset(lanes=...) inside an open frame: the other lanes' frame is half written; "
+                "call it between frames (after end_frame)"
+            )
+        if mask is None:  # an empty list of lanes: nothing to restart
+            return
+        self._clear_lanes(mask)
         self._full = False
-        self._updated = [False] * self.cfg.num_layers
+        self._fill_origin = self._frames_seen
+        self._refresh_mask()
+
+    def _lane_mask(self, lanes) -> torch.Tensor | None:
+        """``lanes`` as a BoolTensor[B] on the cache's device (None for an empty index list), checked."""
+        B = self.cfg.batch_size
+        if isinstance(lanes, torch.Tensor):
+            if lanes.dtype != torch.bool:
+                raise TypeError(
+                    f"lanes must be a bool tensor of shape [{B}] (True: restart the lane) or a sequence of lane "
+                    f"indices, got a {lanes.dtype} tensor"
+                )
+            if list(lanes.shape) != [B]:
+                raise ValueError(f"lanes must have shape [{B}] (one flag per lane), got {list(lanes.shape)}")
+            if lanes.device != self.device:
+                raise ValueError(f"lanes must be on the cache's device {self.device}, got {lanes.device}")
+            return lanes
+        if isinstance(lanes, (str, bytes)) or not hasattr(lanes, "__iter__"):
+            raise TypeError(
+                f"lanes must be None, a bool tensor of shape [{B}] or a sequence of lane indices, "
+                f"got {type(lanes).__name__}"
+            )
+        indices = list(lanes)
+        for i in indices:
+            if isinstance(i, bool) or not isinstance(i, numbers.Integral):
+                raise TypeError(f"lanes must hold lane indices (ints), got {type(i).__name__}")
+            if not 0 <= i < B:
+                raise ValueError(f"lanes must hold lane indices in [0, {B}), got {i}")
+        if not indices:
+            return None
+        mask = torch.zeros(B, dtype=torch.bool)
+        mask[torch.tensor([int(i) for i in indices], dtype=torch.long)] = True
+        return mask.to(self.device)
 
     def state_dict(self) -> dict:
         """A snapshot (copies, not references) of the whole stream state.
@@ -295,6 +369,8 @@ class PooledKVCache:
         for name, target in self._state_tensors().items():
             target.copy_(tensors[name])
         self._frames_seen, self._full, self._updated = host
+        # The host's fill level counts from the most recent lane reset: the youngest lane's frame count.
+        self._fill_origin = self._frames_seen - int(tensors["step"].min())
         self._refresh_mask()
 
     def _validated_state(self, state_dict) -> tuple[dict[str, torch.Tensor], tuple[int, bool, list[bool]]]:
@@ -344,6 +420,11 @@ class PooledKVCache:
             want = f"a {target.dtype} tensor of shape {list(target.shape)}"
             if not isinstance(value, torch.Tensor):
                 raise TypeError(f"state_dict[{name!r}] must be {want}, got {type(value).__name__}")
+            if name == "step" and value.dim() == 0:
+                raise ValueError(
+                    f"state_dict['step'] must be {want} (one frame counter per lane), got a scalar: a state "
+                    "dict made before per-lane frame counters cannot be loaded"
+                )
             if value.shape != target.shape or value.dtype != target.dtype:
                 raise ValueError(
                     f"state_dict[{name!r}] must be {want}, got a {value.dtype} tensor of shape {list(value.shape)}"
@@ -381,13 +462,19 @@ class PooledKVCache:
 
     @staticmethod
     def _require_step(tensors: dict[str, torch.Tensor], name: str, frames_seen: int) -> None:
-        step = int(tensors[name])
-        if step != frames_seen:
+        """Each lane's frame counter within the host's count (equal to it unless the lane was reset since)."""
+        step = tensors[name]
+        if int(step.max()) > frames_seen or int(step.min()) < 0:
             raise ValueError(
-                f"state_dict['frames_seen'] ({frames_seen}) disagrees with the device frame counter "
-                f"state_dict[{name!r}] ({step}); after CUDA-graph replays call replayed() before "
-                "state_dict()"
+                f"state_dict['frames_seen'] ({frames_seen}) disagrees with the device frame counters "
+                f"state_dict[{name!r}] ({step.tolist()}), which must be in [0, frames_seen]; after CUDA-graph "
+                "replays call replayed() before state_dict()"
             )
+
+    @staticmethod
+    def _lane_was_reset(full: bool, filled: bool, tensors: dict[str, torch.Tensor], frames_seen: int) -> bool:
+        """Whether a ``full=False`` over a filled pool is the host's conservative flag after a lane reset."""
+        return not full and filled and int(tensors["step"].min()) < frames_seen
 
     @contextlib.contextmanager
     def rehearsal(self, *, full: bool | None = None):
@@ -417,7 +504,7 @@ class PooledKVCache:
         kept = {name: t for name, t in self._state_tensors().items() if name not in ("k_pool", "v_pool")}
         kept["_mask"] = self._mask
         saved = {name: t.clone() for name, t in kept.items()}
-        host = (self._frames_seen, self._full, list(self._updated))
+        host = (self._frames_seen, self._full, list(self._updated), self._fill_origin)
         if full is not None:
             self._full = full
         try:
@@ -425,4 +512,4 @@ class PooledKVCache:
         finally:
             for name, t in kept.items():
                 t.copy_(saved[name])
-            self._frames_seen, self._full, self._updated = host
+            self._frames_seen, self._full, self._updated, self._fill_origin = host

@@ -23,7 +23,7 @@ _FIELDS = (
     ("slot_frame", torch.int64, ("L", "B", "P")),
     ("slot_tier", torch.int8, ("L", "B", "P")),
     ("write_slot", torch.int64, ("L", "B")),
-    ("step", torch.int64, ()),
+    ("step", torch.int64, ("B",)),
 )
 
 
@@ -46,8 +46,8 @@ class SelectionState:
         :class:`fvkv._spec.Tier` code of each slot.
     write_slot : LongTensor[L, B]
         The slot the next frame of each layer and stream is written to.
-    step : LongTensor[]
-        Stream index of the next frame.
+    step : LongTensor[B]
+        Stream index of each lane's next frame (per lane: a lane reset restarts its count at 0).
 
     Raises
     ------
@@ -93,7 +93,7 @@ class SelectionState:
             slot_frame=torch.full((L, B, P), -1, **i64),
             slot_tier=torch.full((L, B, P), int(Tier.EMPTY), dtype=torch.int8, device=device),
             write_slot=torch.zeros(L, B, **i64),
-            step=torch.zeros((), **i64),
+            step=torch.zeros(B, **i64),
         )
 
     @property
@@ -117,6 +117,18 @@ class SelectionState:
         self.slot_tier.fill_(int(Tier.EMPTY))
         self.write_slot.zero_()
         self.step.zero_()
+
+    def clear_lanes(self, lanes: torch.Tensor) -> None:
+        """Back to :meth:`empty` for the lanes (streams) where ``lanes`` (BoolTensor[B]) is True, in place.
+
+        Device work only (masked fills, no host sync): capturable in a CUDA graph.
+        """
+        self.proto.masked_fill_(lanes[None, :, None, None], 0.0)
+        self.dist.masked_fill_(lanes[None, :, None, None], 0.0)
+        self.slot_frame.masked_fill_(lanes[None, :, None], -1)
+        self.slot_tier.masked_fill_(lanes[None, :, None], int(Tier.EMPTY))
+        self.write_slot.masked_fill_(lanes[None, :], 0)
+        self.step.masked_fill_(lanes, 0)
 
     def clone(self) -> SelectionState:
         """An independent copy (e.g. to run selection steps on without touching a cache's own state)."""

@@ -129,6 +129,15 @@ class AnchorTier:
         self.sharp_window.zero_()
         self.stats_seen.zero_()
 
+    def reset_lanes(self, lanes: torch.Tensor) -> None:
+        """:meth:`reset` for the streams where ``lanes`` (BoolTensor[B]) is True (device work only, no host sync)."""
+        self.signature.masked_fill_(lanes[:, None, None], 0.0)
+        self.anchor_frame.masked_fill_(lanes[:, None], -1)
+        self.last_anchor.masked_fill_(lanes, 0)
+        self.conf_window.masked_fill_(lanes[:, None], 0.0)
+        self.sharp_window.masked_fill_(lanes[:, None], 0.0)
+        self.stats_seen.masked_fill_(lanes, 0)
+
     def _normalised_latest(self, window: torch.Tensor, filled: torch.Tensor, latest: torch.Tensor) -> torch.Tensor:
         big = torch.finfo(torch.float32).max
         low = torch.where(filled, window, big).amin(dim=1)
@@ -144,8 +153,8 @@ class AnchorTier:
             None: the frame is not eligible and the windows are left as they are. A stream whose statistics
             hold NaN/inf (or whose confidence mean or sharpness overflow fp32) is treated the same way,
             alone: the other streams record theirs.
-        frame : LongTensor[] (device scalar)
-            Stream index of the frame just processed.
+        frame : LongTensor[B]
+            Stream index of the frame just processed, per stream (each lane counts its own frames).
 
         Returns
         -------
@@ -181,7 +190,7 @@ class AnchorTier:
 
         if cfg.keep_first:
             # The first frame's signature is entry 0 (recorded when it comes with statistics).
-            is_first = (frame == 0).expand(B) & ok
+            is_first = (frame == 0) & ok
             self.signature[:, 0] = torch.where(is_first[:, None], sig, self.signature[:, 0])
             self.anchor_frame[:, 0] = torch.where(is_first, frame, self.anchor_frame[:, 0])
         if cfg.num_anchors == 0:

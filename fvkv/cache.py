@@ -106,13 +106,13 @@ class FrameSelector:
         new_slot = state.write_slot.reshape(G)
         frames = state.slot_frame.view(G, P)
         tiers = state.slot_tier.view(G, P)
-        step = state.step
+        step = state.step.repeat(L)  # [G]: each group's lane's own frame index (g = layer * B + stream)
         is_new = self._slot_ids == new_slot[:, None]
 
-        frames.copy_(torch.where(is_new, step, frames))
+        frames.copy_(torch.where(is_new, step[:, None], frames))
         tiers.masked_fill_(is_new, _MID)
         if rule.keep_first:
-            tiers.masked_fill_(is_new & (step == 0), _FIRST)
+            tiers.masked_fill_(is_new & (step == 0)[:, None], _FIRST)
 
         keys = k_pool[self._layer_col, self._rows[None, :], :, state.write_slot]  # [L, B, H, N, D]
         proto_new = reference.segment_mean(keys.flatten(0, 1))
@@ -155,7 +155,7 @@ class FrameSelector:
             self._slot_ids.double().expand(G, P), tiers == _EMPTY, self._slot_ids.expand(G, P), largest=False
         )
         state.write_slot.view(G).copy_(torch.where(freed >= 0, freed, first_empty))
-        step += 1
+        state.step.add_(1)
 
 
 class FrameKVCache(PooledKVCache):
@@ -241,8 +241,8 @@ class FrameKVCache(PooledKVCache):
     def _pool_full(self) -> bool:
         if self.cfg.num_anchors == 0:
             # Without anchors the fill level is known on the host: one new frame per step until
-            # first frame + mid-term bank are occupied.
-            return self._frames_seen >= self.cfg.num_slots - 1
+            # first frame + mid-term bank are occupied (counted from the last reset of any lane).
+            return self._frames_seen - self._fill_origin >= self.cfg.num_slots - 1
         # Anchors fill when the data says so: read the empty count (one sync per frame, warm-up only).
         return int((self._state.slot_tier[0] == _EMPTY).sum()) <= self.cfg.batch_size
 
@@ -354,7 +354,7 @@ class FrameKVCache(PooledKVCache):
         # Full exactly when the last end_frame left one empty slot per stream (the write slot), with or
         # without anchors (the fill level _pool_full reads, or the frame count it follows from).
         filled = int((tensors["slot_tier"][0] == _EMPTY).sum()) <= B
-        if full != filled:
+        if full != filled and not self._lane_was_reset(full, filled, tensors, frames_seen):
             raise ValueError(
                 f"state_dict['full'] ({full}) disagrees with the slot tables, which say the pool is "
                 f"{'' if filled else 'not '}full"
@@ -366,3 +366,9 @@ class FrameKVCache(PooledKVCache):
         self._state.clear()
         self._anchors.reset()
         self._mask.zero_()
+
+    def _clear_lanes(self, lanes: torch.Tensor) -> None:
+        # The K/V of a reset lane are left as they are: its slots are empty, so never attended (the mask
+        # hides them) nor read by the selection (which reads only the slot each new frame is written to).
+        self._state.clear_lanes(lanes)
+        self._anchors.reset_lanes(lanes)

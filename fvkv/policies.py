@@ -47,8 +47,8 @@ class Candidates:
         The newest frame and the ``recent`` newest candidates.
     layer, stream : LongTensor[G]
         Layer and stream of each group (the random policy hashes them).
-    step : LongTensor[]
-        Stream index of the frame just written.
+    step : LongTensor[G]
+        Stream index of the frame just written, per group (each lane has its own frame counter).
     capacity : int
         M, candidates kept.
     """
@@ -135,8 +135,8 @@ def random_scores(
     Parameters
     ----------
     seed : int
-    step : LongTensor[]
-        Frame being processed.
+    step : LongTensor[G] (or a scalar)
+        Frame being processed, per group.
     layer, stream : LongTensor[G]
     frame : LongTensor[G, P]
         Candidate frame indices.

@@ -53,7 +53,7 @@ class TokenKVCache(PooledKVCache):
         self._slot_frame = torch.full((L, B, S, T), -1, **i64)
         self._slot_token = torch.full((L, B, S, T), -1, **i64)
         self._write_idx = torch.arange(N, **i64).expand(L, B, S, N).clone()
-        self._step = torch.zeros((), **i64)
+        self._step = torch.zeros(B, **i64)  # per lane
         self._slot_ids = torch.arange(T, **i64)
         self._token_ids = torch.arange(N, **i64)
         self._mask = torch.zeros(B, S, 1, T, dtype=torch.bool, device=self.device)
@@ -69,7 +69,7 @@ class TokenKVCache(PooledKVCache):
     def _select(self, stats: FrameStats | None) -> None:
         cfg = self.cfg
         L, T = cfg.num_layers, self.num_tokens
-        self._slot_frame.scatter_(3, self._write_idx, self._step.expand_as(self._write_idx))
+        self._slot_frame.scatter_(3, self._write_idx, self._step[None, :, None, None].expand_as(self._write_idx))
         self._slot_token.scatter_(3, self._write_idx, self._token_ids.expand_as(self._write_idx))
         frames = self._slot_frame
         candidate = frames >= 0
@@ -110,7 +110,7 @@ class TokenKVCache(PooledKVCache):
         self._mask.copy_(occupied[:, :, None, :])
 
     def _pool_full(self) -> bool:
-        return self._frames_seen >= self.cfg.num_slots - 1
+        return self._frames_seen - self._fill_origin >= self.cfg.num_slots - 1
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
@@ -123,10 +123,11 @@ class TokenKVCache(PooledKVCache):
         self._require_range(tensors, "slot_token", -1, cfg.tokens_per_frame, "token indices (-1: empty)")
         if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_token"] < 0):
             raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] disagree on which slots are empty")
-        if full != (frames_seen >= cfg.num_slots - 1):
+        filled = int(tensors["step"].min()) >= cfg.num_slots - 1
+        if full != filled and not self._lane_was_reset(full, filled, tensors, frames_seen):
             raise ValueError(
-                f"state_dict['full'] ({full}) disagrees with state_dict['frames_seen'] ({frames_seen}): "
-                f"the pool is full from frame {cfg.num_slots - 1} on"
+                f"state_dict['full'] ({full}) disagrees with state_dict['step'] ({tensors['step'].tolist()}): "
+                f"the pool is full once every lane's frame counter reaches {cfg.num_slots - 1}"
             )
 
     def _clear(self) -> None:
@@ -137,6 +138,14 @@ class TokenKVCache(PooledKVCache):
         self._write_idx.copy_(self._token_ids.expand_as(self._write_idx))
         self._step.zero_()
         self._mask.zero_()
+
+    def _clear_lanes(self, lanes: torch.Tensor) -> None:
+        # The K/V of a reset lane stay: its slots are empty (never attended, weight 0 in the scores).
+        rows = lanes[None, :, None, None]
+        self._slot_frame.masked_fill_(rows, -1)
+        self._slot_token.masked_fill_(rows, -1)
+        self._write_idx.copy_(torch.where(rows, self._token_ids.expand_as(self._write_idx), self._write_idx))
+        self._step.masked_fill_(lanes, 0)
 
     # ------------------------------------------------------------------ inspection
     def token_frames(self, layer_idx: int) -> torch.Tensor:

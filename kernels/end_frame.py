@@ -95,7 +95,7 @@ def _end_frame_kernel(
     inside = idx < P
     cols = tl.arange(0, BLOCK_D)
     col_ok = cols < D
-    t = tl.load(step).to(tl.int64)
+    t = tl.load(step + stream).to(tl.int64)  # the lane's own frame index
     new = tl.load(write_slot + g).to(tl.int64)
     is_new = idx == new
 
@@ -279,8 +279,8 @@ def end_frame(
 
     Reads the new frame's keys out of ``k_pool`` at ``state.write_slot``, then updates ``state`` in place:
     prototype, distance row and column, the frame's tier, the anchor decision, the mid-term policy, the
-    freed slot and the next write slot; ``state.step`` advances by one. Checks metadata only (no host
-    synchronisation): what keeps the kernels inside their tensors (shapes, devices, layout, the head-dim
+    freed slot and the next write slot; ``state.step`` (one counter per stream) advances by one. Checks metadata
+    only (no host synchronisation): what keeps the kernels inside their tensors (shapes, devices, layout, the head-dim
     limit), not the values, which the cache produces.
 
     Parameters

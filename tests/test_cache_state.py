@@ -85,7 +85,7 @@ def test_state_dict_is_a_snapshot():
     _step(cache, *stream[0])
     sd = cache.state_dict()
     _step(cache, *stream[1])
-    assert sd["frames_seen"] == 1 and int(sd["step"]) == 1
+    assert sd["frames_seen"] == 1 and sd["step"].tolist() == [1] * cache.cfg.batch_size
     assert not torch.equal(sd["slot_frame"], cache.selection_state.slot_frame)
 
 

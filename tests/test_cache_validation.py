@@ -175,7 +175,8 @@ def test_selection_state_rejects_tensors_that_do_not_fit():
         ("dist", torch.zeros(2, 3, 4, 5)),
         ("slot_tier", torch.zeros(2, 3, 4, dtype=torch.long)),
         ("write_slot", torch.zeros(2, 3, 2, dtype=torch.long)[..., 0]),
-        ("step", torch.zeros((), dtype=torch.long, device="meta")),
+        ("step", torch.zeros(3, dtype=torch.long, device="meta")),
+        ("step", torch.zeros((), dtype=torch.long)),
     ):
         with pytest.raises(ValueError, match=name):
             dataclasses.replace(state, **{name: value})

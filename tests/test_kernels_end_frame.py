@@ -161,7 +161,7 @@ def check_launcher_rejects(device):
             assert match in str(err), f"{err!r} does not mention {match!r}"
         else:
             raise AssertionError(f"expected a ValueError mentioning {match!r}")
-    assert int(state.step) == 0 and int(state.slot_frame.max()) == -1  # nothing ran
+    assert int(state.step.max()) == 0 and int(state.slot_frame.max()) == -1  # nothing ran
 
 
 POLICIES = [

@@ -247,7 +247,8 @@ COMMON_BAD = [
     ("frames_seen", _set("frames_seen", True)),
     ("frames_seen", _set("frames_seen", "7")),
     ("frames_seen", _set("frames_seen", None)),
-    ("frames_seen", _set("frames_seen", lambda sd: sd["frames_seen"] + 1)),  # disagrees with the device step
+    # behind the device step (replays without replayed()); ahead of it is a lane reset, which is legitimate
+    ("frames_seen", _set("frames_seen", lambda sd: sd["frames_seen"] - 1)),
     ("full", _drop("full")),
     ("full", _set("full", 1)),
     ("full", _set("full", "no")),
@@ -264,7 +265,8 @@ COMMON_BAD = [
     ("k_pool", _tensor("k_pool", lambda t: t.numpy())),
     ("k_pool", _tensor("k_pool", lambda t: torch.empty_like(t, device="meta"))),
     ("v_pool", _tensor("v_pool", lambda t: t.to_sparse())),
-    ("step", _tensor("step", lambda t: t.view(1))),
+    ("step", _tensor("step", lambda t: t[0])),  # a scalar: the state of a cache before per-lane counters
+    ("step", _tensor("step", lambda t: t[None])),
     ("slot_frame", _tensor("slot_frame", lambda t: t.int())),
     ("unexpected", _set("unexpected", 1)),
 ]
