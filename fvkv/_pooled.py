@@ -265,7 +265,9 @@ class PooledKVCache:
             (batch rows) to restart, as a bool tensor on the cache's device (True: restart) or lane indices
             (converted to such a tensor once). Those lanes' slot tables, tiers, write slots, prototypes,
             distances, anchor tier and frame counter go back to a new stream's, on the device without a host
-            sync (a bool tensor's reset can be captured in a CUDA graph); the other lanes are untouched.
+            sync for a bool tensor; the other lanes are untouched. A lane reset is not captured in a CUDA
+            graph (a replay would clear the lanes without the host's switch to the masked program): it is
+            refused while capturing.
             Their K/V are not zeroed: their slots are empty, so the attention mask hides them. The host's
             ``frames_seen`` keeps counting frame steps; the pool is no longer full for the host (the masked
             program runs) until the reset lanes fill again.
@@ -275,7 +277,8 @@ class PooledKVCache:
         TypeError, ValueError
             Naming ``lanes`` (wrong type, dtype, shape or device, an index out of range); nothing changes.
         RuntimeError
-            A lane reset inside an open frame (some layer updated since the last ``end_frame``).
+            A lane reset inside an open frame (some layer updated since the last ``end_frame``), or while a
+            CUDA graph is being captured.
         """
         if lanes is None:
             self._clear()
@@ -284,6 +287,11 @@ class PooledKVCache:
             self._fill_origin = 0
             self._updated = [False] * self.cfg.num_layers
             return
+        if self.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+            raise RuntimeError(
+                "reset(lanes=...) during CUDA-graph capture: a replay would clear the lanes on the device while "
+                "the host still runs the full-pool program; reset lanes between replays, eagerly"
+            )
         mask = self._lane_mask(lanes)
         if any(self._updated):
             raise RuntimeError(

@@ -105,7 +105,7 @@ class KCenterPolicy(MidPolicy):
         chosen = reference.greedy_kcenter(c.dist, c.capacity, c.new_slot, c.valid, c.frame, forced)
         kept = torch.zeros_like(c.valid)
         kept.scatter_(1, chosen.clamp_min(0), chosen >= 0)
-        return masked_argbest(c.frame.float(), c.valid & ~kept, c.frame)
+        return masked_argbest(c.frame.double(), c.valid & ~kept, c.frame)
 
 
 @register
@@ -117,7 +117,7 @@ class FifoPolicy(MidPolicy):
     kernel_code = PolicyCode.FIFO
 
     def evict(self, c: Candidates) -> torch.Tensor:
-        return masked_argbest(c.frame.float(), c.evictable, c.frame, largest=False)
+        return masked_argbest(c.frame.double(), c.evictable, c.frame, largest=False)
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:

@@ -30,7 +30,15 @@ from fvkv._spec import (
     PolicyCode,
     Tier,
 )
-from fvkv.kernels._launch import check_same_device, check_tensor, device_guard, eager_or_registered, next_pow2, require
+from fvkv.kernels._launch import (
+    FLOAT_DTYPES,
+    check_same_device,
+    check_tensor,
+    device_guard,
+    eager_or_registered,
+    next_pow2,
+    require,
+)
 from fvkv.kernels.kcenter import _farthest, masked_argbest
 from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
 
@@ -297,7 +305,7 @@ def end_frame(
     dropped : LongTensor[B]
         The historical anchor that leaves the tier per stream, -1 for none (read only if ``rule.has_anchors``).
     """
-    check_tensor("k_pool", k_pool, ndim=6)
+    check_tensor("k_pool", k_pool, ndim=6, dtypes=FLOAT_DTYPES)
     if not isinstance(state, SelectionState):
         raise TypeError(f"state must be a SelectionState, got {type(state).__name__}")
     if not isinstance(rule, SelectionRule):

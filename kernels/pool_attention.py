@@ -429,7 +429,7 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
     splits = min(splits, P)
     # Key offsets inside one slot are int32 in the kernel (the slot base is int64).
     require(
-        N * max(abs(k.stride(2)), abs(v.stride(2))) < 2**31,
+        (N + block_n) * max(abs(k.stride(2)), abs(v.stride(2))) < 2**31,  # the tail block's masked offsets too
         "k/v: one slot spans more than 2**31 elements; pass a denser layout",
     )
     valid_b = slot_valid.view(torch.uint8)  # bool as bytes: a free reinterpretation

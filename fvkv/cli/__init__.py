@@ -57,9 +57,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{command}: interrupted", file=sys.stderr)
         return 130
     except (ValueError, TypeError, RuntimeError, OSError, ImportError) as err:
-        if os.environ.get("FVKV_TRACEBACK", "") not in ("", "0"):
+        if isinstance(err, _NOT_USER_ERRORS) or os.environ.get("FVKV_TRACEBACK", "") not in ("", "0"):
             raise
-        return _user_error(command, f"{type(err).__name__}: {err}" if not str(err) else str(err))
+        message = str(err) or type(err).__name__
+        return _user_error(command, f"{message} (FVKV_TRACEBACK=1 shows where)")
+
+
+#: Subclasses of the caught errors that are never a user's mistake: they keep their traceback.
+_NOT_USER_ERRORS = (NotImplementedError, RecursionError, AssertionError)
 
 
 def _user_error(command: str, message: str) -> int:
