@@ -51,7 +51,7 @@ case "$1" in
         fi
         ;;
     baseline)
-        # The peers' figures (../shared/tools/baseline_streamvggt.py, carried to the device machine) on this card.
+        # The peers' figures on this card: the baseline tool the issues quote, copied to .third_party/tools/.
         tool="${BASELINE:-.third_party/tools/baseline_streamvggt.py}"
         if [ ! -f "$tool" ]; then echo "no baseline tool at $tool"; return 0; fi
         export INFINITEVGGT_SRC="${INFINITEVGGT_SRC:-$PWD/.third_party/infinite/src}"
