@@ -197,6 +197,8 @@ def _pool_attention_kernel(
     acc = tl.zeros([BLOCK_M, BLOCK_D], dtype=tl.float32)
     FULL: tl.constexpr = N // BLOCK_N
     TAIL: tl.constexpr = N % BLOCK_N != 0
+    LOOP_MASKED: tl.constexpr = TAIL and TAIL_IN_LOOP
+    LOOP_BLOCKS: tl.constexpr = FULL + LOOP_MASKED
     PER_SPLIT: tl.constexpr = (P + SPLITS - 1) // SPLITS
     for i in range(0, PER_SPLIT):
         p = split + i * SPLITS
@@ -206,55 +208,33 @@ def _pool_attention_kernel(
             first = p.to(tl.int64) * N
             k_blk = k_bh + first * s_kn
             v_blk = v_bh + first * s_vn
-            if TAIL_IN_LOOP:  # one pipelined loop over all the slot's blocks, each masked on the key index
-                for j in range(0, FULL + TAIL):
-                    acc, m_i, l_i = _attend_block(
-                        acc,
-                        m_i,
-                        l_i,
-                        q_tile,
-                        k_blk,
-                        v_blk,
-                        j * BLOCK_N,
-                        N,
-                        offs_n,
-                        offs_d,
-                        s_kn,
-                        s_kd,
-                        s_vn,
-                        s_vd,
-                        qk_scale,
-                        D,
-                        D == BLOCK_D,
-                        TAIL,
-                        UPCAST,
-                        IEEE,
-                    )
-            else:  # unmasked full blocks, then the tail block
-                for j in range(0, FULL):
-                    acc, m_i, l_i = _attend_block(
-                        acc,
-                        m_i,
-                        l_i,
-                        q_tile,
-                        k_blk,
-                        v_blk,
-                        j * BLOCK_N,
-                        N,
-                        offs_n,
-                        offs_d,
-                        s_kn,
-                        s_kd,
-                        s_vn,
-                        s_vd,
-                        qk_scale,
-                        D,
-                        D == BLOCK_D,
-                        False,
-                        UPCAST,
-                        IEEE,
-                    )
-                if TAIL:
+            # Unmasked full blocks, then the masked tail block; with TAIL_IN_LOOP the tail joins the loop
+            # (every block masked on the key index), so it stays inside the software pipeline.
+            for j in range(0, LOOP_BLOCKS):
+                acc, m_i, l_i = _attend_block(
+                    acc,
+                    m_i,
+                    l_i,
+                    q_tile,
+                    k_blk,
+                    v_blk,
+                    j * BLOCK_N,
+                    N,
+                    offs_n,
+                    offs_d,
+                    s_kn,
+                    s_kd,
+                    s_vn,
+                    s_vd,
+                    qk_scale,
+                    D,
+                    D == BLOCK_D,
+                    LOOP_MASKED,
+                    UPCAST,
+                    IEEE,
+                )
+            if TAIL:
+                if not TAIL_IN_LOOP:
                     acc, m_i, l_i = _attend_block(
                         acc,
                         m_i,

@@ -65,8 +65,9 @@ def test_end_frame_compiles_for_hopper(policy, has_anchors):
     assert compiled.asm.get("ptx")
 
 
+@pytest.mark.parametrize("tail_in_loop", [False, True])
 @pytest.mark.parametrize("splits", [1, 7])
-def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits):
+def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tail_in_loop):
     import torch
 
     from fvkv.kernels.pool_attention import _merge_splits_kernel, _pool_attention_kernel, tile_config
@@ -108,7 +109,7 @@ def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits):
         UPCAST=False,
         IEEE=False,
         NEGATE_Q=False,
-        TAIL_IN_LOOP=cfg.get("TAIL_IN_LOOP", False),
+        TAIL_IN_LOOP=tail_in_loop,
     )
     compiled = _compile(
         _pool_attention_kernel, pointers, consts, num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]
