@@ -159,9 +159,11 @@ def test_diagnose_help_documents_every_option():
 
 def _usage_error(capsys, argv, match):
     """``fvkv diagnose argv`` fails with one line on stderr naming ``match``, exit status 2, no traceback."""
-    with pytest.raises(SystemExit) as info:
-        main(["diagnose", *argv])
-    assert info.value.code == 2
+    try:
+        status = main(["diagnose", *argv])
+    except SystemExit as err:  # argparse-level refusals exit; the library's errors return from main
+        status = err.code
+    assert status == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("fvkv diagnose: "), err
     assert match in err and "Traceback" not in err

@@ -211,22 +211,17 @@ def run(args: argparse.Namespace) -> int:
         heatmap_layer=args.heatmap_layer,
         progress=not args.no_progress,
     )
-    try:
-        if args.checkpoint is None:
-            result = diagnose_simulated(simulation_spec(args, args.frames, retention.seed), device=device, **common)
-        else:
-            # The module, not the names, so a test can stand in a small model for load_streamvggt.
-            import fvkv.integrations.streamvggt as adapter
+    # Bad input the library rejects (ValueError, a missing StreamVGGT) becomes fvkv.cli.main's one-line error.
+    if args.checkpoint is None:
+        result = diagnose_simulated(simulation_spec(args, args.frames, retention.seed), device=device, **common)
+    else:
+        # The module, not the names, so a test can stand in a small model for load_streamvggt.
+        import fvkv.integrations.streamvggt as adapter
 
-            try:
-                model = adapter.load_streamvggt(args.checkpoint, device=device)
-            except ImportError as err:
-                usage_error("diagnose", err)
-            result = diagnose_streamvggt(
-                model, args.input, device=device, stride=args.stride, max_frames=args.frames, **common
-            )
-    except ValueError as err:
-        usage_error("diagnose", err)
+        model = adapter.load_streamvggt(args.checkpoint, device=device)
+        result = diagnose_streamvggt(
+            model, args.input, device=device, stride=args.stride, max_frames=args.frames, **common
+        )
     written = write_outputs(result, args.out, plot=not args.no_plot)
     print(result.summary_text())
     print("wrote " + ", ".join(str(p) for p in written))

@@ -188,9 +188,7 @@ def run(args: argparse.Namespace) -> int:
             result = drift_simulated(spec, values=args.values, device=device, **common)
         else:
             result = _run_streamvggt(args, retention, device, common)
-    except ValueError as err:
-        usage_error("drift", err)
-    except torch.cuda.OutOfMemoryError:
+    except torch.cuda.OutOfMemoryError:  # other bad input: fvkv.cli.main's one-line error
         usage_error(
             "drift",
             f"out of GPU memory on {device}: the unbounded reference keeps all "
