@@ -73,28 +73,33 @@ class PooledKVCache:
 
     @property
     def is_full(self) -> bool:
-        """Whether every slot holds something at the next ``update`` (then ``attn_mask()`` is None)."""
+        """Whether every slot holds something at the next ``update`` (then ``attn_mask()`` is None).
+
+        Exact after ``end_frame``; after :meth:`replayed` with anchors it may turn True a frame or two late
+        (the fill level is read back without a sync), never early.
+        """
         return self._full
 
     def replayed(self, frames: int = 1) -> None:
         """Advance the host-side bookkeeping after ``frames`` replays of a captured frame step.
 
         A CUDA graph replays the device work of ``update`` and ``end_frame`` but not their Python
-        bookkeeping; the device state (selections, counters) is already right. Once the pool is full that
-        bookkeeping is the frame count; during warm-up it is also the fill level, so a warm-up step can be
-        replayed only where the fill level follows from the frame count (``warmup_replayable``).
+        bookkeeping; the device state (selections, counters) is already right. That bookkeeping is the
+        frame count and, during warm-up, the fill level. Where the fill level follows from the frame count
+        (no anchors) it is exact; where the data decides it (anchors) it is read back asynchronously, without
+        a host sync, so :attr:`is_full` turns True a frame or two after the pool filled. The warm-up program
+        replayed meanwhile is exact over a full pool too (its mask then marks every slot).
         """
-        if not self._full and not self.warmup_replayable:
-            raise RuntimeError(
-                "replayed() before the pool is full needs a fill level known on the host "
-                "(warmup_replayable); this cache's warm-up must run eagerly"
-            )
         for _ in range(frames):
-            self._close_frame_on_host()
+            self._close_frame_on_host(replayed=True)
 
     @property
     def warmup_replayable(self) -> bool:
-        """Whether a warm-up frame step (pool not yet full) may be captured and replayed as a CUDA graph."""
+        """Whether a warm-up frame step (pool not yet full) may be captured and replayed as a CUDA graph.
+
+        True for every fvkv cache: the warm-up program rebuilds its mask on the device from the slot tables
+        at every frame, so one captured program is correct at any fill level and lane mix.
+        """
         return True
 
     def nbytes(self) -> int:
@@ -173,12 +178,15 @@ class PooledKVCache:
         """
         self._updated = [False] * self.cfg.num_layers
 
-    def _close_frame_on_host(self) -> None:
+    def _close_frame_on_host(self, *, replayed: bool = False) -> None:
         """The host-side part of closing a frame: end_frame's bookkeeping, and all a graph replay lacks."""
         self._frames_seen += 1
         self._updated = [False] * self.cfg.num_layers
-        if not self._full:
-            self._full = self._pool_full()
+        if self._full or _capturing(self.device):
+            # A capture records a rehearsed step whose host state is restored afterwards, and cannot read the
+            # fill level back; replays book it through replayed().
+            return
+        self._full = self._pool_full_after_replay() if replayed else self._pool_full()
 
     # ------------------------------------------------------------------ subclass hooks
     @staticmethod
@@ -197,6 +205,13 @@ class PooledKVCache:
 
     def _pool_full(self) -> bool:
         raise NotImplementedError
+
+    def _pool_full_after_replay(self) -> bool:
+        """:meth:`_pool_full` without a host sync: False until the device's answer has arrived."""
+        return self._pool_full()
+
+    def _fill_level_changed(self) -> None:
+        """Called when a reset or a load changes the fill level: forget what earlier frames said about it."""
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         raise NotImplementedError
@@ -227,7 +242,7 @@ class PooledKVCache:
             raise ValueError(f"layer_idx must be in [0, {self.cfg.num_layers}), got {layer_idx}")
 
     def _check_finite_now(self) -> bool:
-        if self.device.type == "cuda" and torch.cuda.is_available() and torch.cuda.is_current_stream_capturing():
+        if _capturing(self.device):
             return False  # a graph cannot read a flag back; the eager frames before capture were checked
         mode = self.cfg.check_finite
         if mode == "auto":
@@ -286,8 +301,9 @@ class PooledKVCache:
             self._full = False
             self._fill_origin = 0
             self._updated = [False] * self.cfg.num_layers
+            self._fill_level_changed()
             return
-        if self.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        if _capturing(self.device):
             raise RuntimeError(
                 "reset(lanes=...) during CUDA-graph capture: a replay would clear the lanes on the device while "
                 "the host still runs the full-pool program; reset lanes between replays, eagerly"
@@ -303,6 +319,7 @@ class PooledKVCache:
         self._clear_lanes(mask)
         self._full = False
         self._fill_origin = self._frames_seen
+        self._fill_level_changed()
         self._refresh_mask()
 
     def _lane_mask(self, lanes) -> torch.Tensor | None:
@@ -345,6 +362,10 @@ class PooledKVCache:
             ``config`` (plain fields), ``frames_seen``, ``full``, ``updated`` (layers already
             updated in the current frame) and every state tensor.
         """
+        if not self._full and not _capturing(self.device):
+            # After replays with anchors the host's flag may lag the device by a frame or two: settle it, so
+            # that the snapshot's flag agrees with its slot tables (a read-back; state dicts are off the hot path).
+            self._full = self._pool_full()
         sd = {
             "config": self.cfg.to_dict(),
             "frames_seen": self._frames_seen,
@@ -379,6 +400,7 @@ class PooledKVCache:
         self._frames_seen, self._full, self._updated = host
         # The host's fill level counts from the most recent lane reset: the youngest lane's frame count.
         self._fill_origin = self._frames_seen - int(tensors["step"].min())
+        self._fill_level_changed()
         self._refresh_mask()
 
     def _validated_state(self, state_dict) -> tuple[dict[str, torch.Tensor], tuple[int, bool, list[bool]]]:
@@ -521,3 +543,8 @@ class PooledKVCache:
             for name, t in kept.items():
                 t.copy_(saved[name])
             self._frames_seen, self._full, self._updated, self._fill_origin = host
+
+
+def _capturing(device: torch.device) -> bool:
+    """Whether the current CUDA stream is capturing a graph (then nothing may be read back)."""
+    return device.type == "cuda" and torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import torch
 
 from fvkv import reference
+from fvkv._fill_probe import FillProbe
 from fvkv._pooled import PooledKVCache
 from fvkv._selection import SelectionRule, SelectionState
 from fvkv._spec import Tier, end_frame_slots_unsupported, head_dim_unsupported
@@ -198,6 +199,7 @@ class FrameKVCache(PooledKVCache):
         self._k_views = [self._k_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._v_views = [self._v_pool[l].view(B, H, P * N, D) for l in range(L)]
         self._writers = None  # per-layer Triton frame writers (kernels.paged.FrameWriter), made when first needed
+        self._fill_probe = FillProbe(self.device)
 
     @staticmethod
     def _triton_unsupported(cfg: FrameKVConfig) -> str | None:
@@ -233,18 +235,27 @@ class FrameKVCache(PooledKVCache):
             promote, dropped = self._no_promotion, self._no_drop
         self._selector(self._k_pool, self._state, promote, dropped)
 
-    @property
-    def warmup_replayable(self) -> bool:
-        """Without anchors the fill level follows from the frame count; with them it is read from the device."""
-        return self.cfg.num_anchors == 0
-
     def _pool_full(self) -> bool:
         if self.cfg.num_anchors == 0:
             # Without anchors the fill level is known on the host: one new frame per step until
             # first frame + mid-term bank are occupied (counted from the last reset of any lane).
             return self._frames_seen - self._fill_origin >= self.cfg.num_slots - 1
-        # Anchors fill when the data says so: read the empty count (one sync per frame, warm-up only).
-        return int((self._state.slot_tier[0] == _EMPTY).sum()) <= self.cfg.batch_size
+        # Anchors fill when the data says so: read the empty count (one sync per eager warm-up frame).
+        return int(self._empty_slots()) <= self.cfg.batch_size
+
+    def _pool_full_after_replay(self) -> bool:
+        if self.cfg.num_anchors == 0:
+            return self._pool_full()
+        # Full when every stream's only empty slot is the one its next frame is written to.
+        empty = self._fill_probe.poll(self._empty_slots())
+        return empty is not None and empty <= self.cfg.batch_size
+
+    def _fill_level_changed(self) -> None:
+        self._fill_probe.forget()
+
+    def _empty_slots(self) -> torch.Tensor:
+        """Empty slots of every stream together (every layer fills the same slots), a device scalar."""
+        return (self._state.slot_tier[0] == _EMPTY).sum()
 
     def _refresh_mask(self) -> None:
         B, P, N = self.cfg.batch_size, self.cfg.num_slots, self.cfg.tokens_per_frame

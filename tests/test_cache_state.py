@@ -91,21 +91,25 @@ def test_state_dict_is_a_snapshot():
 
 @pytest.mark.parametrize("num_anchors", [0, 2])
 def test_replayed_advances_the_host_bookkeeping_as_end_frame_does(num_anchors):
-    """A replayed graph runs no Python: ``replayed()`` must leave frames_seen and is_full as end_frame would."""
-    cfg = _cfg(num_anchors=num_anchors, recent=1 if num_anchors else 0)
+    """A replayed graph runs no Python: ``replayed()`` must leave frames_seen and is_full as end_frame would.
+
+    The replay's device work is stood in for by copying the eager cache's state tensors (what a graph of the
+    same step would write); with anchors the fill level is then read from those tensors (on the CPU at once,
+    on CUDA asynchronously: see tests/test_replay_with_anchors.py).
+    """
+    cfg = _cfg(num_anchors=num_anchors, recent=1 if num_anchors else 0, anchor_gap=3, tau_conf=0.0, tau_novel=0.0)
     ran, replayed = FrameKVCache(cfg), FrameKVCache(cfg)
-    assert ran.warmup_replayable == replayed.warmup_replayable == (num_anchors == 0)
-    if num_anchors:  # the anchors' fill level lives on the device: a warm-up replay cannot be booked
-        before = replayed.state_dict()
-        with pytest.raises(RuntimeError, match="warmup_replayable"):
-            replayed.replayed()
-        assert _state_equal(before, replayed.state_dict())
-        return
-    for keys, values, stats in _inputs(8):
+    assert ran.warmup_replayable and replayed.warmup_replayable
+    full_at = []
+    for t, (keys, values, stats) in enumerate(_inputs(10)):
         _step(ran, keys, values, stats)
+        for name, tensor in replayed._state_tensors().items():
+            tensor.copy_(ran._state_tensors()[name])
         replayed.replayed()
-        assert (replayed.frames_seen, replayed.is_full) == (ran.frames_seen, ran.is_full)
-    assert ran.is_full
+        assert (replayed.frames_seen, replayed.is_full) == (ran.frames_seen, ran.is_full), f"frame {t}"
+        full_at.append(ran.is_full)
+    assert full_at[-1] and not full_at[0]  # the pool filled during the stream: the warm-up was booked too
+    assert _state_equal(ran.state_dict(), replayed.state_dict())
 
 
 @pytest.mark.parametrize("opts", [dict(), dict(num_anchors=0), dict(policy="token_diversity", num_anchors=0, recent=0)])
