@@ -8,8 +8,10 @@ had and the model is bit-for-bit what it was. Code that drives the model with St
 called with ``use_cache=True``) keeps working and is bounded:
 
 - a cached global layer computes q/k/v of the new frame only (:func:`new_frame_qkv`), stores post-RoPE keys
-  in the compute dtype through ``FrameKVCache.update`` and runs SDPA on the returned view; the
-  ``past_key_values`` entry it returns is a ``[B, H, P, N, D]`` view of the pool, so the aggregator's frame
+  in the compute dtype through ``FrameKVCache.update`` and attends over the returned view; the
+  ``past_key_values`` entry it returns is a ``[B, H, P, N, D]`` view of the pool (the attention is SDPA or
+  fvkv's pool-attention kernel, which skips empty slots: see :attr:`StreamVGGTHandle.attention`), so the
+  aggregator's frame
   count (``shape[2] + 1``) picks the right camera/register tokens and stays constant;
 - ``past_key_values[i] is None`` (the first frame of a stream) resets the cache;
 - a frame is closed (``end_frame``) by ``handle.end_frame(stats)`` or, lazily, when the next frame starts;
@@ -31,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.hooks import RemovableHandle
 
+from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations.camera_cache import CameraFollowerCache
@@ -43,6 +46,8 @@ _INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_s
 _MISSING = object()  # "the instance had no such attribute": revert deletes instead of restoring
 
 AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
+#: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
+ATTENTION_CHOICES = ("auto", "sdpa", "pool")
 
 
 def _check_layout(model) -> None:
@@ -107,6 +112,12 @@ class StreamVGGTHandle:
         Global attention layers of the aggregator.
     frame_open : bool
         True between a frame's first global layer and its :meth:`end_frame`.
+    attention : str
+        The global layers' attention over the pool (settable between frames): ``"sdpa"``
+        (``F.scaled_dot_product_attention`` with the cache's mask), ``"pool"`` (:func:`fvkv.ops.pool_attention`:
+        the Triton kernel on the Triton backend, which splits the keys over the SMs and skips empty slots,
+        its torch reference otherwise) or ``"auto"`` (default: ``"pool"`` where the frame cache runs on the
+        Triton backend on a CUDA device, ``"sdpa"`` elsewhere and for the token-level cache).
     """
 
     def __init__(self, model, retention: RetentionOptions):
@@ -118,12 +129,26 @@ class StreamVGGTHandle:
         self.camera: CameraFollowerCache | None = None
         self.num_layers = len(model.aggregator.global_blocks)
         self.frame_open = False
+        self._attention = "auto"
+        self._all_slots: torch.Tensor | None = None  # slot_valid of a full pool, made at allocation
         self._camera_iterations = 0
         self._camera_pending = False
         # (id(module), name) -> (module, name, what the instance had, or _MISSING), in patching order.
         self._originals: dict[tuple[int, str], tuple[object, str, object]] = {}
         # An OrderedDict because RemovableHandle keeps a weak reference to it (a plain dict has none).
         self._attention_hooks: collections.OrderedDict[int, AttentionHook] = collections.OrderedDict()
+
+    @property
+    def attention(self) -> str:
+        return self._attention
+
+    @attention.setter
+    def attention(self, value: str) -> None:
+        if value not in ATTENTION_CHOICES:
+            raise ValueError(f"attention must be one of {ATTENTION_CHOICES}, got {value!r}")
+        if self.frame_open:
+            raise RuntimeError("attention cannot change inside an open frame: set it between frames")
+        self._attention = value
 
     # -- frame protocol
     def reset(self) -> None:
@@ -257,7 +282,34 @@ class StreamVGGTHandle:
             kind = TokenKVCache if cfg.policy == "token_diversity" else FrameKVCache
             self.cache = kind(cfg, device=device)
             self.camera = None
+        self._all_slots = torch.ones(B, cfg.num_slots, dtype=torch.bool, device=device)
         self.frame_open = False
+
+    def _attend(self, q: torch.Tensor, k_all: torch.Tensor, v_all: torch.Tensor, mask) -> torch.Tensor:
+        """q [B, H, N, D] over the layer's pool view k_all, v_all [B, H, P*N, D] -> [B, H, N, D]."""
+        cache = self.cache
+        choice = self._attention
+        if choice == "auto":
+            on_kernel = isinstance(cache, FrameKVCache) and cache.backend == "triton" and q.device.type == "cuda"
+            choice = "pool" if on_kernel else "sdpa"
+        if choice == "sdpa":
+            return F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
+        if not isinstance(cache, FrameKVCache):
+            raise ValueError(
+                f"attention='pool' needs frame slots; policy={cache.cfg.policy!r} keeps tokens: use 'sdpa' or 'auto'"
+            )
+        N = cache.cfg.tokens_per_frame
+        # The mask marks whole slots: its first token per slot is the slot's flag (a view, no copy).
+        valid = self._all_slots if mask is None else mask.view(mask.shape[0], -1, N)[:, :, 0]
+        # Under autocast SDPA would compute in the compute dtype; the kernel takes one dtype for q, k and v.
+        q = q.to(v_all.dtype)
+        if cache.backend == "triton":
+            # The kernel checks metadata only: no host sync (a pool row always holds the current frame, so
+            # the no-valid-slot check of fvkv.ops.pool_attention, a read-back on CUDA, is not needed).
+            from fvkv.kernels.pool_attention import pool_attention as kernel
+
+            return kernel(q, k_all, v_all, valid, N)
+        return reference.pool_attention(q, k_all, v_all, valid, N)
 
     def _run_attention_hooks(self, layer: int, q, k_all, v_all, mask) -> None:
         for fn in list(self._attention_hooks.values()):
@@ -360,7 +412,7 @@ def _global_forward(handle: StreamVGGTHandle, layer: int):
         mask = cache.attn_mask()
         if handle.has_attention_hooks:  # a Python check only: nothing is recorded when no hook is registered
             handle._run_attention_hooks(layer, q, k_all, v_all, mask)
-        out = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
+        out = handle._attend(q, k_all, v_all, mask)
         P = cache.cfg.num_slots
         view = (k_all.view(B, self.num_heads, P, N, self.head_dim), v_all.view(B, self.num_heads, P, N, self.head_dim))
         return _finish(self, out, B, N), view

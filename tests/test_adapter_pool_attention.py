@@ -1,0 +1,71 @@
+"""The patched global attention through fvkv's pool attention equals it through SDPA, warm-up and eviction included.
+
+CPU: the torch reference of ``pool_attention`` (fp32, the same mask as SDPA: equal within fp32 rounding).
+GPU: the Triton kernel, in eager frames and in CUDA-graph replays.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
+from fvkv.integrations.streamvggt_patch import ATTENTION_CHOICES
+from tests.test_streamvggt_adapter import _frames, _model
+
+OUTPUTS = ("pose_enc", "depth", "depth_conf")
+
+
+def _run(model, frames, attention, cuda_graph=False, **options):
+    options = dict(mid_capacity=3, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0) | options
+    handle = apply_fvkv_to_streamvggt(model, **options)
+    handle.attention = attention
+    last = len(model.aggregator.global_blocks) - 1
+    results = [
+        {**{k: out[k].clone() for k in OUTPUTS}, "ids": handle.cache.frame_ids(last)}
+        for out in stream(model, frames, progress=False, outputs=OUTPUTS, cuda_graph=cuda_graph)
+    ]
+    revert_fvkv(model)
+    return results
+
+
+def _assert_same(a_run, b_run, rtol, atol):
+    for t, (a, b) in enumerate(zip(a_run, b_run, strict=True)):
+        assert torch.equal(a["ids"], b["ids"]), f"frame {t}: the selections differ"
+        for key in OUTPUTS:
+            torch.testing.assert_close(b[key], a[key], rtol=rtol, atol=atol, msg=f"{key} differs at frame {t}")
+
+
+def test_pool_attention_equals_sdpa_in_the_patched_model_on_the_cpu():
+    model, frames = _model(), _frames(12)
+    _assert_same(_run(model, frames, "sdpa"), _run(model, frames, "pool"), rtol=1e-5, atol=1e-5)
+
+
+def test_attention_choice_is_checked_and_fixed_inside_a_frame():
+    handle = apply_fvkv_to_streamvggt(_model(), mid_capacity=3)
+    assert handle.attention == "auto" and ATTENTION_CHOICES == ("auto", "sdpa", "pool")
+    with pytest.raises(ValueError, match="attention must be one of"):
+        handle.attention = "flash"
+    assert handle.attention == "auto"
+    handle.frame_open = True
+    with pytest.raises(RuntimeError, match="open frame"):
+        handle.attention = "sdpa"
+    assert handle.attention == "auto"
+
+
+def test_pool_attention_refuses_the_token_level_cache():
+    model = _model()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=3, policy="token_diversity")
+    handle.attention = "pool"
+    with pytest.raises(ValueError, match="attention='pool' needs frame slots"):
+        list(stream(model, _frames(2), progress=False, outputs=("pose_enc",)))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the Triton pool-attention kernel runs on CUDA here")
+@pytest.mark.parametrize("cuda_graph", [False, True])
+def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_graph):
+    model, frames = _model().cuda(), _frames(12).cuda()
+    # fp32: the kernel runs IEEE fp32 dot products; SDPA and the kernel differ by the order of their sums.
+    sdpa = _run(model, frames, "sdpa", backend="triton")
+    pool = _run(model, frames, "auto", backend="triton", cuda_graph=cuda_graph)
+    _assert_same(sdpa, pool, rtol=1e-4, atol=1e-5)
