@@ -69,3 +69,37 @@ def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_
     sdpa = _run(model, frames, "sdpa", backend="triton")
     pool = _run(model, frames, "auto", backend="triton", cuda_graph=cuda_graph)
     _assert_same(sdpa, pool, rtol=1e-4, atol=1e-5)
+
+
+_INTERPRETED_RUN = """
+import torch
+from tests.test_adapter_pool_attention import _assert_same, _run
+from tests.test_streamvggt_adapter import _frames, _model
+
+model, frames = _model(), _frames(8)
+_assert_same(_run(model, frames, "sdpa"), _run(model, frames, "pool", backend="triton"), rtol=1e-4, atol=1e-5)
+print("ok")
+"""
+
+
+def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_in_the_interpreter():
+    """The Triton path end to end (fused end_frame, frame writer, pool-attention kernel) on CPU tensors.
+
+    A subprocess: the interpreter is chosen when Triton decorates the kernels (see tests/test_kernels_harness.py).
+    """
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("triton")
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run(
+        [sys.executable, "-c", _INTERPRETED_RUN],
+        cwd=root,
+        env={**os.environ, "TRITON_INTERPRET": "1", "PYTHONPATH": str(root)},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-3000:]
