@@ -6,13 +6,16 @@ Public names (imported as ``fvkv.integrations.streamvggt``):
   :func:`patched_handle` and :class:`StreamVGGTHandle` (``handle.retention``, ``handle.cache``,
   ``handle.register_attention_hook``) — see :mod:`fvkv.integrations.streamvggt_patch`;
 - :func:`new_frame_qkv`: one frame's post-norm, post-RoPE q, k, v, as the patched attention computes them;
-- :func:`stream` and :func:`load_streamvggt` — see :mod:`fvkv.integrations.streamvggt_stream`.
+- :func:`stream` and :func:`load_streamvggt` — see :mod:`fvkv.integrations.streamvggt_stream`;
+- :func:`stream_many`: many streams at once, one batched frame step over lanes that sources join and
+  leave — see :mod:`fvkv.integrations.streamvggt_lanes`.
 
 Options are a :class:`fvkv.RetentionOptions` plus keyword overrides of its fields. ``docs/streamvggt.md``
 describes the host model's cache protocol the adapter patches. StreamVGGT itself (CC BY-NC-SA) is never
 part of fvkv; it is imported inside functions only.
 """
 
+from fvkv.integrations.streamvggt_lanes import stream_many
 from fvkv.integrations.streamvggt_patch import (
     StreamVGGTHandle,
     apply_fvkv_to_streamvggt,
@@ -31,6 +34,7 @@ __all__ = [
     "patched_handle",
     "revert_fvkv",
     "stream",
+    "stream_many",
     "load_streamvggt",
     "DEFAULT_OUTPUTS",
 ]

@@ -111,6 +111,26 @@ class FrameStep:
             finally:
                 self._global_past, self._camera_past = saved
 
+    def _special_tokens(self, agg, B: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The camera and register tokens of this frame, [B, 1, C] and [B, R, C]: each lane's first-frame
+        entry where that lane is at its first frame, the others' entry elsewhere.
+
+        At a stream's first frame every lane starts (``_global_past`` is None). After it, a lane restarted
+        by ``cache.reset(lanes=...)`` is at its first frame again while the others are not, so the choice is
+        made per lane on the device from the cache's per-lane frame counter (``step == 0``), which a captured
+        graph reads live: one graph serves lanes of any age. A cache without per-lane counters (token
+        retention) has no lane resets and keeps the others' entry.
+        """
+        if self._global_past is None:
+            return agg.camera_token[:, 0].expand(B, -1, -1), agg.register_token[:, 0].expand(B, -1, -1)
+        state = getattr(self.handle.cache, "selection_state", None)
+        if state is None:
+            return agg.camera_token[:, 1].expand(B, -1, -1), agg.register_token[:, 1].expand(B, -1, -1)
+        first = (state.step == 0)[:, None, None]  # [B, 1, 1]: this lane's frame is its stream's first
+        camera = torch.where(first, agg.camera_token[:, 0], agg.camera_token[:, 1])
+        register = torch.where(first, agg.register_token[:, 0], agg.register_token[:, 1])
+        return camera.expand(B, -1, -1), register.expand(B, -1, -1)
+
     def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
         """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""
         agg = self.model.aggregator
@@ -119,9 +139,7 @@ class FrameStep:
         patches = agg.patch_embed(x)
         if isinstance(patches, dict):
             patches = patches["x_norm_patchtokens"]
-        which = 0 if self._global_past is None else 1  # first-frame tokens, or the others'
-        camera = agg.camera_token[:, which].expand(B, -1, -1)
-        register = agg.register_token[:, which].expand(B, -1, -1)
+        camera, register = self._special_tokens(agg, B)
         tokens = torch.cat([camera, register, patches], dim=1)
         _, P, C = tokens.shape
         outputs = []

@@ -63,9 +63,10 @@ class GraphedFrameStep:
     one), so each phase is one graph. Both are made at the stream's first frame, which runs eagerly: after
     it, each phase is rehearsed (:meth:`FrameStep.rehearsal`) once eagerly, so that every kernel the graph
     records has run, then captured, and the rehearsals are undone. Every later frame is then one replay,
-    with no eager frame or capture in the stream's middle. A warm-up that is not replayable (anchors: the
-    fill level is read from the device) runs eagerly. The graphs share one memory pool (they never run
-    at the same time) and both live as long as the runner: freeing the warm-up graph would give back
+    with no eager frame or capture in the stream's middle. With anchors the warm-up is replayed too: the
+    cache learns that the pool filled from an asynchronous read-back (:meth:`fvkv.FrameKVCache.replayed`), and
+    the masked warm-up program stays exact over a full pool until the switch. The graphs share one memory pool
+    (they never run at the same time) and both live as long as the runner: freeing the warm-up graph would give back
     only its outputs, and destroying a graph may release the cuBLAS workspace the other one records.
 
     While an attention hook is registered (:meth:`StreamVGGTHandle.register_attention_hook`) frames run
@@ -75,36 +76,54 @@ class GraphedFrameStep:
     ----------
     step : FrameStep
         The eager step (its handle's cache is allocated at the first frame).
+    rewarm : bool
+        Capture the warm-up graph even when the pool is already full after the first frame: lanes restarted
+        by ``cache.reset(lanes=...)`` take the pool back to its warm-up (the multi-stream runner's case).
+
+    Attributes
+    ----------
+    replays : dict
+        Replays per phase (``"warmup"``, ``"steady"``) since construction.
+    eager_steps : int
+        Frames run eagerly (the first, and those with an attention hook).
     """
 
-    def __init__(self, step: FrameStep):
+    def __init__(self, step: FrameStep, *, rewarm: bool = False):
         self.step = step
+        self.rewarm = rewarm
         self.graphs: dict[str, tuple[torch.cuda.CUDAGraph, dict[str, torch.Tensor]]] = {}
         self.static_image: torch.Tensor | None = None
+        self.replays = {"warmup": 0, "steady": 0}
+        self.eager_steps = 0
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         handle = self.step.handle
         if handle.has_attention_hooks:
+            self.eager_steps += 1
             return self.step(image)
         cache = handle.cache
         if cache is None or cache.frames_seen == 0:
+            self.eager_steps += 1
             out = self.step(image)
             self._capture_ahead(image)
             return out
         phase = "steady" if cache.is_full else "warmup"
         if phase not in self.graphs:
+            self.eager_steps += 1
             return self.step(image)
         graph, static_out = self.graphs[phase]
         self.static_image.copy_(image)
         graph.replay()
         cache.replayed()
+        self.replays[phase] += 1
         return {k: v.clone() for k, v in static_out.items()}
 
     def _capture_ahead(self, image: torch.Tensor) -> None:
         cache = self.step.handle.cache
         self.static_image = image.clone()
         pool = torch.cuda.graph_pool_handle()
-        phases = (["warmup"] if cache.warmup_replayable and not cache.is_full else []) + ["steady"]
+        warmup = cache.warmup_replayable and (self.rewarm or not cache.is_full)
+        phases = (["warmup"] if warmup else []) + ["steady"]
         for phase in phases:  # captured in the order they replay (their memory is shared)
             full = phase == "steady"
             with self.step.rehearsal(full=full):
@@ -147,7 +166,7 @@ def stream(
     cuda_graph : bool
         Capture the frame step as CUDA graphs (one for the warm-up, one once the pool is full) and replay
         them; both are captured during the first frame, which runs eagerly, so every later frame is a
-        replay, except the warm-up with anchors, which runs eagerly (see :class:`GraphedFrameStep`). Replayed
+        replay, with or without anchors, and none waits on the device (see :class:`GraphedFrameStep`). Replayed
         frames are not checked for NaN or inf (a check reads a value back); the first frame is.
     progress : bool
         Show a tqdm progress bar.
@@ -174,22 +193,18 @@ def stream(
     If ``model`` is not patched yet, ``stream`` patches it and reverts it when the generator finishes or
     is closed; patch it yourself (:func:`apply_fvkv_to_streamvggt`) to inspect ``handle.cache`` afterwards.
     """
-    unknown = sorted(set(outputs) - set(OUTPUTS))
-    if unknown:
-        raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
-    handle = patched_handle(model)
-    patched_here = handle is None
-    if handle is None or retention is not None or overrides:
-        options = resolve_adapter_retention(retention, overrides)
-        if options.is_unbounded:
-            length = count_frames(frames, stride=stride, max_frames=max_frames)
-            if length is None:
-                raise ValueError(
-                    "retention is unbounded but the length of frames is unknown (a video or an "
-                    "iterator): pass max_frames, or retention.for_length(n)"
-                )
-            options = options.for_length(max(length, 1))
-        handle = apply_fvkv_to_streamvggt(model, options)
+    check_outputs(outputs)
+
+    def length():
+        n = count_frames(frames, stride=stride, max_frames=max_frames)
+        if n is None:
+            raise ValueError(
+                "retention is unbounded but the length of frames is unknown (a video or an "
+                "iterator): pass max_frames, or retention.for_length(n)"
+            )
+        return n
+
+    handle, patched_here = patch_for_stream(model, retention, overrides, length)
     try:
         yield from _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames)
     finally:
@@ -197,9 +212,33 @@ def stream(
             revert_fvkv(model)  # stream() patched the model, so it leaves it as it found it
 
 
-def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames):
-    from tqdm import tqdm
+def check_outputs(outputs) -> None:
+    """Raise ``ValueError`` naming the entries of ``outputs`` that are not among :data:`OUTPUTS`."""
+    unknown = sorted(set(outputs) - set(OUTPUTS))
+    if unknown:
+        raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
 
+
+def patch_for_stream(model, retention, overrides: dict, length) -> tuple:
+    """The handle a stream runs with, and whether it was patched here (then the caller reverts it).
+
+    Package-internal (``stream`` and ``stream_many``): an unpatched model is patched with ``retention`` and
+    ``overrides``; a patched one is re-patched only when options are given (equal ones return its handle).
+    ``length()`` gives the number of frames that an unbounded retention is resolved to; it is called only
+    then, and may raise ``ValueError`` when that number is unknown.
+    """
+    handle = patched_handle(model)
+    patched_here = handle is None
+    if handle is None or retention is not None or overrides:
+        options = resolve_adapter_retention(retention, overrides)
+        if options.is_unbounded:
+            options = options.for_length(max(length(), 1))
+        handle = apply_fvkv_to_streamvggt(model, options)
+    return handle, patched_here
+
+
+def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tuple:
+    """``(device, amp_dtype, heads)`` of a frame step for ``outputs`` (see :class:`FrameStep`)."""
     device = torch.device(device) if device is not None else next(model.parameters()).device
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
@@ -209,6 +248,13 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
         heads.add("depth")  # the anchor tier needs depth confidence
     if {"world_points", "world_points_conf"} & set(outputs):
         heads.add("points")
+    return device, amp_dtype, heads
+
+
+def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames):
+    from tqdm import tqdm
+
+    device, amp_dtype, heads = frame_setup(model, handle, outputs, device, cuda_graph, dtype)
     step = None
     bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream")
     with torch.no_grad():

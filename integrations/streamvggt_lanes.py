@@ -1,0 +1,306 @@
+"""``stream_many(model, sources, lanes=B)``: many streams through one patched StreamVGGT, one batched step.
+
+Each of the ``B`` lanes is a batch row of the frame step and an independent stream: its own frame counter,
+warm-up, anchor tier, k-center selection and camera-head entries (all per row in the caches). A source takes
+the first free lane (queue order), runs there until it is exhausted, and the next queued source starts in
+that lane with a device-side restart of that lane alone (``FrameKVCache.reset(lanes=...)``); the other lanes
+go on untouched. A lane with no source is fed a zero image: its row is computed and thrown away (the compute
+is wasted, never mixed into the other rows: every op of the step is per row). Results are the rows of the
+batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.streamvggt_stream.stream`
+run up to the difference between a batched and an unbatched computation of the same math (and a lane that
+is full running under a mask of all-True while another lane warms up).
+
+Under ``torchrun`` the CLI deals sources over ranks with :func:`shard_indices` (round-robin, like the eval
+runners); ``stream_many`` itself runs what it is given.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections import deque
+from collections.abc import Iterator, Sequence
+
+import torch
+
+from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
+from fvkv.integrations.streamvggt_step import FrameStep
+from fvkv.integrations.streamvggt_stream import (
+    DEFAULT_OUTPUTS,
+    GraphedFrameStep,
+    check_outputs,
+    frame_setup,
+    patch_for_stream,
+)
+from fvkv.options import RetentionOptions
+
+
+def stream_many(
+    model,
+    sources: Sequence,
+    *,
+    lanes: int,
+    outputs=DEFAULT_OUTPUTS,
+    cuda_graph: bool = False,
+    progress: bool = True,
+    device=None,
+    dtype: torch.dtype | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    retention: RetentionOptions | None = None,
+    **cache_options,
+) -> Iterator[tuple[int, int, dict]]:
+    """Stream many sources through StreamVGGT, ``lanes`` at a time in one batched frame step.
+
+    Parameters
+    ----------
+    model : StreamVGGT
+        Patched here if it is not yet (and reverted when the generator finishes or is closed), as in
+        :func:`~fvkv.integrations.streamvggt_stream.stream`.
+    sources : list
+        Each anything ``stream()`` takes as ``frames`` (a ``Tensor[T, 3, H, W]``, an iterable of frames or
+        image paths, a folder, a video). Every frame of every source must have the same size (the lanes are
+        rows of one batch): a source whose frames differ from the first source's raises ``ValueError`` when
+        it joins; run one ``stream_many`` per frame size.
+    lanes : int
+        Streams advanced together (the batch size of the step; >= 1). Fewer sources than lanes leave lanes
+        idle.
+    outputs : tuple of str
+        As in ``stream()``: ``depth``, ``depth_conf``, ``world_points``, ``world_points_conf``, ``pose_enc``.
+    cuda_graph : bool
+        Replay the batched step as CUDA graphs (:class:`GraphedFrameStep`, warm-up graph always captured):
+        one replay per step for all lanes, including steps where lanes join (the lane restart runs eagerly
+        between replays), except a warm-up that is not replayable, which runs eagerly.
+    progress : bool
+        One tqdm bar for all sources (frames).
+    device, dtype, stride, max_frames, retention
+        As in ``stream()``; ``stride`` and ``max_frames`` apply to each source. An unbounded ``retention`` is
+        resolved to the longest source (every source's length must then be known).
+    **cache_options
+        :class:`fvkv.RetentionOptions` fields (``mid_capacity=16, num_anchors=4``, ...).
+
+    Yields
+    ------
+    (source_index, frame_index, outputs)
+        ``outputs`` is the dict ``stream()`` yields for that frame of that source alone: ``"frame"``,
+        ``"cache_bytes"`` (one lane's K/V pool bytes, what the solo run reports) and the requested outputs
+        with a batch dimension of 1 (``depth [1, H, W]``, ``pose_enc [1, 9]``, ...). Within a step the lanes
+        yield in lane order; a source's frames come in order.
+
+    Notes
+    -----
+    Each lane's results are its row of a batch-of-B computation of the same math as the solo run's batch of
+    1, so they agree to rounding: in fp32 on the CPU within 1e-5 (rtol and atol; matmuls blocked for B rows
+    round apart from one row, and a full lane attends under an all-True mask while a neighbour warms up), with
+    identical selections (slot tables and tiers). Under bf16 autocast the difference is bf16 rounding, and a
+    near tie in the k-center choice may then go the other way.
+
+    Raises
+    ------
+    TypeError, ValueError
+        ``lanes`` not a positive int, ``sources`` not a list or tuple, unknown ``outputs``, a token-level
+        policy (the camera head follows frame slots), or ``cuda_graph`` off CUDA (at the first step).
+    """
+    if isinstance(lanes, bool) or not isinstance(lanes, numbers.Integral):
+        raise TypeError(f"lanes must be an int (streams per batched step), got {type(lanes).__name__}")
+    if lanes < 1:
+        raise ValueError(f"lanes must be >= 1, got {lanes}")
+    if not isinstance(sources, (list, tuple)):
+        raise TypeError(
+            f"sources must be a list or tuple of frame sources (one per stream), got {type(sources).__name__}"
+        )
+    check_outputs(outputs)
+    if retention is not None or cache_options:
+        options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
+        if options.policy == "token_diversity":
+            raise ValueError(
+                "stream_many needs a frame-level policy: policy='token_diversity' bounds the aggregator only "
+                "and the camera head's cache follows frame slots"
+            )
+    run = dict(
+        lanes=int(lanes), outputs=tuple(outputs), device=device, cuda_graph=cuda_graph, dtype=dtype, stride=stride,
+        max_frames=max_frames, progress=progress,
+    )  # fmt: skip
+    return _stream_many(model, list(sources), retention, cache_options, run)
+
+
+def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
+    """The generator behind :func:`stream_many` (the model is patched at its first step, not at the call)."""
+
+    def longest():
+        counts = [count_frames(s, stride=run["stride"], max_frames=run["max_frames"]) for s in sources]
+        unknown = [i for i, n in enumerate(counts) if n is None]
+        if unknown:
+            raise ValueError(
+                f"retention is unbounded but the length of sources {unknown} is unknown (a video or an "
+                "iterator): pass max_frames, or retention.for_length(n)"
+            )
+        return max(counts, default=1)
+
+    handle, patched_here = patch_for_stream(model, retention, overrides, longest)
+    try:
+        if handle.retention.policy == "token_diversity":  # a model the caller patched so
+            raise ValueError(
+                "stream_many needs a frame-level policy: the model is patched with policy='token_diversity', "
+                "which bounds the aggregator only (the camera head's cache follows frame slots)"
+            )
+        yield from LaneRunner(model, handle, sources, **run)
+    finally:
+        if patched_here:
+            revert_fvkv(model)
+
+
+class LaneRunner:
+    """Iterating it runs ``sources`` through ``lanes`` lanes of one batched frame step (what ``stream_many`` runs).
+
+    Parameters
+    ----------
+    model : StreamVGGT (patched)
+    handle : StreamVGGTHandle
+    sources : list
+    lanes, outputs, device, cuda_graph, dtype, stride, max_frames, progress
+        As in :func:`stream_many` (``progress`` off by default here).
+
+    Attributes
+    ----------
+    lane_sources : list of (int or None)
+        The source each lane runs (None: idle), as of the step whose results are being yielded.
+    steps : int
+        Batched steps run.
+    frames : int
+        Source frames processed (steps x lanes, less the idle lanes' rows).
+    joins : int
+        Lane restarts: sources started after the first step (each in a lane that ran before, idle or not).
+    graphed : GraphedFrameStep or None
+        The CUDA-graph runner (``replays``, ``eager_steps``), with ``cuda_graph=True``.
+    """
+
+    def __init__(
+        self,
+        model,
+        handle,
+        sources,
+        *,
+        lanes: int,
+        outputs=DEFAULT_OUTPUTS,
+        device=None,
+        cuda_graph: bool = False,
+        dtype: torch.dtype | None = None,
+        stride: int = 1,
+        max_frames: int | None = None,
+        progress: bool = False,
+    ):
+        self.model, self.handle, self.sources = model, handle, list(sources)
+        self.lanes, self.outputs, self.cuda_graph = lanes, tuple(outputs), cuda_graph
+        self.device, self.dtype, self.progress = device, dtype, progress
+        self.stride, self.max_frames = stride, max_frames
+        self.lane_sources: list[int | None] = [None] * lanes
+        self.steps = self.frames = self.joins = 0
+        self.graphed: GraphedFrameStep | None = None
+        self._masks: dict[tuple[bool, ...], torch.Tensor] = {}
+
+    def _lane_mask(self, joining: list[bool], device) -> torch.Tensor:
+        """``joining`` as a BoolTensor[B] on the device, made once per pattern: a host-to-device copy waits for
+        the stream (the steps in flight), and the same few patterns recur."""
+        key = tuple(joining)
+        if key not in self._masks:
+            self._masks[key] = torch.tensor(joining, dtype=torch.bool, device=device)
+        return self._masks[key]
+
+    def _next_frames(self, iters: list, queue: deque) -> tuple[list, list[bool]]:
+        """Each lane's frame of this step (None: idle) and which lanes start a new source with it."""
+        images, joining = [None] * self.lanes, [False] * self.lanes
+        for lane in range(self.lanes):
+            frame = next(iters[lane], None) if iters[lane] is not None else None
+            if frame is None:
+                iters[lane], self.lane_sources[lane] = None, None
+            while frame is None and queue:  # an empty source gives its lane to the next one
+                index = queue.popleft()
+                it = iter_frames(self.sources[index], stride=self.stride, max_frames=self.max_frames)
+                frame = next(it, None)
+                if frame is not None:
+                    iters[lane], self.lane_sources[lane], joining[lane] = it, index, True
+            images[lane] = frame
+        return images, joining
+
+    def _check_size(self, images: list, joining: list[bool], counts: list[int], image_hw) -> None:
+        for lane, frame in enumerate(images):
+            if frame is None or tuple(frame.shape[1:]) == image_hw:
+                continue
+            index = self.lane_sources[lane]
+            if joining[lane]:
+                raise ValueError(
+                    f"sources[{index}] has frames of shape {list(frame.shape)}, the lanes run "
+                    f"{[3, *image_hw]}: frames of different sizes cannot share a lane batch; call stream_many "
+                    "once per frame size"
+                )
+            raise ValueError(
+                f"frame {counts[lane]} of sources[{index}] has shape {list(frame.shape)}, the source started "
+                f"with {[3, *image_hw]}: every frame of a stream must have one size"
+            )
+
+    def __iter__(self) -> Iterator[tuple[int, int, dict]]:
+        from tqdm import tqdm
+
+        model, handle, B = self.model, self.handle, self.lanes
+        device, amp_dtype, heads = frame_setup(model, handle, self.outputs, self.device, self.cuda_graph, self.dtype)
+        total = None
+        if self.progress:
+            lengths = [count_frames(s, stride=self.stride, max_frames=self.max_frames) for s in self.sources]
+            total = None if None in lengths else sum(lengths)
+        bar = tqdm(disable=not self.progress, total=total, unit="frame", desc=f"fvkv stream x{B} lanes")
+        queue, iters, counts = deque(range(len(self.sources))), [None] * B, [0] * B
+        batch = runner = None
+        with torch.no_grad():
+            while True:
+                images, joining = self._next_frames(iters, queue)
+                if all(frame is None for frame in images):
+                    break
+                if batch is None:
+                    first = next(frame for frame in images if frame is not None)
+                    _, H, W = first.shape
+                    self._check_size(images, joining, counts, (H, W))
+                    batch = torch.zeros(B, 3, H, W, device=device)
+                    step = FrameStep(model, handle, (B, 3, H, W), device, amp_dtype, heads)
+                    step.new_stream()  # every lane starts at its first frame
+                    runner = GraphedFrameStep(step, rewarm=True) if self.cuda_graph else step
+                    self.graphed = runner if self.cuda_graph else None
+                else:
+                    self._check_size(images, joining, counts, tuple(batch.shape[2:]))
+                    if any(joining):
+                        # Every lane has run since the first step (an idle one on zero images), so a joining
+                        # source restarts its lane: between steps, eagerly (never captured), on the device.
+                        handle.cache.reset(lanes=self._lane_mask(joining, device))
+                        self.joins += sum(joining)
+                for lane, frame in enumerate(images):
+                    if frame is None:
+                        batch[lane].zero_()  # an idle lane's row: computed, discarded, never mixed in
+                    else:
+                        batch[lane].copy_(frame)
+                        if joining[lane]:
+                            counts[lane] = 0
+                result = runner(batch)
+                self.steps += 1
+                lane_bytes = handle.cache.nbytes() // B
+                for lane, index in enumerate(self.lane_sources):
+                    if images[lane] is None:
+                        continue
+                    out = {name: result[name][lane : lane + 1].clone() for name in self.outputs}
+                    yield index, counts[lane], {"frame": counts[lane], "cache_bytes": lane_bytes, **out}
+                    counts[lane] += 1
+                    self.frames += 1
+                    bar.update(1)
+        bar.close()
+
+
+def shard_indices(count: int) -> tuple[list[int], int, int, bool]:
+    """The source indices this process runs under ``torchrun``: ``(indices, rank, world_size, created)``.
+
+    Round-robin over ranks (``index % world_size == rank``), as the eval runners deal sequences; outside
+    ``torchrun`` (``WORLD_SIZE`` unset or 1) every index. ``created`` says whether the process group was
+    joined here (gloo; the caller then destroys it).
+    """
+    from fvkv.eval.runner import init_distributed
+
+    rank, world, created = init_distributed()
+    return [i for i in range(count) if i % world == rank], rank, world, created
