@@ -11,8 +11,24 @@ Modes (each runs in its own process so that memory readings do not mix):
   soak         the cache alone on synthetic K/V for --soak-frames frames (memory must not grow)
   sdpa         SDPA over P*N retained keys, 24 layers, timed alone (the attention a bounded cache must pay)
 
+The full model as users run it (camera, depth and point heads in fp32 with convolutions on TF32, aggregator
+under bf16 autocast, as StreamVGGT's own inference runs; random weights; a smooth synthetic camera sweep, the
+pan over a texture of ``fvkv drift``); every mode sees the same frames:
+  full-fvkv-anchors  ``fvkv.integrations.streamvggt.stream()`` with the README's options (mid_capacity=16,
+                     num_anchors=4, cuda_graph=True), outputs checked against the eager stream (--check-frames)
+  full-fvkv          the same with num_anchors=0
+  full-fvkv-compiled full-fvkv (--compiled-anchors 0) with each block's dense part (norm1; norm2 -> MLP ->
+                     layer scale) torch.compile'd from the benchmark's side (--compile-mode), replayed in the
+                     same CUDA graphs, checked against the eager uncompiled stream; its first frame compiles
+  full-unbounded     StreamVGGT's own inference loop: its past_key_values grow by one frame per step
+  full-fifo          the same loop, its cache sliced to the last --user-M frames after every step
+``--model-size tiny`` runs these five on a 2-block StreamVGGT (70x56 frames), on the CPU when there is no GPU:
+the smoke test of the benchmark itself, not a timing.
+
 Usage: STREAMVGGT_SRC=.third_party/src python benchmarks/bench_stream.py --all --frames 1000
-Writes benchmarks/results/stream_<gpu>_<date>.csv (+ .json, + .png with --plot).
+       (what users run: bash benchmarks/run_gpu.sh user, or --all --modes with the full-* modes and fvkv-graph)
+Writes benchmarks/results/stream_<gpu>_<date>.csv (+ .json, + .png with --plot; + _user.md, a table of the
+full-* modes: frame-2 ms, steady ms/frame, ms at frame 100, anchors held, peak memory at frame 100 and last).
 """
 
 from __future__ import annotations
@@ -42,7 +58,15 @@ ALL_MODES = (
     "fvkv-graph-torch",
     "sdpa",
     "soak",
+    "full-fvkv-anchors",
+    "full-fvkv",
+    "full-fvkv-compiled",
+    "full-unbounded",
+    "full-fifo",
 )
+#: The full model as a user runs it (fvkv's stream(), StreamVGGT's own loop); the only modes --model-size tiny runs.
+FULL_MODES = ("full-fvkv-anchors", "full-fvkv", "full-fvkv-compiled", "full-unbounded", "full-fifo")
+FULL_OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 
 
 def _src_on_path() -> None:
@@ -93,7 +117,10 @@ def _record(lat: list[float], mem: list[float], profiled: int) -> dict:
         if c <= len(lat):
             first = max(0, c - 5)
             window = [x for i, x in enumerate(lat[first:c], first) if i != profiled] or lat[c - 1 : c]
-            at[c] = {"ms": round(statistics.median(window), 2), "mem_gib": round(mem[c - 1], 3)}
+            at[c] = {
+                "ms": round(statistics.median(window), 2),
+                "mem_gib": None if mem[c - 1] is None else round(mem[c - 1], 3),
+            }
     return at
 
 
@@ -267,8 +294,313 @@ def run_soak(frames: int, M: int) -> dict:
     }
 
 
+def _device_of(args) -> torch.device:
+    """``--device``, else CUDA when present; the CPU only for the tiny model (main() refuses the full one there)."""
+    if args.device is not None:
+        return torch.device(args.device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _gib(nbytes: int) -> float:
+    return round(nbytes / 2**30, 4)
+
+
+def _profile_top(fn, rows: int = 15) -> tuple[object, float, list[dict]]:
+    """Run ``fn`` under the profiler: (its return value, GPU ms of its kernels, the ``rows`` costliest kernels)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        value = fn()
+        torch.cuda.synchronize()
+    events = []
+    for event in prof.key_averages():
+        us = getattr(event, "self_device_time_total", getattr(event, "self_cuda_time_total", 0.0))
+        if us > 0:
+            events.append({"kernel": event.key[:120], "ms": round(us / 1e3, 3), "calls": event.count})
+    events.sort(key=lambda e: -e["ms"])
+    return value, round(sum(e["ms"] for e in events), 3), events[:rows]
+
+
+def _steady(lat: list[float], steady_from: int, profiled: int) -> tuple[float | None, int]:
+    """Median ms over frames ``steady_from``.. (1-based; at most the second half of the run), and where it starts."""
+    start = max(1, min(steady_from, len(lat) // 2 + 1))
+    window = [x for i, x in enumerate(lat[start - 1 :], start - 1) if i != profiled]
+    return (round(statistics.median(window), 3) if window else None), start
+
+
+class _Timeline:
+    """Per-frame wall ms, allocated memory and peak memory of one mode; the common fields of its result."""
+
+    def __init__(self, device: torch.device, profile_at: int):
+        self.device, self.profile_at = device, profile_at
+        self.lat: list[float] = []
+        self.mem: list[float | None] = []
+        self.peak_at_100: float | None = None
+        self.gpu_ms: float | None = None
+        self.top_kernels: list[dict] = []
+
+    def frame(self, t: int, fn):
+        """Time ``fn()`` as frame ``t`` (0-based; profiled at ``profile_at`` on CUDA) and return its value."""
+        _sync(self.device)
+        t0 = time.perf_counter()
+        if t == self.profile_at and self.device.type == "cuda":
+            value, self.gpu_ms, self.top_kernels = _profile_top(fn)
+        else:
+            value = fn()
+        _sync(self.device)
+        self.lat.append((time.perf_counter() - t0) * 1e3)
+        cuda = self.device.type == "cuda"
+        self.mem.append(_gib(torch.cuda.memory_allocated(self.device)) if cuda else None)
+        if t + 1 == 100 and cuda:
+            self.peak_at_100 = _gib(torch.cuda.max_memory_allocated(self.device))
+        return value
+
+    def result(self, steady_from: int) -> dict:
+        cuda = self.device.type == "cuda"
+        steady, start = _steady(self.lat, steady_from, self.profile_at)
+        at = _record(self.lat, self.mem, self.profile_at)
+        return {
+            "device": str(self.device),
+            "frames": len(self.lat),
+            "frame1_ms": round(self.lat[0], 3) if self.lat else None,
+            "frame2_ms": round(self.lat[1], 3) if len(self.lat) > 1 else None,
+            "steady_ms": steady,
+            "steady_from_frame": start,
+            "ms_at_100": at.get(100, {}).get("ms"),
+            "at": at,
+            "gpu_ms_steady": self.gpu_ms,
+            "profiled_frame": self.profile_at + 1 if cuda and self.profile_at < len(self.lat) else None,
+            "top_kernels": self.top_kernels,
+            "peak_gib_at_100": self.peak_at_100,
+            "peak_gib": _gib(torch.cuda.max_memory_allocated(self.device)) if cuda else None,
+            "lat_ms": [round(x, 3) for x in self.lat],
+            "mem_gib": self.mem,
+        }
+
+
+def _full_inputs(args, device: torch.device):
+    """StreamVGGT with random weights (every head ``stream()`` runs) and the synthetic sweep, frames [T, 3, H, W].
+
+    The sweep is made for ``--frames`` frames whatever a mode's cap, so every mode sees the same first frames.
+    """
+    _src_on_path()
+    from fvkv.diagnostics.drift import VIDEO_SIZES, random_streamvggt, synthetic_video
+
+    model = random_streamvggt(args.model_size, device=device, seed=0)
+    return model, synthetic_video(args.frames, *VIDEO_SIZES[args.model_size], seed=0)
+
+
+def _relative_errors(got: list[dict], want: list[dict]) -> dict:
+    """Per output: the largest ``||got - want|| / ||want||`` over frames and the largest absolute difference."""
+    out = {}
+    for name in want[0]:
+        rel = max(float((g[name] - w[name]).norm() / w[name].norm().clamp_min(1e-30)) for g, w in zip(got, want))
+        diff = max(float((g[name] - w[name]).abs().max()) for g, w in zip(got, want))
+        out[name] = {"max_rel_l2": rel, "max_abs": diff}
+    return out
+
+
+def _ffn(norm, mlp, scale, x: torch.Tensor) -> torch.Tensor:
+    return scale(mlp(norm(x)))
+
+
+def _norm(norm, x: torch.Tensor) -> torch.Tensor:
+    return norm(x)
+
+
+class _CompiledPart(torch.nn.Module):
+    """``fn(*parts, x)``: the modules it replaces, run through one compiled function shared by every block."""
+
+    def __init__(self, fn, *parts: torch.nn.Module):
+        super().__init__()
+        self.fn, self.parts = fn, torch.nn.ModuleList(parts)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fn(*self.parts, x)
+
+
+def compile_dense(model, mode: str = "default", backend: str = "inductor"):
+    """Compile the dense work of every aggregator block from the outside; returns the function that undoes it.
+
+    In each frame and global block, ``norm2 -> mlp -> ls2`` becomes one compiled function (layer norm, fc1 + GELU,
+    fc2, layer scale fused) and ``norm1`` another; attention (the adapter's patched global attention, the frame
+    blocks' own) and the residual adds stay as they are, so the cache's ops and the adapter's bookkeeping are
+    never traced. The 48 blocks share the two compiled functions (their modules are arguments): one compile each
+    per shape. The frame step itself (fvkv.integrations.streamvggt_step.FrameStep) is unchanged.
+    """
+    options = {"backend": backend, "dynamic": False}
+    if backend == "inductor":
+        options["mode"] = mode
+    ffn, norm = torch.compile(_ffn, **options), torch.compile(_norm, **options)
+    agg = model.aggregator
+    saved = []
+    for block in [*agg.frame_blocks, *agg.global_blocks]:
+        saved.append((block, block.norm1, block.norm2, block.mlp, block.ls2))
+        block.norm1 = _CompiledPart(norm, block.norm1)
+        block.mlp = _CompiledPart(ffn, block.norm2, block.mlp, block.ls2)
+        block.norm2, block.ls2 = torch.nn.Identity(), torch.nn.Identity()
+
+    def undo() -> None:
+        for block, norm1, norm2, mlp, ls2 in saved:
+            block.norm1, block.norm2, block.mlp, block.ls2 = norm1, norm2, mlp, ls2
+
+    return undo
+
+
+def _dynamo_stats() -> dict:
+    """Graphs dynamo compiled and graph breaks it met in this process (empty when its counters are not there)."""
+    try:
+        from torch._dynamo.utils import counters
+    except ImportError:
+        return {}
+    return {
+        "graphs": int(counters["stats"]["unique_graphs"]),
+        "graph_breaks": int(sum(counters["graph_break"].values())),
+    }
+
+
+def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
+    """fvkv's ``stream()`` as a user calls it (the README's options), timed per frame, checked against eager."""
+    from fvkv._spec import Tier
+    from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
+
+    device = _device_of(args)
+    model, video = _full_inputs(args, device)
+    frames = min(args.frames, args.full_cap or args.frames)
+    # Patched here (not by stream()) so that the handle, and so the cache's tiers, can be read afterwards.
+    tuning = {k: getattr(args, k) for k in ("anchor_gap", "tau_conf", "tau_novel") if getattr(args, k) is not None}
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=args.user_M, num_anchors=anchors, **tuning)
+    undo = compile_dense(model, args.compile_mode, args.compile_backend) if compiled else None
+    graph = device.type == "cuda"  # cuda_graph=True needs CUDA; the tiny CPU run is the eager path
+    results = stream(model, video[:frames], outputs=FULL_OUTPUTS, cuda_graph=graph, progress=False)
+    timeline = _Timeline(device, args.profile_at)
+    held: list[int] = []
+    kept: list[dict] = []
+    with torch.no_grad():
+        for t in range(frames):
+            r = timeline.frame(t, lambda: next(results))
+            # Read between frames, outside the timed window (the tier codes are a device tensor).
+            held.append(int((handle.cache.slot_tiers(0) == Tier.ANCHOR).sum()))
+            if t < args.check_frames:
+                kept.append({k: r[k].float().cpu() for k in FULL_OUTPUTS})
+            if args.out is not None and (t + 1) % 100 == 0:  # a mode cut by its time limit keeps its frames
+                partial = {**_full_header(args, anchors, graph, handle), **timeline.result(args.steady_from)}
+                args.out.write_text(json.dumps({"mode": args.mode, "cut": True, **partial}))
+        results.close()
+    out = {**_full_header(args, anchors, graph, handle), **timeline.result(args.steady_from)}
+    tiers = [handle.cache.slot_tiers(layer) for layer in range(handle.cache.cfg.num_layers)]
+    out["anchors_held_by_frame"] = held
+    out["anchors_held_end"] = held[-1] if held else None
+    out["anchors_held_end_by_layer"] = [int((x == Tier.ANCHOR).sum()) for x in tiers]
+    out["anchor_tier_full_at"] = next((i + 1 for i, n in enumerate(held) if n >= anchors), None) if anchors else None
+    out["cache_gib"] = _gib(handle.cache.nbytes())
+    if undo is not None:
+        # The first frame compiled (its wall time is frame1_ms); the reference below is the uncompiled model.
+        out["compile"] = {"mode": args.compile_mode, "backend": args.compile_backend, **_dynamo_stats()}
+        undo()
+    if kept:
+        # The same stream eagerly (no graph, nothing compiled): what the replays must reproduce (on a CPU run
+        # without compile, itself again).
+        eager = [
+            {k: r[k].float().cpu() for k in FULL_OUTPUTS}
+            for r in stream(model, video[: len(kept)], outputs=FULL_OUTPUTS, cuda_graph=False, progress=False)
+        ]
+        errors = _relative_errors(kept, eager)
+        worst = max(e["max_rel_l2"] for e in errors.values())
+        out["vs_eager"] = {
+            "frames": len(kept),
+            "tolerance_rel_l2": args.tolerance,
+            "within": worst <= args.tolerance,
+            "worst_rel_l2": worst,
+            "by_output": errors,
+        }
+    revert_fvkv(model)
+    return out
+
+
+def _full_header(args, anchors: int, graph: bool, handle) -> dict:
+    return {
+        "model_size": args.model_size,
+        "mid_capacity": args.user_M,
+        "num_anchors": anchors,
+        "cuda_graph": graph,
+        "anchor_options": {k: getattr(handle.retention, k) for k in ("anchor_gap", "tau_conf", "tau_novel")},
+        "slots": handle.cache.cfg.num_slots,
+        "frames_seen": handle.cache.frames_seen,
+    }
+
+
+def run_full_streamvggt(args, fifo: bool) -> dict:
+    """StreamVGGT's own inference loop (``StreamVGGT.inference``'s calls, one frame at a time), every head.
+
+    Unbounded: its ``past_key_values`` grow by one frame per step; ``fifo``: sliced to the last ``--user-M``
+    frames after each step. The aggregator runs under bf16 autocast and the heads in fp32, as StreamVGGT's
+    evaluation scripts call ``inference``; the predictions are dropped after each frame (a user moves them out).
+    """
+    device = _device_of(args)
+    model, video = _full_inputs(args, device)
+    cap = args.fifo_cap if fifo else args.unbounded_cap
+    frames = min(args.frames, cap)
+    agg, cam, M = model.aggregator, model.camera_head, args.user_M
+    past, past_cam = [None] * agg.depth, [None] * cam.trunk_depth
+    cuda = device.type == "cuda"
+
+    def step(i: int) -> None:
+        nonlocal past, past_cam
+        images = video[i].to(device)[None, None]  # [B=1, S=1, 3, H, W], as inference's frame["img"].unsqueeze(0)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cuda):
+            tokens, start, past = agg(images, past_key_values=past, use_cache=True, past_frame_idx=i)
+            with torch.autocast(device.type, enabled=False):
+                _, past_cam = cam(tokens, past_key_values_camera=past_cam, use_cache=True)
+                model.depth_head(tokens, images=images, patch_start_idx=start)
+                model.point_head(tokens, images=images, patch_start_idx=start)
+        if fifo:
+            # The camera head's cache holds one entry per refinement iteration (4) per frame.
+            past = [(k[:, :, -M:], v[:, :, -M:]) for k, v in past]
+            past_cam = [(k[:, :, -4 * M :], v[:, :, -4 * M :]) for k, v in past_cam]
+
+    timeline = _Timeline(device, args.profile_at)
+    oom = None
+    with torch.no_grad():
+        for t in range(frames):
+            try:
+                timeline.frame(t, lambda t=t: step(t))
+            except torch.OutOfMemoryError:
+                oom = t
+                break
+            if args.out is not None and (t + 1) % 50 == 0:
+                partial = {"model_size": args.model_size, "fifo_M": M if fifo else None, "oom_at": None}
+                args.out.write_text(
+                    json.dumps({"mode": args.mode, "cut": True, **partial, **timeline.result(args.steady_from)})
+                )
+    return {
+        "model_size": args.model_size,
+        "fifo_M": M if fifo else None,
+        "oom_at": oom,
+        # Frames the aggregator's cache holds at the end (dim 2 of its keys [B, H, frames, N, D]).
+        "kv_frames_end": int(past[0][0].shape[2]) if past[0] is not None else 0,
+        **timeline.result(args.steady_from),
+    }
+
+
 def run_mode(args) -> dict:
     torch.backends.cuda.matmul.allow_tf32 = False
+    if args.mode in FULL_MODES:
+        # As StreamVGGT runs its heads: fp32 products in full precision, convolutions on TF32 (PyTorch's
+        # defaults, which neither StreamVGGT's inference nor its evaluation scripts change).
+        torch.backends.cudnn.allow_tf32 = True
+        if args.mode.startswith("full-fvkv"):
+            anchors = {"full-fvkv": 0, "full-fvkv-compiled": args.compiled_anchors}.get(args.mode, args.anchors)
+            out = run_full_fvkv(args, anchors=anchors, compiled=args.mode == "full-fvkv-compiled")
+        else:
+            out = run_full_streamvggt(args, fifo=args.mode == "full-fifo")
+        return {"mode": args.mode, **environment(), **out}
     if args.mode in ("unbounded", "fifo", "nocache"):
         frames = min(args.frames, args.unbounded_cap) if args.mode == "unbounded" else args.frames
         frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
@@ -284,7 +616,8 @@ def run_mode(args) -> dict:
     return {"mode": args.mode, "M": args.M, "heads": args.heads, **environment(), **out}
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (``build_parser().parse_args([...])`` gives what :func:`run_mode` takes)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mode", choices=ALL_MODES)
     p.add_argument("--all", action="store_true", help="run every mode in --modes, each in a subprocess")
@@ -296,6 +629,43 @@ def main() -> int:
     p.add_argument("--triton-cap", type=int, default=1000, help="frames of the eager fvkv Triton mode at most")
     p.add_argument("--graph-torch-cap", type=int, default=1000, help="frames of the fvkv-graph-torch mode at most")
     p.add_argument("--soak-frames", type=int, default=10000)
+    p.add_argument(
+        "--model-size",
+        choices=("full", "tiny"),
+        default="full",
+        help="full-* modes: StreamVGGT's architecture at 518x392, or a 2-block model at 70x56 (runs on a CPU)",
+    )
+    p.add_argument("--device", choices=("cuda", "cpu"), default=None, help="full-* modes (default: cuda if present)")
+    p.add_argument("--user-M", type=int, default=16, help="full-* modes: mid_capacity, and the FIFO's frames")
+    p.add_argument("--anchors", type=int, default=4, help="num_anchors of the full-fvkv-anchors mode")
+    for name, kind in (("anchor-gap", int), ("tau-conf", float), ("tau-novel", float)):
+        p.add_argument(f"--{name}", type=kind, default=None, help="full-fvkv-anchors: this RetentionOptions field")
+    p.add_argument(
+        "--compile-mode",
+        default="default",
+        help="full-fvkv-compiled: torch.compile mode of the blocks' dense parts (e.g. max-autotune-no-cudagraphs)",
+    )
+    p.add_argument(
+        "--compiled-anchors",
+        type=int,
+        default=0,
+        help="num_anchors of full-fvkv-compiled (0: every frame after the first replays, as full-fvkv)",
+    )
+    p.add_argument("--compile-backend", default="inductor", help="full-fvkv-compiled: torch.compile backend")
+    p.add_argument("--full-cap", type=int, default=None, help="frames of the full-fvkv* modes at most")
+    p.add_argument("--steady-from", type=int, default=50, help="first frame (1-based) of the steady-state median")
+    p.add_argument(
+        "--check-frames", type=int, default=30, help="full-fvkv*: frames compared with the eager stream (0: none)"
+    )
+    p.add_argument(
+        "--tolerance", type=float, default=1e-3, help="full-fvkv*: largest ||graph - eager|| / ||eager|| per output"
+    )
+    p.add_argument(
+        "--mode-timeout",
+        type=float,
+        default=None,
+        help="with --all: seconds one mode may run (its frames so far are kept)",
+    )
     p.add_argument("--M", type=int, default=24)
     p.add_argument("--heads", action="store_true", help="also run the depth head")
     p.add_argument("--profile-at", type=int, default=60, help="frame whose GPU time the profiler reads")
@@ -308,15 +678,34 @@ def main() -> int:
         help="only merge the stream_*.part.json that a killed --all run left in --out-dir",
     )
     p.add_argument("--plot-from", type=Path, default=None, help="only re-plot a results JSON written earlier")
-    args = p.parse_args()
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.plot_from is not None:
         _plot(args.plot_from.with_suffix(".png"), json.loads(args.plot_from.read_text()))
         return 0
-    if not args.combine and not torch.cuda.is_available():
+    modes = [args.mode] if not args.all else args.modes.split(",")
+    unknown = sorted(set(modes) - set(ALL_MODES) - {None})
+    if unknown:
+        p.error(f"--modes: unknown mode(s) {unknown}; choose from {list(ALL_MODES)}")
+    if args.model_size == "tiny" and not args.combine and not set(modes) <= set(FULL_MODES):
+        p.error(f"--model-size tiny runs the full-* modes only ({', '.join(FULL_MODES)}), got {modes}")
+    for name in ("frames", "user_M", "steady_from"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("anchors", "compiled_anchors", "check_frames"):
+        if getattr(args, name) < 0:
+            p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.device == "cpu" and args.model_size != "tiny" and not args.combine:
+        p.error("--device cpu runs the tiny model only (--model-size tiny)")
+    if not args.combine and not torch.cuda.is_available() and args.model_size != "tiny":
         # Every mode runs StreamVGGT at 518x392 in bf16 and reads CUDA memory and profiler time.
         p.error(
             "the stream benchmark needs a CUDA device (torch.cuda.is_available() is False); "
-            "--combine and --plot-from work without one"
+            "--combine, --plot-from and --model-size tiny work without one"
         )
     if not args.all:
         result = run_mode(args)
@@ -334,12 +723,17 @@ def main() -> int:
     results = []
     for mode in args.modes.split(","):
         tmp = args.out_dir / f"stream_{mode}.part.json"
+        tmp.unlink(missing_ok=True)  # never read an older run's part as this one's
         cmd = _child_command(args, mode, tmp)
-        done = subprocess.run(cmd, check=False)
-        if done.returncode == 0 and tmp.exists():
-            results.append(json.loads(tmp.read_text()))
+        try:
+            done = subprocess.run(cmd, check=False, timeout=args.mode_timeout)
+            error = None if done.returncode == 0 else f"exit {done.returncode}"
+        except subprocess.TimeoutExpired:
+            error = f"cut at --mode-timeout {args.mode_timeout:g} s"
+        if tmp.exists():  # a cut full-* mode leaves the frames it ran (marked "cut")
+            results.append({**json.loads(tmp.read_text()), **({"error": error} if error else {})})
         else:
-            results.append({"mode": mode, "error": f"exit {done.returncode}"})
+            results.append({"mode": mode, "error": error or "no result written"})
     _write_results(results, args.out_dir, args.plot)
     # The part files stay until the results are written: a run killed before then keeps them for --combine.
     for part in args.out_dir.glob("stream_*.part.json"):
@@ -349,7 +743,7 @@ def main() -> int:
 
 def _child_command(args, mode: str, out: Path) -> list[str]:
     """The command line of one mode's subprocess: this run's options, less those of --all itself."""
-    own = {"all", "modes", "out_dir", "plot", "combine", "plot_from", "mode", "out"}
+    own = {"all", "modes", "out_dir", "plot", "combine", "plot_from", "mode", "out", "mode_timeout"}
     cmd = [sys.executable, __file__, "--mode", mode, "--out", str(out)]
     for key, value in vars(args).items():
         if key in own or value is None or value is False:
@@ -378,8 +772,72 @@ def _write_results(results: list[dict], out_dir: Path, plot: bool) -> None:
         for frame, point in (r.get("at") or {}).items()
     ]
     write_csv(results_path("stream", env, directory=out_dir), rows)
+    table = user_table(results)
+    if table:
+        results_path("stream", env, "_user.md", out_dir).write_text("\n".join(table) + "\n")
+        print("\n".join(table), flush=True)
     if plot:
         _plot(results_path("stream", env, ".png", out_dir), results)
+
+
+def _cell(value, fmt: str = "{:.1f}") -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+def _table_row(r: dict, steady_from: int) -> dict:
+    """The table's fields of one result; a mode other than full-* gets them from its per-frame series."""
+    if r.get("mode") in FULL_MODES or "steady_ms" in r:
+        return {**r, "model": "all heads"}
+    lat = r["lat_ms"]
+    steady, start = _steady(lat, steady_from, (r.get("profiled_frame") or 0) - 1)
+    at = r.get("at") or {}
+    return {
+        **r,
+        "model": "aggregator + camera" + (" + depth" if r.get("heads") else "") + f", M = {r.get('M')}",
+        "frames": len(lat),
+        "frame2_ms": lat[1] if len(lat) > 1 else None,
+        "steady_ms": steady,
+        "steady_from_frame": start,
+        "ms_at_100": (at.get("100") or at.get(100) or {}).get("ms"),
+    }
+
+
+def user_table(results: list[dict]) -> list[str]:
+    """Markdown rows of the full-* modes, and beside them the run's other modes that kept per-frame times."""
+    full = [r for r in results if r.get("mode") in FULL_MODES or "steady_ms" in r]
+    if not full:
+        return []
+    steady_from = next((r["steady_from_frame"] for r in full if r.get("steady_from_frame")), 50)
+    rows = [_table_row(r, steady_from) for r in results if r in full or r.get("lat_ms")]
+    out = [
+        f"StreamVGGT, random weights, {full[0].get('gpu', '?')}, torch {full[0].get('torch', '?')}, "
+        f"model size {full[0].get('model_size', '?')}",
+        "",
+        "| mode | model | frames | frame 2 ms | steady ms/frame (from frame) | ms at frame 100 | frames/s "
+        "| anchors held at end | peak GiB at 100 | peak GiB at end | vs eager (worst rel L2) | note |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        steady, anchors, check = r.get("steady_ms"), r.get("num_anchors"), r.get("vs_eager")
+        held = "-" if not anchors else f"{r.get('anchors_held_end')} of {anchors}"
+        if check:
+            verdict = "ok" if check["within"] else "over"
+            check = f"{check['worst_rel_l2']:.2e} ({verdict} {check['tolerance_rel_l2']:g})"
+        notes = (r.get("error"), "cut" if r.get("cut") else None, r.get("oom_at") and f"OOM at frame {r['oom_at'] + 1}")
+        out.append(
+            f"| {r['mode']} | {r['model']} | {r.get('frames', '-')} | {_cell(r.get('frame2_ms'))} | {_cell(steady)} "
+            f"({r.get('steady_from_frame', '-')}) | {_cell(r.get('ms_at_100'))} | {_cell(steady and 1e3 / steady)} "
+            f"| {held} | {_cell(r.get('peak_gib_at_100'), '{:.3f}')} | {_cell(r.get('peak_gib'), '{:.3f}')} "
+            f"| {check or '-'} | {'; '.join(x for x in notes if x)} |"
+        )
+    by_mode = {r["mode"]: r for r in rows}
+    reference = (by_mode.get("full-unbounded") or {}).get("ms_at_100")
+    out.append("")
+    for mode in ("full-fvkv-anchors", "full-fvkv", "full-fvkv-compiled"):
+        steady = (by_mode.get(mode) or {}).get("steady_ms")
+        if steady and reference:
+            out.append(f"- {mode}: steady frame {reference / steady:.1f}x faster than full-unbounded at frame 100")
+    return out
 
 
 def _plot(path: Path, results: list[dict]) -> None:
@@ -397,7 +855,8 @@ def _plot(path: Path, results: list[dict]) -> None:
             lat = [float("nan") if f == r.get("profiled_frame") else x for f, x in zip(frames, r["lat_ms"])]
             profiled.add(r.get("profiled_frame"))
             a.plot(frames, lat, lw=1, label=r["mode"])
-            b.plot(frames, r["mem_gib"], lw=1.5, label=r["mode"])
+            mem = [float("nan") if m is None else m for m in r["mem_gib"]]  # None: a CPU run reads no memory
+            b.plot(frames, mem, lw=1.5, label=r["mode"])
     skipped = ", ".join(str(f) for f in sorted(profiled - {None}))
     a.set(
         yscale="log",

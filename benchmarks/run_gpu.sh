@@ -8,6 +8,11 @@
 #   bash benchmarks/run_gpu.sh quick    the headline checks in about 4 minutes, for a call with little device time
 #                                       left: the CUDA-graph and sync-free tests, end_frame/paged/update timings
 #                                       without torch.compile, and the stream modes the targets compare
+#   bash benchmarks/run_gpu.sh dense    48 ViT-L blocks, eager vs torch.compile, as CUDA graphs (bench_dense.py)
+#   bash benchmarks/run_gpu.sh user     what users run, in about 8.5 minutes: the full model through stream()
+#                                       (README options, no anchors, dense parts compiled), StreamVGGT's own loop
+#                                       (unbounded, FIFO) and today's aggregator + camera graph (stream, 255 s),
+#                                       then the dense layers (dense, 250 s); each part under its own limit
 # Needs StreamVGGT's public src/ at .third_party/src (STREAMVGGT_SRC) for the model parts, optionally
 # InfiniteVGGT's at .third_party/infinite/src, and pytest (wheels in .whl/ are installed when present).
 # Logs and results go to ${OUT:-benchmarks/results}.
@@ -50,6 +55,16 @@ case "$1" in
             python3 benchmarks/bench_stream.py --all --combine --plot --out-dir "$out"
         fi
         ;;
+    dense)
+        # shellcheck disable=SC2086
+        timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_dense.py --all --out-dir "$out" \
+            --variants "${DENSE_VARIANTS:-eager,default,max-autotune,eager-bf16w,default-bf16w,default-stack}" \
+            ${DENSE_ARGS:-} 2>&1 | tee "$out/bench_dense.log"
+        # A run cut by the limit leaves its finished variants as part files: merge them.
+        if compgen -G "$out/dense_*.part.json" >/dev/null; then
+            python3 benchmarks/bench_dense.py --combine --out-dir "$out"
+        fi
+        ;;
     baseline)
         # The peers' figures on this card: the baseline tool the issues quote, copied to .third_party/tools/.
         tool="${BASELINE:-.third_party/tools/baseline_streamvggt.py}"
@@ -60,7 +75,7 @@ case "$1" in
                 --M 24 --profile_at 60 2>"$out/baseline_$mode.err" | tee "$out/baseline_$mode.jsonl"
         done
         ;;
-    *) echo "usage: $0 tests|kernels|stream|baseline|all|quick"; exit 2 ;;
+    *) echo "usage: $0 tests|kernels|stream|dense|baseline|all|quick|user"; exit 2 ;;
 esac
 }
 # "all" and "quick" are one device call's sequence (tests, kernels, stream; the baseline too for "all") with
@@ -87,6 +102,18 @@ tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_k
             "${KERNEL_ARGS:=--ops end_frame,paged_gather,update --providers torch,triton,torch-graph,triton-graph --plot}"
         : "${STREAM_TIMEOUT:=130}" "${FRAMES:=1000}" "${MODES:=fvkv-graph,fifo,nocache,sdpa,unbounded}" \
             "${STREAM_ARGS:=--plot --unbounded-cap 101 --fifo-cap 101}"
+        ;;
+    user)
+        # In priority order: the README example and the unbounded loop (the 12x target), no anchors, today's graph
+        # path (the 0.7x target), the compiled dense parts, the FIFO reference; every
+        # mode stops at its own limit and keeps the frames it ran. 255 + 250 s: with the set-up within 540 s.
+        : "${STREAM_TIMEOUT:=255}" "${FRAMES:=300}" \
+            "${MODES:=full-fvkv-anchors,full-unbounded,full-fvkv,fvkv-graph,full-fvkv-compiled,full-fifo}" \
+            "${STREAM_ARGS:=--plot --unbounded-cap 105 --fifo-cap 100 --mode-timeout 70}"
+        : "${DENSE_TIMEOUT:=250}" "${DENSE_ARGS:=--variant-timeout 90}"
+        BENCH_TIMEOUT="$STREAM_TIMEOUT" run stream
+        BENCH_TIMEOUT="$DENSE_TIMEOUT" run dense
+        exit
         ;;
     *)
         run "${1:-tests}"

@@ -53,3 +53,30 @@ def test_every_named_mode_op_and_provider_exists():
         assert set(listed.split(",")) <= ops, listed
     for listed in re.findall(r"--providers ([\w.,-]+)", text):
         assert set(listed.split(",")) <= providers, listed
+
+
+def test_every_named_dense_variant_exists():
+    text = SCRIPT.read_text()
+    variants = _tuple_constant(ROOT / "benchmarks" / "bench_dense.py", "VARIANTS")
+    listed = re.findall(r"DENSE_VARIANTS:[-=]([\w,-]+)\}", text)
+    assert listed, "the script names no dense variants"
+    for names in listed:
+        assert set(names.split(",")) <= variants, names
+
+
+def _sequence_defaults(name: str) -> dict[str, str]:
+    """The ``: "${VAR:=value}"`` defaults of one sequence (``all``, ``quick``, ``user``) of the script."""
+    body = re.search(rf"^    {name}\)\n(.*?)^        ;;", SCRIPT.read_text(), re.M | re.S)
+    assert body, f"no {name}) sequence in the script"
+    return dict(re.findall(r"\$\{(\w+):=([^}]*)\}", body.group(1)))
+
+
+def test_user_sequence_fits_one_device_call_and_runs_the_full_model():
+    defaults = _sequence_defaults("user")
+    # One command may run 600 s; the set-up (install, nvidia-smi) takes the rest of the margin.
+    assert int(defaults["STREAM_TIMEOUT"]) + int(defaults["DENSE_TIMEOUT"]) <= 540
+    modes = defaults["MODES"].split(",")
+    full = _tuple_constant(ROOT / "benchmarks" / "bench_stream.py", "FULL_MODES")
+    assert full <= set(modes) and "fvkv-graph" in modes  # the full model beside today's configuration
+    # Each mode and variant stops at its own limit, so a slow one cannot take the later ones' time.
+    assert "--mode-timeout" in defaults["STREAM_ARGS"] and "--variant-timeout" in defaults["DENSE_ARGS"]
