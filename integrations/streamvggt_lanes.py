@@ -70,7 +70,7 @@ def stream_many(
     cuda_graph : bool
         Replay the batched step as CUDA graphs (:class:`GraphedFrameStep`, warm-up graph always captured):
         one replay per step for all lanes, including steps where lanes join (the lane restart runs eagerly
-        between replays), except a warm-up that is not replayable, which runs eagerly.
+        between replays) and lanes still warming up, with or without anchors.
     progress : bool
         One tqdm bar for all sources (frames).
     device, dtype, stride, max_frames, retention
