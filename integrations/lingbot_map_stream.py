@@ -1,0 +1,176 @@
+"""``stream(model, frames)``: per-frame LingBot-Map predictions with fvkv's bounded memory.
+
+The loop is LingBot-Map's own (``GCTStream.inference_streaming``): the first ``F`` frames run as one
+bidirectional call (the scale phase), every later frame alone, every ``keyframe_interval``-th of them stored;
+predictions are yielded frame by frame instead of being kept for the whole sequence.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import torch
+
+from fvkv import _validate as check
+from fvkv.config import FrameStats
+from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.lingbot_map_options import LINGBOT_FIELDS, split_options
+from fvkv.integrations.lingbot_map_patch import apply_fvkv_to_lingbot_map, patched_handle, revert_fvkv
+from fvkv.integrations.streamvggt_stream import check_outputs
+from fvkv.options import RetentionOptions
+
+DEFAULT_OUTPUTS = ("depth", "depth_conf", "pose_enc")
+
+
+def _patch_for_stream(model, retention, overrides: dict, frames, stride, max_frames):
+    handle = patched_handle(model)
+    patched_here = handle is None
+    if handle is None or retention is not None or overrides:
+        options, _ = split_options(model, retention, overrides)
+        if options.is_unbounded:
+            n = count_frames(frames, stride=stride, max_frames=max_frames)
+            if n is None:
+                raise ValueError(
+                    "retention is unbounded but the length of frames is unknown (a video or an iterator): "
+                    "pass max_frames, or retention.for_length(n)"
+                )
+            retention = options.for_length(max(n, 1))
+            overrides = {k: v for k, v in overrides.items() if k in LINGBOT_FIELDS}
+        handle = apply_fvkv_to_lingbot_map(model, retention, **overrides)
+    return handle, patched_here
+
+
+def _frame_outputs(pred: dict, j: int, outputs) -> dict:
+    """Frame ``j`` of a LingBot-Map prediction dict, shaped as :func:`stream` yields it."""
+    out = {}
+    for name in outputs:
+        if name not in pred:
+            raise ValueError(
+                f"outputs asks for {name!r}, which this model does not predict (built without its head: "
+                f"enable_point=True gives world_points)"
+            )
+        value = pred[name][:, j]
+        out[name] = value[..., 0] if name == "depth" else value
+    return out
+
+
+def stream(
+    model,
+    frames,
+    *,
+    outputs=DEFAULT_OUTPUTS,
+    device=None,
+    cuda_graph: bool = False,
+    progress: bool = True,
+    dtype: torch.dtype | None = None,
+    stride: int = 1,
+    max_frames: int | None = None,
+    keyframe_interval: int = 1,
+    retention: RetentionOptions | None = None,
+    **overrides,
+) -> Iterator[dict]:
+    """Stream frames through LingBot-Map with fvkv's bounded memory; yield one result per frame.
+
+    Parameters
+    ----------
+    model : GCTStream
+        Patched here if it is not yet (``retention`` and ``overrides`` as in :func:`apply_fvkv_to_lingbot_map`),
+        and then reverted when the generator finishes or is closed.
+    frames : Tensor[T, 3, H, W] | iterable of Tensor[3, H, W] or image paths | folder | video path
+        RGB in [0, 1], H and W multiples of 14 (files are resized to width 518).
+    outputs : tuple of str
+        ``depth`` [B, H, W], ``depth_conf`` [B, H, W], ``pose_enc`` [B, 9], and with the point head
+        ``world_points`` [B, H, W, 3], ``world_points_conf`` [B, H, W].
+    device : torch.device, optional
+        Defaults to the model's device.
+    cuda_graph : bool
+        Not supported for LingBot-Map yet (its aggregator builds the 3-D RoPE positions of each frame on the
+        host); True raises ``NotImplementedError``.
+    progress : bool
+        Show a tqdm progress bar.
+    dtype : torch.dtype, optional
+        Autocast dtype (default: bf16 on CUDA, none on the CPU).
+    stride, max_frames : int
+        Frame sub-sampling (stride first, then the cap).
+    keyframe_interval : int
+        After the scale frames, every ``keyframe_interval``-th frame is stored; the others are attended and
+        predicted but not stored (LingBot-Map's ``--keyframe_interval``).
+    retention : RetentionOptions, optional
+        ``RetentionOptions.unbounded()`` keeps every frame (resolved from the number of frames).
+    **overrides
+        RetentionOptions fields and the :class:`LingBotOptions` fields (``scale_frames``, ``special_tokens``,
+        ``special_capacity``, ``camera``).
+
+    Yields
+    ------
+    dict
+        ``{"frame": i, "cache_bytes": bytes of fvkv's memory (int), <output>: tensor, ...}``.
+    """
+    check_outputs(outputs)
+    check.positive_int("keyframe_interval", keyframe_interval)
+    if cuda_graph:
+        raise NotImplementedError(
+            "cuda_graph=True is not supported for LingBot-Map yet: its aggregator computes each frame's 3-D "
+            "RoPE positions on the host; pass cuda_graph=False"
+        )
+    handle, patched_here = _patch_for_stream(model, retention, overrides, frames, stride, max_frames)
+    try:
+        yield from _run(model, handle, frames, outputs, device, progress, dtype, stride, max_frames, keyframe_interval)
+    finally:
+        if patched_here:
+            revert_fvkv(model)
+
+
+def _run(model, handle, frames, outputs, device, progress, dtype, stride, max_frames, keyframe_interval):
+    from tqdm import tqdm
+
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
+    scale = max(handle.options.scale_frames, 1)
+    model.clean_kv_cache()
+    bar = tqdm(disable=not progress, unit="frame", desc="fvkv lingbot-map")
+
+    def forward(images: torch.Tensor, n: int) -> dict:
+        amp = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext()
+        with amp:
+            return model.forward(images, num_frame_for_scale=scale, num_frame_per_block=n, causal_inference=True)
+
+    def stats(pred: dict, image: torch.Tensor) -> FrameStats | None:
+        if not handle.retention.num_anchors:
+            return None
+        return FrameStats(confidence=pred["depth_conf"][:, -1].float(), image=image, pose_enc=pred["pose_enc"][:, -1])
+
+    with torch.no_grad():
+        first: list[torch.Tensor] = []
+        index = 0
+        for image in iter_frames(frames, stride=stride, max_frames=max_frames):
+            image = image.to(device)[None]  # [1, 3, H, W]
+            if index < scale:
+                first.append(image)
+                index += 1
+                if len(first) == scale:
+                    yield from _yield_block(forward, first, outputs, handle, bar)
+                continue
+            keyframe = (index - scale) % keyframe_interval == 0
+            if not keyframe:
+                model._set_skip_append(True)
+            try:
+                pred = forward(image[:, None], 1)
+            finally:
+                if not keyframe:
+                    model._set_skip_append(False)
+            handle.end_frame(stats(pred, image) if keyframe else None)
+            bar.update(1)
+            yield {"frame": index, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, 0, outputs)}
+            index += 1
+        if 0 < len(first) < scale:  # a stream shorter than the scale phase
+            yield from _yield_block(forward, first, outputs, handle, bar)
+    bar.close()
+
+
+def _yield_block(forward, images: list, outputs, handle, bar):
+    pred = forward(torch.stack(images, dim=1), len(images))  # [1, S, 3, H, W]: the scale phase
+    for j in range(len(images)):
+        bar.update(1)
+        yield {"frame": j, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, j, outputs)}

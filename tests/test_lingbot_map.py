@@ -1,0 +1,271 @@
+"""The adapter against LingBot-Map's own code (tiny configuration, random weights, fp32, CPU).
+
+LingBot-Map is imported from an installed ``lingbot_map`` package or from ``.third_party/lingbot-map`` (a
+checkout of github.com/Robbyant/lingbot-map, git-ignored); the tests skip with the reason when neither
+imports (LingBot-Map itself needs ``huggingface_hub``, ``einops``, ``safetensors``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
+
+_CHECKOUT = Path(__file__).resolve().parents[1] / ".third_party" / "lingbot-map"
+
+
+def _import_lingbot():
+    try:
+        import lingbot_map  # noqa: F401
+    except ImportError:
+        if _CHECKOUT.is_dir() and str(_CHECKOUT) not in sys.path:
+            sys.path.insert(0, str(_CHECKOUT))
+    try:
+        from lingbot_map.heads.dpt_head import DPTHead
+        from lingbot_map.layers.rope import WanRotaryPosEmbed
+        from lingbot_map.models.gct_stream import GCTStream
+    except ImportError as err:
+        pytest.skip(
+            f"LingBot-Map does not import ({err}); install it, or fetch github.com/Robbyant/lingbot-map into "
+            ".third_party/lingbot-map and pip-install huggingface_hub",
+            allow_module_level=True,
+        )
+    return GCTStream, DPTHead, WanRotaryPosEmbed
+
+
+GCTStream, DPTHead, WanRotaryPosEmbed = _import_lingbot()
+
+SCALE = 2
+FRAMES = 9
+KEYS = ("pose_enc", "depth", "depth_conf")
+
+
+def _model(window: int, *, rope3d: bool = False, camera_only: bool = False):
+    """GCTStream at a tiny size: conv patch embed, embed 128 (16 heads of 8), small DPT head, SDPA blocks."""
+    torch.manual_seed(0)
+    m = GCTStream(
+        img_size=56,
+        patch_size=14,
+        embed_dim=128,
+        patch_embed="conv",
+        kv_cache_sliding_window=window,
+        kv_cache_scale_frames=SCALE,
+        kv_cache_camera_only=camera_only,
+        use_sdpa=True,
+        camera_num_iterations=2,
+        use_gradient_checkpoint=False,
+    )
+    m.depth_head = DPTHead(
+        dim_in=256, patch_size=14, output_dim=2, activation="exp", conf_activation="expp1",
+        features=16, out_channels=[8, 16, 32, 32],
+    )  # fmt: skip
+    if rope3d:
+        # Its aggregator hard-codes a head dim of 64 for the 3-D RoPE; configure LingBot-Map's own module for 8.
+        m.aggregator.enable_3d_rope = True
+        m.aggregator.rope3d = WanRotaryPosEmbed(
+            attention_head_dim=8, patch_size=(1, 14, 14), max_seq_len=64, fhw_dim=[4, 2, 2]
+        )
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def images():
+    torch.manual_seed(1)
+    return torch.rand(FRAMES, 3, 28, 42)
+
+
+def _run(model, images):
+    with torch.no_grad():
+        return model.inference_streaming(images, num_scale_frames=SCALE)
+
+
+def _assert_close(out, ref, atol=1e-5):
+    for key in KEYS:
+        torch.testing.assert_close(out[key], ref[key], atol=atol, rtol=0, msg=lambda m, k=key: f"{k}: {m}")
+
+
+@pytest.mark.parametrize("rope3d", [False, True], ids=["rope2d", "rope3d"])
+def test_capacity_covers_stream_equals_sdpa_path(images, rope3d):
+    model = _model(window=FRAMES + 4, rope3d=rope3d)  # LingBot-Map evicts nothing either
+    ref = _run(model, images)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=FRAMES, policy="kcenter")
+    out = _run(model, images)
+    _assert_close(out, ref)
+    # the same retained set: every streamed frame, nothing moved to the special ring
+    handle.end_frame()
+    assert handle.cache.frame_ids(0).tolist() == [list(range(FRAMES - SCALE))]
+    assert handle.tiers.fixed_count == SCALE and handle.tiers.ring_count == 0
+    revert_fvkv(model)
+
+
+@pytest.mark.parametrize(
+    "rope3d,camera_only", [(False, False), (True, False), (False, True)], ids=["rope2d", "rope3d", "camera_only"]
+)
+def test_fifo_at_window_size_equals_its_windowed_cache(images, rope3d, camera_only):
+    window = 3
+    model = _model(window=window, rope3d=rope3d, camera_only=camera_only)
+    ref = _run(model, images)
+    lingbot_special = model.aggregator.kv_cache["k_0_special"]
+    assert lingbot_special is not None and lingbot_special.shape[2] > 0  # its window did evict
+    # LingBot-Map's camera head keeps every frame whatever its window: compare with its own ("host")
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=window - 1, keep_first=False, policy="fifo", camera="host")
+    out = _run(model, images)
+    _assert_close(out, ref)
+    # LingBot-Map evicts before attending, fvkv at end_frame: closing the last frame evicts one more
+    evicted = FRAMES - SCALE - window
+    assert handle.tiers.ring_count == evicted == lingbot_special.shape[2]
+    handle.end_frame()
+    assert handle.cache.frame_ids(0).tolist() == [list(range(evicted + 1, FRAMES - SCALE))]
+    assert handle.tiers.ring_count == evicted + 1
+    revert_fvkv(model)
+
+
+def test_special_ring_is_bounded_and_keeps_the_newest(images):
+    model = _model(window=2)
+    _run(model, images)
+    ref_model_specials = model.aggregator.kv_cache["k_0_special"]  # [B, H, evicted, n_special, D]
+    ring = 2
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=1, policy="fifo", special_capacity=ring, camera="host")
+    _run(model, images)
+    tiers = handle.tiers  # the last frame is still open: as many evictions as LingBot-Map made
+    evicted = ref_model_specials.shape[2]
+    assert tiers.ring_count == evicted > ring
+    # layer 0's keys depend on the frame alone, so its ring must hold LingBot-Map's newest `ring` entries
+    B, H, _, n, D = ref_model_specials.shape
+    got = tiers.ring_k[0].view(B, H, ring, n, D)
+    order = [(evicted - ring + i) % ring for i in range(ring)]  # ring slot of each of the newest, oldest first
+    torch.testing.assert_close(got[:, :, order], ref_model_specials[:, :, -ring:], atol=1e-6, rtol=0)
+    assert tiers.T == ring * n + SCALE * handle.cache.cfg.tokens_per_frame + handle.cache.cfg.num_slots * (
+        handle.cache.cfg.tokens_per_frame
+    )
+    revert_fvkv(model)
+
+
+def test_revert_is_bit_identical(images):
+    model = _model(window=3, rope3d=True)
+    ref = _run(model, images)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    instance_attrs = {id(m): set(vars(m)) for m in model.modules()}
+    apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="kcenter", special_capacity=1)
+    _run(model, images)
+    revert_fvkv(model)
+    assert {id(m): set(vars(m)) for m in model.modules()} == instance_attrs
+    after = model.state_dict()
+    assert after.keys() == state.keys() and all(torch.equal(after[k], state[k]) for k in state)
+    out = _run(model, images)
+    for key in KEYS:
+        assert torch.equal(out[key], ref[key]), key
+
+
+def test_bad_options_raise_and_leave_the_model_unpatched():
+    model = _model(window=3)
+    forwards = [vars(b).get("forward") for b in model.aggregator.global_blocks]
+    with pytest.raises(ValueError, match="special_tokens"):
+        apply_fvkv_to_lingbot_map(model, special_tokens="some")
+    with pytest.raises(ValueError, match="scale_frames"):
+        apply_fvkv_to_lingbot_map(model, scale_frames=-1)
+    with pytest.raises(TypeError, match="special_capacity"):
+        apply_fvkv_to_lingbot_map(model, special_capacity=1.5)
+    with pytest.raises(ValueError, match="mid_capacity"):
+        apply_fvkv_to_lingbot_map(model, mid_capacity=0)
+    with pytest.raises(ValueError, match="num_heads"):
+        apply_fvkv_to_lingbot_map(model, num_heads=4)
+    with pytest.raises(TypeError, match="windw"):
+        apply_fvkv_to_lingbot_map(model, windw=3)
+    with pytest.raises(ValueError, match="token_diversity"):
+        apply_fvkv_to_lingbot_map(model, policy="token_diversity")
+    model.train()
+    with pytest.raises(ValueError, match="eval"):
+        apply_fvkv_to_lingbot_map(model)
+    model.eval()
+    assert [vars(b).get("forward") for b in model.aggregator.global_blocks] == forwards
+    assert not hasattr(model, "_fvkv_lingbot_handle")
+
+
+def test_default_budget_is_its_window_and_reapply_rules():
+    model = _model(window=5)
+    handle = apply_fvkv_to_lingbot_map(model)
+    assert handle.retention.mid_capacity == 4 and not handle.retention.keep_first
+    assert handle.options.scale_frames == SCALE and handle.options.special_tokens == "all"
+    assert apply_fvkv_to_lingbot_map(model) is handle
+    with pytest.raises(ValueError, match="revert_fvkv"):
+        apply_fvkv_to_lingbot_map(model, mid_capacity=7)
+    revert_fvkv(model)
+
+
+def test_stream_yields_each_frame_like_inference_streaming(images):
+    model = _model(window=3)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="kcenter")
+    ref = _run(model, images)
+    results = list(stream(model, images, progress=False))
+    assert [r["frame"] for r in results] == list(range(FRAMES))
+    assert len({r["cache_bytes"] for r in results[SCALE:]}) == 1  # constant memory once streaming
+    for key in KEYS:
+        got = torch.stack([r[key] for r in results], dim=1)
+        torch.testing.assert_close(got, ref[key][..., 0] if key == "depth" else ref[key], atol=1e-5, rtol=0)
+    assert handle.stored == FRAMES
+    revert_fvkv(model)
+
+
+def test_stream_patches_and_reverts_and_keyframes_skip_storage(images):
+    model = _model(window=3)
+    gen = stream(model, images, progress=False, keyframe_interval=2, mid_capacity=2)
+    first = next(gen)
+    assert first["frame"] == 0
+    handle = model._fvkv_lingbot_handle
+    rest = list(gen)
+    assert len(rest) == FRAMES - 1
+    # frames 2..8 stream; keyframes at 2, 4, 6, 8: two scale frames + four stored
+    assert handle.stored == SCALE + 4
+    assert not hasattr(model, "_fvkv_lingbot_handle")  # reverted when the generator finished
+    with pytest.raises(NotImplementedError, match="cuda_graph"):
+        next(stream(model, images, progress=False, cuda_graph=True))
+    with pytest.raises(ValueError, match="keyframe_interval"):
+        next(stream(model, images, progress=False, keyframe_interval=0))
+
+
+def test_stream_feeds_the_anchor_tier(images):
+    model = _model(window=3)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, num_anchors=2, anchor_gap=1, tau_conf=0.0, tau_novel=0.0)
+    results = list(stream(model, images, progress=False))
+    assert len(results) == FRAMES and all(torch.isfinite(r["pose_enc"]).all() for r in results)
+    assert len({r["cache_bytes"] for r in results[SCALE:]}) == 1
+    anchors = handle.cache.tiers(0)["anchors"][0]
+    assert len(anchors) == 2  # statistics reached the tier: promoted frames fill it
+    revert_fvkv(model)
+
+
+def test_bounded_camera_follows_the_retained_frames(images):
+    model = _model(window=3)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="fifo")
+    sizes = []
+    model.clean_kv_cache()
+    with torch.no_grad():
+        model.forward(images[None, :SCALE], num_frame_for_scale=SCALE, num_frame_per_block=SCALE, causal_inference=True)
+        for i in range(SCALE, FRAMES):
+            model.forward(
+                images[None, i : i + 1], num_frame_for_scale=SCALE, num_frame_per_block=1, causal_inference=True
+            )
+            sizes.append(handle.nbytes())
+            # the camera head saw the scale frames, the frames the last global layer retains, and this frame
+            retained = min(i - SCALE, 2) + 1
+            assert int(handle.camera.mask.sum()) == SCALE + retained
+    assert len(set(sizes)) == 1
+    assert all(d[f"k_{j}"] is None for d in model.camera_head.kv_cache for j in range(4))  # its own cache unused
+    with pytest.raises(ValueError, match="camera"):
+        apply_fvkv_to_lingbot_map(_model(window=3), camera="all")
+    revert_fvkv(model)
+
+
+def test_split_attention_path_equals_the_copy_path(images):
+    model = _model(window=2)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=1, policy="kcenter", special_capacity=2)
+    split = _run(model, images)  # the ring fills after two evictions: later frames take the split path
+    assert handle.tiers.split_attention and handle.tiers.ring_count > 2
+    handle.tiers.split_attention = False
+    _assert_close(_run(model, images), split)
+    revert_fvkv(model)

@@ -1,0 +1,89 @@
+"""The adapter against LingBot-Map at full size (518x378, random weights) on a CUDA device.
+
+Skipped without CUDA or without LingBot-Map (see ``tests/test_lingbot_map.py`` for where it is imported
+from); the FlashInfer comparison also needs ``flashinfer``. fp32 comparisons run with TF32 off.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv
+
+pytestmark = pytest.mark.gpu
+if not torch.cuda.is_available():
+    pytest.skip("needs a CUDA device (full-size LingBot-Map)", allow_module_level=True)
+
+from tests.test_lingbot_map import _import_lingbot  # noqa: E402 (skips the module when LingBot-Map is absent)
+
+GCTStream, _, _ = _import_lingbot()
+SCALE, FRAMES, KEYS = 2, 8, ("pose_enc", "depth", "depth_conf")
+
+
+@pytest.fixture(autouse=True)
+def _no_tf32():
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+def _model(window: int, use_sdpa: bool = True):
+    torch.manual_seed(0)
+    model = GCTStream(
+        img_size=518, patch_size=14, enable_3d_rope=True, max_frame_num=64, kv_cache_sliding_window=window,
+        kv_cache_scale_frames=SCALE, use_sdpa=use_sdpa, camera_num_iterations=4, use_gradient_checkpoint=False,
+    )  # fmt: skip
+    return model.cuda().eval()
+
+
+@pytest.fixture(scope="module")
+def images():
+    torch.manual_seed(1)
+    return torch.rand(FRAMES, 3, 378, 518, device="cuda")
+
+
+def _run(model, images, amp=None):
+    with torch.no_grad(), torch.autocast("cuda", dtype=amp, enabled=amp is not None):
+        out = model.inference_streaming(images, num_scale_frames=SCALE)
+    return {k: out[k].float() for k in KEYS}
+
+
+def _max_err(a, b):
+    return max((a[k] - b[k]).abs().max().item() for k in KEYS)
+
+
+@pytest.mark.parametrize("window,capacity,policy", [(16, FRAMES, "kcenter"), (3, 2, "fifo")], ids=["all", "fifo"])
+def test_full_size_fp32_equals_sdpa_path(images, window, capacity, policy):
+    model = _model(window)
+    ref = _run(model, images)
+    # the host's camera head remembers every frame whatever its window: bound it only when nothing is evicted
+    apply_fvkv_to_lingbot_map(
+        model, mid_capacity=capacity, policy=policy, camera="bounded" if window > FRAMES else "host"
+    )
+    out = _run(model, images)
+    revert_fvkv(model)
+    assert _max_err(out, ref) < 1e-4, _max_err(out, ref)
+
+
+def test_full_size_bf16_within_its_own_bf16_error(images):
+    model = _model(3)
+    fp32 = _run(model, images)
+    own = _max_err(_run(model, images, torch.bfloat16), fp32)
+    apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="fifo", camera="host")
+    ours = _max_err(_run(model, images, torch.bfloat16), fp32)
+    revert_fvkv(model)
+    assert ours <= 2 * own + 1e-3, (ours, own)
+
+
+def test_full_size_equals_flashinfer_path(images):
+    pytest.importorskip("flashinfer", reason="flashinfer is not installed (pip install flashinfer-python)")
+    model = _model(3, use_sdpa=False)
+    model.aggregator.kv_cache_force_fp32 = True  # its paged cache gathered and attended in fp32: comparable
+    ref = _run(model, images)
+    apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="fifo", camera="host")
+    out = _run(model, images)
+    assert model.aggregator.kv_cache_manager is None or model.aggregator.kv_cache_manager.num_frames == 0
+    revert_fvkv(model)
+    assert _max_err(out, ref) < 1e-4, _max_err(out, ref)
