@@ -1,12 +1,17 @@
-"""Frame sources for streaming: tensors, image files, a folder of images or a video, sized as StreamVGGT expects.
+"""Frame sources for streaming: tensors, images, a folder, a video, a camera or a stream URL, sized for StreamVGGT.
 
 StreamVGGT takes RGB in [0, 1], 518 pixels wide with the height rounded to a multiple of 14 (its ``crop``
 preprocessing: bicubic resize to width 518, centre-crop the height to 518 if it is taller).
+
+Videos, cameras (an index such as ``0``) and stream URLs (``rtsp://``, ``http://``, ...) are decoded one
+frame at a time, as the stream asks for them, through OpenCV (or PyAV when OpenCV is not installed; PyAV
+opens files and URLs, not camera indices): a video is never held in memory whole.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -17,6 +22,10 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 TARGET_WIDTH = 518
 PATCH = 14
+#: ``scheme://...``: a stream URL (OpenCV/FFmpeg open rtsp, rtmp, http(s), udp, tcp, srt, ...).
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+# What pathlib leaves of a URL: it folds "//" into "/" ("rtsp://host/x" -> "rtsp:/host/x").
+_FOLDED_URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):/(?!/)")
 
 
 def _resized_height(height: int, width: int) -> int:
@@ -73,26 +82,95 @@ def load_image(path: Path) -> torch.Tensor:
     return _crop_height(data.permute(2, 0, 1).float() / 255.0)
 
 
-def _video_frames(path: Path, stride: int) -> Iterator[torch.Tensor]:
-    try:
-        import cv2
-    except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError("reading a video needs opencv: pip install 'fvkv[eval]'") from err
-    capture = cv2.VideoCapture(str(path))
+def live_source(source) -> int | str | None:
+    """The camera index or stream URL ``source`` names, or None if it names a file, a folder or nothing live.
+
+    A camera is an int, or a string of digits that is not an existing path (``"0"``); a stream URL is a
+    string (or a Path, which folds the ``//``) of the form ``scheme://...``.
+    """
+    if isinstance(source, bool):
+        return None
+    if isinstance(source, int):
+        if source < 0:
+            raise ValueError(f"a camera index must be >= 0, got {source}")
+        return source
+    if not isinstance(source, (str, Path)) or Path(source).exists():
+        return None
+    text = str(source)
+    if text.isdigit():
+        return int(text)
+    if _URL.match(text):
+        return text
+    if isinstance(source, Path) and _FOLDED_URL.match(text):
+        return _FOLDED_URL.sub(r"\1://", text, count=1)
+    return None
+
+
+def parse_source(text: str) -> int | str | Path:
+    """A command line's INPUT: a camera index (int), a stream URL (str) or a Path (an argparse ``type``)."""
+    live = live_source(text)
+    return Path(text) if live is None else live
+
+
+def _cv2_frames(source, stride: int, live: bool) -> Iterator[torch.Tensor]:
+    import cv2
+
+    capture = cv2.VideoCapture(source)
     if not capture.isOpened():
-        raise FileNotFoundError(f"could not open video: {path}")
+        what = f"camera {source}" if isinstance(source, int) else ("stream" if live else "video")
+        raise FileNotFoundError(f"could not open {what}: {source}")
+    if live:
+        # A live source runs at its own rate: hold one frame, so each read is the newest, not a stale backlog.
+        capture.set(cv2.CAP_PROP_BUFFERSIZE, 1)
     index = 0
     try:
         while True:
+            if index % stride:
+                # Skipped frames are grabbed (demuxed) but not decoded into an image.
+                if not capture.grab():
+                    break
+                index += 1
+                continue
             ok, bgr = capture.read()
             if not ok:
                 break
-            if index % stride == 0:
-                rgb = torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float() / 255.0
-                yield _resize_tensor(rgb)
+            rgb = torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float() / 255.0
+            yield _resize_tensor(rgb)
             index += 1
     finally:
         capture.release()
+
+
+def _av_frames(source, stride: int) -> Iterator[torch.Tensor]:
+    import av
+
+    if isinstance(source, int):
+        raise ImportError(f"reading camera {source} needs opencv: pip install opencv-python-headless")
+    try:
+        container = av.open(str(source))
+    except av.error.FFmpegError as err:
+        raise FileNotFoundError(f"could not open video: {source} ({err})") from None
+    try:
+        for index, frame in enumerate(container.decode(video=0)):
+            if index % stride == 0:
+                rgb = torch.from_numpy(frame.to_ndarray(format="rgb24")).permute(2, 0, 1).float() / 255.0
+                yield _resize_tensor(rgb)
+    finally:
+        container.close()
+
+
+def _video_frames(path, stride: int, live: bool = False) -> Iterator[torch.Tensor]:
+    """Frames of a video file, camera index or stream URL, decoded lazily (OpenCV, else PyAV)."""
+    import importlib.util
+
+    source = path if isinstance(path, int) or live else str(path)
+    if importlib.util.find_spec("cv2") is not None:
+        return _cv2_frames(source, stride, live)
+    if importlib.util.find_spec("av") is not None:
+        return _av_frames(source, stride)
+    raise ImportError(
+        "reading a video, camera or stream needs opencv (pip install 'fvkv[eval]') or PyAV (pip install av)"
+    )
 
 
 def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> Iterator[torch.Tensor]:
@@ -100,7 +178,9 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
 
     Parameters
     ----------
-    source : Tensor[T, 3, H, W] | iterable of Tensor[3, H, W] or paths | str/Path to a folder or video
+    source : Tensor[T, 3, H, W] | iterable of Tensor[3, H, W] or paths | str/Path to a folder or video |
+        camera index (int or ``"0"``) | stream URL (``"rtsp://..."``)
+        Videos, cameras and streams are decoded lazily; a camera or stream ends when a read fails.
     stride : int
         Keep every ``stride``-th frame.
     max_frames : int, optional
@@ -109,7 +189,10 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     frames: Iterable
-    if isinstance(source, (str, Path)):
+    live = live_source(source)
+    if live is not None:
+        frames = _video_frames(live, stride, live=True)
+    elif isinstance(source, (str, Path)):
         path = Path(source)
         if path.is_dir():
             files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -140,7 +223,7 @@ def count_frames(source, *, stride: int = 1, max_frames: int | None = None) -> i
     """How many frames :func:`iter_frames` yields for ``source``, when that is known without reading it.
 
     Known for a frame tensor, a sized iterable (list, tuple), a folder of images and one image file;
-    unknown (None) for a video and for an unsized iterable, unless ``max_frames`` bounds it (then
+    unknown (None) for a video, a camera, a stream URL and an unsized iterable, unless ``max_frames`` bounds it (then
     ``max_frames`` is returned: at most that many frames come).
 
     Parameters
@@ -155,7 +238,9 @@ def count_frames(source, *, stride: int = 1, max_frames: int | None = None) -> i
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     total: int | None = None
-    if isinstance(source, (str, Path)):
+    if live_source(source) is not None:
+        pass
+    elif isinstance(source, (str, Path)):
         path = Path(source)
         if path.is_dir():
             total = sum(1 for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)

@@ -19,7 +19,7 @@ README = ROOT / "README.md"
 
 COMMANDS = (
     "pip install torch==2.13.0 && pip install -e . && fvkv demo",
-    'pip install torch==2.13.0 && pip install -e ".[eval,dev]" && python -m pytest -q',
+    'pip install torch==2.13.0 && pip install -e ".[eval,dev,view]" && python -m pytest -q',
 )
 #: What a marked snippet may need; anything else in a ``# needs:`` line is a typo, and fails.
 KNOWN_NEEDS = ("streamvggt checkpoint", "cuda")
@@ -77,7 +77,10 @@ def test_setup_command_is_printed_verbatim(command):
     assert command in lines, f"README.md must show, as a line of a bash block: {command}"
 
 
-@pytest.mark.parametrize("doc", ["README.md", "docs/README.md", "docs/design.md", "docs/benchmarks.md"])
+@pytest.mark.parametrize(
+    "doc",
+    ["README.md", "docs/README.md", "docs/design.md", "docs/benchmarks.md", "docs/view.md", "docs/lingbot-map.md"],
+)
 def test_relative_links_point_to_files(doc):
     path = ROOT / doc
     text = path.read_text(encoding="utf-8")

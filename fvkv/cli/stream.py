@@ -19,6 +19,7 @@ import argparse
 from pathlib import Path
 
 from fvkv.cli.options import add_device_argument, add_retention_arguments, resolve_device, retention_from_args
+from fvkv.view.cli import add_view_arguments
 
 #: What the stream writes: every output StreamVGGT's heads give.
 _OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
@@ -32,7 +33,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("input", type=Path, nargs="+", help="folder of images, a video file, or one image (several: lanes)")
+    p.add_argument(
+        "input",
+        type=Path,
+        nargs="+",
+        help="folder of images, video file, image, camera index (0) or stream URL (rtsp://...); several: lanes",
+    )
     p.add_argument("--checkpoint", type=Path, required=True, help="StreamVGGT checkpoint (torch state dict)")
     p.add_argument("--out", type=Path, default=Path("fvkv-stream"), help="output folder")
     # The camera head's cache follows frame slots: token-level policies do not apply here.
@@ -55,6 +61,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="keep points whose confidence is above this quantile of their frame",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_view_arguments(p)  # --view, --view-host/-port/-points/-linger, --export glb
     p.set_defaults(func=run)
     return p
 
@@ -160,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"fvkv stream: checkpoint not found: {args.checkpoint}")
     device = resolve_device(args.device, command="stream")
     many = len(args.input) > 1 or args.lanes is not None
+    if many and args.view:
+        raise SystemExit("fvkv stream: --view shows one input; drop --view or pass one INPUT without --lanes")
     if many:
         return _run_many(args, retention, device)
     try:
@@ -183,25 +192,29 @@ def _run_one(args, model, handle, device, retention) -> int:
     import torch
 
     import fvkv.integrations.streamvggt as adapter
+    from fvkv.view.cli import StreamView
 
     path, out = args.input[0], args.out
-    writer = SourceWriter(out, str(path), args)
+    # The handle, not handle.cache: the adapter creates its cache at the first frame.
+    view = StreamView.from_args(args, cache=handle)
+    writer = SourceWriter(out, str(path), args, view=view)
     images: list = []
-    start = time.perf_counter()
-    results = adapter.stream(
-        model,
-        _frames(path, args, images),
-        outputs=_OUTPUTS,
-        cuda_graph=args.cuda_graph,
-        progress=not args.no_progress,
-    )
-    for r in results:
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        now = time.perf_counter()
-        writer.add(r, images.pop(0), (now - start) * 1e3, _gpu_bytes(device))
+    with view:  # closes the live view if the stream fails
         start = time.perf_counter()
-    frames = writer.finish(_run_info(retention, handle, device))
+        results = adapter.stream(
+            model,
+            _frames(path, args, images),
+            outputs=_OUTPUTS,
+            cuda_graph=args.cuda_graph,
+            progress=not args.no_progress,
+        )
+        for r in results:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            now = time.perf_counter()
+            writer.add(r, images.pop(0), (now - start) * 1e3, _gpu_bytes(device))
+            start = time.perf_counter()
+        frames = writer.finish(_run_info(retention, handle, device))
     print(f"wrote {frames} frames to {out} (depth/, conf/, poses_tum.txt, points.ply, log.json)")
     return 0
 
@@ -313,14 +326,16 @@ def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, ra
     import torch
 
     import fvkv.integrations.streamvggt as adapter
+    from fvkv.view.cli import StreamView
 
+    export = StreamView.from_args(args)  # --export glb for each input (checked now); no live view with lanes
     groups: dict = {}
     for i in mine:
         groups.setdefault(_frame_size(args.input[i], args), []).append(i)
     wall, done = 0.0, {}
     for group in groups.values():
         images = [[] for _ in group]
-        writers = [SourceWriter(args.out / names[i], str(args.input[i]), args) for i in group]
+        writers = [SourceWriter(args.out / names[i], str(args.input[i]), args, view=export) for i in group]
         sources = [_frames(args.input[i], args, images[k]) for k, i in enumerate(group)]
         start = last = time.perf_counter()
         seen = {}  # source -> when its previous frame was yielded (its lane's frame latency)
