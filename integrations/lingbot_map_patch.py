@@ -24,20 +24,19 @@ of its code (it is imported nowhere: the patched functions reach it through the 
 from __future__ import annotations
 
 import sys
-import types
 
 import torch
 import torch.nn.functional as F
 
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.integrations._patching import InstancePatches
 from fvkv.integrations.lingbot_map_camera import CameraPool, camera_forward, camera_mask, write_and_attend
 from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map_tiers import SideTiers
 from fvkv.options import RetentionOptions
 
 _MARK = "_fvkv_lingbot_handle"
-_MISSING = object()
 
 
 def _check_layout(model) -> None:
@@ -117,7 +116,7 @@ class LingBotMapHandle:
         self._pending_frames = 0
         self.camera: CameraPool | None = None
         self._shapes: tuple | None = None
-        self._originals: dict[tuple[int, str], tuple[object, str, object]] = {}
+        self._patches = InstancePatches()
 
     # -- frame protocol
     def reset(self) -> None:
@@ -159,19 +158,11 @@ class LingBotMapHandle:
     # -- patching
     def patch_method(self, module, name: str, function) -> None:
         """Bind ``function`` as ``module.<name>`` on this instance only; :func:`revert_fvkv` undoes it."""
-        key = (id(module), name)
-        if key not in self._originals:
-            self._originals[key] = (module, name, vars(module).get(name, _MISSING))
-        setattr(module, name, types.MethodType(function, module))
+        self._patches.patch(module, name, function)
 
     def _restore_originals(self) -> None:
-        for module, name, original in reversed(list(self._originals.values())):
-            if original is _MISSING:
-                if name in vars(module):
-                    delattr(module, name)
-            else:
-                setattr(module, name, original)
-        self._originals.clear()
+        """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
+        self._patches.restore()
 
     # -- called by the patched forwards
     def _open(self, layer: int, frames: int, x: torch.Tensor, v: torch.Tensor, attn) -> None:

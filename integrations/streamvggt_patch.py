@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import types
 from collections.abc import Callable, Iterator
 
 import torch
@@ -36,6 +35,7 @@ from torch.utils.hooks import RemovableHandle
 from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.integrations._patching import InstancePatches
 from fvkv.integrations.camera_cache import CameraFollowerCache
 from fvkv.options import RetentionOptions, resolve_retention
 from fvkv.token_cache import TokenKVCache
@@ -43,7 +43,6 @@ from fvkv.token_cache import TokenKVCache
 _MARK = "_fvkv_handle"
 # FrameKVConfig fields inferred from the model and the first frame, never passed as options.
 _INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_size", "dtype")
-_MISSING = object()  # "the instance had no such attribute": revert deletes instead of restoring
 
 AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
 #: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
@@ -133,8 +132,7 @@ class StreamVGGTHandle:
         self._all_slots: torch.Tensor | None = None  # slot_valid of a full pool, made at allocation
         self._camera_iterations = 0
         self._camera_pending = False
-        # (id(module), name) -> (module, name, what the instance had, or _MISSING), in patching order.
-        self._originals: dict[tuple[int, str], tuple[object, str, object]] = {}
+        self._patches = InstancePatches()
         # An OrderedDict because RemovableHandle keeps a weak reference to it (a plain dict has none).
         self._attention_hooks: collections.OrderedDict[int, AttentionHook] = collections.OrderedDict()
 
@@ -235,20 +233,11 @@ class StreamVGGTHandle:
         then comes from the class), and revert puts exactly that back. Patching the same pair again
         replaces the function and keeps the first record.
         """
-        key = (id(module), name)
-        if key not in self._originals:
-            self._originals[key] = (module, name, vars(module).get(name, _MISSING))
-        setattr(module, name, types.MethodType(function, module))
+        self._patches.patch(module, name, function)
 
     def _restore_originals(self) -> None:
         """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
-        for module, name, original in reversed(list(self._originals.values())):
-            if original is _MISSING:
-                if name in vars(module):
-                    delattr(module, name)
-            else:
-                setattr(module, name, original)
-        self._originals.clear()
+        self._patches.restore()
 
     # -- called by the patched forwards of this module
     def _begin_layer(

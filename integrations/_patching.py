@@ -1,0 +1,38 @@
+"""Methods bound on a host model's module instances, recorded so that reverting puts back exactly what was there.
+
+Both adapters patch per instance: the class keeps its method, the instance gets a bound function, and the
+first patch of each ``(module, name)`` records what the instance itself had (usually nothing). Reverting
+restores those records newest first, so the model is bit-for-bit what it was.
+"""
+
+from __future__ import annotations
+
+import types
+
+#: "The instance had no such attribute": revert deletes instead of restoring.
+_MISSING = object()
+
+
+class InstancePatches:
+    """The record of every method bound on module instances, in patching order."""
+
+    def __init__(self):
+        # (id(module), name) -> (module, name, what the instance had, or _MISSING)
+        self._originals: dict[tuple[int, str], tuple[object, str, object]] = {}
+
+    def patch(self, module, name: str, function) -> None:
+        """Bind ``function`` as ``module.<name>`` on this instance only (a repeat patch keeps the first record)."""
+        key = (id(module), name)
+        if key not in self._originals:
+            self._originals[key] = (module, name, vars(module).get(name, _MISSING))
+        setattr(module, name, types.MethodType(function, module))
+
+    def restore(self) -> None:
+        """Undo every :meth:`patch`, newest first, and forget them."""
+        for module, name, original in reversed(list(self._originals.values())):
+            if original is _MISSING:
+                if name in vars(module):
+                    delattr(module, name)
+            else:
+                setattr(module, name, original)
+        self._originals.clear()
