@@ -24,9 +24,12 @@ class FillProbe:
 
     def __init__(self, device: torch.device):
         self.device = torch.device(device)
-        self._host: torch.Tensor | None = None
-        self._event = None
         self._latest: int | None = None
+        self._pending = False
+        if self.device.type == "cuda":
+            # Made with the cache, eagerly: a pinned allocation in the middle of a replayed stream could wait.
+            self._host = torch.empty((), dtype=torch.long, pin_memory=True)
+            self._event = torch.cuda.Event()
 
     def poll(self, count: torch.Tensor) -> int | None:
         """Start reading ``count`` back; return the most recent value that has arrived (None: none yet).
@@ -45,22 +48,20 @@ class FillProbe:
         if self.device.type != "cuda":
             self._latest = int(count)
             return self._latest
-        if self._event is not None and self._event.query():
+        if self._pending and self._event.query():
             self._latest = int(self._host)  # pinned host memory: reading it waits on nothing
-            self._event = None
-        if self._event is None:
-            if self._host is None:
-                self._host = torch.empty((), dtype=torch.long, pin_memory=True)
+            self._pending = False
+        if not self._pending:
             self._host.copy_(count, non_blocking=True)
-            self._event = torch.cuda.Event()
             self._event.record()
+            self._pending = True
         return self._latest
 
     def forget(self) -> None:
         """Drop every value read so far (after a reset): later polls report only counts taken from now on.
 
-        A copy still in flight lands before the next one (both are ordered on the stream), so the pending
-        event is dropped and the next poll starts a fresh copy.
+        A copy still in flight lands before the next one (both are ordered on the stream), so it is no longer
+        waited for: the next poll starts a fresh copy, and re-recording the event makes it mark that one.
         """
-        self._event = None
+        self._pending = False
         self._latest = None
