@@ -80,3 +80,19 @@ def test_user_sequence_fits_one_device_call_and_runs_the_full_model():
     assert full <= set(modes) and "fvkv-graph" in modes  # the full model beside today's configuration
     # Each mode and variant stops at its own limit, so a slow one cannot take the later ones' time.
     assert "--mode-timeout" in defaults["STREAM_ARGS"] and "--variant-timeout" in defaults["DENSE_ARGS"]
+
+
+def test_pending_runs_name_files_that_exist_and_parse():
+    """benchmarks/run_pending.sh is the next device call: every test file and script it names must exist."""
+    import re
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "benchmarks" / "run_pending.sh"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
+    text = script.read_text()
+    named = set(re.findall(r"(tests/test_\w+\.py|benchmarks/\w+\.(?:py|sh))", text))
+    assert {"benchmarks/bench_attention.py", "benchmarks/bench_lanes.py", "benchmarks/run_gpu.sh"} <= named
+    missing = sorted(p for p in named if not (root / p).is_file())
+    assert not missing, f"run_pending.sh names files that do not exist: {missing}"
