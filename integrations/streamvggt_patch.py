@@ -47,6 +47,10 @@ _INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_s
 AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
 #: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
 ATTENTION_CHOICES = ("auto", "sdpa", "pool")
+#: Whether ``attention="auto"`` runs the pool-attention kernel on CUDA + Triton. False until a GPU run of
+#: ``benchmarks/bench_attention.py`` and the adapter's GPU tests have shown it correct and faster there: the
+#: kernel is tested in the Triton interpreter and compiled for sm_90 in CI, but has not run on a GPU yet.
+AUTO_USES_POOL_KERNEL = False
 
 
 def _check_layout(model) -> None:
@@ -115,8 +119,8 @@ class StreamVGGTHandle:
         The global layers' attention over the pool (settable between frames): ``"sdpa"``
         (``F.scaled_dot_product_attention`` with the cache's mask), ``"pool"`` (:func:`fvkv.ops.pool_attention`:
         the Triton kernel on the Triton backend, which splits the keys over the SMs and skips empty slots,
-        its torch reference otherwise) or ``"auto"`` (default: ``"pool"`` where the frame cache runs on the
-        Triton backend on a CUDA device, ``"sdpa"`` elsewhere and for the token-level cache).
+        its torch reference otherwise) or ``"auto"`` (default: the choice measured to be faster, see
+        :data:`AUTO_USES_POOL_KERNEL`; ``"sdpa"`` off the Triton backend, off CUDA and for the token-level cache).
     """
 
     def __init__(self, model, retention: RetentionOptions):
@@ -280,7 +284,7 @@ class StreamVGGTHandle:
         choice = self._attention
         if choice == "auto":
             on_kernel = isinstance(cache, FrameKVCache) and cache.backend == "triton" and q.device.type == "cuda"
-            choice = "pool" if on_kernel else "sdpa"
+            choice = "pool" if on_kernel and AUTO_USES_POOL_KERNEL else "sdpa"
         if choice == "sdpa":
             return F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
         if not isinstance(cache, FrameKVCache):

@@ -67,7 +67,7 @@ def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_
     model, frames = _model().cuda(), _frames(12).cuda()
     # fp32: the kernel runs IEEE fp32 dot products; SDPA and the kernel differ by the order of their sums.
     sdpa = _run(model, frames, "sdpa", backend="triton")
-    pool = _run(model, frames, "auto", backend="triton", cuda_graph=cuda_graph)
+    pool = _run(model, frames, "pool", backend="triton", cuda_graph=cuda_graph)
     _assert_same(sdpa, pool, rtol=1e-4, atol=1e-5)
 
 
