@@ -9,8 +9,10 @@ from __future__ import annotations
 import csv
 import datetime
 import importlib.metadata
+import os
 import platform
 import re
+import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -70,3 +72,20 @@ def write_csv(path: Path, rows: Iterable[Mapping[str, object]]) -> Path:
         writer.writeheader()
         writer.writerows(rows)
     return path
+
+
+def streamvggt_on_path() -> None:
+    """Put StreamVGGT's public ``src/`` on ``sys.path``: ``STREAMVGGT_SRC``, default ``.third_party/src``."""
+    src = os.environ.get("STREAMVGGT_SRC", str(Path(__file__).resolve().parents[1] / ".third_party" / "src"))
+    sys.path.insert(0, src)
+
+
+def sync(device: torch.device) -> None:
+    """Wait for ``device``'s queued work (a no-op off CUDA): what a wall-clock reading needs first."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def gib(nbytes: int | None) -> float | None:
+    """Bytes in GiB, rounded to 4 decimals (None stays None)."""
+    return None if nbytes is None else round(nbytes / 2**30, 4)

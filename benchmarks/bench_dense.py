@@ -45,6 +45,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import streamvggt_on_path as _src_on_path
+from _common import sync as _sync
 
 #: name -> (torch.compile mode or None for eager, compile scope "block" or "stack", Linear weights in bf16).
 VARIANTS = {
@@ -58,11 +60,6 @@ VARIANTS = {
 #: (dim, heads, blocks, patch rows, patch cols) of StreamVGGT at 518x392, and of the tiny CPU configuration.
 SIZES = {"full": (1024, 16, 48, 28, 37), "tiny": (64, 4, 4, 4, 5)}
 SPECIAL_TOKENS = 5  # the camera token and 4 register tokens, at position 0
-
-
-def _src_on_path() -> None:
-    src = os.environ.get("STREAMVGGT_SRC", str(Path(__file__).resolve().parents[1] / ".third_party" / "src"))
-    sys.path.insert(0, src)
 
 
 class StaticRope(torch.nn.Module):
@@ -172,11 +169,6 @@ def make_forward(blocks, variant: str, backend: str):
         return x
 
     return forward
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def _profile(fn, path: Path, rows: int = 30) -> list[dict]:

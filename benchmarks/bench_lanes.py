@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
 import random
 import statistics
 import sys
@@ -37,22 +36,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import gib as _gib
+from _common import streamvggt_on_path as _src_on_path
+from _common import sync as _sync
 
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
-
-
-def _src_on_path() -> None:
-    src = os.environ.get("STREAMVGGT_SRC", str(Path(__file__).resolve().parents[1] / ".third_party" / "src"))
-    sys.path.insert(0, src)
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _gib(nbytes: int | None) -> float | None:
-    return None if nbytes is None else round(nbytes / 2**30, 4)
 
 
 def _fresh(device: torch.device) -> None:

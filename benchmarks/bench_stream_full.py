@@ -13,28 +13,23 @@ cache holds (fvkv) or the frames StreamVGGT's cache holds (its own loop), and fo
   run_full_streamvggt  StreamVGGT's own loop, its cache unbounded (full-unbounded) or sliced to M frames (full-fifo)
 
 Also here, since bench_stream's other modes share them: the checkpoint medians (``_record``), the steady-state
-median (``_steady``) and putting StreamVGGT's source on ``sys.path``. The command line, the mode dispatch and the
-results are bench_stream's (``python benchmarks/bench_stream.py --mode full-fvkv ...``).
+median (``_steady``); StreamVGGT's source goes on ``sys.path`` through ``_common``. The command line, the mode
+dispatch and the results are bench_stream's (``python benchmarks/bench_stream.py --mode full-fvkv ...``).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
+from _common import gib as _gib
+from _common import streamvggt_on_path as _src_on_path
+from _common import sync as _sync
 
 CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000)
 FULL_OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
-
-
-def _src_on_path() -> None:
-    src = os.environ.get("STREAMVGGT_SRC", str(Path(__file__).resolve().parents[1] / ".third_party" / "src"))
-    sys.path.insert(0, src)
 
 
 def _record(lat: list[float], mem: list[float], profiled: int) -> dict:
@@ -60,15 +55,6 @@ def _device_of(args) -> torch.device:
     if args.device is not None:
         return torch.device(args.device)
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _gib(nbytes: int) -> float:
-    return round(nbytes / 2**30, 4)
 
 
 def _profile_top(fn, rows: int = 15) -> tuple[object, float, list[dict]]:
