@@ -143,9 +143,9 @@ class LingBotMapHandle:
                 self.tiers.fixed_count += 1
                 self.stored += 1
         elif self._keyframe:
+            self.tiers.before_end_frame(self.cache)
             self.cache.end_frame(stats)
-            if self._evicts:
-                self.tiers.capture_evicted(self.cache)
+            self.tiers.capture_evicted(self.cache, known=self._evicts)
             self.stored += 1
         else:
             self.cache.restart_frame()
@@ -233,9 +233,9 @@ class LingBotMapHandle:
             for layer, (k, v) in enumerate(self._pending):
                 self.cache.update(k[:, :, j * N : (j + 1) * N], v[:, :, j * N : (j + 1) * N], layer)
             evicts = self.cache.attn_mask() is None
+            self.tiers.before_end_frame(self.cache)
             self.cache.end_frame(None)
-            if evicts:
-                self.tiers.capture_evicted(self.cache)
+            self.tiers.capture_evicted(self.cache, known=evicts)
         self.stored = frames
         self._pending = []
         self.frame_open = False
@@ -295,7 +295,7 @@ def _global_forward(handle: LingBotMapHandle, layer: int):
             k_all, v_all = handle.cache.update(k, v, layer)
             mask = handle.cache.attn_mask()
             if layer == 0:
-                handle._evicts = mask is None  # a full pool frees one slot at end_frame
+                handle._evicts = mask is None  # a full pool drops one frame of every layer at end_frame
             out = tiers.attend(q, layer, k_all, v_all, mask)
         attn = self.attn
         out = out.transpose(1, 2).reshape(B, T, attn.num_heads * attn.head_dim)

@@ -13,7 +13,8 @@ LingBot-Map keeps the first ``F`` frames of a stream ("scale frames") for good, 
 SDPA over a copy of the three in a static buffer; once every tier is full, through :func:`split_attention`,
 which attends to [ring | fixed] and to the pool separately and merges them by log-sum-exp, so the pool is
 never copied. Fill levels are host integers (the pool's evictions are known on the host: one per frame once
-the pool is full), so the masks are built without reading anything back from the device.
+the pool is full), so the masks are built without reading anything back from the device; the ring's next
+entry and its valid keys are device tensors too, which a captured frame step (a CUDA graph) advances itself.
 """
 
 from __future__ import annotations
@@ -76,6 +77,18 @@ class SideTiers:
         self.ring_v, self.fixed_v = self.side_v[:, :, :, :T_ring], self.side_v[:, :, :, T_ring:]
         self.fixed_count = 0  # scale frames stored
         self.ring_count = 0  # evictions captured (the ring holds min(ring_count, R) of them)
+        # Per layer and lane, where the next eviction goes and which ring keys hold one, on the device: with
+        # anchors a frame may leave the pool before it is full (which the host does not know without a read-back),
+        # and a captured frame step (a CUDA graph, which replays none of this Python) must advance them itself.
+        i64 = dict(dtype=torch.long, device=device)
+        self._ring_next = torch.zeros(L, B, **i64)
+        self._ring_valid = torch.zeros(L, B, T_ring, dtype=torch.bool, device=device)
+        self._entry_offsets = torch.arange(self.n_special, **i64)
+        self._special_tokens = torch.arange(N, **i64)[special_index]  # [n]: token index of each kept special
+        self._index_layer = torch.arange(L, **i64)[:, None, None]  # [L, 1, 1]
+        self._index_lane = torch.arange(B, **i64)[None, :, None]  # [1, B, 1]
+        self._slots_before = torch.zeros(L, B, pool_slots, **i64)  # slot_frame before end_frame
+        self._write_before = torch.zeros(L, B, **i64)  # write_slot before end_frame
         self.split_attention = split_attention and _lse_attention_op(device) is not None
         self.T = T_ring + T_fixed + T_pool
         self._segments = (T_ring, T_fixed, T_pool)
@@ -95,6 +108,8 @@ class SideTiers:
     def reset(self) -> None:
         self.fixed_count = 0
         self.ring_count = 0
+        self._ring_next.zero_()
+        self._ring_valid.zero_()
 
     # ------------------------------------------------------------------ writes
     def write_fixed(self, layer: int, first: int, k: torch.Tensor, v: torch.Tensor) -> None:
@@ -109,23 +124,47 @@ class SideTiers:
         self.fixed_k[layer, :, :, lo:hi] = k
         self.fixed_v[layer, :, :, lo:hi] = v
 
-    def capture_evicted(self, cache: FrameKVCache) -> None:
-        """Keep the special tokens of the frame each layer's pool just freed (call right after ``end_frame``).
+    def before_end_frame(self, cache: FrameKVCache) -> None:
+        """Note which frame each slot holds, so that :meth:`capture_evicted` can tell what ``end_frame`` dropped."""
+        if self.R:
+            state = cache.selection_state
+            self._slots_before.copy_(state.slot_frame)
+            self._write_before.copy_(state.write_slot)
 
-        The freed slot is the one the next frame will be written to; its old contents stay there until then.
+    def capture_evicted(self, cache: FrameKVCache, *, known: bool) -> None:
+        """Keep the special tokens of the frame each layer's pool just dropped (call right after ``end_frame``).
+
+        A frame was dropped where the slot the next frame goes to held one before ``end_frame``
+        (:meth:`before_end_frame`), or is the current frame's own (the current frame was not kept); its old
+        contents stay there until the next frame is written. Each layer and lane writes its own next ring entry,
+        on the device.
+
+        Parameters
+        ----------
+        known : bool
+            Whether the host knows that every layer and lane dropped one (the pool was full): then
+            :attr:`ring_count` counts it. Drops before the pool is full (with anchors) reach the ring all the
+            same, but the host does not count them, so ``ring_count`` is a lower bound of every layer's fill.
         """
         if not self.R:
             return
-        pos = self.ring_count % self.R
-        lo, hi = pos * self.n_special, (pos + 1) * self.n_special
-        for layer in range(self.ring_k.shape[0]):
-            slots = cache.write_slots(layer)
-            self.ring_k[layer, :, :, lo:hi] = cache.k_pool[layer][self._rows, :, slots][:, :, self.special_index]
-            self.ring_v[layer, :, :, lo:hi] = cache.v_pool[layer][self._rows, :, slots][:, :, self.special_index]
-        self.ring_count += 1
+        state = cache.selection_state
+        write = state.write_slot  # [L, B]: the freed slot, where a frame was dropped
+        held = self._slots_before.gather(2, write[..., None])[..., 0] >= 0
+        dropped = (held | (write == self._write_before))[..., None]  # [L, B, 1]
+        layer, lane = self._index_layer, self._index_lane
+        keys = self._ring_next[..., None] * self.n_special + self._entry_offsets  # [L, B, n]
+        tokens = self._special_tokens  # [n], beside a slice, so the gathered dims come first: [L, B, n, H, D]
+        for ring, pool in ((self.ring_k, cache.k_pool), (self.ring_v, cache.v_pool)):
+            evicted = pool[layer, lane, :, write[..., None], tokens]
+            ring[layer, lane, :, keys] = torch.where(dropped[..., None, None], evicted, ring[layer, lane, :, keys])
+        self._ring_valid[layer, lane, keys] |= dropped
+        self._ring_next.copy_((self._ring_next + dropped[..., 0]) % self.R)
+        if known:
+            self.ring_count += 1
 
     # ------------------------------------------------------------------ attention
-    def _mask_for(self, pool_mask: torch.Tensor | None, current_fixed: int) -> torch.Tensor | None:
+    def _mask_for(self, pool_mask: torch.Tensor | None, current_fixed: int, layer: int) -> torch.Tensor | None:
         """The key mask over [ring | fixed | pool], or None when every key is valid."""
         T_ring, T_fixed, T_pool = self._segments
         ring_valid = min(self.ring_count, self.R) * self.n_special
@@ -134,7 +173,7 @@ class SideTiers:
             return None
         mask = self._mask
         mask.zero_()
-        mask[..., :ring_valid] = True
+        mask[:, 0, 0, :T_ring] = self._ring_valid[layer]
         mask[..., T_ring : T_ring + fixed_valid] = True
         if T_pool:
             if pool_mask is None:
@@ -175,7 +214,7 @@ class SideTiers:
             # A scale frame streamed alone: only the fixed tier (and an empty ring) exist yet.
             n = min(self.fixed_count + current_fixed, self.F) * self.N
             return F.scaled_dot_product_attention(q, self.fixed_k[layer][:, :, :n], self.fixed_v[layer][:, :, :n])
-        mask = self._mask_for(pool_mask, current_fixed)
+        mask = self._mask_for(pool_mask, current_fixed, layer)
         if not T_ring and not T_fixed:
             return F.scaled_dot_product_attention(q, pool_k, pool_v, attn_mask=pool_mask)
         if mask is None and self.split_attention:

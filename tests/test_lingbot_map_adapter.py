@@ -266,7 +266,7 @@ def test_stream_rejects_bad_arguments():
     model = _Model().eval()
     with pytest.raises(ValueError, match="outputs"):
         next(stream(model, torch.rand(3, 3, 28, 28), outputs=("depth", "normals"), progress=False))
-    with pytest.raises(NotImplementedError, match="cuda_graph"):
+    with pytest.raises(ValueError, match="CUDA device"):
         next(stream(model, torch.rand(3, 3, 28, 28), cuda_graph=True, progress=False))
     assert not hasattr(model, "_fvkv_lingbot_handle")
 
@@ -282,10 +282,10 @@ def test_side_tiers_masks_and_ring_wrap():
     torch.testing.assert_close(out, F.scaled_dot_product_attention(q, k, k))
     tiers.fixed_count = 1
     pool = torch.randn(B, H, P * N, D)
-    mask = tiers._mask_for(None, 0)
+    mask = tiers._mask_for(None, 0, 0)
     assert mask is not None and not mask[..., :2].any() and mask[..., 2:].all()  # ring still empty
     tiers.ring_count = 3  # wrapped: both ring entries valid
-    assert tiers._mask_for(None, 0) is None  # everything valid: SDPA runs without a mask
+    assert tiers._mask_for(None, 0, 0) is None  # everything valid: SDPA runs without a mask
     out = tiers.attend(q, 0, pool, pool, None)
     keys = torch.cat([tiers.ring_k[0], tiers.fixed_k[0], pool], dim=2)
     torch.testing.assert_close(out, F.scaled_dot_product_attention(q, keys, torch.cat([tiers.ring_v[0], k, pool], 2)))
