@@ -534,7 +534,7 @@ class PooledKVCache:
         kept = {name: t for name, t in self._state_tensors().items() if name not in ("k_pool", "v_pool")}
         kept["_mask"] = self._mask
         saved = {name: t.clone() for name, t in kept.items()}
-        host = (self._frames_seen, self._full, list(self._updated), self._fill_origin)
+        host = self._host_bookkeeping()
         if full is not None:
             self._full = full
         try:
@@ -542,7 +542,19 @@ class PooledKVCache:
         finally:
             for name, t in kept.items():
                 t.copy_(saved[name])
-            self._frames_seen, self._full, self._updated, self._fill_origin = host
+            self._restore_host_bookkeeping(host)
+
+    def _host_bookkeeping(self) -> tuple:
+        """The host-side stream state (frame count, fill flag, updated layers), for :meth:`_restore_host_bookkeeping`.
+
+        A CUDA-graph capture runs a step's Python without its kernels: a caller that captures a step at a real
+        frame saves this first and restores it after, then books the replay with :meth:`replayed`.
+        """
+        return (self._frames_seen, self._full, list(self._updated), self._fill_origin)
+
+    def _restore_host_bookkeeping(self, saved: tuple) -> None:
+        self._frames_seen, self._full, updated, self._fill_origin = saved
+        self._updated = list(updated)
 
 
 def _capturing(device: torch.device) -> bool:

@@ -15,6 +15,7 @@ import torch
 from fvkv import _validate as check
 from fvkv.config import FrameStats
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
 from fvkv.integrations.lingbot_map_options import LINGBOT_FIELDS, split_options
 from fvkv.integrations.lingbot_map_patch import apply_fvkv_to_lingbot_map, patched_handle, revert_fvkv
 from fvkv.integrations.streamvggt_stream import check_outputs
@@ -85,8 +86,10 @@ def stream(
     device : torch.device, optional
         Defaults to the model's device.
     cuda_graph : bool
-        Not supported for LingBot-Map yet (its aggregator builds the 3-D RoPE positions of each frame on the
-        host); True raises ``NotImplementedError``.
+        Replay the single-frame steps after the scale phase as CUDA graphs, one per program (pool filling,
+        special ring filling, both full; keyframe or not), each captured the second time it comes up
+        (:class:`fvkv.integrations.lingbot_map_graph.GraphedLingBotStep`). Needs a CUDA device and
+        ``camera="bounded"``. With anchors the pool's warm-up runs eagerly.
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional
@@ -109,30 +112,47 @@ def stream(
     """
     check_outputs(outputs)
     check.positive_int("keyframe_interval", keyframe_interval)
-    if cuda_graph:
-        raise NotImplementedError(
-            "cuda_graph=True is not supported for LingBot-Map yet: its aggregator computes each frame's 3-D "
-            "RoPE positions on the host; pass cuda_graph=False"
-        )
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    if cuda_graph and device.type != "cuda":
+        raise ValueError("cuda_graph=True needs the model on a CUDA device")
     handle, patched_here = _patch_for_stream(model, retention, overrides, frames, stride, max_frames)
     try:
-        yield from _run(model, handle, frames, outputs, device, progress, dtype, stride, max_frames, keyframe_interval)
+        yield from _run(
+            model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, keyframe_interval
+        )
     finally:
         if patched_here:
             revert_fvkv(model)
 
 
-def _run(model, handle, frames, outputs, device, progress, dtype, stride, max_frames, keyframe_interval):
+def _run(
+    model,
+    handle,
+    frames,
+    outputs,
+    device,
+    cuda_graph,
+    progress,
+    dtype,
+    stride,
+    max_frames,
+    keyframe_interval,
+    graphs=None,
+):
     from tqdm import tqdm
 
-    device = torch.device(device) if device is not None else next(model.parameters()).device
     amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
     scale = max(handle.options.scale_frames, 1)
     model.clean_kv_cache()
     bar = tqdm(disable=not progress, unit="frame", desc="fvkv lingbot-map")
 
     def forward(images: torch.Tensor, n: int) -> dict:
-        amp = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext()
+        # No autocast cache: a captured program must not read weight casts that the context frees on exit.
+        amp = (
+            torch.autocast(device.type, dtype=amp_dtype, cache_enabled=False)
+            if amp_dtype is not None
+            else contextlib.nullcontext()
+        )
         with amp:
             return model.forward(images, num_frame_for_scale=scale, num_frame_per_block=n, causal_inference=True)
 
@@ -141,6 +161,18 @@ def _run(model, handle, frames, outputs, device, progress, dtype, stride, max_fr
             return None
         return FrameStats(confidence=pred["depth_conf"][:, -1].float(), image=image, pose_enc=pred["pose_enc"][:, -1])
 
+    def run_frame(image: torch.Tensor, keyframe: bool) -> dict:
+        if not keyframe:
+            model._set_skip_append(True)
+        try:
+            pred = forward(image[:, None], 1)
+        finally:
+            if not keyframe:
+                model._set_skip_append(False)
+        handle.end_frame(stats(pred, image) if keyframe else None)
+        return pred
+
+    step = GraphedLingBotStep(model, handle, run_frame, keep=outputs, graphs=graphs) if cuda_graph else run_frame
     with torch.no_grad():
         first: list[torch.Tensor] = []
         index = 0
@@ -152,15 +184,7 @@ def _run(model, handle, frames, outputs, device, progress, dtype, stride, max_fr
                 if len(first) == scale:
                     yield from _yield_block(forward, first, outputs, handle, bar)
                 continue
-            keyframe = (index - scale) % keyframe_interval == 0
-            if not keyframe:
-                model._set_skip_append(True)
-            try:
-                pred = forward(image[:, None], 1)
-            finally:
-                if not keyframe:
-                    model._set_skip_append(False)
-            handle.end_frame(stats(pred, image) if keyframe else None)
+            pred = step(image, (index - scale) % keyframe_interval == 0)
             bar.update(1)
             yield {"frame": index, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, 0, outputs)}
             index += 1

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from fvkv.cache import FrameKVCache
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
 
 _CHECKOUT = Path(__file__).resolve().parents[1] / ".third_party" / "lingbot-map"
@@ -222,7 +223,7 @@ def test_stream_patches_and_reverts_and_keyframes_skip_storage(images):
     # frames 2..8 stream; keyframes at 2, 4, 6, 8: two scale frames + four stored
     assert handle.stored == SCALE + 4
     assert not hasattr(model, "_fvkv_lingbot_handle")  # reverted when the generator finished
-    with pytest.raises(NotImplementedError, match="cuda_graph"):
+    with pytest.raises(ValueError, match="CUDA device"):
         next(stream(model, images, progress=False, cuda_graph=True))
     with pytest.raises(ValueError, match="keyframe_interval"):
         next(stream(model, images, progress=False, keyframe_interval=0))
@@ -236,6 +237,39 @@ def test_stream_feeds_the_anchor_tier(images):
     assert len({r["cache_bytes"] for r in results[SCALE:]}) == 1
     anchors = handle.cache.tiers(0)["anchors"][0]
     assert len(anchors) == 2  # statistics reached the tier: promoted frames fill it
+    revert_fvkv(model)
+
+
+def test_frames_the_anchor_tier_drops_before_the_pool_fills_reach_the_ring(images, monkeypatch):
+    # Every frame is promoted (tau 0, gap 1), so the anchor FIFO drops one frame per frame while the pool never
+    # fills: the host cannot count those drops without a read-back, but their special tokens must reach the ring.
+    model = _model(window=3)
+    ring = 2
+    handle = apply_fvkv_to_lingbot_map(
+        model, mid_capacity=2, num_anchors=2, anchor_gap=1, tau_conf=0.0, tau_novel=0.0, special_capacity=ring
+    )
+    specials, dropped = {}, []
+    close = FrameKVCache.end_frame
+
+    def end_frame(cache, stats=None):  # note the layer-0 special keys of each frame and which frames leave
+        frame = int(cache.selection_state.step[0])
+        specials[frame] = cache.k_pool[0][0, :, int(cache.write_slots(0)[0])].clone()
+        kept = set(cache.frame_ids(0)[0].tolist()) | {frame}
+        close(cache, stats)
+        dropped.extend(sorted(kept - set(cache.frame_ids(0)[0].tolist())))
+
+    monkeypatch.setattr(FrameKVCache, "end_frame", end_frame)
+    list(stream(model, images, progress=False))
+    handle.end_frame()
+    tiers, n = handle.tiers, handle.tiers.n_special
+    assert not handle.cache.is_full and len(dropped) > ring and tiers.ring_count == 0
+    assert bool(tiers._ring_valid.all())  # every layer's ring filled, the host's count notwithstanding
+    H, D = tiers.ring_k.shape[2], tiers.ring_k.shape[4]
+    got = tiers.ring_k[0, 0].view(H, ring, n, D)
+    newest = dropped[-ring:]
+    order = [(len(dropped) - ring + i) % ring for i in range(ring)]  # ring entry of each, oldest first
+    for entry, frame in zip(order, newest):
+        torch.testing.assert_close(got[:, entry], specials[frame][:, :n], atol=0, rtol=0)
     revert_fvkv(model)
 
 

@@ -87,3 +87,37 @@ def test_full_size_equals_flashinfer_path(images):
     assert model.aggregator.kv_cache_manager is None or model.aggregator.kv_cache_manager.num_frames == 0
     revert_fvkv(model)
     assert _max_err(out, ref) < 1e-4, _max_err(out, ref)
+
+
+@pytest.mark.parametrize("anchors", [0, 2], ids=["no_anchors", "anchors"])
+def test_full_size_cuda_graphs_equal_the_eager_stream(anchors):
+    from fvkv.integrations import lingbot_map_stream
+    from fvkv.integrations.lingbot_map_graph import CudaGraphs
+
+    torch.manual_seed(2)
+    frames = torch.rand(16, 3, 378, 518, device="cuda")
+    model = _model(3)
+    options = dict(mid_capacity=2, special_capacity=2, num_anchors=anchors, anchor_gap=3, tau_conf=0.0, tau_novel=0.0)
+    handle = apply_fvkv_to_lingbot_map(model, **options)
+    keys = ("pose_enc", "depth")
+
+    class Recording(CudaGraphs):
+        def capture(self, fn, host=None):
+            self.step = host
+            return super().capture(fn, host)
+
+    def run(graphs):
+        with torch.no_grad():
+            args = (model, handle, frames, keys, torch.device("cuda"), graphs is not None, False, torch.bfloat16, 1)
+            return [{k: r[k].float() for k in keys} for r in lingbot_map_stream._run(*args, None, 1, graphs=graphs)]
+
+    eager = run(None)
+    graphs = Recording()
+    replayed = run(graphs)
+    revert_fvkv(model)
+    assert {phase for phase, _ in graphs.step.replays} == {"warmup", "filling", "steady"}
+    assert graphs.step.replays[("steady", True)] >= 3
+    # the same kernels on the same data, replayed: equal up to the kernels' own nondeterminism
+    for i, (got, want) in enumerate(zip(replayed, eager)):
+        err = max((got[k] - want[k]).abs().max().item() for k in keys)
+        assert err < 1e-3, (i, err)

@@ -1,0 +1,163 @@
+"""LingBot-Map's replayed frame steps (``stream(..., cuda_graph=True)``) on the CPU, through a simulated graph.
+
+A CUDA graph records a step's kernels with every host value of the capture baked in, and a replay runs none of the
+step's Python. :class:`SimulatedGraphs` reproduces that on the CPU: a replay reruns the captured step with the host
+state put back to what it was at the capture (so every value the host hands to a kernel is the capture's), then
+restores the host state of the moment; only tensors carry over, as on the GPU. A replayed stream can then equal
+the eager one only if nothing frame-dependent comes from the host: the RoPE frame index, the special ring's next
+entry, the pool's write slot. ``tests/test_lingbot_map_gpu.py`` runs the real graphs.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fvkv.integrations import lingbot_map_stream
+from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
+from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
+from tests.test_lingbot_map import SCALE, WanRotaryPosEmbed, _model
+
+KEYS = ("pose_enc", "depth", "depth_conf")
+FRAMES = 24
+
+
+class SimulatedGraphs:
+    """``capture(fn, host)`` as :class:`fvkv.integrations.lingbot_map_graph.CudaGraphs`, replayed on the CPU.
+
+    The capture runs ``fn`` once for real: it stands for the capture and the replay that follows it at once,
+    so that first replay does nothing.
+    """
+
+    def __init__(self):
+        self.step = None
+        self.captured = []
+
+    def capture(self, fn, host):
+        self.step = host
+        at_capture = host.host_state()
+        out = fn()
+        self.captured.append(out)
+        first = [True]
+
+        def replay():
+            if first[0]:
+                first[0] = False
+                return
+            now = host.host_state()
+            host.restore_host_state(at_capture)
+            fresh = fn()
+            host.restore_host_state(now)
+            for name, value in out.items():
+                if isinstance(value, torch.Tensor):
+                    value.copy_(fresh[name])
+
+        return replay, out
+
+
+def _graph_model(rope3d: bool):
+    model = _model(window=3, rope3d=rope3d)
+    if rope3d:  # the camera head's 3-D RoPE too, configured for its head dim of 16
+        head = model.camera_head
+        head.enable_3d_rope = True
+        head.rope3d = WanRotaryPosEmbed(attention_head_dim=16, patch_size=(64, 1, 1), max_seq_len=64, fhw_dim=[8, 4, 4])
+    return model
+
+
+def _stream(model, images, *, graphs=None, keyframe_interval=1):
+    handle = model._fvkv_lingbot_handle
+    run = lingbot_map_stream._run(
+        model, handle, images, KEYS, torch.device("cpu"), graphs is not None, False, None, 1, None,
+        keyframe_interval, graphs=graphs,
+    )  # fmt: skip
+    with torch.no_grad():
+        return [{k: r[k].clone() for k in KEYS} for r in run]
+
+
+@pytest.fixture(scope="module")
+def images():
+    torch.manual_seed(2)
+    return torch.rand(FRAMES, 3, 28, 42)
+
+
+@pytest.mark.parametrize("keyframe_interval", [1, 2])
+@pytest.mark.parametrize("rope3d", [False, True], ids=["rope2d", "rope3d"])
+def test_replayed_stream_equals_the_eager_one(images, rope3d, keyframe_interval):
+    model = _graph_model(rope3d)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="kcenter", special_capacity=3)
+    eager = _stream(model, images, keyframe_interval=keyframe_interval)
+    eager_state = (handle.stored, handle.tiers.ring_count, handle.cache.frame_ids(0).tolist())
+    eager_ring = handle.tiers.ring_k.clone()
+    counters = (model.aggregator.total_frames_processed, model.camera_head.frame_idx)
+
+    graphs = SimulatedGraphs()
+    replayed = _stream(model, images, graphs=graphs, keyframe_interval=keyframe_interval)
+    step = graphs.step
+    # the same ops on the same data: equal up to summation order inside the kernels (none differs on the CPU)
+    for i, (got, want) in enumerate(zip(replayed, eager)):
+        for key in KEYS:
+            torch.testing.assert_close(
+                got[key], want[key], atol=1e-6, rtol=0, msg=lambda m, k=key, i=i: f"{i} {k}: {m}"
+            )
+    assert (handle.stored, handle.tiers.ring_count, handle.cache.frame_ids(0).tolist()) == eager_state
+    assert torch.equal(handle.tiers.ring_k, eager_ring)
+    assert (model.aggregator.total_frames_processed, model.camera_head.frame_idx) == counters
+    # every program came up: the pool filling, the special ring filling (3 evictions), then both full
+    phases = {phase for phase, _ in step.replays}
+    assert phases == {"warmup", "filling", "steady"}
+    assert step.replays[("steady", True)] >= 3
+    if keyframe_interval == 2:
+        assert ("steady", False) in step.replays
+    assert step.eager_steps + sum(step.replays.values()) == FRAMES - SCALE
+    revert_fvkv(model)
+
+
+def test_with_anchors_every_program_replays_and_equals_the_eager_stream(images):
+    model = _graph_model(rope3d=True)
+    handle = apply_fvkv_to_lingbot_map(
+        model, mid_capacity=2, num_anchors=2, anchor_gap=3, tau_conf=0.0, tau_novel=0.0, special_capacity=2
+    )
+    eager = _stream(model, images)
+    anchors, ring = handle.cache.tiers(0)["anchors"][0], handle.tiers.ring_k.clone()
+    graphs = SimulatedGraphs()
+    replayed = _stream(model, images, graphs=graphs)
+    for got, want in zip(replayed, eager):
+        for key in KEYS:
+            torch.testing.assert_close(got[key], want[key], atol=1e-6, rtol=0)
+    assert torch.equal(handle.cache.tiers(0)["anchors"][0], anchors) and len(anchors) == 2
+    assert torch.equal(handle.tiers.ring_k, ring)
+    # the warm-up replays too: the pool's fill level comes from an asynchronous read-back
+    assert {phase for phase, _ in graphs.step.replays} == {"warmup", "filling", "steady"}
+    revert_fvkv(model)
+
+
+def test_live_positions_follow_the_host_frame_counter():
+    model = _graph_model(rope3d=True)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    step = GraphedLingBotStep(model, handle, lambda image, keyframe: {}, keep=KEYS, graphs=SimulatedGraphs())
+    agg_positions = step.positions[0]
+    rope = model.aggregator.rope3d
+    with pytest.raises(RuntimeError, match="single-frame call"):
+        agg_positions.refresh()
+    args = dict(ppf=1, pph=2, ppw=3, patch_start_idx=model.aggregator.num_special_tokens, device=torch.device("cpu"))
+    first = rope(**args, f_start=5, f_end=6)  # eager: the module as before, its arguments recorded
+    assert agg_positions.ready
+    model.aggregator.total_frames_processed = 9
+    agg_positions.refresh()
+    assert torch.equal(agg_positions.buffer, type(rope).forward(rope, **args, f_start=9, f_end=10))
+    assert not torch.equal(agg_positions.buffer, first)
+    with step.frozen_positions():
+        assert rope(**args, f_start=0, f_end=1) is agg_positions.buffer  # what a captured program reads
+    revert_fvkv(model)
+    assert "forward" not in vars(rope)
+
+
+def test_graphs_need_a_cuda_device_and_the_bounded_camera(images):
+    model = _graph_model(rope3d=False)
+    with pytest.raises(ValueError, match="CUDA device"):
+        next(stream(model, images, cuda_graph=True, progress=False))
+    assert not hasattr(model, "_fvkv_lingbot_handle")
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, camera="host")
+    with pytest.raises(ValueError, match="camera='bounded'"):
+        GraphedLingBotStep(model, handle, lambda image, keyframe: {}, keep=KEYS)
+    revert_fvkv(model)
