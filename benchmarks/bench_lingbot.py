@@ -11,6 +11,8 @@ one call, then one call per frame, as its ``inference_streaming`` and ``gct_prof
               special tokens of the last ``--special-capacity`` evicted frames, the camera head bounded to
               the retained frames unless ``--fvkv-camera host``)
   fvkv-fifo   the same with ``policy="fifo"`` (LingBot-Map's own window, in fvkv's static pool)
+  fvkv-graph  fvkv with each single-frame step replayed as a CUDA graph (``GraphedLingBotStep``, what
+              ``stream(..., cuda_graph=True)`` runs); skipped without a CUDA device
 
 Full size: 518x378 frames, bf16 autocast, 3-D RoPE, 8 scale frames, a 64-frame window, camera head with 4
 iterations (LingBot-Map's defaults; in sdpa and flashinfer its camera head keeps its own, growing cache). ``--tiny``
@@ -40,7 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, package_version, results_path, write_csv  # noqa: E402
 
-MODES = ("sdpa", "flashinfer", "fvkv", "fvkv-fifo")
+MODES = ("sdpa", "flashinfer", "fvkv", "fvkv-fifo", "fvkv-graph")
 CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000, 5000, 10000)
 _CHECKOUT = Path(__file__).resolve().parents[1] / ".third_party" / "lingbot-map"
 
@@ -131,6 +133,28 @@ class Clock:
             out.append((time.perf_counter() - t) * 1e3)
 
 
+def _frame_runner(model, mode: str, scale: int):
+    """``(forward, step)``: ``forward(image [1, 1, 3, H, W])`` streams one frame of ``mode``; ``step`` is the
+    :class:`GraphedLingBotStep` that replays it in fvkv-graph (None in the other modes)."""
+
+    def forward(image: torch.Tensor):
+        return model.forward(image, num_frame_for_scale=scale, num_frame_per_block=1, causal_inference=True)
+
+    if mode != "fvkv-graph":
+        return forward, None
+    from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
+
+    handle = model._fvkv_lingbot_handle
+
+    def run_frame(image: torch.Tensor, keyframe: bool) -> dict:
+        pred = forward(image[:, None])
+        handle.end_frame(None)
+        return pred
+
+    step = GraphedLingBotStep(model, handle, run_frame, keep=("pose_enc", "depth"))
+    return (lambda image: step(image[:, 0], True)), step
+
+
 def run_mode(mode: str, args) -> dict:
     """Stream ``args.frames`` frames in ``mode``; per-frame ms and memory, and a summary."""
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -141,10 +165,18 @@ def run_mode(mode: str, args) -> dict:
             return {"mode": mode, "skipped": f"flashinfer does not import: {err}"}
         if device.type != "cuda":
             return {"mode": mode, "skipped": "flashinfer needs a CUDA device"}
+    if mode == "fvkv-graph" and device.type != "cuda":
+        return {"mode": mode, "skipped": "CUDA graphs need a CUDA device"}
     model = build_model(mode, args, device)
     hw = (28, 42) if args.tiny else (378, 518)
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" and not args.tiny else None
+    # No autocast cache: a captured graph must not read weight casts made (and freed) around its capture.
+    amp = (
+        torch.autocast("cuda", dtype=torch.bfloat16, cache_enabled=False)
+        if device.type == "cuda" and not args.tiny
+        else None
+    )
     scale = args.scale_frames
+    forward, step = _frame_runner(model, mode, scale)
     clock, ms, rows = Clock(device), [], []
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -156,7 +188,7 @@ def run_mode(mode: str, args) -> dict:
         for i in range(scale, args.frames):
             image = frame(i, hw, device)
             with clock.time(ms):
-                model.forward(image, num_frame_for_scale=scale, num_frame_per_block=1, causal_inference=True)
+                forward(image)
             row = {"mode": mode, "frame": i, "ms": round(ms[-1], 4)}
             if device.type == "cuda":
                 row["allocated_mib"] = round(torch.cuda.memory_allocated() / 2**20, 1)
@@ -175,6 +207,8 @@ def run_mode(mode: str, args) -> dict:
     handle = getattr(model, "_fvkv_lingbot_handle", None)
     if handle is not None:
         summary["fvkv_bytes"] = handle.nbytes()
+    if step is not None:
+        summary["replays"], summary["eager_frames"] = sum(step.replays.values()), step.eager_steps
     return {"mode": mode, "summary": summary, "rows": rows}
 
 

@@ -39,13 +39,19 @@ def test_tiny_run_writes_rows_and_summaries(tmp_path, monkeypatch):
     _import_lingbot()  # skips when LingBot-Map does not import
     monkeypatch.setenv("PYTHONPATH", ":".join(p for p in sys.path if p))  # the subprocesses find what we found
     bench = _bench()
-    assert bench.main(["--tiny", "--frames", "5", "--modes", "sdpa,flashinfer,fvkv", "--out-dir", str(tmp_path)]) == 0
+    assert (
+        bench.main(
+            ["--tiny", "--frames", "5", "--modes", "sdpa,flashinfer,fvkv,fvkv-graph", "--out-dir", str(tmp_path)]
+        )
+        == 0
+    )
     (result,) = tmp_path.glob("lingbot_tiny_*.json")
     data = json.loads(result.read_text())
     by_mode = {r["mode"]: r for r in data["results"]}
     assert by_mode["sdpa"]["summary"]["frames"] == 5
     assert by_mode["fvkv"]["summary"]["fvkv_bytes"] > 0
     assert "summary" in by_mode["flashinfer"] or "skipped" in by_mode["flashinfer"]
+    assert by_mode["fvkv-graph"].get("skipped") == "CUDA graphs need a CUDA device"  # the CPU: no graphs
     assert {"gpu", "torch", "date", "flashinfer"} <= set(data["env"])
     (rows,) = tmp_path.glob("lingbot_tiny_*.csv")
     assert len(rows.read_text().splitlines()) == 1 + 2 * (5 - 2)  # header + streamed frames of two modes
