@@ -1,33 +1,46 @@
 #!/usr/bin/env bash
-# The GPU runs that no device call has made yet, in priority order, for one call of about 8 minutes:
+# The GPU runs that no device call has made yet, in priority order, for one call of about 9 minutes:
 # the full-size drift run, the GPU tests of replays with anchors / the adapter's pool attention / lanes, the
-# attention benchmark, the full model as users run it, and lanes throughput. Each part has its own time limit
+# attention benchmark, the full model as users run it, lanes throughput, and LingBot-Map's GPU tests. Each part has its own time limit
 # and writes under $OUT (default benchmarks/results). Run from the repository root (or a snapshot of it);
 # StreamVGGT's public src/ at STREAMVGGT_SRC (default .third_party/src).
 set -u
-OUT="${OUT:-benchmarks/results}"
-mkdir -p "$OUT"
+# The device returns at most 8 files from $OUT: every result goes under $WORK, packed into $OUT/results.tgz after
+# each part (so a part that runs out of time loses only itself).
+DEST="${OUT:-benchmarks/results}"
+WORK="${WORK:-/tmp/fvkv_pending}"
+mkdir -p "$DEST" "$WORK"
+OUT="$WORK"
+pack() { tar -czf "$DEST/results.tgz" -C "$WORK" . ; }
 export STREAMVGGT_SRC="${STREAMVGGT_SRC:-$PWD/.third_party/src}"
+LINGBOT_SRC="${LINGBOT_SRC:-$PWD/.third_party/lingbot-map}"
 export PYTHONPATH="$STREAMVGGT_SRC:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-build-isolation --no-deps -e . >$OUT/pip.log 2>&1
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,noheader | tee $OUT/gpu.txt
 python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.__version__)" | tee -a $OUT/gpu.txt
 t0=$(date +%s)
 timeout --signal=INT -k 10 160 python3 -m fvkv drift --random-weights --frames 64 --mid-capacity 16 --out $OUT/drift --no-progress > $OUT/drift.log 2>&1
-echo "drift done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/drift.log
+pack; echo "drift done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/drift.log
 FVKV_STREAMVGGT_FULL=1 timeout --signal=INT -k 10 115 python3 -m pytest -q -rfEs --tb=short -k "not test_interpreter" \
   tests/test_replay_with_anchors.py tests/test_adapter_pool_attention.py tests/test_stream_many.py \
   tests/test_kernels_pool_attention.py tests/test_cache_gpu.py tests/test_streamvggt_adapter.py \
   tests/test_streamvggt_real.py > $OUT/tests.log 2>&1
-echo "tests done $(( $(date +%s) - t0 ))s"; tail -15 $OUT/tests.log
+pack; echo "tests done $(( $(date +%s) - t0 ))s"; tail -15 $OUT/tests.log
 timeout --signal=INT -k 10 70 python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT > $OUT/attn.log 2>&1
-echo "attention done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/attn.log
+pack; echo "attention done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/attn.log
 OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
   STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream > $OUT/user.log 2>&1
-echo "user done $(( $(date +%s) - t0 ))s"; tail -12 $OUT/user.log
-left=$(( 480 - ($(date +%s) - t0) ))
+pack; echo "user done $(( $(date +%s) - t0 ))s"; tail -12 $OUT/user.log
+left=$(( 470 - ($(date +%s) - t0) ))
 if [ $left -gt 40 ]; then
-  timeout --signal=INT -k 5 $left python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
-    --no-stream-baseline --out-dir $OUT > $OUT/lanes.log 2>&1
-  echo "lanes done $(( $(date +%s) - t0 ))s"; tail -10 $OUT/lanes.log
+  timeout --signal=INT -k 5 $(( left < 90 ? left : 90 )) python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 \
+    --skip-steps 20 --no-stream-baseline --out-dir $OUT > $OUT/lanes.log 2>&1
+  pack; echo "lanes done $(( $(date +%s) - t0 ))s"; tail -10 $OUT/lanes.log
+fi
+# LingBot-Map (issue 20): its GPU tests, the CUDA-graph replay among them, when its checkout was carried.
+left=$(( 540 - ($(date +%s) - t0) ))
+if [ $left -gt 40 ] && [ -d "$LINGBOT_SRC" ]; then
+  PYTHONPATH="$LINGBOT_SRC:$PYTHONPATH" timeout --signal=INT -k 5 $left python3 -m pytest -q -rfEs --tb=short \
+    tests/test_lingbot_map_gpu.py > $OUT/lingbot.log 2>&1
+  pack; echo "lingbot done $(( $(date +%s) - t0 ))s"; tail -8 $OUT/lingbot.log
 fi
