@@ -89,3 +89,20 @@ def sync(device: torch.device) -> None:
 def gib(nbytes: int | None) -> float | None:
     """Bytes in GiB, rounded to 4 decimals (None stays None)."""
     return None if nbytes is None else round(nbytes / 2**30, 4)
+
+
+def dynamo_stats() -> dict[str, int]:
+    """Graphs dynamo has compiled and graph breaks it has met in this process so far (zeros without its counters).
+
+    Process-wide totals: a caller that compiles after others (a test, several modes in one process) reports the
+    difference of two readings.
+    """
+    try:
+        from torch._dynamo.utils import counters
+
+        return {
+            "graphs": int(counters["stats"]["unique_graphs"]),
+            "graph_breaks": int(sum(counters["graph_break"].values())),
+        }
+    except (ImportError, KeyError, TypeError):
+        return {"graphs": 0, "graph_breaks": 0}

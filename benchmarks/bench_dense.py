@@ -44,7 +44,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import RESULTS_DIR, dynamo_stats, environment, results_path, write_csv  # noqa: E402
 from _common import streamvggt_on_path as _src_on_path
 from _common import sync as _sync
 
@@ -242,7 +242,7 @@ def run_variant(
                 bf16_linears(blocks)
             if VARIANTS[variant][0]:
                 torch._dynamo.reset()  # each stream count compiles from scratch (and counts its own graphs)
-            counters = _dynamo_counters() if VARIANTS[variant][0] else 0
+            counters = dynamo_stats()["graphs"] if VARIANTS[variant][0] else 0
             forward = make_forward(blocks, variant, backend)
             _sync(device)
             t0 = time.perf_counter()
@@ -261,7 +261,7 @@ def run_variant(
                 "blocks": len(blocks),
                 "first_call_s": round(first_s, 3),
                 "compile_s": round(first_s - second_s, 3) if VARIANTS[variant][0] else None,
-                "graphs_compiled": _dynamo_counters() - counters if VARIANTS[variant][0] else None,
+                "graphs_compiled": dynamo_stats()["graphs"] - counters if VARIANTS[variant][0] else None,
                 "rel_l2_vs_eager_fp32w": error,
                 "cuda_graph": cuda,
             }
@@ -304,16 +304,6 @@ def run_variant(
 
 def _header(variant: str, size: str, backend: str) -> dict:
     return {"variant": variant, "size": size, "backend": backend, **environment()}
-
-
-def _dynamo_counters() -> int:
-    """Graphs dynamo has compiled in this process so far (0 when the counter is not there)."""
-    try:
-        from torch._dynamo.utils import counters
-
-        return int(counters["stats"]["unique_graphs"])
-    except (ImportError, KeyError, TypeError):
-        return 0
 
 
 def write_results(parts: list[dict], out_dir: Path) -> list[str]:

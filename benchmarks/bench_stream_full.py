@@ -24,6 +24,7 @@ import statistics
 import time
 
 import torch
+from _common import dynamo_stats
 from _common import gib as _gib
 from _common import streamvggt_on_path as _src_on_path
 from _common import sync as _sync
@@ -200,18 +201,6 @@ def compile_dense(model, mode: str = "default", backend: str = "inductor"):
     return undo
 
 
-def _dynamo_stats() -> dict:
-    """Graphs dynamo compiled and graph breaks it met in this process (empty when its counters are not there)."""
-    try:
-        from torch._dynamo.utils import counters
-    except ImportError:
-        return {}
-    return {
-        "graphs": int(counters["stats"]["unique_graphs"]),
-        "graph_breaks": int(sum(counters["graph_break"].values())),
-    }
-
-
 def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
     """fvkv's ``stream()`` as a user calls it (the README's options), timed per frame, checked against eager."""
     from fvkv._spec import Tier
@@ -223,6 +212,9 @@ def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
     # Patched here (not by stream()) so that the handle, and so the cache's tiers, can be read afterwards.
     tuning = {k: getattr(args, k) for k in ("anchor_gap", "tau_conf", "tau_novel") if getattr(args, k) is not None}
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=args.user_M, num_anchors=anchors, **tuning)
+    if compiled:
+        torch._dynamo.reset()  # compiled from scratch, so the counts below are this stream's own
+    compiled_before = dynamo_stats()
     undo = compile_dense(model, args.compile_mode, args.compile_backend) if compiled else None
     graph = device.type == "cuda"  # cuda_graph=True needs CUDA; the tiny CPU run is the eager path
     results = stream(model, video[:frames], outputs=FULL_OUTPUTS, cuda_graph=graph, progress=False)
@@ -249,7 +241,8 @@ def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
     out["cache_gib"] = _gib(handle.cache.nbytes())
     if undo is not None:
         # The first frame compiled (its wall time is frame1_ms); the reference below is the uncompiled model.
-        out["compile"] = {"mode": args.compile_mode, "backend": args.compile_backend, **_dynamo_stats()}
+        counted = {name: n - compiled_before[name] for name, n in dynamo_stats().items()}  # this stream's own
+        out["compile"] = {"mode": args.compile_mode, "backend": args.compile_backend, **counted}
         undo()
     if kept:
         # The same stream eagerly (no graph, nothing compiled): what the replays must reproduce (on a CPU run
