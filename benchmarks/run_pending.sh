@@ -19,28 +19,27 @@ python3 -m pip install -q --no-build-isolation --no-deps -e . >$OUT/pip.log 2>&1
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,noheader | tee $OUT/gpu.txt
 python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.__version__)" | tee -a $OUT/gpu.txt
 t0=$(date +%s)
-timeout --signal=INT -k 10 160 python3 -m fvkv drift --random-weights --frames 64 --mid-capacity 16 --out $OUT/drift --no-progress > $OUT/drift.log 2>&1
-pack; echo "drift done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/drift.log
-FVKV_STREAMVGGT_FULL=1 timeout --signal=INT -k 10 115 python3 -m pytest -q -rfEs --tb=short -k "not test_interpreter" \
+BUDGET_S="${BUDGET_S:-540}"  # the whole call's seconds after set-up; each part gets at most its cap of what is left
+# part NAME CAP LOG command...: run command (time-limited to min(CAP, left)) into $OUT/LOG, pack, print its tail.
+part() {
+  local name=$1 cap=$2 log=$3; shift 3
+  local left=$(( BUDGET_S - ($(date +%s) - t0) ))
+  if [ $left -lt 30 ]; then echo "$name skipped: ${left}s left"; return; fi
+  timeout --signal=INT -k 10 $(( left < cap ? left : cap )) "$@" > "$OUT/$log" 2>&1
+  pack; echo "$name done $(( $(date +%s) - t0 ))s"; tail -14 "$OUT/$log"
+}
+part drift 160 drift.log python3 -m fvkv drift --random-weights --frames 64 --mid-capacity 16 --out $OUT/drift --no-progress
+part tests 115 tests.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short -k "not test_interpreter" \
   tests/test_replay_with_anchors.py tests/test_adapter_pool_attention.py tests/test_stream_many.py \
   tests/test_kernels_pool_attention.py tests/test_cache_gpu.py tests/test_streamvggt_adapter.py \
-  tests/test_streamvggt_real.py > $OUT/tests.log 2>&1
-pack; echo "tests done $(( $(date +%s) - t0 ))s"; tail -15 $OUT/tests.log
-timeout --signal=INT -k 10 70 python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT > $OUT/attn.log 2>&1
-pack; echo "attention done $(( $(date +%s) - t0 ))s"; tail -14 $OUT/attn.log
-OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
-  STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream > $OUT/user.log 2>&1
-pack; echo "user done $(( $(date +%s) - t0 ))s"; tail -12 $OUT/user.log
-left=$(( 470 - ($(date +%s) - t0) ))
-if [ $left -gt 40 ]; then
-  timeout --signal=INT -k 5 $(( left < 90 ? left : 90 )) python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 \
-    --skip-steps 20 --no-stream-baseline --out-dir $OUT > $OUT/lanes.log 2>&1
-  pack; echo "lanes done $(( $(date +%s) - t0 ))s"; tail -10 $OUT/lanes.log
-fi
+  tests/test_streamvggt_real.py
+part attention 70 attn.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT
+part user 125 user.log env OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
+  STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream
+part lanes 90 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
+  --no-stream-baseline --out-dir $OUT
 # LingBot-Map (issue 20): its GPU tests, the CUDA-graph replay among them, when its checkout was carried.
-left=$(( 540 - ($(date +%s) - t0) ))
-if [ $left -gt 40 ] && [ -d "$LINGBOT_SRC" ]; then
-  PYTHONPATH="$LINGBOT_SRC:$PYTHONPATH" timeout --signal=INT -k 5 $left python3 -m pytest -q -rfEs --tb=short \
-    tests/test_lingbot_map_gpu.py > $OUT/lingbot.log 2>&1
-  pack; echo "lingbot done $(( $(date +%s) - t0 ))s"; tail -8 $OUT/lingbot.log
+if [ -d "$LINGBOT_SRC" ]; then
+  part lingbot 200 lingbot.log env PYTHONPATH="$LINGBOT_SRC:$PYTHONPATH" python3 -m pytest -q -rfEs --tb=short \
+    tests/test_lingbot_map_gpu.py
 fi
