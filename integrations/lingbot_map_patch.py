@@ -311,6 +311,7 @@ def _prepare_special_tokens(handle: LingBotMapHandle):
     def prepare(self, B, S_local, S_global, C, num_frame_for_scale=None):
         # Start of a new model call: the previous frame (if its caller did not close it) is complete.
         handle.end_frame(None)
+        _check_rope_table(self, S_global)
         scale = self.num_frame_for_scale if num_frame_for_scale is None else num_frame_for_scale
         index = torch.arange(handle.stored, handle.stored + S_global, device=self.camera_token.device)
         # LingBot-Map's rule: the first variant of camera and register tokens for frame 0 only; of the scale
@@ -326,6 +327,22 @@ def _prepare_special_tokens(handle: LingBotMapHandle):
         return tokens[None].expand(B, -1, -1, -1).reshape(B * S_global, tokens.shape[1], C)
 
     return prepare
+
+
+def _check_rope_table(aggregator, frames: int) -> None:
+    """Raise a ``ValueError`` when this call's frames lie past the 3-D RoPE table (LingBot-Map's ``max_frame_num``).
+
+    LingBot-Map slices each frame's time positions out of a table of ``max_frame_num`` rows; past its end the
+    slice is empty and its reshape fails with a message that names neither the frame nor the setting.
+    """
+    rope = getattr(aggregator, "rope3d", None) if getattr(aggregator, "enable_3d_rope", False) else None
+    rows = getattr(rope, "max_seq_len", None)
+    first = int(getattr(aggregator, "total_frames_processed", 0))
+    if rows is not None and first + frames > rows:
+        raise ValueError(
+            f"frame {first + frames - 1} is past the model's 3-D RoPE table ({rows} frames): build the model "
+            f"with max_frame_num >= the stream's length (LingBot-Map's max_frame_num, default 1024)"
+        )
 
 
 def _clean_kv_cache(handle: LingBotMapHandle, aggregator):

@@ -273,6 +273,18 @@ def test_frames_the_anchor_tier_drops_before_the_pool_fills_reach_the_ring(image
     revert_fvkv(model)
 
 
+def test_a_stream_past_the_rope_table_raises_naming_max_frame_num(images):
+    model = _model(window=3, rope3d=True)
+    model.aggregator.rope3d.max_seq_len = 5  # as if built with max_frame_num=5 (its table is only sliced less)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    results = stream(model, images, progress=False)
+    assert len([next(results) for _ in range(5)]) == 5
+    with pytest.raises(ValueError, match="max_frame_num"):
+        next(results)
+    assert handle.stored == 5  # the frame that raised was neither attended nor stored
+    revert_fvkv(model)
+
+
 def test_bounded_camera_follows_the_retained_frames(images):
     model = _model(window=3)
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="fifo")
