@@ -3,9 +3,16 @@
 With anchors, when the pool is full depends on the data (a slot of the anchor tier fills when a frame is
 promoted), so the host cannot count it. Reading the count back at every frame would be a host sync per
 frame. A :class:`FillProbe` instead copies the count into pinned host memory asynchronously, behind the
-frame's work on the current stream, and looks at it on a later frame once the copy's event has completed:
-the host learns of the fill a frame or two late and never waits. Until then the masked warm-up program
-keeps running, which is exact over a full pool too (its mask then marks every slot).
+frame's work on the current stream, and looks at it on a later frame once the copy's event has completed.
+Until then the masked warm-up program keeps running, which is exact over a full pool too (its mask then marks
+every slot).
+
+A host that only queues replays runs ahead of the device by as many frames as the device is slower, and
+would learn of the fill that many frames late (or, for a short stream, never). So a copy may stay in flight
+for :attr:`FillProbe.MAX_LAG` polls; the next poll waits on its event. The host then runs at most
+``MAX_LAG`` frames ahead while it reads the fill level (the warm-up), and learns of the fill at most
+``MAX_LAG`` frames late. It never waits for work it has just queued, and the device never runs dry. An
+event wait is not a stream or device synchronisation (``torch.cuda.set_sync_debug_mode`` does not flag it).
 """
 
 from __future__ import annotations
@@ -22,10 +29,15 @@ class FillProbe:
         On a CPU device :meth:`poll` reads the value at once (no device to wait for).
     """
 
+    #: Polls a copy may stay in flight before the next poll waits for it (see the module docstring).
+    MAX_LAG = 2
+
     def __init__(self, device: torch.device):
         self.device = torch.device(device)
         self._latest: int | None = None
         self._pending = False
+        self._lag = 0  # polls since the pending copy started
+        self.waits = 0  # polls that waited on a copy's event
         if self.device.type == "cuda":
             # Made with the cache, eagerly: a pinned allocation in the middle of a replayed stream could wait.
             self._host = torch.empty((), dtype=torch.long, pin_memory=True)
@@ -42,19 +54,25 @@ class FillProbe:
         Returns
         -------
         int or None
-            On CUDA: the value of an earlier ``poll`` whose copy has completed (never waits); a copy still in
-            flight is not overtaken, so at most one is pending. On the CPU: ``int(count)``.
+            On CUDA: the value of an earlier ``poll`` whose copy has completed. A copy still in flight is not
+            overtaken, so at most one is pending; one started ``MAX_LAG`` polls ago is waited for. On the CPU:
+            ``int(count)``.
         """
         if self.device.type != "cuda":
             self._latest = int(count)
             return self._latest
-        if self._pending and self._event.query():
-            self._latest = int(self._host)  # pinned host memory: reading it waits on nothing
+        if self._pending:
+            if not self._event.query():
+                self._lag += 1
+                if self._lag < self.MAX_LAG:
+                    return self._latest
+                self._event.synchronize()  # queued MAX_LAG frames ago: the device has later frames queued
+                self.waits += 1
+            self._latest = int(self._host)  # pinned host memory, its copy complete: reading it waits on nothing
             self._pending = False
-        if not self._pending:
-            self._host.copy_(count, non_blocking=True)
-            self._event.record()
-            self._pending = True
+        self._host.copy_(count, non_blocking=True)
+        self._event.record()
+        self._pending, self._lag = True, 0
         return self._latest
 
     def forget(self) -> None:
@@ -63,5 +81,5 @@ class FillProbe:
         A copy still in flight lands before the next one (both are ordered on the stream), so it is no longer
         waited for: the next poll starts a fresh copy, and re-recording the event makes it mark that one.
         """
-        self._pending = False
+        self._pending, self._lag = False, 0
         self._latest = None

@@ -75,8 +75,8 @@ class PooledKVCache:
     def is_full(self) -> bool:
         """Whether every slot holds something at the next ``update`` (then ``attn_mask()`` is None).
 
-        Exact after ``end_frame``; after :meth:`replayed` with anchors it may turn True a frame or two late
-        (the fill level is read back without a sync), never early.
+        Exact after ``end_frame``; after :meth:`replayed` with anchors it may turn True up to two frames
+        (``FillProbe.MAX_LAG``) late (the fill level is read back without a sync), never early.
         """
         return self._full
 
@@ -87,8 +87,9 @@ class PooledKVCache:
         bookkeeping; the device state (selections, counters) is already right. That bookkeeping is the
         frame count and, during warm-up, the fill level. Where the fill level follows from the frame count
         (no anchors) it is exact; where the data decides it (anchors) it is read back asynchronously, without
-        a host sync, so :attr:`is_full` turns True a frame or two after the pool filled. The warm-up program
-        replayed meanwhile is exact over a full pool too (its mask then marks every slot).
+        a host sync, so :attr:`is_full` turns True up to two frames (``FillProbe.MAX_LAG``) after the pool
+        filled. The warm-up program replayed meanwhile is exact over a full pool too (its mask then marks
+        every slot).
         """
         for _ in range(frames):
             self._close_frame_on_host(replayed=True)
@@ -363,7 +364,7 @@ class PooledKVCache:
             updated in the current frame) and every state tensor.
         """
         if not self._full and not _capturing(self.device):
-            # After replays with anchors the host's flag may lag the device by a frame or two: settle it, so
+            # After replays with anchors the host's flag may lag the device by up to two frames: settle it, so
             # that the snapshot's flag agrees with its slot tables (a read-back; state dicts are off the hot path).
             self._full = self._pool_full()
         sd = {

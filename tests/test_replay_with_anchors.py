@@ -30,6 +30,35 @@ def test_fill_probe_on_the_cpu_reads_at_once_and_forgets():
     assert probe.poll(torch.tensor(5)) == 5
 
 
+class _SlowEvent:
+    """A CUDA event stand-in whose copy completes only when waited for (a device far behind the host)."""
+
+    def __init__(self):
+        self.done = False
+
+    def record(self):
+        self.done = False
+
+    def query(self):
+        return self.done
+
+    def synchronize(self):
+        self.done = True
+
+
+def test_fill_probe_waits_for_a_copy_only_after_max_lag_polls():
+    probe = FillProbe(torch.device("cpu"))
+    probe.device, probe._host, probe._event = torch.device("cuda"), torch.zeros((), dtype=torch.long), _SlowEvent()
+    counts = [torch.tensor(n) for n in (5, 4, 3, 2, 1, 0)]
+    seen = [probe.poll(c) for c in counts]
+    # 5 is copied at the first poll; the second finds it in flight (lag 1); the third waits for it (lag 2) and
+    # starts copying 3, which the fifth waits for.
+    assert FillProbe.MAX_LAG == 2
+    assert seen == [None, None, 5, 5, 3, 3] and probe.waits == 2
+    probe._event.done = True  # a copy that landed by itself is read without waiting
+    assert probe.poll(torch.tensor(9)) == 1 and probe.waits == 2
+
+
 @needs_cuda
 def test_fill_probe_never_waits_and_reports_a_landed_value():
     probe = FillProbe(torch.device("cuda"))
@@ -85,7 +114,7 @@ def test_stream_with_anchors_replays_every_frame_after_the_first_without_a_host_
     assert not bool((handle.cache.slot_tiers(last) == int(Tier.EMPTY)).sum() > 1)
     for t, (a, b) in enumerate(zip(eager, first + rest, strict=True)):
         for key in outputs:
-            # Masked and unmasked attention over the same keys (the read-back's lag of a frame or two) differ
+            # Masked and unmasked attention over the same keys (the read-back's lag of up to MAX_LAG frames) differ
             # by the order of fp32 sums only.
             torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=f"{key} differs at frame {t}")
     ids_graphed = handle.cache.frame_ids(last)
