@@ -27,12 +27,22 @@ class InstancePatches:
             self._originals[key] = (module, name, vars(module).get(name, _MISSING))
         setattr(module, name, types.MethodType(function, module))
 
+    def unpatch(self, module, name: str) -> None:
+        """Undo the patch of ``module.<name>`` alone (no-op if it is not patched)."""
+        record = self._originals.pop((id(module), name), None)
+        if record is not None:
+            self._put_back(*record)
+
     def restore(self) -> None:
         """Undo every :meth:`patch`, newest first, and forget them."""
-        for module, name, original in reversed(list(self._originals.values())):
-            if original is _MISSING:
-                if name in vars(module):
-                    delattr(module, name)
-            else:
-                setattr(module, name, original)
+        for record in reversed(list(self._originals.values())):
+            self._put_back(*record)
         self._originals.clear()
+
+    @staticmethod
+    def _put_back(module, name: str, original) -> None:
+        if original is _MISSING:
+            if name in vars(module):
+                delattr(module, name)
+        else:
+            setattr(module, name, original)

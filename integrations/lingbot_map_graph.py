@@ -17,9 +17,12 @@ bookkeeping is the capture's: the counters the captured step moved (frames store
 counters, evictions) move again by as much, and the pool books the frame with :meth:`fvkv.FrameKVCache.replayed`.
 
 Frames that stay eager: the scale phase and the first frame of each program. With anchors the data decides when
-the pool is full; replays learn it from an asynchronous read-back (:meth:`fvkv.FrameKVCache.replayed`) a frame or
-two late, and the warm-up program stays exact meanwhile: its masks are rebuilt on the device, and frames the
-pool drops reach the special ring from the device's slot tables (``SideTiers.capture_evicted``).
+the pool is full; replays learn it from an asynchronous read-back (:meth:`fvkv.FrameKVCache.replayed`) up to
+two frames late, and the warm-up program stays exact meanwhile: its masks are rebuilt on the device, and frames
+the pool drops reach the special ring from the device's slot tables (``SideTiers.capture_evicted``).
+
+A frame past a 3-D RoPE table raises on replays too (the refill checks it), and
+:meth:`GraphedLingBotStep.close` gives the RoPE modules their own ``forward`` back when the stream ends.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import inspect
 from collections.abc import Callable
 
 import torch
+
+from fvkv.integrations.lingbot_map_patch import check_rope_table
 
 #: The programs a stream may replay, in the order they come up.
 PHASES = ("warmup", "filling", "steady")
@@ -48,10 +53,12 @@ class LivePositions:
     module : torch.nn.Module
         The RoPE module (``aggregator.rope3d`` or ``camera_head.rope3d``).
     counter : callable () -> int
+    owner : str
+        Names the module in errors (``"the aggregator"``).
     """
 
-    def __init__(self, handle, module, counter: Callable[[], int]):
-        self.module, self.counter = module, counter
+    def __init__(self, handle, module, counter: Callable[[], int], owner: str):
+        self.module, self.counter, self.owner = module, counter, owner
         self.frozen = False
         self.buffer: torch.Tensor | None = None
         self._call: dict | None = None
@@ -81,6 +88,7 @@ class LivePositions:
         if self._call is None:
             raise RuntimeError("LivePositions.refresh() before any single-frame call of the module")
         f = int(self.counter())
+        check_rope_table(self.module, f, 1, self.owner)  # a replay runs no check of its own
         positions = type(self.module).forward(self.module, **dict(self._call, f_start=f, f_end=f + 1))
         if self.buffer is None:
             self.buffer = positions.clone()
@@ -148,9 +156,11 @@ class GraphedLingBotStep:
         agg, head = model.aggregator, getattr(model, "camera_head", None)
         self.positions: list[LivePositions] = []
         if getattr(agg, "enable_3d_rope", False) and getattr(agg, "rope3d", None) is not None:
-            self.positions.append(LivePositions(handle, agg.rope3d, lambda: agg.total_frames_processed))
+            self.positions.append(
+                LivePositions(handle, agg.rope3d, lambda: agg.total_frames_processed, "the aggregator")
+            )
         if head is not None and getattr(head, "rope3d", None) is not None:
-            self.positions.append(LivePositions(handle, head.rope3d, lambda: head.frame_idx))
+            self.positions.append(LivePositions(handle, head.rope3d, lambda: head.frame_idx, "the camera head"))
 
     def __call__(self, image: torch.Tensor, keyframe: bool) -> dict:
         """image [B, 3, H, W] -> LingBot-Map's predictions of this frame (eager: all of them; replayed: ``keep``)."""
@@ -163,6 +173,12 @@ class GraphedLingBotStep:
             self._seen.add(key)
         self.eager_steps += 1
         return self.run_frame(image, keyframe)
+
+    def close(self) -> None:
+        """Put back the RoPE modules' own ``forward`` and drop the programs (the stream is over)."""
+        for p in self.positions:
+            self.handle.unpatch_method(p.module, "forward")
+        self.positions, self.programs = [], {}
 
     def program(self, keyframe: bool) -> tuple[str, bool] | None:
         """The program the next frame runs, ``(phase, keyframe)``, or None where it must run eagerly."""
@@ -208,9 +224,11 @@ class GraphedLingBotStep:
     def _capture(self, key: tuple[str, bool], image: torch.Tensor, keyframe: bool) -> dict:
         self._load(image)
         before = self.host_state()
-        replay, out = self._graphs.capture(lambda: self._run_frozen(keyframe), self)
-        after = self.host_state()
-        self.restore_host_state(before)
+        try:
+            replay, out = self._graphs.capture(lambda: self._run_frozen(keyframe), self)
+            after = self.host_state()
+        finally:
+            self.restore_host_state(before)  # a capture that raised leaves the stream as it was, too
         moved = {name: after[0][name] - value for name, value in before[0].items()}
         self.programs[key] = (replay, out, moved)
         self.replays[key] = 0

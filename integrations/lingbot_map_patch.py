@@ -160,6 +160,10 @@ class LingBotMapHandle:
         """Bind ``function`` as ``module.<name>`` on this instance only; :func:`revert_fvkv` undoes it."""
         self._patches.patch(module, name, function)
 
+    def unpatch_method(self, module, name: str) -> None:
+        """Undo one :meth:`patch_method` (no-op if ``module.<name>`` is not patched)."""
+        self._patches.unpatch(module, name)
+
     def _restore_originals(self) -> None:
         """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
         self._patches.restore()
@@ -311,7 +315,7 @@ def _prepare_special_tokens(handle: LingBotMapHandle):
     def prepare(self, B, S_local, S_global, C, num_frame_for_scale=None):
         # Start of a new model call: the previous frame (if its caller did not close it) is complete.
         handle.end_frame(None)
-        _check_rope_table(self, S_global)
+        _check_rope_tables(handle.model, S_global)
         scale = self.num_frame_for_scale if num_frame_for_scale is None else num_frame_for_scale
         index = torch.arange(handle.stored, handle.stored + S_global, device=self.camera_token.device)
         # LingBot-Map's rule: the first variant of camera and register tokens for frame 0 only; of the scale
@@ -329,20 +333,27 @@ def _prepare_special_tokens(handle: LingBotMapHandle):
     return prepare
 
 
-def _check_rope_table(aggregator, frames: int) -> None:
-    """Raise a ``ValueError`` when this call's frames lie past the 3-D RoPE table (LingBot-Map's ``max_frame_num``).
+def check_rope_table(rope, first: int, frames: int, owner: str) -> None:
+    """Raise a ``ValueError`` when frames ``first .. first + frames - 1`` lie past a 3-D RoPE table.
 
-    LingBot-Map slices each frame's time positions out of a table of ``max_frame_num`` rows; past its end the
-    slice is empty and its reshape fails with a message that names neither the frame nor the setting.
+    LingBot-Map slices each frame's time positions out of a table of ``max_seq_len`` rows (the aggregator's is
+    ``max_frame_num``); past its end the slice is empty and its reshape fails with a message that names neither
+    the frame nor the setting. ``rope`` None (no 3-D RoPE) passes; ``owner`` names the module in the message.
     """
-    rope = getattr(aggregator, "rope3d", None) if getattr(aggregator, "enable_3d_rope", False) else None
     rows = getattr(rope, "max_seq_len", None)
-    first = int(getattr(aggregator, "total_frames_processed", 0))
     if rows is not None and first + frames > rows:
         raise ValueError(
-            f"frame {first + frames - 1} is past the model's 3-D RoPE table ({rows} frames): build the model "
-            f"with max_frame_num >= the stream's length (LingBot-Map's max_frame_num, default 1024)"
+            f"frame {first + frames - 1} is past {owner}'s 3-D RoPE table ({rows} frames): a longer stream needs "
+            f"a model built with a larger table (LingBot-Map's max_frame_num, default 1024, sets the aggregator's)"
         )
+
+
+def _check_rope_tables(model, frames: int) -> None:
+    agg, head = model.aggregator, getattr(model, "camera_head", None)
+    rope = getattr(agg, "rope3d", None) if getattr(agg, "enable_3d_rope", False) else None
+    check_rope_table(rope, int(getattr(agg, "total_frames_processed", 0)), frames, "the aggregator")
+    if head is not None:
+        check_rope_table(getattr(head, "rope3d", None), int(getattr(head, "frame_idx", 0)), frames, "the camera head")
 
 
 def _clean_kv_cache(handle: LingBotMapHandle, aggregator):

@@ -173,24 +173,28 @@ def _run(
         return pred
 
     step = GraphedLingBotStep(model, handle, run_frame, keep=outputs, graphs=graphs) if cuda_graph else run_frame
-    with torch.no_grad():
-        first: list[torch.Tensor] = []
-        index = 0
-        for image in iter_frames(frames, stride=stride, max_frames=max_frames):
-            image = image.to(device)[None]  # [1, 3, H, W]
-            if index < scale:
-                first.append(image)
+    try:
+        with torch.no_grad():
+            first: list[torch.Tensor] = []
+            index = 0
+            for image in iter_frames(frames, stride=stride, max_frames=max_frames):
+                image = image.to(device)[None]  # [1, 3, H, W]
+                if index < scale:
+                    first.append(image)
+                    index += 1
+                    if len(first) == scale:
+                        yield from _yield_block(forward, first, outputs, handle, bar)
+                    continue
+                pred = step(image, (index - scale) % keyframe_interval == 0)
+                bar.update(1)
+                yield {"frame": index, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, 0, outputs)}
                 index += 1
-                if len(first) == scale:
-                    yield from _yield_block(forward, first, outputs, handle, bar)
-                continue
-            pred = step(image, (index - scale) % keyframe_interval == 0)
-            bar.update(1)
-            yield {"frame": index, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, 0, outputs)}
-            index += 1
-        if 0 < len(first) < scale:  # a stream shorter than the scale phase
-            yield from _yield_block(forward, first, outputs, handle, bar)
-    bar.close()
+            if 0 < len(first) < scale:  # a stream shorter than the scale phase
+                yield from _yield_block(forward, first, outputs, handle, bar)
+    finally:
+        if cuda_graph:
+            step.close()  # the RoPE modules get their own forward back (a model patched by the caller stays so)
+        bar.close()
 
 
 def _yield_block(forward, images: list, outputs, handle, bar):

@@ -109,6 +109,8 @@ def test_replayed_stream_equals_the_eager_one(images, rope3d, keyframe_interval)
     if keyframe_interval == 2:
         assert ("steady", False) in step.replays
     assert step.eager_steps + sum(step.replays.values()) == FRAMES - SCALE
+    if rope3d:  # the stream is over: its RoPE modules have their own forward back
+        assert "forward" not in vars(model.aggregator.rope3d) and "forward" not in vars(model.camera_head.rope3d)
     revert_fvkv(model)
 
 
@@ -160,4 +162,38 @@ def test_graphs_need_a_cuda_device_and_the_bounded_camera(images):
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, camera="host")
     with pytest.raises(ValueError, match="camera='bounded'"):
         GraphedLingBotStep(model, handle, lambda image, keyframe: {}, keep=KEYS)
+    revert_fvkv(model)
+
+
+def test_a_replayed_frame_past_the_rope_table_raises_naming_max_frame_num(images):
+    model = _graph_model(rope3d=True)
+    model.aggregator.rope3d.max_seq_len = 14  # as if built with max_frame_num=14
+    apply_fvkv_to_lingbot_map(model, mid_capacity=2, special_capacity=1)
+    graphs = SimulatedGraphs()
+    with pytest.raises(ValueError, match="aggregator's 3-D RoPE table .*max_frame_num"):
+        _stream(model, images, graphs=graphs)
+    # frames 2..13 streamed, the later ones replayed: the replay's own refill found the table's end
+    assert graphs.step is not None and sum(graphs.step.replays.values()) > 0
+    assert model.aggregator.total_frames_processed == 14
+    revert_fvkv(model)
+
+
+class _FailingGraphs:
+    def capture(self, fn, host):
+        fn()  # runs the step's Python, as a capture does, then fails (a sync inside it, say)
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+
+def test_a_capture_that_raises_leaves_the_stream_as_it_was(images):
+    model = _graph_model(rope3d=True)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    eager = _stream(model, images[:6])
+    state = (handle.stored, handle.cache.frame_ids(0).tolist(), model.aggregator.total_frames_processed)
+    with pytest.raises(RuntimeError, match="capturing"):
+        _stream(model, images, graphs=_FailingGraphs())
+    # frames 0-1 (scale phase) and 2 (the warm-up program's first, eager) ran; frame 3's capture failed and its
+    # Python left nothing behind
+    assert (handle.stored, model.aggregator.total_frames_processed) == (3, 3) and not handle.frame_open
+    assert not any(handle.cache._host_bookkeeping()[2])  # no layer marked updated
+    assert state[0] == 6 and len(eager) == 6
     revert_fvkv(model)
