@@ -1,11 +1,10 @@
-"""LingBot-Map's replayed frame steps (``stream(..., cuda_graph=True)``) on the CPU, through a simulated graph.
+"""LingBot-Map's replayed frame steps (``stream(..., cuda_graph=True)``) on the CPU, through emulated graphs.
 
-A CUDA graph records a step's kernels with every host value of the capture baked in, and a replay runs none of the
-step's Python. :class:`SimulatedGraphs` reproduces that on the CPU: a replay reruns the captured step with the host
-state put back to what it was at the capture (so every value the host hands to a kernel is the capture's), then
-restores the host state of the moment; only tensors carry over, as on the GPU. A replayed stream can then equal
-the eager one only if nothing frame-dependent comes from the host: the RoPE frame index, the special ring's next
-entry, the pool's write slot. ``tests/test_lingbot_map_gpu.py`` runs the real graphs.
+A CUDA graph records a step's kernels with every host value of the capture baked in, and a replay runs none of
+the step's Python. ``tests/_graph_emulation.py`` reproduces that on the CPU: a replay reruns the captured aten
+ops as they were recorded. A replayed stream can then equal the eager one only if nothing frame-dependent comes
+from the host: the RoPE frame index, the special ring's next entry, the pool's write slot. With the RoPE refill
+or the device-side ring taken out, these tests fail. ``tests/test_lingbot_map_gpu.py`` runs the real graphs.
 """
 
 from __future__ import annotations
@@ -16,43 +15,11 @@ import torch
 from fvkv.integrations import lingbot_map_stream
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
 from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
+from tests._graph_emulation import EmulatedGraphs
 from tests.test_lingbot_map import SCALE, WanRotaryPosEmbed, _model
 
 KEYS = ("pose_enc", "depth", "depth_conf")
 FRAMES = 24
-
-
-class SimulatedGraphs:
-    """``capture(fn, host)`` as :class:`fvkv.integrations.lingbot_map_graph.CudaGraphs`, replayed on the CPU.
-
-    The capture runs ``fn`` once for real: it stands for the capture and the replay that follows it at once,
-    so that first replay does nothing.
-    """
-
-    def __init__(self):
-        self.step = None
-        self.captured = []
-
-    def capture(self, fn, host):
-        self.step = host
-        at_capture = host.host_state()
-        out = fn()
-        self.captured.append(out)
-        first = [True]
-
-        def replay():
-            if first[0]:
-                first[0] = False
-                return
-            now = host.host_state()
-            host.restore_host_state(at_capture)
-            fresh = fn()
-            host.restore_host_state(now)
-            for name, value in out.items():
-                if isinstance(value, torch.Tensor):
-                    value.copy_(fresh[name])
-
-        return replay, out
 
 
 def _graph_model(rope3d: bool):
@@ -90,7 +57,7 @@ def test_replayed_stream_equals_the_eager_one(images, rope3d, keyframe_interval)
     eager_ring = handle.tiers.ring_k.clone()
     counters = (model.aggregator.total_frames_processed, model.camera_head.frame_idx)
 
-    graphs = SimulatedGraphs()
+    graphs = EmulatedGraphs()
     replayed = _stream(model, images, graphs=graphs, keyframe_interval=keyframe_interval)
     step = graphs.step
     # the same ops on the same data: equal up to summation order inside the kernels (none differs on the CPU)
@@ -121,7 +88,7 @@ def test_with_anchors_every_program_replays_and_equals_the_eager_stream(images):
     )
     eager = _stream(model, images)
     anchors, ring = handle.cache.tiers(0)["anchors"][0], handle.tiers.ring_k.clone()
-    graphs = SimulatedGraphs()
+    graphs = EmulatedGraphs()
     replayed = _stream(model, images, graphs=graphs)
     for got, want in zip(replayed, eager):
         for key in KEYS:
@@ -136,7 +103,7 @@ def test_with_anchors_every_program_replays_and_equals_the_eager_stream(images):
 def test_live_positions_follow_the_host_frame_counter():
     model = _graph_model(rope3d=True)
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
-    step = GraphedLingBotStep(model, handle, lambda image, keyframe: {}, keep=KEYS, graphs=SimulatedGraphs())
+    step = GraphedLingBotStep(model, handle, lambda image, keyframe: {}, keep=KEYS, graphs=EmulatedGraphs())
     agg_positions = step.positions[0]
     rope = model.aggregator.rope3d
     with pytest.raises(RuntimeError, match="single-frame call"):
@@ -169,7 +136,7 @@ def test_a_replayed_frame_past_the_rope_table_raises_naming_max_frame_num(images
     model = _graph_model(rope3d=True)
     model.aggregator.rope3d.max_seq_len = 14  # as if built with max_frame_num=14
     apply_fvkv_to_lingbot_map(model, mid_capacity=2, special_capacity=1)
-    graphs = SimulatedGraphs()
+    graphs = EmulatedGraphs()
     with pytest.raises(ValueError, match="aggregator's 3-D RoPE table .*max_frame_num"):
         _stream(model, images, graphs=graphs)
     # frames 2..13 streamed, the later ones replayed: the replay's own refill found the table's end
