@@ -54,3 +54,35 @@ def test_every_frame_after_the_first_replays_and_equals_the_eager_stream(options
         anchors = cache.tiers(cache.cfg.num_layers - 1)["anchors"][0]
         assert torch.equal(anchors, eager_tiers["anchors"][0]) and len(anchors) == 2
     revert_fvkv(model)
+
+
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_lanes_replay_every_step_after_the_first_and_equal_eager_lanes(num_anchors, monkeypatch):
+    # CPU sibling of tests/test_stream_many.py::test_cuda_graph_lanes_equal_eager_lanes_and_every_later_step_is_a_replay
+    from fvkv.integrations import streamvggt_lanes
+    from fvkv.integrations.streamvggt_lanes import LaneRunner
+    from tests.test_stream_many import OUTPUTS, _lanes, _model, _selection, _source
+
+    model = _model()
+    sources = [_source(n, seed) for seed, n in enumerate([9, 3, 5, 1, 7, 4, 6])]
+    options = dict(mid_capacity=3, num_anchors=num_anchors)
+    eager, _, _ = _lanes(model, sources, 3, **options)
+    handle = apply_fvkv_to_streamvggt(model, **options)
+    setup = streamvggt_lanes.frame_setup  # refuses cuda_graph off CUDA: ask it for the eager set-up
+    monkeypatch.setattr(
+        streamvggt_lanes, "frame_setup", lambda m, h, o, d, graph, dtype: setup(m, h, o, d, False, dtype)
+    )
+    runner = LaneRunner(model, handle, sources, lanes=3, outputs=OUTPUTS, device=None, cuda_graph=True)
+    graphed = {i: [] for i in range(len(sources))}
+    with emulated_cuda_graphs():
+        for index, _, out in runner:
+            graphed[index].append((out, _selection(handle.cache, runner.lane_sources.index(index))))
+    replays = runner.graphed.replays
+    assert runner.joins >= 3 and runner.graphed.eager_steps == 1 and replays["warmup"] > 0
+    assert runner.graphed.eager_steps + sum(replays.values()) == runner.steps
+    for i in range(len(sources)):
+        for t, ((a, sel_a), (b, sel_b)) in enumerate(zip(eager[i], graphed[i], strict=True)):
+            assert torch.equal(sel_a[0], sel_b[0]) and torch.equal(sel_a[1], sel_b[1]), f"source {i} frame {t}"
+            for key in OUTPUTS:
+                torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-5, msg=f"{key}: source {i} frame {t}")
+    revert_fvkv(model)
