@@ -61,7 +61,7 @@ def test_lanes_replay_every_step_after_the_first_and_equal_eager_lanes(num_ancho
     # CPU sibling of tests/test_stream_many.py::test_cuda_graph_lanes_equal_eager_lanes_and_every_later_step_is_a_replay
     from fvkv.integrations import streamvggt_lanes
     from fvkv.integrations.streamvggt_lanes import LaneRunner
-    from tests.test_stream_many import OUTPUTS, _lanes, _model, _selection, _source
+    from tests.test_stream_many import OUTPUTS, _lanes, _model, _selection, _source, assert_lanes_equal
 
     model = _model()
     sources = [_source(n, seed) for seed, n in enumerate([9, 3, 5, 1, 7, 4, 6])]
@@ -80,9 +80,5 @@ def test_lanes_replay_every_step_after_the_first_and_equal_eager_lanes(num_ancho
     replays = runner.graphed.replays
     assert runner.joins >= 3 and runner.graphed.eager_steps == 1 and replays["warmup"] > 0
     assert runner.graphed.eager_steps + sum(replays.values()) == runner.steps
-    for i in range(len(sources)):
-        for t, ((a, sel_a), (b, sel_b)) in enumerate(zip(eager[i], graphed[i], strict=True)):
-            assert torch.equal(sel_a[0], sel_b[0]) and torch.equal(sel_a[1], sel_b[1]), f"source {i} frame {t}"
-            for key in OUTPUTS:
-                torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-5, msg=f"{key}: source {i} frame {t}")
+    assert_lanes_equal(graphed, eager, rtol=1e-5)
     revert_fvkv(model)

@@ -242,14 +242,19 @@ def test_cuda_graph_lanes_equal_eager_lanes_and_every_later_step_is_a_replay(num
         assert replays["warmup"] > 0
     if num_anchors == 0:  # the pool fills between joins (anchors fill only when frames are promoted)
         assert replays["steady"] > 0
-    for i in range(len(sources)):
+    # fp32 math on the GPU; eager and replay run the same kernels, but the eager step's warm-up and the captured
+    # one may pick different SDPA backends.
+    assert_lanes_equal(graphed, eager, rtol=1e-4)
+    revert_fvkv(model)
+
+
+def assert_lanes_equal(graphed: dict, eager: dict, rtol: float) -> None:
+    """Per source and frame, ``(outputs, selection)`` of a graphed run equal the eager run's (selections exactly)."""
+    for i in eager:
         for t, ((a, sel_a), (b, sel_b)) in enumerate(zip(eager[i], graphed[i], strict=True)):
             assert torch.equal(sel_a[0], sel_b[0]) and torch.equal(sel_a[1], sel_b[1]), f"source {i} frame {t}"
             for key in OUTPUTS:
-                # fp32 math on the GPU; eager and replay run the same kernels, but the eager step's warm-up
-                # and the captured one may pick different SDPA backends.
-                torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, msg=f"{key}: source {i} frame {t}")
-    revert_fvkv(model)
+                torch.testing.assert_close(b[key], a[key], rtol=rtol, atol=1e-5, msg=f"{key}: source {i} frame {t}")
 
 
 class _OpTrace:
