@@ -35,9 +35,6 @@ import torch
 
 from fvkv.integrations.lingbot_map_patch import check_rope_table
 
-#: The programs a stream may replay, in the order they come up.
-PHASES = ("warmup", "filling", "steady")
-
 
 class LivePositions:
     """The positions of one 3-D RoPE module (LingBot-Map's ``WanRotaryPosEmbed``) as a static buffer.
@@ -109,7 +106,7 @@ class CudaGraphs:
     def capture(self, fn: Callable[[], dict], host=None) -> tuple[Callable[[], None], dict]:
         """Record ``fn`` (its Python runs, its kernels do not) -> ``(replay, fn's outputs as static tensors)``.
 
-        ``host`` (the step, with ``host_state`` / ``restore_host_state``) is for backends that simulate a graph.
+        ``host`` is the step that captures, for a backend that reports on it (the tests' emulated graphs).
         """
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, pool=self._pool):
@@ -223,12 +220,12 @@ class GraphedLingBotStep:
 
     def _capture(self, key: tuple[str, bool], image: torch.Tensor, keyframe: bool) -> dict:
         self._load(image)
-        before = self.host_state()
+        before = self._host_state()
         try:
             replay, out = self._graphs.capture(lambda: self._run_frozen(keyframe), self)
-            after = self.host_state()
+            after = self._host_state()
         finally:
-            self.restore_host_state(before)  # a capture that raised leaves the stream as it was, too
+            self._restore_host_state(before)  # a capture that raised leaves the stream as it was, too
         moved = {name: after[0][name] - value for name, value in before[0].items()}
         self.programs[key] = (replay, out, moved)
         self.replays[key] = 0
@@ -265,14 +262,14 @@ class GraphedLingBotStep:
             counters["camera_frame"] = (head, "frame_idx")
         return counters
 
-    def host_state(self) -> tuple:
+    def _host_state(self) -> tuple:
         """What a frame step changes on the host: counters, the handle's frame flags, the pool's bookkeeping."""
         h = self.handle
         counters = {name: int(getattr(owner, attr)) for name, (owner, attr) in self._counters().items()}
         flags = (h.frame_open, h._kind, h._keyframe, h._evicts, list(h._pending), h._pending_frames)
         return counters, flags, h.cache._host_bookkeeping()
 
-    def restore_host_state(self, state: tuple) -> None:
+    def _restore_host_state(self, state: tuple) -> None:
         counters, flags, cache = state
         h = self.handle
         for name, (owner, attr) in self._counters().items():

@@ -89,7 +89,8 @@ def stream(
         Replay the single-frame steps after the scale phase as CUDA graphs, one per program (pool filling,
         special ring filling, both full; keyframe or not), each captured the second time it comes up
         (:class:`fvkv.integrations.lingbot_map_graph.GraphedLingBotStep`). Needs a CUDA device and
-        ``camera="bounded"``. With anchors the pool's warm-up runs eagerly.
+        ``camera="bounded"``. With anchors the warm-up replays too, and learns that the pool filled from an
+        asynchronous read-back up to two frames late.
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional
