@@ -55,7 +55,10 @@ def test_page_draws_the_cloud_and_lists_the_frames_the_memory_holds(tmp_path):
             for _ in view_stream(model, frames, viewer=viewer, outputs=(), progress=False):
                 pass
             assert viewer.flush()
-            dom = capture(viewer.url, tmp_path / "view.png", size=SIZE)  # one browser run: screenshot and DOM
+            # One browser run for screenshot and DOM, rerun with more virtual time while the panel has not rendered.
+            dom = capture(
+                viewer.url, tmp_path / "view.png", size=SIZE, until=lambda d: "first:" in d and "evicted:" in d
+            )
             shot = np.asarray(Image.open(tmp_path / "view.png").convert("RGB"))
             stats = viewer.stats()
         tiers = handle.cache.tiers(handle.cache.cfg.num_layers - 1)

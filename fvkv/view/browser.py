@@ -73,10 +73,31 @@ def dump_dom(url: str, *, size: tuple[int, int] = (1200, 800), wait_ms: int = 60
     return proc.stdout.decode("utf-8", errors="replace")
 
 
-def capture(url: str, path, *, size: tuple[int, int] = (1200, 800), wait_ms: int = 4000, timeout: float = 60) -> str:
-    """One browser run: write a PNG screenshot of ``url`` to ``path`` and return the page's DOM (HTML)."""
+def capture(
+    url: str,
+    path,
+    *,
+    size: tuple[int, int] = (1200, 800),
+    wait_ms: int = 4000,
+    timeout: float = 60,
+    until=None,
+    attempts: int = 3,
+) -> str:
+    """One browser run: write a PNG screenshot of ``url`` to ``path`` and return the page's DOM (HTML).
+
+    ``until(dom) -> bool`` names what the page must show: while it is False the run is repeated with twice the
+    virtual time, at most ``attempts`` runs in all (virtual time ends on a budget, and a loaded machine may not
+    have delivered the page's websocket traffic by then). The last run's screenshot and DOM are returned either
+    way; the caller's assertions decide.
+    """
+    if attempts < 1:
+        raise ValueError(f"attempts must be >= 1, got {attempts}")
     path = Path(path)
-    proc = _run(url, [f"--screenshot={path}", "--dump-dom"], size, wait_ms, timeout)
-    if not path.is_file() or not proc.stdout:
-        raise RuntimeError(f"chromium captured nothing (exit {proc.returncode}): {proc.stderr.decode()[-2000:]}")
-    return proc.stdout.decode("utf-8", errors="replace")
+    for attempt in range(attempts):
+        proc = _run(url, [f"--screenshot={path}", "--dump-dom"], size, wait_ms << attempt, timeout)
+        if not path.is_file() or not proc.stdout:
+            raise RuntimeError(f"chromium captured nothing (exit {proc.returncode}): {proc.stderr.decode()[-2000:]}")
+        dom = proc.stdout.decode("utf-8", errors="replace")
+        if until is None or until(dom):
+            break
+    return dom
