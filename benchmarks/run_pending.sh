@@ -20,9 +20,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,n
 python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.__version__)" | tee -a $OUT/gpu.txt
 t0=$(date +%s)
 BUDGET_S="${BUDGET_S:-540}"  # the whole call's seconds after set-up; each part gets at most its cap of what is left
+# PARTS: which parts run, in this file's order. The default is the first call's; a second call names the rest
+# (lingbot_bench: bench_lingbot at full size; dense: bench_dense).
+PARTS="${PARTS:-drift tests attention user lanes lingbot}"
 # part NAME CAP LOG command...: run command (time-limited to min(CAP, left)) into $OUT/LOG, pack, print its tail.
 part() {
   local name=$1 cap=$2 log=$3; shift 3
+  case " $PARTS " in *" $name "*) ;; *) return ;; esac
   local left=$(( BUDGET_S - ($(date +%s) - t0) ))
   if [ $left -lt 30 ]; then echo "$name skipped: ${left}s left"; return; fi
   timeout --signal=INT -k 10 $(( left < cap ? left : cap )) "$@" > "$OUT/$log" 2>&1
@@ -42,4 +46,8 @@ part lanes 90 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames
 if [ -d "$LINGBOT_SRC" ]; then
   part lingbot 200 lingbot.log env PYTHONPATH="$LINGBOT_SRC:$PYTHONPATH" python3 -m pytest -q -rfEs --tb=short \
     tests/test_lingbot_map_gpu.py
+  part lingbot_bench 300 lingbot_bench.log env PYTHONPATH="$LINGBOT_SRC:$PYTHONPATH" python3 benchmarks/bench_lingbot.py \
+    --frames "${LINGBOT_FRAMES:-1000}" --modes "${LINGBOT_MODES:-sdpa,fvkv,fvkv-graph}" --out-dir $OUT
 fi
+part dense 200 dense.log python3 benchmarks/bench_dense.py --all --variants eager,eager-bf16w,default \
+  --variant-timeout 60 --out-dir $OUT
