@@ -14,6 +14,7 @@ import torch
 
 from fvkv import _validate as check
 from fvkv.config import FrameStats
+from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
 from fvkv.integrations.lingbot_map_options import LINGBOT_FIELDS, split_options
@@ -94,7 +95,8 @@ def stream(
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional
-        Autocast dtype (default: bf16 on CUDA, none on the CPU).
+        Autocast dtype: ``torch.bfloat16`` or ``torch.float16``; ``torch.float32`` for none (default: bf16 on
+        CUDA, none on the CPU).
     stride, max_frames : int
         Frame sub-sampling (stride first, then the cap).
     keyframe_interval : int
@@ -113,6 +115,7 @@ def stream(
     """
     check_outputs(outputs)
     check.positive_int("keyframe_interval", keyframe_interval)
+    check_dtype(dtype)
     device = torch.device(device) if device is not None else next(model.parameters()).device
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
@@ -142,7 +145,7 @@ def _run(
 ):
     from tqdm import tqdm
 
-    amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
+    amp_dtype = autocast_dtype(dtype, device)
     scale = max(handle.options.scale_frames, 1)
     model.clean_kv_cache()
     bar = tqdm(disable=not progress, unit="frame", desc="fvkv lingbot-map")

@@ -22,6 +22,7 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
+from fvkv.integrations._precision import check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
@@ -98,7 +99,7 @@ def stream_many(
     Raises
     ------
     TypeError, ValueError
-        ``lanes`` not a positive int, ``sources`` not a list or tuple, unknown ``outputs``, a token-level
+        ``lanes`` not a positive int, ``sources`` not a list or tuple, unknown ``outputs`` or ``dtype``, a token-level
         policy (the camera head follows frame slots), or ``cuda_graph`` off CUDA (at the first step).
     """
     if isinstance(lanes, bool) or not isinstance(lanes, numbers.Integral):
@@ -110,6 +111,7 @@ def stream_many(
             f"sources must be a list or tuple of frame sources (one per stream), got {type(sources).__name__}"
         )
     check_outputs(outputs)
+    check_dtype(dtype)
     if retention is not None or cache_options:
         options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
         if options.policy == "token_diversity":

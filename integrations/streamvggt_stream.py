@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import (
     apply_fvkv_to_streamvggt,
@@ -171,7 +172,8 @@ def stream(
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional
-        Autocast dtype of the aggregator (default: bf16 on CUDA, none on the CPU).
+        Autocast dtype of the aggregator: ``torch.bfloat16`` or ``torch.float16``; ``torch.float32`` for none
+        (default: bf16 on CUDA, none on the CPU).
     stride, max_frames : int
         Frame sub-sampling (stride first, then the cap).
     retention : RetentionOptions, optional
@@ -194,6 +196,7 @@ def stream(
     is closed; patch it yourself (:func:`apply_fvkv_to_streamvggt`) to inspect ``handle.cache`` afterwards.
     """
     check_outputs(outputs)
+    check_dtype(dtype)
 
     def length():
         n = count_frames(frames, stride=stride, max_frames=max_frames)
@@ -242,7 +245,7 @@ def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tupl
     device = torch.device(device) if device is not None else next(model.parameters()).device
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
-    amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
+    amp_dtype = autocast_dtype(dtype, device)
     heads = set()
     if {"depth", "depth_conf"} & set(outputs) or handle.retention.num_anchors:
         heads.add("depth")  # the anchor tier needs depth confidence

@@ -16,14 +16,14 @@ from tests.test_streamvggt_adapter import _frames, _model
 OUTPUTS = ("pose_enc", "depth", "depth_conf")
 
 
-def _run(model, frames, attention, cuda_graph=False, **options):
+def _run(model, frames, attention, cuda_graph=False, dtype=None, **options):
     options = dict(mid_capacity=3, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0) | options
     handle = apply_fvkv_to_streamvggt(model, **options)
     handle.attention = attention
     last = len(model.aggregator.global_blocks) - 1
     results = [
         {**{k: out[k].clone() for k in OUTPUTS}, "ids": handle.cache.frame_ids(last)}
-        for out in stream(model, frames, progress=False, outputs=OUTPUTS, cuda_graph=cuda_graph)
+        for out in stream(model, frames, progress=False, outputs=OUTPUTS, cuda_graph=cuda_graph, dtype=dtype)
     ]
     revert_fvkv(model)
     return results
@@ -65,9 +65,10 @@ def test_pool_attention_refuses_the_token_level_cache():
 @pytest.mark.parametrize("cuda_graph", [False, True])
 def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_graph):
     model, frames = _model().cuda(), _frames(12).cuda()
-    # fp32: the kernel runs IEEE fp32 dot products; SDPA and the kernel differ by the order of their sums.
-    sdpa = _run(model, frames, "sdpa", backend="triton")
-    pool = _run(model, frames, "pool", backend="triton", cuda_graph=cuda_graph)
+    # fp32, no autocast (stream() runs bf16 on CUDA by default, whose rounding is far above this tolerance): the
+    # kernel runs IEEE fp32 dot products, so SDPA and the kernel differ by the order of their sums only.
+    sdpa = _run(model, frames, "sdpa", backend="triton", dtype=torch.float32)
+    pool = _run(model, frames, "pool", backend="triton", cuda_graph=cuda_graph, dtype=torch.float32)
     _assert_same(sdpa, pool, rtol=1e-4, atol=1e-5)
 
 

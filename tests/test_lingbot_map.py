@@ -227,6 +227,9 @@ def test_stream_patches_and_reverts_and_keyframes_skip_storage(images):
         next(stream(model, images, progress=False, cuda_graph=True))
     with pytest.raises(ValueError, match="keyframe_interval"):
         next(stream(model, images, progress=False, keyframe_interval=0))
+    with pytest.raises(ValueError, match="dtype must be None or one of"):
+        next(stream(model, images, progress=False, dtype=torch.int32))
+    assert not hasattr(model, "_fvkv_lingbot_handle")
 
 
 def test_stream_feeds_the_anchor_tier(images):

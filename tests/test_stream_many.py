@@ -176,6 +176,8 @@ def test_bad_arguments_raise_clearly_and_leave_the_model_unpatched():
         stream_many(model, sources, lanes=2, outputs=("normals",))
     with pytest.raises(ValueError, match="frame-level policy"):
         stream_many(model, sources, lanes=2, policy="token_diversity")
+    with pytest.raises(ValueError, match="dtype must be None or one of"):
+        stream_many(model, sources, lanes=2, dtype=torch.float64)
     with pytest.raises(TypeError):
         stream_many(model, sources, lanes=2, no_such_option=1)
     with pytest.raises(ValueError, match="cuda_graph=True needs"):

@@ -251,7 +251,21 @@ def test_stream_rejects_unknown_outputs_and_mixed_sizes():
     mixed = [torch.rand(3, 28, 42), torch.rand(3, 42, 42)]
     with pytest.raises(ValueError, match="one size"):
         list(stream(model, mixed, progress=False, outputs=("pose_enc",)))
+    with pytest.raises(ValueError, match="dtype must be None or one of"):
+        next(stream(model, _frames(2), dtype=torch.int8, progress=False))
     assert patched_handle(model) is None
+
+
+def test_stream_dtype_float32_runs_without_autocast():
+    """``dtype=torch.float32`` is no autocast: on the CPU (where the default is none) bit-identical to it."""
+    model, frames = _model(), _frames(3)
+    default = [o["pose_enc"] for o in stream(model, frames, progress=False, outputs=("pose_enc",), mid_capacity=2)]
+    fp32 = stream(model, frames, progress=False, outputs=("pose_enc",), mid_capacity=2, dtype=torch.float32)
+    for a, b in zip(default, [o["pose_enc"] for o in fp32], strict=True):
+        assert torch.equal(a, b)
+    # bf16 autocast does change them: the dtype reaches the step
+    bf16 = stream(model, frames, progress=False, outputs=("pose_enc",), mid_capacity=2, dtype=torch.bfloat16)
+    assert not all(torch.equal(a, b) for a, b in zip(default, [o["pose_enc"] for o in bf16], strict=True))
 
 
 def _stream_with_ids(model, handle, frames, **kwargs):
