@@ -120,8 +120,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--rep-ms", type=float, default=100.0, help="do_bench repetition time per row")
     parser.add_argument("--sweep", action="store_true", help="also time Triton tile configs x split counts")
+    parser.add_argument(
+        "--sweep-tiles",
+        type=int,
+        default=None,
+        help="sweep only the first N tile configs (the first is tile_config's choice at bf16, D = 64)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="results directory (default benchmarks/results)")
     args = parser.parse_args(argv)
+    if args.sweep_tiles is not None and not 1 <= args.sweep_tiles <= len(SWEEP_CONFIGS):
+        parser.error(f"--sweep-tiles must be in [1, {len(SWEEP_CONFIGS)}]")
     for name in ("slots", "tokens", "heads", "head_dim", "layers"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -271,8 +279,9 @@ SWEEP_CONFIGS = (
     (64, 64, 4, 3, False),
     (128, 128, 8, 2, False),
 )
-#: Split counts the sweep tries, by batch size (the larger batches fill the GPU without splitting).
-SWEEP_SPLITS = {1: (1, 2, 3, 4, 7, 9, 13), 2: (1, 2, 3)}
+#: Split counts the sweep tries, by batch size: where a grid of a few waves ends in a nearly empty one
+#: (B = 2: 288 programs of 128 queries on 132 SMs), more splits may pay for their merge.
+SWEEP_SPLITS = {1: (1, 2, 3, 4, 7, 9, 13), 2: (1, 2, 3, 4, 7, 9, 13), 4: (1, 2, 3, 4, 7), 8: (1, 2, 3, 4)}
 
 
 def _sweep_batch(args, B: int, env) -> list[dict]:
@@ -287,7 +296,7 @@ def _sweep_batch(args, B: int, env) -> list[dict]:
         return lambda: launch(q, k, v, valid, N, D**-0.5, splits, cfg)
 
     rows = []
-    for bm, bn, warps, stages, tail_in_loop in SWEEP_CONFIGS:
+    for bm, bn, warps, stages, tail_in_loop in SWEEP_CONFIGS[: args.sweep_tiles]:
         cfg = {
             "BLOCK_M": bm,
             "BLOCK_N": bn,

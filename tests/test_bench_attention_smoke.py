@@ -31,8 +31,11 @@ def test_parses_lists_and_rejects_unknown_names(capsys):
         ["--batch", "2,4", "--providers", "triton", "--backends", "cudnn,flash", "--sweep", "--out", "/tmp/x"]
     )
     assert args.batch == [2, 4] and args.providers == ["triton"] and args.backends == ["cudnn", "flash"]
-    assert args.sweep and args.out == Path("/tmp/x")
+    assert args.sweep and args.out == Path("/tmp/x") and args.sweep_tiles is None
+    assert bench_attention.parse_args(["--sweep", "--sweep-tiles", "1"]).sweep_tiles == 1
     for bad in (
+        ["--sweep-tiles", "0"],
+        ["--sweep-tiles", str(len(bench_attention.SWEEP_CONFIGS) + 1)],
         ["--backends", "xformers"],
         ["--batch", "0"],
         ["--batch", "a"],
