@@ -271,3 +271,68 @@ def test_drift_without_streamvggt_installed_is_one_line(tmp_path, capsys, monkey
     )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "StreamVGGT is not installed" in err
+
+
+def test_replot_makes_the_text_and_plots_again_from_the_files(tmp_path, capsys):
+    out = tmp_path / "drift"
+    assert main(["drift", *SMALL, "--out", str(out), "--no-plot"]) == 0
+    first = capsys.readouterr().out
+    (out / "drift_summary.txt").unlink()
+    assert not (out / "drift_attention.png").exists()
+    assert main(["drift", "--replot", str(out)]) == 0
+    again = capsys.readouterr().out
+    # the text read back from the files is the run's own (the CSVs keep 6 digits; the text prints 3)
+    assert again.split("wrote ")[0] == first.split("wrote ")[0]
+    _check_common_files(out, list(DRIFT_POLICIES), FRAMES, LAYERS, free_running=False)
+
+
+def test_read_drift_outputs_round_trips_a_free_run(tmp_path):
+    from fvkv.diagnostics.drift import read_drift_outputs, write_drift_outputs
+
+    out = tmp_path / "fr"
+    argv = ["--random-weights", "--model-size", "tiny", "--frames", "6", "--mid-capacity", "2", "--anchors", "1"]
+    argv += ["--policies", "kcenter", "fifo", "--device", "cpu", "--no-progress", "--no-plot", "--out", str(out)]
+    assert main(["drift", *argv]) == 0
+    result = read_drift_outputs(out)
+    assert result.free_running and len(result.output_rows) == 6 * 4 and result.frames == 6  # kcenter, fifo, +anchors
+    write_drift_outputs(result, tmp_path / "again", plot=False)
+    for name in ("drift_attention.csv", "drift_outputs.csv"):
+        assert (tmp_path / "again" / name).read_text() == (out / name).read_text(), name
+    # the summary's numbers come back from the CSVs' 6 significant digits
+    again, ran = (_strict_json(d / "drift_summary.json") for d in (tmp_path / "again", out))
+    assert _close(again, ran)
+
+
+def _close(a, b) -> bool:
+    """Nested JSON values equal, floats within the CSVs' rounding (6 significant digits)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == pytest.approx(b, rel=1e-5, abs=1e-12)
+    return a == b
+
+
+@pytest.mark.parametrize(
+    "setup, argv, match",
+    [
+        (None, [], "drift_summary.json not found"),
+        ("bad-json", [], "drift_summary.json is not a drift summary"),
+        ("bad-csv", [], "has columns"),
+        ("ok", ["--random-weights"], "--random-weights does not apply"),
+        ("ok", ["--no-plot"], "--no-plot does not apply"),
+    ],
+)
+def test_replot_errors_are_one_line(tmp_path, capsys, setup, argv, match):
+    out = tmp_path / "run"
+    if setup is not None:
+        assert main(["drift", *SMALL, "--out", str(out), "--no-plot"]) == 0
+        capsys.readouterr()
+    if setup == "bad-json":
+        (out / "drift_summary.json").write_text('{"source": "x"}')
+    if setup == "bad-csv":
+        (out / "drift_attention.csv").write_text("frame,variant\n0,kcenter\n")
+    assert _exit_status(["drift", "--replot", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("fvkv drift: ") and match in err, err

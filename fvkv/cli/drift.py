@@ -20,7 +20,8 @@ run) on ``--input`` or, without it, a synthetic video (a pan over a texture and 
 Writes ``drift_attention.csv`` (one row per frame, variant and layer), ``drift_outputs.csv`` (free runs: one
 row per frame and variant), ``drift_summary.json`` and ``drift_summary.txt`` (variants ranked by the
 teacher-forced error at the last frame), and the plots ``drift_attention.png``, ``drift_layers.png`` and
-``drift_outputs.png`` (log scale, one line per variant).
+``drift_outputs.png`` (log scale, one line per variant). ``--replot DIR`` runs nothing and makes the text and
+plots of a finished run in DIR again from its CSVs and JSON (a run cut off before plotting, or ``--no-plot``).
 """
 
 from __future__ import annotations
@@ -134,6 +135,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     add_device_argument(p)
     p.add_argument("--out", type=Path, default=Path("fvkv-drift"), help="output folder")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--replot",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run nothing: write drift_summary.txt and the plots of the finished run in DIR again, from its "
+        "CSVs and JSON (e.g. a GPU run cut off before plotting)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=run)
     return p
@@ -169,12 +178,34 @@ def _check_args(args: argparse.Namespace) -> None:
         usage_error("drift", f"input not found: {args.input}")
 
 
+def _replot(args: argparse.Namespace) -> int:
+    from fvkv.diagnostics.drift import replot_drift
+
+    for flag, given in (
+        ("--checkpoint", args.checkpoint is not None),
+        ("--random-weights", args.random_weights),
+        ("--input", args.input is not None),
+        ("--no-plot", args.no_plot),
+    ):
+        if given:
+            usage_error("drift", f"--replot runs nothing: {flag} does not apply")
+    try:
+        result, written = replot_drift(args.replot)
+    except (FileNotFoundError, ValueError) as err:
+        usage_error("drift", f"--replot: {err}")
+    print(result.summary_text())
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``fvkv drift`` for parsed arguments; returns the exit status (user errors: see fvkv.cli.main)."""
     import torch
 
     from fvkv.diagnostics.drift import drift_simulated, write_drift_outputs
 
+    if args.replot is not None:
+        return _replot(args)
     _check_args(args)
     retention = retention_from_args(args, command="drift")
     device = resolve_device(args.device, command="drift")

@@ -922,11 +922,68 @@ def write_drift_outputs(result: DriftResult, out: Path, *, plot: bool = True) ->
     summary["retention"] = {name: options.to_dict() for name, options in result.variants.items()}
     written.append(out / "drift_summary.json")
     written[-1].write_text(json.dumps(summary, indent=2, allow_nan=False))
-    written.append(out / "drift_summary.txt")
-    written[-1].write_text(result.summary_text() + "\n")
-    if plot:
-        written += _plot(result, out)
-    return written
+    return written + _write_text_and_plots(result, out, plot=plot)
+
+
+def _write_text_and_plots(result: DriftResult, out: Path, *, plot: bool = True) -> list[Path]:
+    text = out / "drift_summary.txt"
+    text.write_text(result.summary_text() + "\n")
+    return [text, *(_plot(result, out) if plot else ())]
+
+
+def replot_drift(folder: Path) -> tuple[DriftResult, list[Path]]:
+    """Write ``drift_summary.txt`` and the PNGs of the drift run in ``folder`` again, from its CSVs and JSON.
+
+    For a run whose plots were not made where it ran (cut off at a time limit, or ``--no-plot``). Returns the
+    result read back and the paths written; raises as :func:`read_drift_outputs`.
+    """
+    result = read_drift_outputs(folder)
+    return result, _write_text_and_plots(result, Path(folder))
+
+
+def read_drift_outputs(folder: Path) -> DriftResult:
+    """The :class:`DriftResult` that :func:`write_drift_outputs` wrote to ``folder`` (its CSVs and JSON).
+
+    For plotting a run again elsewhere, e.g. one whose plots were cut off on the machine that measured it.
+    Raises ``FileNotFoundError`` naming the missing file, ``ValueError`` naming a file that is not a drift run's.
+    """
+    import csv
+
+    folder = Path(folder)
+    paths = {name: folder / name for name in ("drift_summary.json", "drift_attention.csv")}
+    for path in paths.values():
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found: not the folder of a drift run")
+    summary = json.loads(paths["drift_summary.json"].read_text())
+    try:
+        variants = {name: RetentionOptions(**fields) for name, fields in summary["retention"].items()}
+        result = DriftResult(
+            source=summary["source"],
+            frames=int(summary["frames"]),
+            num_layers=int(summary["global_layers"]),
+            queries=int(summary["queries_per_frame"]),
+            budget_frames=int(summary["budget_frames_per_layer"]),
+            variants=variants,
+            notes=list(summary["notes"]),
+            device=summary["device"],
+        )
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"{paths['drift_summary.json']} is not a drift summary: {err!r}") from None
+    ints = {"frame", "anchors", "layer"}
+    strings = {"variant", "policy"}
+
+    def rows(path: Path, fields: tuple[str, ...]) -> list[dict]:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != fields:
+                raise ValueError(f"{path} has columns {reader.fieldnames}, expected {list(fields)}")
+            return [{k: v if k in strings else int(v) if k in ints else float(v) for k, v in r.items()} for r in reader]
+
+    result.attention_rows = rows(paths["drift_attention.csv"], ATTENTION_FIELDS)
+    outputs = folder / "drift_outputs.csv"
+    if outputs.is_file():
+        result.output_rows = rows(outputs, OUTPUT_FIELDS)
+    return result
 
 
 def _styles(result: DriftResult) -> dict[str, tuple[str, str]]:
@@ -945,7 +1002,7 @@ def _plot(result: DriftResult, out: Path) -> list[Path]:
     styles = _styles(result)
     names = list(result.variants)
     tail = (
-        f"{result.source}; budget {result.budget_frames} frames per layer; log scale, values below "
+        f"{result.source} on {result.device}; budget {result.budget_frames} frames per layer; log scale, values below "
         f"{PLOT_FLOOR:g} (fp32 rounding, before the first eviction) not drawn"
     )
     panels = [
