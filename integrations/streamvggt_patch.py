@@ -47,10 +47,20 @@ _INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_s
 AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
 #: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
 ATTENTION_CHOICES = ("auto", "sdpa", "pool")
-#: Whether ``attention="auto"`` runs the pool-attention kernel on CUDA + Triton. False until a GPU run of
-#: ``benchmarks/bench_attention.py`` and the adapter's GPU tests have shown it correct and faster there: the
-#: kernel is tested in the Triton interpreter and compiled for sm_90 in CI, but has not run on a GPU yet.
+#: Whether ``attention="auto"`` may run the pool-attention kernel on CUDA + Triton (where
+#: :func:`auto_prefers_pool_kernel` says it is faster). False until the adapter's GPU test of the kernel passes:
+#: on an H200 the kernel's own tests pass, and it beats cuDNN's SDPA where that rule says (docs/benchmarks.md).
 AUTO_USES_POOL_KERNEL = False
+
+
+def auto_prefers_pool_kernel(batch: int, masked: bool) -> bool:
+    """Whether the pool kernel beat cuDNN's SDPA at this shape on the GPU measured (an H200, 24 layers, 26 slots).
+
+    With empty slots (``masked``: warm-up, an anchor tier not yet full, a lane restarting) SDPA pays for a mask
+    over the whole pool and the kernel skips the slots: 2.7-4.6x faster at 1 to 8 streams. Over full pools the
+    kernel wins for one stream (1.58x: its split-KV grid fills the SMs) and cuDNN by 5-15 % at 2 to 8 streams.
+    """
+    return masked or batch == 1
 
 
 def _check_layout(model) -> None:
@@ -284,7 +294,8 @@ class StreamVGGTHandle:
         choice = self._attention
         if choice == "auto":
             on_kernel = isinstance(cache, FrameKVCache) and cache.backend == "triton" and q.device.type == "cuda"
-            choice = "pool" if on_kernel and AUTO_USES_POOL_KERNEL else "sdpa"
+            prefers = AUTO_USES_POOL_KERNEL and auto_prefers_pool_kernel(q.shape[0], mask is not None)
+            choice = "pool" if on_kernel and prefers else "sdpa"
         if choice == "sdpa":
             return F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
         if not isinstance(cache, FrameKVCache):

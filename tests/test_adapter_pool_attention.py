@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_patch import ATTENTION_CHOICES
+from fvkv.integrations.streamvggt_patch import ATTENTION_CHOICES, AUTO_USES_POOL_KERNEL, auto_prefers_pool_kernel
 from tests.test_streamvggt_adapter import _frames, _model
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf")
@@ -51,6 +51,16 @@ def test_attention_choice_is_checked_and_fixed_inside_a_frame():
     with pytest.raises(RuntimeError, match="open frame"):
         handle.attention = "sdpa"
     assert handle.attention == "auto"
+
+
+@pytest.mark.parametrize(
+    "batch, masked, kernel",
+    [(1, False, True), (1, True, True), (2, False, False), (8, False, False), (2, True, True), (8, True, True)],
+)
+def test_auto_rule_follows_the_h200_measurements(batch, masked, kernel):
+    # benchmarks/results/attention_nvidia-h200_2026-12-19.csv: the kernel against cuDNN's SDPA, 24 layers
+    assert auto_prefers_pool_kernel(batch, masked) is kernel
+    assert AUTO_USES_POOL_KERNEL is False  # until the adapter's fp32 GPU test of the kernel has passed
 
 
 def test_pool_attention_refuses_the_token_level_cache():
