@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# The GPU runs that no device call has made yet, in priority order, for one call of about 9 minutes:
-# the full-size drift run, the GPU tests of replays with anchors / the adapter's pool attention / lanes, the
-# attention benchmark, the full model as users run it, lanes throughput, and LingBot-Map's GPU tests. Each part has its own time limit
-# and writes under $OUT (default benchmarks/results). Run from the repository root (or a snapshot of it);
-# StreamVGGT's public src/ at STREAMVGGT_SRC (default .third_party/src).
+# The GPU runs that no device call has finished yet, in priority order, for one call of about 9 minutes. Each
+# part has its own time limit and writes under $OUT (default benchmarks/results). Run from the repository root
+# (or a snapshot of it); StreamVGGT's public src/ at STREAMVGGT_SRC (default .third_party/src).
+# The 2026-12-19 H200 call ran drift, tests (cut after 52 cases), attention, user, lanes and lingbot; the
+# default now is what it left: the GPU tests it did not reach (tests_rest), the attention split sweep,
+# bench_lingbot and bench_dense. The earlier parts stay runnable by name (PARTS="drift tests ...").
 set -u
 # The device returns at most 8 files from $OUT: every result goes under $WORK, packed into $OUT/results.tgz after
 # each part (so a part that runs out of time loses only itself).
@@ -20,9 +21,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,n
 python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.__version__)" | tee -a $OUT/gpu.txt
 t0=$(date +%s)
 BUDGET_S="${BUDGET_S:-540}"  # the whole call's seconds after set-up; each part gets at most its cap of what is left
-# PARTS: which parts run, in this file's order. The default is the first call's; a second call names the rest
-# (lingbot_bench: bench_lingbot at full size; dense: bench_dense).
-PARTS="${PARTS:-drift tests attention user lanes lingbot}"
+# PARTS: which parts run, in this file's order (see the header for the default).
+PARTS="${PARTS:-tests_rest sweep lingbot_bench dense}"
 # part NAME CAP LOG command...: run command (time-limited to min(CAP, left)) into $OUT/LOG, pack, print its tail.
 part() {
   local name=$1 cap=$2 log=$3; shift 3
@@ -32,11 +32,17 @@ part() {
   timeout --signal=INT -k 10 $(( left < cap ? left : cap )) "$@" > "$OUT/$log" 2>&1
   pack; echo "$name done $(( $(date +%s) - t0 ))s"; tail -14 "$OUT/$log"
 }
-part drift 160 drift.log python3 -m fvkv drift --random-weights --frames 64 --mid-capacity 16 --out $OUT/drift --no-progress
+part drift 200 drift.log python3 -m fvkv drift --random-weights --frames 64 --mid-capacity 16 --out $OUT/drift --no-progress
 part tests 115 tests.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short -k "not test_interpreter" \
   tests/test_replay_with_anchors.py tests/test_adapter_pool_attention.py tests/test_stream_many.py \
   tests/test_kernels_pool_attention.py tests/test_cache_gpu.py tests/test_streamvggt_adapter.py \
   tests/test_streamvggt_real.py
+# -v names every case, so a run cut at its limit still says which cases ran.
+part tests_rest 200 tests_rest.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -v -rfEs --tb=short \
+  -k "not test_interpreter" tests/test_adapter_pool_attention.py tests/test_kernels_pool_attention.py \
+  tests/test_cache_gpu.py tests/test_streamvggt_adapter.py tests/test_streamvggt_real.py
+part sweep 60 sweep.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --providers triton --sweep \
+  --sweep-tiles 1 --rep-ms 20 --out $OUT
 part attention 70 attn.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT
 part user 125 user.log env OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
   STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream
