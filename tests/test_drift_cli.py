@@ -286,12 +286,18 @@ def test_replot_makes_the_text_and_plots_again_from_the_files(tmp_path, capsys):
     _check_common_files(out, list(DRIFT_POLICIES), FRAMES, LAYERS, free_running=False)
 
 
-def test_read_drift_outputs_round_trips_a_free_run(tmp_path):
+def test_read_drift_outputs_round_trips_a_free_run(tmp_path, monkeypatch):
     from fvkv.diagnostics.drift import read_drift_outputs, write_drift_outputs
 
+    torch.manual_seed(0)
+    model = FakeStreamVGGT().eval()  # the protocol test model: a free run without StreamVGGT installed
+    monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: model)
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"stand-in")
     out = tmp_path / "fr"
-    argv = ["--random-weights", "--model-size", "tiny", "--frames", "6", "--mid-capacity", "2", "--anchors", "1"]
-    argv += ["--policies", "kcenter", "fifo", "--device", "cpu", "--no-progress", "--no-plot", "--out", str(out)]
+    argv = ["--checkpoint", str(ckpt), "--input", str(write_image_folder(tmp_path / "frames", 6))]
+    argv += ["--mid-capacity", "2", "--anchors", "1", "--policies", "kcenter", "fifo", "--queries", "16"]
+    argv += ["--device", "cpu", "--no-progress", "--no-plot", "--out", str(out)]
     assert main(["drift", *argv]) == 0
     result = read_drift_outputs(out)
     assert result.free_running and len(result.output_rows) == 6 * 4 and result.frames == 6  # kcenter, fifo, +anchors
