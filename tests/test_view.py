@@ -92,6 +92,25 @@ def test_a_slow_viewer_does_not_slow_the_stream():
     assert scene.threads == {"fvkv-viewer"}
 
 
+def test_flush_waits_for_updates_the_worker_took_but_has_not_folded_in():
+    scene = RecordingScene()
+    viewer = Viewer(scene=scene, queue_size=8, min_interval=0.0)
+    apply = viewer.state.apply
+
+    def slow_apply(update):  # a long fold: the queue is empty while the worker is still at it
+        time.sleep(0.1)
+        apply(update)
+
+    viewer.state.apply = slow_apply
+    try:
+        for i in range(3):
+            viewer.submit(_update(i))
+        assert viewer.flush(timeout=10)
+        assert viewer.state.updates == 3 and scene.drawn[-1]["frame"] == 2
+    finally:
+        viewer.close()
+
+
 def test_pause_folds_updates_in_without_drawing_and_resume_redraws():
     scene = RecordingScene()
     with Viewer(scene=scene, min_interval=0.0) as viewer:

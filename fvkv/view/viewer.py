@@ -167,7 +167,12 @@ class Viewer:
         """Wait until every queued update is folded in and drawn (not while paused); True if it was in time."""
         deadline = time.monotonic() + timeout
         with self._idle:
-            while self.queue.pending() or (not self.paused and self._applied_drawn < self.state.updates):
+            # Taken from the queue is not yet folded in: the worker applies what it took after take() returns.
+            while (
+                self.queue.pending()
+                or self.state.updates < self.queue.taken
+                or (not self.paused and self._applied_drawn < self.state.updates)
+            ):
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._thread.is_alive():
                     return False
