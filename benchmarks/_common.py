@@ -106,3 +106,22 @@ def dynamo_stats() -> dict[str, int]:
         }
     except (ImportError, KeyError, TypeError):
         return {"graphs": 0, "graph_breaks": 0}
+
+
+def add_pool_kernel_flag(parser) -> None:
+    """``--auto-pool-kernel``: measure ``attention="auto"`` as it runs once the pool kernel is its default."""
+    parser.add_argument(
+        "--auto-pool-kernel",
+        action="store_true",
+        help="run attention='auto' as if fvkv.integrations.streamvggt_patch.AUTO_USES_POOL_KERNEL were True "
+        "(the pool kernel where auto_prefers_pool_kernel says, cuDNN's SDPA elsewhere)",
+    )
+
+
+def apply_pool_kernel_flag(args) -> dict:
+    """Set the adapter's auto rule from ``args.auto_pool_kernel``; returns the results' ``auto_pool_kernel`` tag."""
+    from fvkv.integrations import streamvggt_patch
+
+    if args.auto_pool_kernel:
+        streamvggt_patch.AUTO_USES_POOL_KERNEL = True
+    return {"auto_pool_kernel": streamvggt_patch.AUTO_USES_POOL_KERNEL}

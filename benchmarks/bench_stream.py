@@ -43,7 +43,14 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS_DIR,
+    add_pool_kernel_flag,
+    apply_pool_kernel_flag,
+    environment,
+    results_path,
+    write_csv,
+)
 from bench_stream_full import (  # noqa: E402
     CHECKPOINTS,  # noqa: F401 (bench_stream.CHECKPOINTS, as before the full modes moved)
     FULL_OUTPUTS,  # noqa: F401 (read by tests as bench_stream.FULL_OUTPUTS)
@@ -285,8 +292,9 @@ def run_mode(args) -> dict:
         # defaults, which neither StreamVGGT's inference nor its evaluation scripts change).
         torch.backends.cudnn.allow_tf32 = True
         if args.mode.startswith("full-fvkv"):
+            attention = apply_pool_kernel_flag(args)
             anchors = {"full-fvkv": 0, "full-fvkv-compiled": args.compiled_anchors}.get(args.mode, args.anchors)
-            out = run_full_fvkv(args, anchors=anchors, compiled=args.mode == "full-fvkv-compiled")
+            out = {**attention, **run_full_fvkv(args, anchors=anchors, compiled=args.mode == "full-fvkv-compiled")}
         else:
             out = run_full_streamvggt(args, fifo=args.mode == "full-fifo")
         return {"mode": args.mode, **environment(), **out}
@@ -341,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="num_anchors of full-fvkv-compiled (0: every frame after the first replays, as full-fvkv)",
     )
     p.add_argument("--compile-backend", default="inductor", help="full-fvkv-compiled: torch.compile backend")
+    add_pool_kernel_flag(p)
     p.add_argument("--full-cap", type=int, default=None, help="frames of the full-fvkv* modes at most")
     p.add_argument("--steady-from", type=int, default=50, help="first frame (1-based) of the steady-state median")
     p.add_argument(

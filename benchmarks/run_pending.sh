@@ -2,9 +2,11 @@
 # The GPU runs that no device call has finished yet, in priority order, for one call of about 9 minutes. Each
 # part has its own time limit and writes under $OUT (default benchmarks/results). Run from the repository root
 # (or a snapshot of it); StreamVGGT's public src/ at STREAMVGGT_SRC (default .third_party/src).
-# The 2026-12-19 H200 call ran drift, tests (cut after 52 cases), attention, user, lanes and lingbot; the
-# default now is what it left: the GPU tests it did not reach (tests_rest), the attention split sweep,
-# bench_lingbot and bench_dense. The earlier parts stay runnable by name (PARTS="drift tests ...").
+# The 2026-12-19 H200 call ran drift, tests (cut after 52 cases), attention, user, lanes and lingbot. The
+# default now: the GPU tests it did not reach (tests_rest, the adapter's fp32 pool-kernel test first), then the
+# full model and the lanes with attention="auto" as it runs once the pool kernel is its default (user_pool:
+# beside today's auto in the same run; lanes_pool). A second call: PARTS="lingbot_bench sweep dense". Every
+# part stays runnable by name (PARTS="drift tests ...").
 set -u
 # The device returns at most 8 files from $OUT: every result goes under $WORK, packed into $OUT/results.tgz after
 # each part (so a part that runs out of time loses only itself).
@@ -22,7 +24,7 @@ python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.
 t0=$(date +%s)
 BUDGET_S="${BUDGET_S:-540}"  # the whole call's seconds after set-up; each part gets at most its cap of what is left
 # PARTS: which parts run, in this file's order (see the header for the default).
-PARTS="${PARTS:-tests_rest sweep lingbot_bench dense}"
+PARTS="${PARTS:-tests_rest user_pool lanes_pool}"
 # part NAME CAP LOG command...: run command (time-limited to min(CAP, left)) into $OUT/LOG, pack, print its tail.
 part() {
   local name=$1 cap=$2 log=$3; shift 3
@@ -38,7 +40,7 @@ part tests 115 tests.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs -
   tests/test_kernels_pool_attention.py tests/test_cache_gpu.py tests/test_streamvggt_adapter.py \
   tests/test_streamvggt_real.py
 # -v names every case, so a run cut at its limit still says which cases ran.
-part tests_rest 200 tests_rest.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -v -rfEs --tb=short \
+part tests_rest 170 tests_rest.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -v -rfEs --tb=short \
   -k "not test_interpreter" tests/test_adapter_pool_attention.py tests/test_kernels_pool_attention.py \
   tests/test_cache_gpu.py tests/test_streamvggt_adapter.py tests/test_streamvggt_real.py
 part sweep 60 sweep.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --providers triton --sweep \
@@ -46,6 +48,13 @@ part sweep 60 sweep.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --
 part attention 70 attn.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT
 part user 125 user.log env OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
   STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream
+# user_pool: the README's example and no anchors, with today's auto (SDPA) and with the pool kernel's auto rule.
+part user_pool 100 user_pool.log env OUT=$OUT/user_sdpa FRAMES=100 MODES=full-fvkv-anchors,full-fvkv \
+  STREAM_ARGS="--mode-timeout 45" bash benchmarks/run_gpu.sh stream
+part user_pool 100 user_pool_kernel.log env OUT=$OUT/user_pool FRAMES=100 \
+  MODES=full-fvkv-anchors,full-fvkv STREAM_ARGS="--mode-timeout 45 --auto-pool-kernel" bash benchmarks/run_gpu.sh stream
+part lanes_pool 110 lanes_pool.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
+  --no-stream-baseline --auto-pool-kernel --out-dir $OUT/lanes_pool
 part lanes 90 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
   --no-stream-baseline --out-dir $OUT
 # LingBot-Map (issue 20): its GPU tests, the CUDA-graph replay among them, when its checkout was carried.

@@ -86,3 +86,19 @@ def test_checkpoint_latency_leaves_out_the_profiled_frame():
     assert at[100]["ms"] == 30.0
     lat[97] = lat[96] = lat[95] = 500.0  # three slow plain frames of four: they show
     assert bench_stream._record(lat, [1.0] * 120, profiled=98)[100]["ms"] == 500.0
+
+
+def test_auto_pool_kernel_flag_sets_the_adapters_rule_and_tags_the_results(monkeypatch):
+    import argparse
+
+    from _common import add_pool_kernel_flag, apply_pool_kernel_flag
+
+    from fvkv.integrations import streamvggt_patch
+
+    monkeypatch.setattr(streamvggt_patch, "AUTO_USES_POOL_KERNEL", False)
+    p = argparse.ArgumentParser()
+    add_pool_kernel_flag(p)
+    assert apply_pool_kernel_flag(p.parse_args([])) == {"auto_pool_kernel": False}
+    assert streamvggt_patch.AUTO_USES_POOL_KERNEL is False
+    assert apply_pool_kernel_flag(p.parse_args(["--auto-pool-kernel"])) == {"auto_pool_kernel": True}
+    assert streamvggt_patch.AUTO_USES_POOL_KERNEL is True
