@@ -35,14 +35,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (  # noqa: E402
-    RESULTS_DIR,
-    add_pool_kernel_flag,
-    apply_pool_kernel_flag,
-    environment,
-    results_path,
-    write_csv,
-)
+import _common  # noqa: E402
+from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
 from _common import gib as _gib
 from _common import streamvggt_on_path as _src_on_path
 from _common import sync as _sync
@@ -221,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--churn-lengths", default="10,300", help="min,max frames of each churn source")
     p.add_argument("--check-sources", type=int, default=3, help="churn sources compared with their solo run")
     p.add_argument("--check-frames", type=int, default=30, help="frames of each compared source")
-    add_pool_kernel_flag(p)
+    _common.add_pool_kernel_flag(p)
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
     args = p.parse_args(argv)
     lane_counts = [int(x) for x in args.lanes.split(",") if x.strip()]
@@ -246,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     video = synthetic_video(length, *VIDEO_SIZES[args.model_size], seed=0).to(device)
     env = environment()
     head = {"model_size": args.model_size, "mid_capacity": args.mid_capacity, "num_anchors": args.num_anchors}
-    head.update(apply_pool_kernel_flag(args))
+    head.update(_common.apply_pool_kernel_flag(args))
     rows = []
     with torch.no_grad():
         if not args.no_stream_baseline:
