@@ -5,8 +5,8 @@
 # The 2026-12-19 H200 call ran drift, tests (cut after 52 cases), attention, user, lanes and lingbot. The
 # default now: the GPU tests it did not reach (tests_rest, the adapter's fp32 pool-kernel test first), then the
 # full model and the lanes with attention="auto" as it runs once the pool kernel is its default (user_pool:
-# beside today's auto in the same run; lanes_pool). A second call: PARTS="lingbot_bench sweep dense". Every
-# part stays runnable by name (PARTS="drift tests ...").
+# beside today's auto in the same run; lanes_pool). A second call: PARTS="lingbot_bench churn"; a third:
+# PARTS="sweep dense". Every part stays runnable by name (PARTS="drift tests ...").
 set -u
 # The device returns at most 8 files from $OUT: every result goes under $WORK, packed into $OUT/results.tgz after
 # each part (so a part that runs out of time loses only itself).
@@ -55,6 +55,10 @@ part user_pool 100 user_pool_kernel.log env OUT=$OUT/user_pool FRAMES=100 \
   MODES=full-fvkv-anchors,full-fvkv STREAM_ARGS="--mode-timeout 45 --auto-pool-kernel" bash benchmarks/run_gpu.sh stream
 part lanes_pool 110 lanes_pool.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
   --no-stream-baseline --auto-pool-kernel --out-dir $OUT/lanes_pool
+# churn: 2,000 steps of 4 lanes that 56 sources of 10-300 frames join and leave (memory every 50 steps; 3 sources
+# against their solo runs).
+part churn 260 churn.log python3 benchmarks/bench_lanes.py --lanes 1 --frames 10 --skip-steps 2 --no-stream-baseline \
+  --auto-pool-kernel --churn-steps 2000 --churn-lanes 4 --churn-sources 56 --check-sources 3 --out-dir $OUT/churn
 part lanes 90 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
   --no-stream-baseline --out-dir $OUT
 # LingBot-Map (issue 20): its GPU tests, the CUDA-graph replay among them, when its checkout was carried.
