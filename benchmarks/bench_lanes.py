@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.backends.cuda.matmul.allow_tf32 = True  # the heads' fp32 matmuls and convolutions, as StreamVGGT runs
         torch.backends.cudnn.allow_tf32 = True
     _src_on_path()
-    from fvkv.diagnostics.drift import VIDEO_SIZES, random_streamvggt, synthetic_video
+    from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
 
     model = random_streamvggt(args.model_size, device=device, seed=0)
     length = max(args.frames + max(lane_counts), 1)

@@ -138,7 +138,7 @@ def _full_inputs(args, device: torch.device):
     The sweep is made for ``--frames`` frames whatever a mode's cap, so every mode sees the same first frames.
     """
     _src_on_path()
-    from fvkv.diagnostics.drift import VIDEO_SIZES, random_streamvggt, synthetic_video
+    from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
 
     model = random_streamvggt(args.model_size, device=device, seed=0)
     return model, synthetic_video(args.frames, *VIDEO_SIZES[args.model_size], seed=0)

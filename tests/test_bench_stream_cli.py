@@ -198,7 +198,7 @@ def test_compiled_dense_parts_trace_in_two_shared_graphs_and_match_the_eager_str
 def test_compile_dense_undo_restores_the_blocks():
     bench = _bench()
     sys.path.insert(0, str(SRC))
-    from fvkv.diagnostics.drift import random_streamvggt
+    from fvkv.diagnostics.stand_ins import random_streamvggt
 
     model = random_streamvggt("tiny")
     blocks = [*model.aggregator.frame_blocks, *model.aggregator.global_blocks]

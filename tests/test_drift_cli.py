@@ -234,12 +234,12 @@ def test_drift_help_documents_every_option():
     ],
 )
 def test_drift_user_errors_are_one_line_with_status_2(tmp_path, capsys, argv, match, monkeypatch):
-    import fvkv.diagnostics.drift as drift
+    import fvkv.diagnostics.stand_ins as stand_ins
 
     def no_model(*args, **kwargs):
         raise AssertionError("a usage error must be reported before any model is built")
 
-    monkeypatch.setattr(drift, "random_streamvggt", no_model)
+    monkeypatch.setattr(stand_ins, "random_streamvggt", no_model)
     if argv[:2] == ["--device", "cuda:7"] and torch.cuda.device_count() > 7:
         pytest.skip("this machine has a cuda:7")
     assert _exit_status(["drift", *SMALL, "--out", str(tmp_path / "o"), *argv]) == 2
@@ -287,7 +287,7 @@ def test_replot_makes_the_text_and_plots_again_from_the_files(tmp_path, capsys):
 
 
 def test_read_drift_outputs_round_trips_a_free_run(tmp_path, monkeypatch):
-    from fvkv.diagnostics.drift import read_drift_outputs, write_drift_outputs
+    from fvkv.diagnostics.drift_files import read_drift_outputs, write_drift_outputs
 
     torch.manual_seed(0)
     model = FakeStreamVGGT().eval()  # the protocol test model: a free run without StreamVGGT installed

@@ -31,7 +31,7 @@ needs_streamvggt = pytest.mark.skipif(
 def tiny_streamvggt(monkeypatch):
     if importlib.util.find_spec("streamvggt") is None:
         monkeypatch.syspath_prepend(str(SRC))
-    from fvkv.diagnostics.drift import random_streamvggt, synthetic_video
+    from fvkv.diagnostics.stand_ins import random_streamvggt, synthetic_video
 
     return random_streamvggt("tiny", device="cpu", seed=0), synthetic_video(40, 56, 70, seed=0)
 

@@ -179,7 +179,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _replot(args: argparse.Namespace) -> int:
-    from fvkv.diagnostics.drift import replot_drift
+    from fvkv.diagnostics.drift_files import replot_drift
 
     for flag, given in (
         ("--checkpoint", args.checkpoint is not None),
@@ -202,7 +202,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``fvkv drift`` for parsed arguments; returns the exit status (user errors: see fvkv.cli.main)."""
     import torch
 
-    from fvkv.diagnostics.drift import drift_simulated, write_drift_outputs
+    from fvkv.diagnostics.drift import drift_simulated
+    from fvkv.diagnostics.drift_files import write_drift_outputs
 
     if args.replot is not None:
         return _replot(args)
@@ -232,7 +233,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_streamvggt(args, retention, device, common):
-    from fvkv.diagnostics.drift import VIDEO_SIZES, drift_streamvggt, drift_variants, random_streamvggt, synthetic_video
+    from fvkv.diagnostics.drift import drift_variants
+    from fvkv.diagnostics.drift_model import drift_streamvggt
+    from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
 
     frames_cap = args.frames or STREAMVGGT_FRAMES
     # The budget is checked before a model is built (a full-size one takes a while).

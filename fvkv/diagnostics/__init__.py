@@ -8,8 +8,13 @@
   policies under one budget) and :func:`write_outputs` (CSV, JSON, text, PNG plots);
 - :mod:`fvkv.diagnostics.drift`: drift from the unbounded model, no ground truth needed: per policy, layer and
   frame the relative error of the new frame's attention output against full-history attention
-  (teacher-forced and free-running), and StreamVGGT's depth, point-map and trajectory errors against the
-  unbounded model's (:func:`drift_simulated`, :func:`drift_streamvggt`, :func:`write_drift_outputs`).
+  (teacher-forced and free-running; :func:`drift_simulated` on the simulated stream);
+- :mod:`fvkv.diagnostics.drift_model`: :func:`drift_streamvggt`, with StreamVGGT's depth, point-map and
+  trajectory errors against the unbounded model's;
+- :mod:`fvkv.diagnostics.drift_files`: a drift run's CSV, JSON, text and PNGs (:func:`write_drift_outputs`,
+  :func:`read_drift_outputs`, :func:`replot_drift`);
+- :mod:`fvkv.diagnostics.stand_ins`: StreamVGGT with random weights and a synthetic camera sweep
+  (:func:`random_streamvggt`, :func:`synthetic_video`), for runs without a checkpoint or a video.
 
 Every name is importable from ``fvkv.diagnostics`` directly.
 """
@@ -19,17 +24,12 @@ from fvkv.diagnostics.drift import (
     DriftResult,
     TeacherForcedDrift,
     attention,
-    depth_relative_error,
     drift_simulated,
-    drift_streamvggt,
     drift_variants,
-    point_relative_error,
-    random_streamvggt,
     relative_error,
-    synthetic_video,
-    trajectory_errors,
-    write_drift_outputs,
 )
+from fvkv.diagnostics.drift_files import read_drift_outputs, replot_drift, write_drift_outputs
+from fvkv.diagnostics.drift_model import depth_relative_error, drift_streamvggt, point_relative_error, trajectory_errors
 from fvkv.diagnostics.metrics import (
     attention_entropy,
     contrast_bound,
@@ -48,6 +48,7 @@ from fvkv.diagnostics.metrics import (
 )
 from fvkv.diagnostics.probe import CSV_FIELDS, DiagnoseResult, PolicyProbe, attended_frames, query_index
 from fvkv.diagnostics.runners import DEFAULT_POLICIES, diagnose_simulated, diagnose_streamvggt, write_outputs
+from fvkv.diagnostics.stand_ins import random_streamvggt, synthetic_video
 
 __all__ = [
     "CSV_FIELDS",
@@ -80,7 +81,9 @@ __all__ = [
     "point_relative_error",
     "query_index",
     "random_streamvggt",
+    "read_drift_outputs",
     "relative_error",
+    "replot_drift",
     "retention_timeline",
     "synthetic_video",
     "token_retention",
