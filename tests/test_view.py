@@ -263,29 +263,3 @@ def test_view_options_fail_clearly_without_the_extra(monkeypatch, tmp_path):
         StreamView.from_args(parser.parse_args(["--export", "glb"]))
     with pytest.raises(SystemExit, match="--view-points must be >= 1"):
         StreamView.from_args(parser.parse_args(["--view", "--view-points", "0"]))
-
-
-def test_capture_reruns_with_more_virtual_time_until_the_page_shows_what_is_asked(monkeypatch, tmp_path):
-    import subprocess
-
-    from fvkv.view import browser
-
-    budgets = []
-
-    def fake_run(url, args, size, wait_ms, timeout):  # a page whose panel renders after 9000 ms of virtual time
-        budgets.append(wait_ms)
-        (tmp_path / "shot.png").write_bytes(b"png")
-        dom = "<div>first: 0</div>" if wait_ms >= 9000 else "<div>loading</div>"
-        return subprocess.CompletedProcess(args, 0, stdout=dom.encode(), stderr=b"")
-
-    monkeypatch.setattr(browser, "_run", fake_run)
-    ready = lambda dom: "first:" in dom  # noqa: E731
-    assert "first: 0" in browser.capture("u", tmp_path / "shot.png", wait_ms=3000, until=ready)
-    assert budgets == [3000, 6000, 12000]
-    budgets.clear()  # never ready: the attempts bound the runs, and the last DOM comes back for the caller to judge
-    assert browser.capture("u", tmp_path / "shot.png", wait_ms=1000, until=ready, attempts=2) == "<div>loading</div>"
-    assert budgets == [1000, 2000]
-    budgets.clear()
-    with pytest.raises(ValueError, match="attempts"):
-        browser.capture("u", tmp_path / "shot.png", attempts=0)
-    assert budgets == []

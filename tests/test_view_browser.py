@@ -38,6 +38,13 @@ def _magenta(img: np.ndarray) -> np.ndarray:
     return (r - g > 60) & (b - g > 60)
 
 
+def _canvas(shot: np.ndarray) -> np.ndarray:
+    """The 3D canvas of a screenshot: it spans the window; the panel sits at the right, a notice at the top left."""
+    canvas = shot[:, : int(0.7 * SIZE[0])].copy()
+    canvas[:170, :330] = 255
+    return canvas
+
+
 def test_page_draws_the_cloud_and_lists_the_frames_the_memory_holds(tmp_path):
     from PIL import Image
 
@@ -55,9 +62,15 @@ def test_page_draws_the_cloud_and_lists_the_frames_the_memory_holds(tmp_path):
             for _ in view_stream(model, frames, viewer=viewer, outputs=(), progress=False):
                 pass
             assert viewer.flush()
-            # One browser run for screenshot and DOM, rerun with more virtual time while the panel has not rendered.
+            # One browser run for screenshot and DOM, polled in real time until the panel (sent over the page's
+            # websocket) has rendered and the canvas has drawn the cloud; a loaded machine takes long for both.
             dom = capture(
-                viewer.url, tmp_path / "view.png", size=SIZE, until=lambda d: "first:" in d and "evicted:" in d
+                viewer.url,
+                tmp_path / "view.png",
+                size=SIZE,
+                timeout=90.0,
+                until=lambda d: "first:" in d and "evicted:" in d,
+                until_image=lambda p: _magenta(_canvas(np.asarray(Image.open(p).convert("RGB")))).sum() > 200,
             )
             shot = np.asarray(Image.open(tmp_path / "view.png").convert("RGB"))
             stats = viewer.stats()
@@ -65,9 +78,7 @@ def test_page_draws_the_cloud_and_lists_the_frames_the_memory_holds(tmp_path):
     finally:
         adapter.revert_fvkv(model)
     assert stats["submitted"] == 10 and stats["errors"] == 0
-    # The 3D canvas spans the window; the panel sits at the right, a notice at the top left.
-    canvas = shot[:, : int(0.7 * SIZE[0])].copy()
-    canvas[:170, :330] = 255
+    canvas = _canvas(shot)
     assert _magenta(canvas).sum() > 200, "no points drawn on the 3D canvas"
     assert (canvas < 250).any(-1).sum() > _magenta(canvas).sum()  # frustums and trajectory drawn too
 
@@ -81,3 +92,19 @@ def test_page_draws_the_cloud_and_lists_the_frames_the_memory_holds(tmp_path):
     assert listed("mid-term") == tiers["mid"][0].tolist() and len(tiers["mid"][0]) == 3
     assert re.search(r"evicted: 6 frames", dom)
     assert "confidence" in dom and "Pause" in dom
+
+
+def test_capture_returns_the_page_as_it_is_at_the_deadline_and_reports_a_browser_that_exits(monkeypatch, tmp_path):
+    from PIL import Image
+
+    page = "data:text/html,<p>loading</p>"
+    seen = []
+    dom = capture(page, tmp_path / "shot.png", size=(320, 200), timeout=3.0, until=lambda d: seen.append(d) or False)
+    assert seen and dom == seen[-1]  # never ready: the last DOM comes back for the caller to judge, and a screenshot
+    assert Image.open(tmp_path / "shot.png").size == (320, 200)
+    for bad in ({"timeout": 0}, {"poll_s": -1}, {"size": (0, 10)}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            capture(page, tmp_path / "bad.png", **bad)
+    monkeypatch.setenv("FVKV_CHROMIUM", "false")  # a "browser" that exits at once
+    with pytest.raises(RuntimeError, match="chromium exited"):
+        capture(page, tmp_path / "none.png", timeout=30.0)

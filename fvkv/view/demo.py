@@ -134,9 +134,12 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(1.0 / args.fps)
         viewer.flush()
         if args.screenshot:
-            from fvkv.view.browser import screenshot
+            from fvkv.view.browser import capture
 
-            print(f"wrote {screenshot(viewer.url, args.screenshot, size=(1280, 760), wait_ms=8000)}")
+            # Taken once the memory panel has rendered (it comes over the page's websocket after the canvas).
+            shown = lambda dom: "memory holds" in dom or "does not report its frames" in dom  # noqa: E731
+            capture(viewer.url, args.screenshot, size=(1280, 760), timeout=90.0, until=shown)
+            print(f"wrote {args.screenshot}")
             return 0
         print("stream done; Ctrl-C to quit", flush=True)
         try:
