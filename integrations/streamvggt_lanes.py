@@ -29,6 +29,7 @@ from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import (
     DEFAULT_OUTPUTS,
     GraphedFrameStep,
+    check_frame_level,
     check_outputs,
     frame_setup,
     patch_for_stream,
@@ -114,11 +115,7 @@ def stream_many(
     check_dtype(dtype)
     if retention is not None or cache_options:
         options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
-        if options.policy == "token_diversity":
-            raise ValueError(
-                "stream_many needs a frame-level policy: policy='token_diversity' bounds the aggregator only "
-                "and the camera head's cache follows frame slots"
-            )
+        check_frame_level(options.policy, "stream_many")
     run = dict(
         lanes=int(lanes), outputs=tuple(outputs), device=device, cuda_graph=cuda_graph, dtype=dtype, stride=stride,
         max_frames=max_frames, progress=progress,
@@ -139,13 +136,8 @@ def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
             )
         return max(counts, default=1)
 
-    handle, patched_here = patch_for_stream(model, retention, overrides, longest)
+    handle, patched_here = patch_for_stream(model, retention, overrides, longest, caller="stream_many")
     try:
-        if handle.retention.policy == "token_diversity":  # a model the caller patched so
-            raise ValueError(
-                "stream_many needs a frame-level policy: the model is patched with policy='token_diversity', "
-                "which bounds the aggregator only (the camera head's cache follows frame slots)"
-            )
         yield from LaneRunner(model, handle, sources, **run)
     finally:
         if patched_here:

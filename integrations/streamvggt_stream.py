@@ -222,21 +222,35 @@ def check_outputs(outputs) -> None:
         raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
 
 
-def patch_for_stream(model, retention, overrides: dict, length) -> tuple:
+def check_frame_level(policy: str, caller: str) -> None:
+    """Raise ``ValueError`` naming ``policy`` when it keeps tokens: ``caller`` runs the camera head, whose cache
+    follows the global layers' frame slots."""
+    if policy == "token_diversity":
+        raise ValueError(
+            f"{caller} needs a frame-level policy: policy='token_diversity' bounds the aggregator only and the "
+            "camera head's cache follows frame slots (compare it through TokenKVCache, fvkv diagnose or fvkv drift)"
+        )
+
+
+def patch_for_stream(model, retention, overrides: dict, length, caller: str = "stream") -> tuple:
     """The handle a stream runs with, and whether it was patched here (then the caller reverts it).
 
     Package-internal (``stream`` and ``stream_many``): an unpatched model is patched with ``retention`` and
     ``overrides``; a patched one is re-patched only when options are given (equal ones return its handle).
     ``length()`` gives the number of frames that an unbounded retention is resolved to; it is called only
-    then, and may raise ``ValueError`` when that number is unknown.
+    then, and may raise ``ValueError`` when that number is unknown. A token-level policy raises before the
+    model is patched (see :func:`check_frame_level`).
     """
     handle = patched_handle(model)
     patched_here = handle is None
     if handle is None or retention is not None or overrides:
         options = resolve_adapter_retention(retention, overrides)
+        check_frame_level(options.policy, caller)
         if options.is_unbounded:
             options = options.for_length(max(length(), 1))
         handle = apply_fvkv_to_streamvggt(model, options)
+    else:
+        check_frame_level(handle.retention.policy, caller)  # a model the caller patched so
     return handle, patched_here
 
 

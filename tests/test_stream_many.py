@@ -185,6 +185,17 @@ def test_bad_arguments_raise_clearly_and_leave_the_model_unpatched():
     assert patched_handle(model) is None
 
 
+def test_a_model_patched_with_a_token_level_policy_is_refused_before_any_step():
+    model = _model()
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2, policy="token_diversity")
+    try:
+        with pytest.raises(ValueError, match="stream_many needs a frame-level policy"):
+            next(stream_many(model, [_source(2, 0)], lanes=2, progress=False))
+        assert patched_handle(model) is handle and handle.cache is None  # as it was: patched, nothing allocated
+    finally:
+        revert_fvkv(model)
+
+
 def test_sources_of_another_frame_size_are_refused_when_they_join():
     model = _model()
     other = torch.rand(2, 3, 2 * H_IMG, W_IMG)

@@ -256,6 +256,21 @@ def test_stream_rejects_unknown_outputs_and_mixed_sizes():
     assert patched_handle(model) is None
 
 
+def test_stream_refuses_a_token_level_policy_before_patching():
+    # stream() runs the camera head, whose cache follows frame slots: refused up front, not at the first frame.
+    model = _model()
+    with pytest.raises(ValueError, match="stream needs a frame-level policy: policy='token_diversity'"):
+        next(stream(model, _frames(2), progress=False, mid_capacity=2, policy="token_diversity"))
+    assert patched_handle(model) is None
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=2, policy="token_diversity")
+    try:
+        with pytest.raises(ValueError, match="stream needs a frame-level policy"):
+            next(stream(model, _frames(2), progress=False))
+        assert patched_handle(model) is handle and handle.cache is None
+    finally:
+        revert_fvkv(model)
+
+
 def test_stream_dtype_float32_runs_without_autocast():
     """``dtype=torch.float32`` is no autocast: on the CPU (where the default is none) bit-identical to it."""
     model, frames = _model(), _frames(3)
