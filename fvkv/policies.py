@@ -4,7 +4,7 @@ Each policy is a small dataclass with one method, ``evict(candidates) -> slot``,
 G = layers x streams groups and free of host synchronisation, registered under its ``name`` with the
 ``kernel_code`` of its branch in the fused Triton ``end_frame`` (:class:`fvkv._spec.PolicyCode`). The
 candidates of a group are the frames of its mid-term bank plus the frame just written; the newest frame
-and the ``recent`` newest candidates are never evicted by any policy. ``docs/design.md`` says how to add one.
+and the ``recent`` newest candidates are never evicted by any policy. ``docs/adding-a-policy.md`` says how to add one.
 """
 
 from __future__ import annotations

@@ -3,12 +3,16 @@
 Every ```python block of README.md is executed exactly as printed, each in a fresh namespace, on the CPU. A
 snippet that needs what a CI machine lacks starts with a marker line, ``# needs: <what>`` (one of
 :data:`KNOWN_NEEDS`); it is compiled, so a syntax error still fails, but not run. The two set-up commands are
-what ``.ci/run`` executes in spirit, so they must appear verbatim, each as a line of a ```bash block. Relative
-links of the README and of the docs written with it must point to files of the repository.
+what ``.ci/run`` executes in spirit, so they must appear verbatim, each as a line of a ```bash block. Every
+README snippet, and every marked snippet of the docs, must build each name it uses (a static check, for the
+marked ones that cannot run here). Relative links of the README and of every doc must point to files of the
+repository.
 """
 
 from __future__ import annotations
 
+import ast
+import builtins
 import re
 from pathlib import Path
 
@@ -22,7 +26,7 @@ COMMANDS = (
     'pip install torch==2.13.0 && pip install -e ".[eval,dev,view]" && python -m pytest -q',
 )
 #: What a marked snippet may need; anything else in a ``# needs:`` line is a typo, and fails.
-KNOWN_NEEDS = ("streamvggt checkpoint", "cuda")
+KNOWN_NEEDS = ("streamvggt checkpoint", "lingbot-map checkpoint", "cuda")
 
 _FENCE = re.compile(r"^```([\w+-]*)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 _MARKER = re.compile(r"#\s*needs:\s*(.*?)\s*$")
@@ -71,6 +75,48 @@ def test_snippet_runs_as_printed(line, source, monkeypatch):
     assert len(namespace) > 2, f"README.md:{line} defined nothing: did it run?"
 
 
+def _unbound_names(source: str) -> set[str]:
+    """Names a snippet reads but neither imports, assigns, defines nor gets from Python's builtins.
+
+    A flat approximation of scoping (a name bound anywhere counts as bound everywhere), enough for a snippet:
+    it catches an input that the text forgot to build (``model.inference(views)`` with no ``views``).
+    """
+    bound, read = set(dir(builtins)), set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Name):
+            (read if isinstance(node.ctx, ast.Load) else bound).add(node.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            bound.update((alias.asname or alias.name).split(".")[0] for alias in node.names)
+        elif isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            bound.add(node.name)
+        elif isinstance(node, ast.arg):
+            bound.add(node.arg)
+    return read - bound
+
+
+#: The documents whose marked snippets (``# needs: ...``) are checked like the README's: known markers and no
+#: name they forget to build. Their unmarked blocks are sketches (a policy template), not run.
+DOCS = ("docs/eval.md", "docs/lingbot-map.md", "docs/view.md", "docs/adding-a-policy.md", "docs/design.md")
+MARKED = [
+    (f"{doc}:{line}", source)
+    for doc in ("README.md", *DOCS)
+    for line, source in _blocks((ROOT / doc).read_text(encoding="utf-8"), "python")
+    if doc == "README.md" or _need(source) is not None
+]
+
+
+@pytest.mark.parametrize(("where", "source"), MARKED, ids=[where for where, _ in MARKED])
+def test_snippet_builds_every_name_it_uses(where, source):
+    need = _need(source)
+    assert need is None or need in KNOWN_NEEDS, f"{where}: unknown marker '# needs: {need}' (known: {KNOWN_NEEDS})"
+    assert not _unbound_names(source), f"{where} uses names it never builds: {sorted(_unbound_names(source))}"
+
+
+def test_unbound_names_finds_a_forgotten_input():
+    assert _unbound_names("import torch\nx = torch.ones(2)\nmodel.inference(views)\n") == {"model", "views"}
+    assert not _unbound_names("def f(a, *, b=1):\n    return [a + b for _ in range(a)]\nprint(f(2))\n")
+
+
 @pytest.mark.parametrize("command", COMMANDS)
 def test_setup_command_is_printed_verbatim(command):
     lines = {line.strip() for _, src in _blocks(README_TEXT, "bash") for line in src.splitlines()}
@@ -79,7 +125,7 @@ def test_setup_command_is_printed_verbatim(command):
 
 @pytest.mark.parametrize(
     "doc",
-    ["README.md", "docs/README.md", "docs/design.md", "docs/benchmarks.md", "docs/view.md", "docs/lingbot-map.md"],
+    ["README.md", *(str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").glob("*.md")))],
 )
 def test_relative_links_point_to_files(doc):
     path = ROOT / doc

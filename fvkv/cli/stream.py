@@ -52,7 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="streams run together in one batched step (default: 1); each input is written to --out/<name>",
     )
     add_device_argument(p)
-    p.add_argument("--cuda-graph", action="store_true", help="replay the frame step as a CUDA graph once full")
+    p.add_argument("--cuda-graph", action="store_true", help="replay every frame after the first as CUDA graphs (CUDA only)")
     p.add_argument("--cloud-every", type=int, default=5, help="fuse the points of every n-th frame")
     p.add_argument(
         "--cloud-quantile",

@@ -16,7 +16,7 @@ EXPORT_FORMATS = ("ply", "glb")
 
 def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``--view``, ``--view-host``, ``--view-port``, ``--view-points``, ``--view-linger`` and ``--export``."""
-    g = parser.add_argument_group("live view and export (pip install 'fvkv[view]')")
+    g = parser.add_argument_group("live view and export (the view extra: pip install -e '.[view]')")
     g.add_argument("--view", action="store_true", help="show the stream live in the browser (viser)")
     g.add_argument("--view-host", default="127.0.0.1", help="address the view is served on (0.0.0.0: every one)")
     g.add_argument("--view-port", type=int, default=8080, help="port of the view's page")
