@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations.lingbot_map_options import LingBotOptions
 from fvkv.integrations.lingbot_map_patch import (
     LingBotMapHandle,
@@ -35,7 +36,9 @@ def load_lingbot_map(checkpoint: str | Path | None = None, device: str | torch.d
     Parameters
     ----------
     checkpoint : path or None
-        A ``torch.save``'d state dict (optionally under ``"model"``); None keeps random weights.
+        A ``torch.save``'d state dict (optionally under ``"model"``); None keeps random weights. Keys may differ
+        from the model's (a warning), but a file that is no checkpoint, or shares no weight name with
+        ``GCTStream``, raises ``ValueError``.
     device : str or torch.device
     **model_kwargs
         ``GCTStream`` constructor arguments (``use_sdpa``, ``enable_3d_rope``, ``kv_cache_sliding_window``, ...).
@@ -53,13 +56,9 @@ def load_lingbot_map(checkpoint: str | Path | None = None, device: str | torch.d
         ) from err
     model = GCTStream(**model_kwargs)
     if checkpoint is not None:
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        if isinstance(state, dict) and isinstance(state.get("model"), dict):
-            state = state["model"]
-        model.load_state_dict(state, strict=False)
+        # Not strict, as LingBot-Map's own demo loads its release (differences are a warning); another model's
+        # weights, sharing no name, are refused. Its checkpoints may hold non-tensor objects: weights_only=False.
+        load_weights(model, read_state_dict(checkpoint, weights_only=False), checkpoint, strict=False)
     return model.to(device).eval()
 
 

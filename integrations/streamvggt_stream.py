@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import (
@@ -44,13 +45,7 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
         ) from err
     model = StreamVGGT()
     if checkpoint is not None:
-        path = Path(checkpoint)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
-            state = state["model"]
-        model.load_state_dict(state, strict=True)
+        load_weights(model, read_state_dict(checkpoint, weights_only=True), checkpoint, strict=True)
     return model.to(device).eval()
 
 

@@ -19,6 +19,17 @@ CASES = [
     ["stream", "no-such-input", "--checkpoint", "no-such.pth", "--out", "OUT"],
     ["eval", "pose", "--data", "no-such-root"],
     ["eval", "pose", "--data", "no-such-root", "--checkpoint", "no-such.pth"],
+    ["eval"],  # no task
+    ["eval", "pose", "--bogus"],
+    ["--bogus"],
+    # argparse's own refusals: one line too, not usage + error
+    ["stream", "x", "--checkpoint", "c.pth", "--mid-capacity", "0"],
+    ["stream", "x", "--checkpoint", "c.pth", "--max-frames", "0"],
+    ["stream", "x", "--checkpoint", "c.pth", "--cloud-every", "0"],
+    ["stream", "x", "--checkpoint", "c.pth", "--cloud-quantile", "2"],
+    ["stream", "x", "--checkpoint", "c.pth", "--lanes", "x"],
+    ["stream", "x"],  # no --checkpoint
+    ["drift", "--frames", "x"],
 ]
 if not torch.cuda.is_available():
     CASES += [["demo", "--device", "cuda"], ["demo", "--backend", "triton"]]
@@ -38,10 +49,9 @@ def test_user_error_is_one_line_with_status_2(args, tmp_path):
     assert result.returncode == 2, (result.returncode, result.stderr)
     assert "Traceback" not in result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
-    # argparse's own errors print the usage first; the last line is the error either way.
-    assert lines and lines[-1].startswith(f"fvkv {args[0]}"), result.stderr
-    if "usage:" not in result.stderr:
-        assert len(lines) == 1, result.stderr
+    command = "fvkv" if args[0].startswith("-") else f"fvkv {args[0]}"
+    assert len(lines) == 1 and lines[0].startswith(f"{command}") and ": error: " in lines[0], result.stderr
+    assert "usage:" not in result.stderr
 
 
 def test_traceback_on_request(tmp_path):

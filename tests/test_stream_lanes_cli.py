@@ -100,7 +100,7 @@ def test_inputs_of_different_frame_sizes_run_in_groups(tmp_path, monkeypatch, ca
 
 def test_lane_options_are_checked(tmp_path, inputs, capsys):
     folders, ckpt = inputs
-    assert_user_error(capsys, _argv(folders, ckpt, tmp_path / "o", "--lanes", "0"), "--lanes must be >= 1")
+    assert_user_error(capsys, _argv(folders, ckpt, tmp_path / "o", "--lanes", "0"), "--lanes: must be >= 1")
 
 
 def test_folder_names_are_unique(tmp_path):

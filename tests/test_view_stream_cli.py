@@ -69,8 +69,7 @@ def test_stream_export_glb_writes_the_cloud_and_the_cameras(run_stream):
 
 def test_stream_view_options_are_checked(run_stream, capsys, tmp_path):
     folder = tmp_path / "frames"
-    with pytest.raises(SystemExit):
-        run_stream("--export", "obj")
+    assert run_stream("--export", "obj")[0] == 2
     assert "invalid choice: 'obj'" in capsys.readouterr().err
     assert_user_error(
         capsys,

@@ -4,8 +4,9 @@ The command modules hold argparse and a ``run`` function that calls the library;
 models, open3d, matplotlib, the caches) happen inside ``run``, so ``fvkv --help`` stays light and imports
 neither triton nor CUDA. The flags they share come from :mod:`fvkv.cli.options`.
 
-A user error ends a command with one line on stderr, ``fvkv COMMAND: error: ...``, and exit status 2 (as
-argparse's own usage errors do), never a traceback: :func:`main` turns the errors the library raises for
+A user error ends a command with one line on stderr, ``fvkv COMMAND: error: ...``, and exit status 2, never a
+traceback or a usage block: argparse's own refusals are one line (:mod:`fvkv.cli._errors`), and :func:`main`
+turns the errors the library raises for
 bad input (``ValueError``, ``TypeError``, ``RuntimeError``, ``OSError``, ``ImportError``: each names what it
 rejects) and a command's ``SystemExit(message)`` into that line. ``FVKV_TRACEBACK=1`` shows the traceback.
 """
@@ -16,6 +17,8 @@ import argparse
 import importlib
 import os
 import sys
+
+from fvkv.cli._errors import one_line_errors_everywhere
 
 #: Modules whose ``add_parser(subparsers)`` registers a sub-command, in the order ``--help`` lists them.
 SUBCOMMANDS = (
@@ -36,13 +39,17 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         importlib.import_module(name).add_parser(subparsers)
+    one_line_errors_everywhere(parser)  # argparse's refusals too: one line each, not usage + error
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``fvkv`` console script (and of ``python -m fvkv``)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as err:  # --help, or a usage error already printed as one line
+        return err.code if isinstance(err.code, int) else 2
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2

@@ -28,47 +28,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
-from typing import NoReturn
 
+from fvkv.cli._errors import usage_error
 from fvkv.cli.options import add_device_argument, add_retention_arguments, resolve_device, retention_from_args
 
 
 # ---------------------------------------------------------------------------------------------- shared helpers
-def usage_error(command: str, message) -> NoReturn:
-    """Print ``fvkv <command>: <message>`` as one line on stderr and exit with status 2."""
-    prefix = f"fvkv {command}: "
-    text = " ".join(str(message).split())
-    if not text.startswith(prefix):
-        text = prefix + text
-    print(text, file=sys.stderr)
-    raise SystemExit(2)
-
-
-def one_line_errors(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
-    """Make ``parser`` report a bad command line as one line on stderr (status 2), not usage + error.
-
-    Covers argparse's own errors (a bad type or choice, a missing value) and arguments it does not know,
-    which the top-level parser would otherwise report with its usage.
-    """
-
-    def error(message: str) -> NoReturn:
-        usage_error(command, f"{message} (see fvkv {command} --help)")
-
-    parse_known_args = parser.parse_known_args
-
-    def strict_parse_known_args(args=None, namespace=None):
-        namespace, extras = parse_known_args(args, namespace)
-        if extras:
-            error(f"unrecognized arguments: {' '.join(extras)}")
-        return namespace, extras
-
-    parser.error = error
-    parser.parse_known_args = strict_parse_known_args
-    return parser
-
-
 def add_simulation_arguments(p) -> None:
     """The flags of the simulated camera-route stream (:class:`fvkv.synthetic.SyntheticStreamSpec`)."""
     p.add_argument("--layers", type=int, default=2, help="layers of the simulated model")
@@ -117,7 +83,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    one_line_errors(p, "diagnose")
     p.add_argument(
         "--frames", type=int, default=300, help="stream length (simulated stream), or the most frames read from --input"
     )

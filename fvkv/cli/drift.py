@@ -29,12 +29,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fvkv.cli._errors import usage_error
 from fvkv.cli.diagnose import (
     add_simulation_arguments,
     check_simulation_arguments,
-    one_line_errors,
     simulation_spec,
-    usage_error,
 )
 from fvkv.cli.options import add_device_argument, add_retention_arguments, resolve_device, retention_from_args
 
@@ -53,7 +52,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    one_line_errors(p, "drift")
     p.add_argument(
         "--frames",
         type=int,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 
+from fvkv.cli._errors import usage_error
 from fvkv.cli.options import (
     DEFAULT_WHICH,
     add_device_argument,
@@ -96,7 +97,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "sharded over ranks.",
     )
     tasks = parser.add_subparsers(dest="eval_task", metavar="TASK")
-    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+    parser.set_defaults(func=lambda args: usage_error("eval", "a task is needed: recon, depth or pose (see --help)"))
 
     recon = tasks.add_parser("recon", help=_TASK_HELP["recon"], description=_TASK_HELP["recon"])
     _common(recon, "recon")

@@ -81,6 +81,14 @@ def int_at_least(minimum: int):
     return parse
 
 
+def fraction(text: str) -> float:
+    """An argparse ``type``: a number in [0, 1] (a quantile, a share), else a usage error naming the flag."""
+    value = _finite_float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text!r}")
+    return value
+
+
 def _finite_float(text: str) -> float:
     import math
 

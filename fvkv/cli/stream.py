@@ -18,7 +18,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fvkv.cli.options import add_device_argument, add_retention_arguments, resolve_device, retention_from_args
+from fvkv.cli.options import (
+    add_device_argument,
+    add_retention_arguments,
+    fraction,
+    int_at_least,
+    resolve_device,
+    retention_from_args,
+)
 from fvkv.view.cli import add_view_arguments
 
 #: What the stream writes: every output StreamVGGT's heads give.
@@ -43,20 +50,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("fvkv-stream"), help="output folder")
     # The camera head's cache follows frame slots: token-level policies do not apply here.
     add_retention_arguments(p, frame_policies_only=True)
-    p.add_argument("--stride", type=int, default=1, help="keep every n-th frame")
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (per input)")
+    p.add_argument("--stride", type=int_at_least(1), default=1, help="keep every n-th frame")
+    p.add_argument("--max-frames", type=int_at_least(1), default=None, help="stop after this many frames (per input)")
     p.add_argument(
         "--lanes",
-        type=int,
+        type=int_at_least(1),
         default=None,
         help="streams run together in one batched step (default: 1); each input is written to --out/<name>",
     )
     add_device_argument(p)
-    p.add_argument("--cuda-graph", action="store_true", help="replay every frame after the first as CUDA graphs (CUDA only)")
-    p.add_argument("--cloud-every", type=int, default=5, help="fuse the points of every n-th frame")
+    p.add_argument(
+        "--cuda-graph", action="store_true", help="replay every frame after the first as CUDA graphs (CUDA only)"
+    )
+    p.add_argument("--cloud-every", type=int_at_least(1), default=5, help="fuse the points of every n-th frame")
     p.add_argument(
         "--cloud-quantile",
-        type=float,
+        type=fraction,
         default=0.5,
         help="keep points whose confidence is above this quantile of their frame",
     )
@@ -161,8 +170,6 @@ def run(args: argparse.Namespace) -> int:
     import fvkv.integrations.streamvggt as adapter
 
     retention = retention_from_args(args, command="stream")
-    if args.lanes is not None and args.lanes < 1:
-        raise SystemExit(f"fvkv stream: --lanes must be >= 1, got {args.lanes}")
     if not args.checkpoint.is_file():
         raise SystemExit(f"fvkv stream: checkpoint not found: {args.checkpoint}")
     device = resolve_device(args.device, command="stream")
