@@ -90,7 +90,19 @@ class PooledKVCache:
         a host sync, so :attr:`is_full` turns True up to two frames (``FillProbe.MAX_LAG``) after the pool
         filled. The warm-up program replayed meanwhile is exact over a full pool too (its mask then marks
         every slot).
+
+        Raises ``TypeError``/``ValueError`` unless ``frames`` is an int >= 0, and ``RuntimeError`` inside an open
+        frame (a replay runs whole frames: called now, it would drop the frame being written).
         """
+        if isinstance(frames, bool) or not isinstance(frames, int):
+            raise TypeError(f"frames must be an int >= 0 (replays since the last call), got {frames!r}")
+        if frames < 0:
+            raise ValueError(f"frames must be >= 0, got {frames}")
+        if any(self._updated):
+            raise RuntimeError(
+                "replayed() inside an open frame: some layer was updated since the last end_frame; "
+                "call it after the replays, between frames"
+            )
         for _ in range(frames):
             self._close_frame_on_host(replayed=True)
 

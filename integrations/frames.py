@@ -54,14 +54,32 @@ def _resize_tensor(image: torch.Tensor) -> torch.Tensor:
     return _crop_height(out)
 
 
-def prepare_tensor(image: torch.Tensor) -> torch.Tensor:
-    """A frame tensor [3, H, W] (or [1, 3, H, W]) in [0, 1]; resized only if H or W is not a multiple of 14."""
+#: What a frame tensor may hold: RGB in [0, 1] in a dtype the models take (a uint8 image is refused, not divided).
+FRAME_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
+def prepare_tensor(image: torch.Tensor, index: int | None = None) -> torch.Tensor:
+    """A frame tensor [3, H, W] (or [1, 3, H, W]) in [0, 1]; resized only if H or W is not a multiple of 14.
+
+    Its dtype must be one of :data:`FRAME_DTYPES`; on the CPU its values are checked to lie in [0, 1] (NaN
+    fails), on a GPU not (that would wait for the device at every frame). ``index`` names the frame in errors.
+    """
+    name = "frame" if index is None else f"frames[{index}]"
     if not isinstance(image, torch.Tensor):
-        raise TypeError(f"frame must be a tensor, a path or a folder, got {type(image).__name__}")
+        raise TypeError(f"{name} must be a tensor, a path or a folder, got {type(image).__name__}")
     if image.dim() == 4 and image.shape[0] == 1:
         image = image[0]
     if image.dim() != 3 or image.shape[0] != 3:
         raise ValueError(f"frame tensors must have shape [3, H, W], got {list(image.shape)}")
+    if image.dtype not in FRAME_DTYPES:
+        raise TypeError(
+            f"{name} must be RGB in [0, 1] of dtype float32, float16 or bfloat16, got {image.dtype}"
+            + (" (divide a uint8 image by 255)" if image.dtype == torch.uint8 else "")
+        )
+    if image.device.type == "cpu" and image.numel():
+        low, high = torch.aminmax(image.float())
+        if not (low >= 0 and high <= 1):  # NaN compares False
+            raise ValueError(f"{name} must be RGB in [0, 1], got values in [{float(low):g}, {float(high):g}]")
     if image.shape[1] % PATCH or image.shape[2] % PATCH:
         image = _resize_tensor(image)
     return image
@@ -173,7 +191,9 @@ def _video_frames(path, stride: int, live: bool = False) -> Iterator[torch.Tenso
     )
 
 
-def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> Iterator[torch.Tensor]:
+def iter_frames(
+    source, *, stride: int = 1, max_frames: int | None = None, empty_ok: bool = False
+) -> Iterator[torch.Tensor]:
     """Frames [3, H, W] in [0, 1] from tensors, image paths, a folder of images or a video file.
 
     Parameters
@@ -185,9 +205,11 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
         Keep every ``stride``-th frame.
     max_frames : int, optional
         Stop after this many frames (applied after the stride).
+    empty_ok : bool
+        A source with no frame ends quietly (one of many, as in ``stream_many``); by default it raises
+        ``ValueError``, after the last read (an empty tensor or list, a used-up iterator, an unreadable video).
     """
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    _check_read_options(stride, max_frames)
     frames: Iterable
     live = live_source(source)
     if live is not None:
@@ -206,17 +228,44 @@ def iter_frames(source, *, stride: int = 1, max_frames: int | None = None) -> It
         else:
             raise FileNotFoundError(f"frames source is neither a folder, an image nor a video: {path}")
     elif isinstance(source, torch.Tensor) and source.dim() == 4:
-        frames = (prepare_tensor(f) for f in source[::stride])
+        frames = (prepare_tensor(f, i * stride) for i, f in enumerate(source[::stride]))
+    elif isinstance(source, torch.Tensor) or not isinstance(source, Iterable):
+        raise TypeError(
+            "frames must be a [T, 3, H, W] tensor, an iterable of [3, H, W] tensors or paths, a folder, a video, "
+            f"a camera index or a stream URL, got {_describe(source)}"
+        )
     else:
         frames = (
-            load_image(Path(f)) if isinstance(f, (str, Path)) else prepare_tensor(f)
+            load_image(Path(f)) if isinstance(f, (str, Path)) else prepare_tensor(f, i)
             for i, f in enumerate(source)
             if i % stride == 0
         )
-    for count, frame in enumerate(frames):
+    count = 0
+    for frame in frames:
         if max_frames is not None and count >= max_frames:
             return
+        count += 1
         yield frame
+    if count == 0 and not empty_ok:
+        raise ValueError(f"frames holds no frame: {_describe(source)}")
+
+
+def _check_read_options(stride, max_frames) -> None:
+    """``stride`` an int >= 1 and ``max_frames`` None or an int >= 1, else an error naming the argument."""
+    for name, value in (("stride", stride), ("max_frames", max_frames)):
+        if value is None and name == "max_frames":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{name} must be an int >= 1, got {value!r}")
+        if value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def _describe(source) -> str:
+    """A short name of a frames source for messages (a tensor by its shape, not its values)."""
+    if isinstance(source, torch.Tensor):
+        return f"a tensor of shape {list(source.shape)}"
+    return repr(source) if isinstance(source, (str, Path, int)) else f"a {type(source).__name__}"
 
 
 def count_frames(source, *, stride: int = 1, max_frames: int | None = None) -> int | None:
@@ -235,8 +284,7 @@ def count_frames(source, *, stride: int = 1, max_frames: int | None = None) -> i
     -------
     int or None
     """
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    _check_read_options(stride, max_frames)
     total: int | None = None
     if live_source(source) is not None:
         pass

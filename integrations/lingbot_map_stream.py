@@ -181,8 +181,15 @@ def _run(
         with torch.no_grad():
             first: list[torch.Tensor] = []
             index = 0
+            size = None
             for image in iter_frames(frames, stride=stride, max_frames=max_frames):
                 image = image.to(device)[None]  # [1, 3, H, W]
+                size = size or tuple(image.shape[1:])
+                if tuple(image.shape[1:]) != size:  # the model would start a new memory for it, silently
+                    raise ValueError(
+                        f"frame {index} has shape {list(image.shape[1:])}, the stream started with {list(size)}: "
+                        "every frame of a stream must have one size"
+                    )
                 if index < scale:
                     first.append(image)
                     index += 1

@@ -210,7 +210,7 @@ class LaneRunner:
                 iters[lane], self.lane_sources[lane] = None, None
             while frame is None and queue:  # an empty source gives its lane to the next one
                 index = queue.popleft()
-                it = iter_frames(self.sources[index], stride=self.stride, max_frames=self.max_frames)
+                it = iter_frames(self.sources[index], stride=self.stride, max_frames=self.max_frames, empty_ok=True)
                 frame = next(it, None)
                 if frame is not None:
                     iters[lane], self.lane_sources[lane], joining[lane] = it, index, True

@@ -112,6 +112,20 @@ def test_replayed_advances_the_host_bookkeeping_as_end_frame_does(num_anchors):
     assert _state_equal(ran.state_dict(), replayed.state_dict())
 
 
+def test_replayed_is_refused_inside_an_open_frame_and_for_a_bad_count():
+    cache = FrameKVCache(_cfg(num_anchors=0))
+    (keys, values, stats), (k2, v2, _) = list(_inputs(2))
+    _step(cache, keys, values, stats)
+    cache.update(k2[0], v2[0], 0)  # a frame opened: replaying now would drop it
+    before = cache.state_dict()
+    with pytest.raises(RuntimeError, match="replayed\\(\\) inside an open frame"):
+        cache.replayed()
+    for bad, error in ((-1, ValueError), (1.5, TypeError), (True, TypeError)):
+        with pytest.raises(error, match="frames must be"):
+            cache.replayed(bad)
+    assert cache.frames_seen == 1 and _state_equal(cache.state_dict(), before)
+
+
 @pytest.mark.parametrize("opts", [dict(), dict(num_anchors=0), dict(policy="token_diversity", num_anchors=0, recent=0)])
 def test_rehearsed_frames_are_undone(opts):
     """Steps inside rehearsal() (either phase) leave no trace: the stream equals one without them."""

@@ -232,6 +232,18 @@ def test_stream_patches_and_reverts_and_keyframes_skip_storage(images):
     assert not hasattr(model, "_fvkv_lingbot_handle")
 
 
+def test_a_frame_of_another_size_is_refused_not_a_new_memory(images):
+    model = _model(window=3)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    other = torch.rand(3, images.shape[-2] + 14, images.shape[-1])
+    for cut in (1, SCALE + 2):  # inside the scale phase and while streaming
+        frames = [*images[:cut], other, *images[cut:]]
+        with pytest.raises(ValueError, match=rf"frame {cut} has shape \[3, {other.shape[1]}, .* one size"):
+            list(stream(model, frames, progress=False))
+    assert model._fvkv_lingbot_handle is handle  # a model the caller patched stays patched
+    revert_fvkv(model)
+
+
 def test_stream_feeds_the_anchor_tier(images):
     model = _model(window=3)
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, num_anchors=2, anchor_gap=1, tau_conf=0.0, tau_novel=0.0)
