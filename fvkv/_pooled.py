@@ -478,6 +478,8 @@ class PooledKVCache:
                     f"on {value.device}"
                 )
             tensors[name] = value.detach()
+        # What update() refuses to store is refused here too (a host sync: state loads are not on the hot path).
+        self._require_finite(tensors, *(name for name in ("k_pool", "v_pool") if name in tensors))
         self._check_state_values(tensors, int(frames_seen), full)
         return tensors, (int(frames_seen), full, list(updated))
 

@@ -155,7 +155,9 @@ def greedy_kcenter(
     Raises
     ------
     TypeError, ValueError
-        Naming the argument (rank, shape, dtype, device; ``k`` not an int >= 1) or ``backend``.
+        Naming the argument (rank, shape, dtype, device; ``k`` not an int >= 1) or ``backend``; and, where
+        the values can be read without a host sync on the hot path (see :func:`pool_attention`), naming the
+        argument whose values break the preconditions above.
     """
     check.tensor("dist", dist, ndim=3, dtypes=check.FLOAT_DTYPES)
     G, C, C2 = dist.shape
@@ -175,12 +177,40 @@ def greedy_kcenter(
             check.tensor(name, value, ndim=2, dtypes=dtypes)
             check.shape(name, value, [G, C])
     check.same_device(dist=dist, start=start, valid=valid, tie_key=tie_key, forced=forced)
+    _check_kcenter_values(dist, start, valid, tie_key, forced)
     unsupported = None
     if C > KCENTER_MAX_CANDIDATES:
         unsupported = f"{C} candidates > {KCENTER_MAX_CANDIDATES} (the k-center kernel's limit)"
     if resolve_backend(backend, dist.device, unsupported) == "triton":
         return _kernel("kcenter", "greedy_kcenter")(dist, k, start, valid, tie_key, forced)
     return reference.greedy_kcenter(dist, k, start, valid, tie_key, forced)
+
+
+def _check_kcenter_values(dist, start, valid, tie_key, forced) -> None:
+    """Raise ``ValueError`` naming the argument whose values break :func:`greedy_kcenter`'s preconditions.
+
+    Checked where :func:`_values_readable` allows: ``dist`` finite, ``start`` a valid candidate of its group,
+    ``tie_key`` distinct among valid candidates, ``forced`` only on valid candidates.
+    """
+    if not _values_readable(start):
+        return
+    G, C, _ = dist.shape
+    if not bool(torch.isfinite(dist).all()):
+        raise ValueError("dist must be finite (NaN or inf distances give no farthest candidate)")
+    outside = ((start < 0) | (start >= C)).nonzero().flatten().tolist()
+    if outside:
+        raise ValueError(f"start[{outside[0]}] = {int(start[outside[0]])} is not a candidate index in [0, {C})")
+    ok = torch.ones(G, C, dtype=torch.bool, device=dist.device) if valid is None else valid
+    invalid = (~ok.gather(1, start.long()[:, None])).flatten().nonzero().flatten().tolist()
+    if invalid:
+        raise ValueError(f"start[{invalid[0]}] = {int(start[invalid[0]])} indexes an invalid candidate of its group")
+    if forced is not None and bool((forced & ~ok).any()):
+        raise ValueError("forced marks a candidate that is not valid")
+    if tie_key is not None:
+        for g in range(G):
+            keys = tie_key[g][ok[g]]
+            if torch.unique(keys).numel() != keys.numel():
+                raise ValueError(f"tie_key must be distinct among the valid candidates (group {g} repeats one)")
 
 
 def paged_gather(pool: torch.Tensor, table: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
@@ -193,8 +223,9 @@ def paged_gather(pool: torch.Tensor, table: torch.Tensor, *, backend: str = "aut
         strides that collapse to at most 3 strided dimensions (e.g. a permuted ``[P, H, N, D]`` view of an
         ``[H, P, N, D]`` pool); contiguous is fastest.
     table : LongTensor[G, n]
-        int64 or int32 block indices into ``pool``, on its device; ``-1`` yields a zero block (the kernel
-        also gathers zeros for any index outside ``[0, S)``: it cannot report one without a host sync).
+        int64 or int32 block indices into ``pool``, on its device; ``-1`` yields a zero block. Another index
+        outside ``[0, S)`` raises ``ValueError`` where it can be read without a host sync on the hot path
+        (see :func:`pool_attention`'s empty-row check); elsewhere the kernel gathers zeros for it.
     backend : str
         ``"auto"``, ``"triton"`` or ``"torch"``.
 
@@ -213,6 +244,7 @@ def paged_gather(pool: torch.Tensor, table: torch.Tensor, *, backend: str = "aut
         raise ValueError("pool must have at least one dimension (the block index)")
     check.tensor("table", table, ndim=2, dtypes=_INDEX_DTYPES)
     check.same_device(pool=pool, table=table)
+    _check_table(table, pool.shape[0], write=False)
     if resolve_backend(backend, pool.device) == "triton":
         return _kernel("paged", "paged_gather")(pool, table)
     return reference.paged_gather(pool, table)
@@ -226,8 +258,9 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor, *, b
     pool : Tensor[S, *block]
         Destination, modified in place; any dtype, block strides as in :func:`paged_gather`.
     table : LongTensor[G, n]
-        int64 or int32, distinct slot indices in ``[0, S)``, on ``pool``'s device (the kernel writes
-        nothing for an index outside that range: it cannot report one without a host sync).
+        int64 or int32, distinct slot indices in ``[0, S)``, on ``pool``'s device. Others raise ``ValueError``
+        before anything is written where they can be read (as for :func:`paged_gather`); elsewhere the kernel
+        writes nothing for an index outside that range.
     src : Tensor[G, n, *block]
         ``pool``'s dtype, any strides.
     backend : str
@@ -250,6 +283,7 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor, *, b
     check.tensor("src", src, dtypes=(pool.dtype,))
     check.shape("src", src, [table.shape[0], table.shape[1], *pool.shape[1:]])
     check.same_device(pool=pool, table=table, src=src)
+    _check_table(table, pool.shape[0], write=True)
     if resolve_backend(backend, pool.device) == "triton":
         return _kernel("paged", "paged_write")(pool, table, src)
     return reference.paged_write(pool, table, src)
@@ -259,22 +293,43 @@ def paged_write(pool: torch.Tensor, table: torch.Tensor, src: torch.Tensor, *, b
 POOL_ATTENTION_MAX_HEAD_DIM = 256
 
 
-def _rows_without_valid_slot(slot_valid: torch.Tensor) -> list[int] | None:
-    """Batch rows of ``slot_valid`` with no True entry, or None where looking would cost a host sync.
+def _values_readable(t: torch.Tensor) -> bool:
+    """Whether an op may read ``t``'s values on the host to check them.
 
-    CPU tensors are always checked (no device to wait for). CUDA tensors are checked in eager calls
-    (one host sync of a [B] reduction) but not while a CUDA graph is being captured, under
-    ``torch.compile``, or while ``torch.cuda.set_sync_debug_mode`` asks to be told about syncs; fake and
-    meta tensors never.
+    CPU tensors always (no device to wait for). CUDA tensors in eager calls (one host sync of a small
+    reduction) but not while a CUDA graph is being captured, under ``torch.compile``, or while
+    ``torch.cuda.set_sync_debug_mode`` asks to be told about syncs; fake and meta tensors never.
     """
-    if torch.compiler.is_compiling() or type(slot_valid) is not torch.Tensor:
-        return None
-    if slot_valid.device.type == "cuda":
-        if torch.cuda.is_current_stream_capturing() or torch.cuda.get_sync_debug_mode() != 0:
-            return None
-    elif slot_valid.device.type != "cpu":
+    if torch.compiler.is_compiling() or type(t) is not torch.Tensor:
+        return False
+    if t.device.type == "cuda":
+        return not torch.cuda.is_current_stream_capturing() and torch.cuda.get_sync_debug_mode() == 0
+    return t.device.type == "cpu"
+
+
+def _rows_without_valid_slot(slot_valid: torch.Tensor) -> list[int] | None:
+    """Batch rows of ``slot_valid`` with no True entry, or None where looking would cost a host sync."""
+    if not _values_readable(slot_valid):
         return None
     return (~slot_valid.any(dim=1)).nonzero().flatten().tolist()
+
+
+def _check_table(table: torch.Tensor, slots: int, *, write: bool) -> None:
+    """Raise ``ValueError`` naming ``table`` for an index the op would not honour, before anything is written.
+
+    A write takes distinct indices in ``[0, S)``; a gather indices in ``[0, S)`` or ``-1``. Checked where
+    :func:`_values_readable` allows (the kernels themselves skip an out-of-range index: they cannot report it).
+    """
+    if not _values_readable(table) or not table.numel():
+        return
+    low = 0 if write else -1
+    bad = ((table < low) | (table >= slots)).nonzero()
+    if len(bad):
+        g, j = bad[0].tolist()
+        allowed = f"[0, {slots})" if write else f"[0, {slots}) or -1"
+        raise ValueError(f"table[{g}, {j}] = {int(table[g, j])} is not a slot index in {allowed}")
+    if write and torch.unique(table).numel() != table.numel():
+        raise ValueError("table must hold distinct slot indices for a write (two blocks into one slot)")
 
 
 def pool_attention(

@@ -46,3 +46,14 @@ class InstancePatches:
                 delattr(module, name)
         else:
             setattr(module, name, original)
+
+
+#: The attribute under which each adapter keeps its handle on a patched model, and the adapter's name.
+ADAPTER_MARKS = {"_fvkv_handle": "StreamVGGT", "_fvkv_lingbot_handle": "LingBot-Map"}
+
+
+def check_not_patched_by_another(model, own_mark: str) -> None:
+    """Raise ``ValueError`` when another fvkv adapter has patched ``model`` (two would patch one attention)."""
+    for mark, name in ADAPTER_MARKS.items():
+        if mark != own_mark and getattr(model, mark, None) is not None:
+            raise ValueError(f"model is patched by fvkv's {name} adapter: call that adapter's revert_fvkv(model) first")

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.integrations._patching import InstancePatches
+from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
 from fvkv.integrations.lingbot_map_camera import CameraPool, camera_forward, camera_mask, write_and_attend
 from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map_tiers import SideTiers
@@ -404,6 +404,7 @@ def apply_fvkv_to_lingbot_map(model, retention: RetentionOptions | None = None, 
     head = getattr(model, "camera_head", None)
     if lingbot.camera == "bounded" and head is not None:
         _check_camera_layout(head)
+    check_not_patched_by_another(model, _MARK)
     existing = getattr(model, _MARK, None)
     if existing is not None:
         if (existing.retention, existing.options) != (options, lingbot):

@@ -35,7 +35,7 @@ from torch.utils.hooks import RemovableHandle
 from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.integrations._patching import InstancePatches
+from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
 from fvkv.integrations.camera_cache import CameraFollowerCache
 from fvkv.options import RetentionOptions, resolve_retention
 from fvkv.token_cache import TokenKVCache
@@ -77,6 +77,11 @@ def _check_layout(model) -> None:
             get()
         except AttributeError:
             raise ValueError(f"not a StreamVGGT layout: {name} is missing") from None
+    if hasattr(model.aggregator, "scale_token") and hasattr(model.aggregator, "kv_cache"):
+        raise ValueError(
+            "not a StreamVGGT layout: model.aggregator has LingBot-Map's scale_token and kv_cache; "
+            "patch it with fvkv.integrations.lingbot_map"
+        )
     blocks = list(model.aggregator.global_blocks) + list(model.camera_head.trunk)
     if not blocks:
         raise ValueError("not a StreamVGGT layout: model.aggregator.global_blocks is empty")
@@ -487,6 +492,7 @@ def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, *
             "the stream's length is known: pass retention.for_length(n) for a stream of n frames, "
             "or call stream(model, frames, retention=...) with frames whose length is known"
         )
+    check_not_patched_by_another(model, _MARK)
     existing = getattr(model, _MARK, None)
     if existing is not None:
         if existing.retention != options:

@@ -232,6 +232,19 @@ def test_stream_patches_and_reverts_and_keyframes_skip_storage(images):
     assert not hasattr(model, "_fvkv_lingbot_handle")
 
 
+def test_one_model_takes_one_adapter():
+    from fvkv.integrations import streamvggt
+
+    model = _model(window=3)
+    with pytest.raises(ValueError, match="LingBot-Map's scale_token and kv_cache"):
+        streamvggt.apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    assert not hasattr(model, "_fvkv_handle")
+    model._fvkv_handle = object()  # as if the StreamVGGT adapter had patched it
+    with pytest.raises(ValueError, match="patched by fvkv's StreamVGGT adapter"):
+        apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    assert not hasattr(model, "_fvkv_lingbot_handle")
+
+
 def test_a_frame_of_another_size_is_refused_not_a_new_memory(images):
     model = _model(window=3)
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)

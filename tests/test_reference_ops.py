@@ -70,6 +70,56 @@ def test_paged_gather_and_write():
 
 
 @pytest.mark.parametrize(
+    ("table", "match"),
+    [
+        ([[1, 5]], r"table\[0, 1\] = 5 is not a slot index in \[0, 5\)"),
+        ([[-1, 2]], r"table\[0, 0\] = -1 is not a slot index in \[0, 5\)"),
+        ([[2, 2]], "distinct slot indices"),
+    ],
+)
+def test_paged_write_refuses_a_bad_table_before_writing(table, match):
+    pool = torch.arange(5 * 2 * 3, dtype=torch.float32).view(5, 2, 3)
+    before = pool.clone()
+    with pytest.raises(ValueError, match=match):
+        ops.paged_write(pool, torch.tensor(table), -torch.ones(1, 2, 2, 3), backend="torch")
+    assert torch.equal(pool, before)
+
+
+def _dist(G=2, C=4):
+    x = torch.nn.functional.normalize(torch.randn(G, C, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    return (1 - x @ x.transpose(1, 2)).clamp_min(0)
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda a: a.update(start=torch.tensor([0, 4])), r"start\[1\] = 4 is not a candidate index in \[0, 4\)"),
+        (lambda a: a.update(start=torch.tensor([-1, 0])), r"start\[0\] = -1 is not a candidate"),
+        (lambda a: a["valid"].__setitem__((1, 2), False), r"start\[1\] = 2 indexes an invalid candidate"),
+        (lambda a: a["dist"].__setitem__((0, 1, 2), float("nan")), "dist must be finite"),
+        (lambda a: a.update(forced=torch.tensor([[0, 0, 0, 0], [0, 0, 0, 1]], dtype=torch.bool)), "not valid"),
+        (lambda a: a.update(tie_key=torch.tensor([[0, 1, 2, 3], [5, 5, 6, 7]])), r"tie_key must be distinct .*group 1"),
+    ],
+)
+def test_greedy_kcenter_refuses_values_that_break_its_preconditions(edit, match):
+    args = {"dist": _dist(), "start": torch.tensor([0, 2]), "valid": torch.ones(2, 4, dtype=torch.bool)}
+    if "forced" in match or "not valid" in match:
+        args["valid"][1, 3] = False
+    edit(args)
+    with pytest.raises(ValueError, match=match):
+        ops.greedy_kcenter(args.pop("dist"), 2, args.pop("start"), **args, backend="torch")
+    ok = ops.greedy_kcenter(_dist(), 2, torch.tensor([0, 2]), backend="torch")  # the unedited call runs
+    assert ok[:, 0].tolist() == [0, 2]
+
+
+def test_paged_gather_refuses_an_index_that_is_neither_a_slot_nor_minus_one():
+    pool = torch.zeros(5, 2)
+    for bad in (-2, 5):
+        with pytest.raises(ValueError, match=rf"table\[0, 1\] = {bad} is not a slot index in \[0, 5\) or -1"):
+            ops.paged_gather(pool, torch.tensor([[0, bad]]), backend="torch")
+
+
+@pytest.mark.parametrize(
     "call,name",
     [
         (lambda: ops.segment_mean(torch.randn(2, 3, 4)), "keys"),

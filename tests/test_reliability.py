@@ -265,6 +265,11 @@ COMMON_BAD = [
     ("k_pool", _tensor("k_pool", lambda t: t.numpy())),
     ("k_pool", _tensor("k_pool", lambda t: torch.empty_like(t, device="meta"))),
     ("v_pool", _tensor("v_pool", lambda t: t.to_sparse())),
+    (
+        "k_pool",
+        _tensor("k_pool", lambda t: t.clone().view(-1).index_fill(0, torch.tensor([3]), float("nan")).view_as(t)),
+    ),
+    ("v_pool", _tensor("v_pool", lambda t: torch.full_like(t, float("inf")))),
     ("step", _tensor("step", lambda t: t[0])),  # a scalar: the state of a cache before per-lane counters
     ("step", _tensor("step", lambda t: t[None])),
     ("slot_frame", _tensor("slot_frame", lambda t: t.int())),

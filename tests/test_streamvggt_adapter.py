@@ -256,6 +256,14 @@ def test_stream_rejects_unknown_outputs_and_mixed_sizes():
     assert patched_handle(model) is None
 
 
+def test_a_model_patched_by_the_other_adapter_is_refused():
+    model = _model()
+    model._fvkv_lingbot_handle = object()  # as if fvkv's LingBot-Map adapter had patched it
+    with pytest.raises(ValueError, match="patched by fvkv's LingBot-Map adapter"):
+        apply_fvkv_to_streamvggt(model, mid_capacity=2)
+    assert patched_handle(model) is None
+
+
 def test_stream_refuses_a_token_level_policy_before_patching():
     # stream() runs the camera head, whose cache follows frame slots: refused up front, not at the first frame.
     model = _model()
