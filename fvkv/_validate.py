@@ -98,6 +98,11 @@ def device(name: str, value) -> torch.device:
     return dev
 
 
+def device_for(model, value, name: str = "device") -> torch.device:
+    """``value`` checked as by :func:`device`, or where ``model``'s parameters live when it is None."""
+    return device(name, value) if value is not None else next(model.parameters()).device
+
+
 def finite(name: str, value: torch.Tensor) -> None:
     """Raise ``ValueError`` naming the argument if ``value`` holds NaN or inf (reads a flag back: a host sync)."""
     if value.is_floating_point() and not bool(torch.isfinite(value).all()):

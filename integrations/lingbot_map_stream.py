@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import torch
 
 from fvkv import _validate as check
+from fvkv._validate import device_for
 from fvkv.config import FrameStats
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
@@ -116,7 +117,7 @@ def stream(
     check_outputs(outputs)
     check.positive_int("keyframe_interval", keyframe_interval)
     check_dtype(dtype)
-    device = torch.device(device) if device is not None else next(model.parameters()).device
+    device = device_for(model, device)
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
     handle, patched_here = _patch_for_stream(model, retention, overrides, frames, stride, max_frames)

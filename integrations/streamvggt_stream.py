@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from fvkv._validate import device_for
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
@@ -211,7 +212,10 @@ def stream(
 
 
 def check_outputs(outputs) -> None:
-    """Raise ``ValueError`` naming the entries of ``outputs`` that are not among :data:`OUTPUTS`."""
+    """Raise ``ValueError`` naming the entries of ``outputs`` that are not among :data:`OUTPUTS` (``TypeError``
+    unless it is a collection of names: a lone string would be read letter by letter)."""
+    if isinstance(outputs, str) or not isinstance(outputs, (tuple, list, set, frozenset)):
+        raise TypeError(f"outputs must be a tuple of names from {OUTPUTS}, got {outputs!r}")
     unknown = sorted(set(outputs) - set(OUTPUTS))
     if unknown:
         raise ValueError(f"outputs {unknown} are not among {OUTPUTS}")
@@ -251,7 +255,7 @@ def patch_for_stream(model, retention, overrides: dict, length, caller: str = "s
 
 def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tuple:
     """``(device, amp_dtype, heads)`` of a frame step for ``outputs`` (see :class:`FrameStep`)."""
-    device = torch.device(device) if device is not None else next(model.parameters()).device
+    device = device_for(model, device)
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
     amp_dtype = autocast_dtype(dtype, device)

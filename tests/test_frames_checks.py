@@ -68,3 +68,14 @@ def test_stream_refuses_bad_frames_and_leaves_the_model_unpatched():
     with pytest.raises(ValueError, match="max_frames must be >= 1"):
         list(stream(model, _frames(), max_frames=0, outputs=("pose_enc",), progress=False))
     assert patched_handle(model) is None
+
+
+def test_outputs_must_be_a_collection_of_names():
+    torch.manual_seed(0)
+    model = FakeStreamVGGT().eval()
+    for bad in ("depth", None):
+        with pytest.raises(TypeError, match="outputs must be a tuple of names"):
+            next(stream(model, _frames(), outputs=bad, progress=False))
+    with pytest.raises(ValueError, match="device='nope' is not a device"):
+        next(stream(model, _frames(), device="nope", outputs=("pose_enc",), progress=False))
+    assert patched_handle(model) is None

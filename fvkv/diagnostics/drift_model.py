@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import torch
 
+from fvkv._validate import device_for
 from fvkv.config import FrameStats
 from fvkv.diagnostics.drift import (
     DRIFT_POLICIES,
@@ -152,7 +153,7 @@ def drift_streamvggt(
         )
     if n < 1:
         raise ValueError(f"frames holds no frame: {frames}")
-    device = torch.device(device) if device is not None else next(model.parameters()).device
+    device = device_for(model, device)
     num_layers = len(model.aggregator.global_blocks)
     outputs = ("depth", "depth_conf", "world_points", "pose_enc")
     run = dict(device=device, dtype=dtype, stride=stride, max_frames=max_frames, progress=False)

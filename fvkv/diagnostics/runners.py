@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from fvkv._validate import device_for
 from fvkv.config import FrameKVConfig
 from fvkv.diagnostics.probe import CSV_FIELDS, DiagnoseResult, PolicyProbe, finite_mean, query_index
 from fvkv.options import RetentionOptions, resolve_retention
@@ -212,7 +213,7 @@ def diagnose_streamvggt(
     seed = retention.seed if seed is None else seed
     num_layers = len(model.aggregator.global_blocks)
     layers = _check_common(policies, window, queries, num_layers, probe_layers, heatmap_layer)
-    device = torch.device(device) if device is not None else next(model.parameters()).device
+    device = device_for(model, device)
     amp_dtype = dtype if dtype is not None else (torch.bfloat16 if device.type == "cuda" else None)
     probes: dict[str, PolicyProbe] = {}
     cfg = None
