@@ -20,6 +20,11 @@ from fvkv.integrations.streamvggt_patch import (
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.options import RetentionOptions
 
+#: Why StreamVGGT's classes do not import, and what to do.
+STREAMVGGT_MISSING = (
+    "StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, src/) on PYTHONPATH or "
+    "pip-install it; fvkv does not ship it"
+)
 DEFAULT_OUTPUTS = ("depth", "depth_conf", "world_points", "pose_enc")
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 
@@ -40,10 +45,7 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
     try:
         from streamvggt.models.streamvggt import StreamVGGT
     except ImportError as err:
-        raise ImportError(
-            "StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
-            "src/) on PYTHONPATH or pip-install it; fvkv does not ship it"
-        ) from err
+        raise ImportError(STREAMVGGT_MISSING) from err
     model = StreamVGGT()
     if checkpoint is not None:
         load_weights(model, read_state_dict(checkpoint, weights_only=True), checkpoint, strict=True)

@@ -34,15 +34,14 @@ def random_streamvggt(size: str = "full", *, device: torch.device | str = "cpu",
     """
     if size not in ("full", "tiny"):
         raise ValueError(f"size must be 'full' or 'tiny', got {size!r}")
+    from fvkv.integrations.streamvggt_stream import STREAMVGGT_MISSING
+
     try:
         from streamvggt.heads.camera_head import CameraHead
         from streamvggt.heads.dpt_head import DPTHead
         from streamvggt.models.aggregator import Aggregator
     except ImportError as err:
-        raise ImportError(
-            "StreamVGGT is not installed: put its public source (github.com/wzzheng/StreamVGGT, "
-            "src/) on PYTHONPATH or pip-install it; fvkv does not ship it"
-        ) from err
+        raise ImportError(STREAMVGGT_MISSING) from err
     torch.manual_seed(seed)
     model = torch.nn.Module()
     with torch.device(device):
