@@ -478,13 +478,28 @@ class PooledKVCache:
                     f"on {value.device}"
                 )
             tensors[name] = value.detach()
-        # What update() refuses to store is refused here too (a host sync: state loads are not on the hot path).
-        self._require_finite(tensors, *(name for name in ("k_pool", "v_pool") if name in tensors))
         self._check_state_values(tensors, int(frames_seen), full)
+        self._require_finite_where_retained(tensors)
         return tensors, (int(frames_seen), full, list(updated))
 
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         """Subclass hook: raise ``ValueError`` naming the key when loaded values contradict each other."""
+
+    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Subclass hook: a bool mask, broadcastable to ``tensors["k_pool"]``, of the entries a retained frame or
+        token holds (what attention reads; empty slots and a reset lane's old K/V are never read)."""
+        raise NotImplementedError
+
+    def _require_finite_where_retained(self, tensors: dict[str, torch.Tensor]) -> None:
+        """What ``update`` refuses to store is refused here too, where it is retained (a host sync: state loads
+        are not on the hot path)."""
+        retained = self._retained_entries(tensors)
+        for name in ("k_pool", "v_pool"):
+            if bool((~torch.isfinite(tensors[name]) & retained).any()):
+                raise ValueError(
+                    f"state_dict[{name!r}] holds NaN or inf in a retained slot (keys stored with "
+                    "check_finite='never', or unchecked on CUDA): the stream it resumes is corrupt"
+                )
 
     @staticmethod
     def _require_range(tensors: dict[str, torch.Tensor], name: str, low: int, high: int, what: str) -> None:

@@ -349,6 +349,10 @@ class FrameKVCache(PooledKVCache):
         tensors.update(self._anchors.tensors())
         return tensors
 
+    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
+        # slot_tier [L, B, P] against the pool [L, B, H, P, N, D]
+        return (tensors["slot_tier"] != _EMPTY)[:, :, None, :, None, None]
+
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         cfg = self.cfg
         B, P = cfg.batch_size, cfg.num_slots

@@ -207,10 +207,12 @@ def _check_kcenter_values(dist, start, valid, tie_key, forced) -> None:
     if forced is not None and bool((forced & ~ok).any()):
         raise ValueError("forced marks a candidate that is not valid")
     if tie_key is not None:
-        for g in range(G):
-            keys = tie_key[g][ok[g]]
-            if torch.unique(keys).numel() != keys.numel():
-                raise ValueError(f"tie_key must be distinct among the valid candidates (group {g} repeats one)")
+        # Sorted with the invalid candidates pushed past every valid key: a repeat is two equal neighbours.
+        top = torch.iinfo(torch.long).max
+        keys = tie_key.long().masked_fill(~ok, top).sort(dim=1).values
+        repeats = ((keys[:, 1:] == keys[:, :-1]) & (keys[:, 1:] != top)).any(dim=1).nonzero().flatten().tolist()
+        if repeats:
+            raise ValueError(f"tie_key must be distinct among the valid candidates (group {repeats[0]} repeats one)")
 
 
 def paged_gather(pool: torch.Tensor, table: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:

@@ -115,6 +115,10 @@ class TokenKVCache(PooledKVCache):
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
 
+    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
+        # slot_frame [L, B, S, T] (S: 1, or H with per-head selection) against the pool [L, B, H, T, D]
+        return (tensors["slot_frame"] >= 0)[..., None]
+
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         cfg = self.cfg
         self._require_step(tensors, "step", frames_seen)

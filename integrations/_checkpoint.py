@@ -7,6 +7,7 @@ what is wrong, instead of a pickle traceback or a model left silently at random 
 
 from __future__ import annotations
 
+import re
 import warnings
 from pathlib import Path
 
@@ -25,7 +26,8 @@ def read_state_dict(checkpoint, *, weights_only: bool) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=weights_only)
     except Exception as err:  # torch.load raises pickle, zip, EOF and runtime errors alike for a bad file
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()  # torch colours parts of its message
+        first = (text.splitlines() or [type(err).__name__])[0]
         raise ValueError(f"checkpoint {path} cannot be read as a torch checkpoint: {first}") from err
     if isinstance(state, dict) and isinstance(state.get("model"), dict):
         state = state["model"]

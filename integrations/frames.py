@@ -11,6 +11,7 @@ opens files and URLs, not camera indices): a video is never held in memory whole
 from __future__ import annotations
 
 import math
+import operator
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -54,15 +55,20 @@ def _resize_tensor(image: torch.Tensor) -> torch.Tensor:
     return _crop_height(out)
 
 
-#: What a frame tensor may hold: RGB in [0, 1] in a dtype the models take (a uint8 image is refused, not divided).
-FRAME_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+#: What a frame tensor may hold: RGB in [0, 1] as floats (a uint8 image is refused, not divided; float64 is read
+#: as float32, the models' own dtype).
+FRAME_DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+#: Values a frame may reach: [0, 1] and the overshoot of a bicubic resize. Past them the frame is in another
+#: convention (0-255, or normalised by a mean and std), which the models would read without an error.
+FRAME_RANGE = (-0.5, 1.5)
 
 
 def prepare_tensor(image: torch.Tensor, index: int | None = None) -> torch.Tensor:
     """A frame tensor [3, H, W] (or [1, 3, H, W]) in [0, 1]; resized only if H or W is not a multiple of 14.
 
-    Its dtype must be one of :data:`FRAME_DTYPES`; on the CPU its values are checked to lie in [0, 1] (NaN
-    fails), on a GPU not (that would wait for the device at every frame). ``index`` names the frame in errors.
+    Its dtype must be one of :data:`FRAME_DTYPES` (float64 becomes float32). On the CPU its values are checked
+    to lie in :data:`FRAME_RANGE` (NaN fails), on a GPU not (that would wait for the device at every frame).
+    ``index`` names the frame in errors.
     """
     name = "frame" if index is None else f"frames[{index}]"
     if not isinstance(image, torch.Tensor):
@@ -73,13 +79,16 @@ def prepare_tensor(image: torch.Tensor, index: int | None = None) -> torch.Tenso
         raise ValueError(f"frame tensors must have shape [3, H, W], got {list(image.shape)}")
     if image.dtype not in FRAME_DTYPES:
         raise TypeError(
-            f"{name} must be RGB in [0, 1] of dtype float32, float16 or bfloat16, got {image.dtype}"
+            f"{name} must be RGB in [0, 1] as floats (float32, float16, bfloat16), got {image.dtype}"
             + (" (divide a uint8 image by 255)" if image.dtype == torch.uint8 else "")
         )
+    if image.dtype == torch.float64:
+        image = image.float()
     if image.device.type == "cpu" and image.numel():
-        low, high = torch.aminmax(image.float())
-        if not (low >= 0 and high <= 1):  # NaN compares False
-            raise ValueError(f"{name} must be RGB in [0, 1], got values in [{float(low):g}, {float(high):g}]")
+        low, high = (float(x) for x in torch.aminmax(image.float()))
+        if not (FRAME_RANGE[0] <= low and high <= FRAME_RANGE[1]):  # NaN compares False
+            hint = " (0-255 values? divide by 255)" if high > 2 else ""
+            raise ValueError(f"{name} must be RGB in [0, 1], got values in [{low:g}, {high:g}]{hint}")
     if image.shape[1] % PATCH or image.shape[2] % PATCH:
         image = _resize_tensor(image)
     return image
@@ -251,13 +260,14 @@ def iter_frames(
 
 
 def _check_read_options(stride, max_frames) -> None:
-    """``stride`` an int >= 1 and ``max_frames`` None or an int >= 1, else an error naming the argument."""
+    """``stride`` an int >= 1 and ``max_frames`` None or an int >= 1 (numpy integers too), else an error naming
+    the argument."""
     for name, value in (("stride", stride), ("max_frames", max_frames)):
         if value is None and name == "max_frames":
             continue
-        if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, bool) or not hasattr(value, "__index__"):
             raise TypeError(f"{name} must be an int >= 1, got {value!r}")
-        if value < 1:
+        if operator.index(value) < 1:
             raise ValueError(f"{name} must be >= 1, got {value}")
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import torch
@@ -216,7 +216,7 @@ def stream(
 def check_outputs(outputs) -> None:
     """Raise ``ValueError`` naming the entries of ``outputs`` that are not among :data:`OUTPUTS` (``TypeError``
     unless it is a collection of names: a lone string would be read letter by letter)."""
-    if isinstance(outputs, str) or not isinstance(outputs, (tuple, list, set, frozenset)):
+    if isinstance(outputs, str) or not isinstance(outputs, Iterable):
         raise TypeError(f"outputs must be a tuple of names from {OUTPUTS}, got {outputs!r}")
     unknown = sorted(set(outputs) - set(OUTPUTS))
     if unknown:

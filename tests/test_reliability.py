@@ -311,6 +311,26 @@ def test_load_state_dict_is_atomic(kind):
     assert same_state({k: v for k, v in full_state(target).items() if not k.startswith("__")}, good)
 
 
+@pytest.mark.parametrize("kind", ["frame", "token"])
+def test_a_reset_lanes_old_non_finite_keys_do_not_block_a_resume(kind):
+    # With check_finite="never" a NaN frame is stored; a lane reset forgets it (never attended again) but leaves
+    # its K/V in place: the state still loads. Retained NaN does not.
+    opts = dict(check_finite="never")
+    if kind == "token":
+        opts.update(policy="token_diversity", num_anchors=0, recent=0)
+    make = FrameKVCache if kind == "frame" else TokenKVCache
+    cache = make(_cfg(**opts))
+    bad = torch.randn(B, H, N, D)
+    bad[1] = float("nan")
+    for l in range(L):
+        cache.update(bad, torch.randn(B, H, N, D), l)
+    cache.end_frame(None)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        make(cache.cfg).load_state_dict(cache.state_dict())
+    cache.reset(lanes=[1])
+    make(cache.cfg).load_state_dict(cache.state_dict())
+
+
 def test_load_state_dict_rejects_what_is_not_a_state_dict():
     target, _ = _frame_source_and_target()
     before = full_state(target)

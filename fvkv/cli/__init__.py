@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as err:
         if isinstance(err.code, str):  # a command's one-line refusal
             return _user_error(command, err.code)
+        if isinstance(err.code, int):  # a refusal already printed as one line (fvkv.cli._errors.usage_error)
+            return err.code
         raise
     except KeyboardInterrupt:
         print(f"{command}: interrupted", file=sys.stderr)

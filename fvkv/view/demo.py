@@ -9,6 +9,7 @@ frames, so every tier appears on the page.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Iterator
 
 import numpy as np
@@ -138,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
 
             # Taken once the memory panel has rendered (it comes over the page's websocket after the canvas).
             shown = lambda dom: "memory holds" in dom or "does not report its frames" in dom  # noqa: E731
-            capture(viewer.url, args.screenshot, size=(1280, 760), timeout=90.0, until=shown)
+            if not shown(capture(viewer.url, args.screenshot, size=(1280, 760), timeout=90.0, until=shown)):
+                print(f"the memory panel did not render within 90 s; {args.screenshot} lacks it", file=sys.stderr)
+                return 1
             print(f"wrote {args.screenshot}")
             return 0
         print("stream done; Ctrl-C to quit", flush=True)
