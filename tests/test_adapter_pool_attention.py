@@ -67,8 +67,10 @@ def test_pool_attention_refuses_the_token_level_cache():
     model = _model()
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=3, policy="token_diversity")
     handle.attention = "pool"
-    with pytest.raises(ValueError, match="attention='pool' needs frame slots"):
-        list(stream(model, _frames(2), progress=False, outputs=("pose_enc",)))
+    # Through the model's own loop: stream() refuses a token-level policy before any attention runs.
+    with pytest.raises(ValueError, match="attention='pool' needs frame slots"), torch.no_grad():
+        model.inference([{"img": f[None]} for f in _frames(2)])
+    revert_fvkv(model)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the Triton pool-attention kernel runs on CUDA here")
