@@ -76,7 +76,7 @@ def prepare_tensor(image: torch.Tensor, index: int | None = None) -> torch.Tenso
     if image.dim() == 4 and image.shape[0] == 1:
         image = image[0]
     if image.dim() != 3 or image.shape[0] != 3:
-        raise ValueError(f"frame tensors must have shape [3, H, W], got {list(image.shape)}")
+        raise ValueError(f"{name} must have shape [3, H, W], got {list(image.shape)}")
     if image.dtype not in FRAME_DTYPES:
         raise TypeError(
             f"{name} must be RGB in [0, 1] as floats (float32, float16, bfloat16), got {image.dtype}"

@@ -26,6 +26,7 @@ def _frames(n=3):
         ([], ValueError, "frames holds no frame: a list"),
         (None, TypeError, "frames must be a .* got a NoneType"),
         (torch.rand(3, 28, 42), TypeError, "frames must be a"),
+        ([torch.rand(3, 28, 42), torch.rand(4, 28, 42)], ValueError, r"frames\[1\] must have shape \[3, H, W\]"),
     ],
 )
 def test_bad_frames_are_refused_by_name(frames, error, match):
