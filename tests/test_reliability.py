@@ -265,11 +265,6 @@ COMMON_BAD = [
     ("k_pool", _tensor("k_pool", lambda t: t.numpy())),
     ("k_pool", _tensor("k_pool", lambda t: torch.empty_like(t, device="meta"))),
     ("v_pool", _tensor("v_pool", lambda t: t.to_sparse())),
-    (
-        "k_pool",
-        _tensor("k_pool", lambda t: t.clone().view(-1).index_fill(0, torch.tensor([3]), float("nan")).view_as(t)),
-    ),
-    ("v_pool", _tensor("v_pool", lambda t: torch.full_like(t, float("inf")))),
     ("step", _tensor("step", lambda t: t[0])),  # a scalar: the state of a cache before per-lane counters
     ("step", _tensor("step", lambda t: t[None])),
     ("slot_frame", _tensor("slot_frame", lambda t: t.int())),
@@ -288,6 +283,15 @@ FRAME_BAD = COMMON_BAD + [
     ("anchor_stats_seen", _tensor("anchor_stats_seen", lambda t: t + 1000)),
     ("anchor_signature", _tensor("anchor_signature", lambda t: t.half())),
 ]
+#: Non-finite K/V where a frame is retained. Kept out of COMMON_BAD: the property test's random states may
+#: retain no frame, where the pools may hold anything.
+POOL_BAD = [
+    (
+        "k_pool",
+        _tensor("k_pool", lambda t: t.clone().view(-1).index_fill(0, torch.tensor([3]), float("nan")).view_as(t)),
+    ),
+    ("v_pool", _tensor("v_pool", lambda t: torch.full_like(t, float("inf")))),
+]
 TOKEN_BAD = COMMON_BAD + [
     ("write_idx", _drop("write_idx")),
     ("write_idx", _tensor("write_idx", lambda t: t + 1000)),
@@ -298,7 +302,7 @@ TOKEN_BAD = COMMON_BAD + [
 @pytest.mark.parametrize("kind", ["frame", "token"])
 def test_load_state_dict_is_atomic(kind):
     make, cases = {"frame": (_frame_source_and_target, FRAME_BAD), "token": (_token_source_and_target, TOKEN_BAD)}[kind]
-    for name, edit in cases:
+    for name, edit in cases + POOL_BAD:
         target, good = make()
         before = full_state(target)
         bad = dict(good)
