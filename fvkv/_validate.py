@@ -56,7 +56,7 @@ def same_device(**named: torch.Tensor) -> None:
 def positive_int(name: str, value, *, minimum: int = 1) -> int:
     """Check that ``value`` is an int >= ``minimum``; return it."""
     if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
     if value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return value

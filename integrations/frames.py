@@ -11,6 +11,7 @@ opens files and URLs, not camera indices): a video is never held in memory whole
 from __future__ import annotations
 
 import math
+import numbers
 import operator
 import re
 from collections.abc import Iterable, Iterator
@@ -18,6 +19,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+
+from fvkv._validate import positive_int
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -265,10 +268,8 @@ def _check_read_options(stride, max_frames) -> None:
     for name, value in (("stride", stride), ("max_frames", max_frames)):
         if value is None and name == "max_frames":
             continue
-        if isinstance(value, bool) or not hasattr(value, "__index__"):
-            raise TypeError(f"{name} must be an int >= 1, got {value!r}")
-        if operator.index(value) < 1:
-            raise ValueError(f"{name} must be >= 1, got {value}")
+        integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        positive_int(name, operator.index(value) if integral else value)
 
 
 def _describe(source) -> str:
