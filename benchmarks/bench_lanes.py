@@ -52,6 +52,29 @@ def _fresh(device: torch.device) -> None:
         torch.cuda.reset_peak_memory_stats(device)
 
 
+#: How far the bytes the churn run's live tensors requested may move between samples and still count as flat:
+#: far below anything that leaks (one lane frame's outputs are 4.9 MB at 518x392, one frame slot of K/V ~100 MB)
+#: and above the lane masks LaneRunner makes once per join pattern (at most 2**lanes of 512 B).
+FLAT_TOLERANCE_BYTES = 1 << 20
+
+
+def memory_flat(samples: list[dict]) -> bool | None:
+    """Whether a churn run's memory is flat: it does not grow with steps or joins.
+
+    ``samples`` are taken at the same point of a step (its first result), after the first one (captures, first
+    joins). Flat: the bytes the live tensors requested stay within ``FLAT_TOLERANCE_BYTES`` of each other and the
+    allocator reserves no new segment. ``memory_allocated`` is not compared: it counts whole cached blocks (a
+    block over 1 MiB is reused without a split when less than 1 MiB would be left), so the same live tensors read
+    up to about 1 MiB apart per large block depending on where they landed (the 2026-12-21 churn run's 1.6 MB).
+    None without two samples (the CPU).
+    """
+    if len(samples) < 2:
+        return None
+    requested = [m["requested_bytes"] for m in samples]
+    reserved = [m["reserved_bytes"] for m in samples]
+    return max(requested) - min(requested) <= FLAT_TOLERANCE_BYTES and max(reserved) <= reserved[0]
+
+
 def _options(args) -> dict:
     return {"mid_capacity": args.mid_capacity, "num_anchors": args.num_anchors}
 
@@ -157,7 +180,15 @@ def churn(model, video, args, device) -> dict:
         if index in check and frame < args.check_frames:
             kept[index].append({k: out[k].float().cpu() for k in OUTPUTS})
         if runner.steps != last_step and runner.steps % 50 == 0 and device.type == "cuda":
-            memory.append({"step": runner.steps, "allocated_gib": _gib(torch.cuda.memory_allocated(device))})
+            stats = torch.cuda.memory_stats(device)
+            memory.append(
+                {
+                    "step": runner.steps,
+                    "allocated_gib": _gib(stats["allocated_bytes.all.current"]),
+                    "requested_bytes": stats["requested_bytes.all.current"],
+                    "reserved_bytes": stats["reserved_bytes.all.current"],
+                }
+            )
         last_step = runner.steps
         if runner.steps >= args.churn_steps:
             break
@@ -175,7 +206,12 @@ def churn(model, video, args, device) -> dict:
         "replays": dict(runner.graphed.replays) if runner.graphed else None,
         "eager_steps": runner.graphed.eager_steps if runner.graphed else runner.steps,
         "memory": memory,
-        "memory_flat": len({m["allocated_gib"] for m in memory[1:]}) <= 1,
+        "memory_flat": memory_flat(memory[1:]),
+        "requested_spread_bytes": (
+            max(m["requested_bytes"] for m in memory[1:]) - min(m["requested_bytes"] for m in memory[1:])
+            if len(memory) > 1
+            else None
+        ),
         "peak_gib": _gib(torch.cuda.max_memory_allocated(device)) if device.type == "cuda" else None,
     }
     del runner

@@ -43,6 +43,16 @@ part tests 115 tests.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs -
 part tests_rest 170 tests_rest.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -v -rfEs --tb=short \
   -k "not test_interpreter" tests/test_adapter_pool_attention.py tests/test_kernels_pool_attention.py \
   tests/test_cache_gpu.py tests/test_streamvggt_adapter.py tests/test_streamvggt_real.py
+part gpu_perf 150 gpu_perf.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short -x \
+  -k "not test_interpreter" tests/test_cache_gpu.py tests/test_replay_with_anchors.py \
+  tests/test_adapter_pool_attention.py tests/test_stream_many.py tests/test_stream_many_bench.py \
+  tests/test_streamvggt_blocks.py tests/test_streamvggt_real.py
+part readme 260 readme.log python3 benchmarks/bench_stream.py --all --frames 110 \
+  --modes full-fvkv-anchors,full-fvkv,full-unbounded --unbounded-cap 102 --mode-timeout 120 --out-dir $OUT/readme
+part frame 230 frame.log python3 benchmarks/bench_frame.py --sections parts,numerics --out-dir $OUT/frame
+part frame_bf16 120 frame_bf16.log python3 benchmarks/bench_frame.py --sections parts --heads-dtype bf16 \
+  --out-dir $OUT/frame_bf16
+part frame_compile 260 frame_compile.log python3 benchmarks/bench_frame.py --sections compile --out-dir $OUT/compile
 part sweep 60 sweep.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --providers triton --sweep \
   --sweep-tiles 1 --rep-ms 20 --out $OUT
 part attention 70 attn.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT

@@ -24,3 +24,9 @@ def autocast_dtype(dtype: torch.dtype | None, device: torch.device) -> torch.dty
     if dtype is None:
         return torch.bfloat16 if device.type == "cuda" else None
     return None if dtype == torch.float32 else dtype
+
+
+def check_heads_dtype(heads_dtype) -> None:
+    """Raise ``ValueError`` naming ``heads_dtype`` unless it is None (fp32 heads), bf16 or fp16."""
+    if heads_dtype is not None and heads_dtype not in (torch.bfloat16, torch.float16):
+        raise ValueError(f"heads_dtype must be None (fp32), torch.bfloat16 or torch.float16, got {heads_dtype!r}")

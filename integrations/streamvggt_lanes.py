@@ -22,8 +22,9 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
-from fvkv.integrations._precision import check_dtype
+from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.streamvggt_blocks import compile_enabled
 from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import (
@@ -50,6 +51,8 @@ def stream_many(
     stride: int = 1,
     max_frames: int | None = None,
     retention: RetentionOptions | None = None,
+    compile: bool | str = True,
+    heads_dtype: torch.dtype | None = None,
     **cache_options,
 ) -> Iterator[tuple[int, int, dict]]:
     """Stream many sources through StreamVGGT, ``lanes`` at a time in one batched frame step.
@@ -75,8 +78,9 @@ def stream_many(
         between replays) and lanes still warming up, with or without anchors.
     progress : bool
         One tqdm bar for all sources (frames).
-    device, dtype, stride, max_frames, retention
-        As in ``stream()``; ``stride`` and ``max_frames`` apply to each source. An unbounded ``retention`` is
+    device, dtype, stride, max_frames, retention, compile, heads_dtype
+        As in ``stream()`` (one compile serves every step of the run, whatever lanes join); ``stride`` and
+        ``max_frames`` apply to each source. An unbounded ``retention`` is
         resolved to the longest source (every source's length must then be known).
     **cache_options
         :class:`fvkv.RetentionOptions` fields (``mid_capacity=16, num_anchors=4``, ...).
@@ -113,12 +117,14 @@ def stream_many(
         )
     check_outputs(outputs)
     check_dtype(dtype)
+    check_heads_dtype(heads_dtype)
+    compile_enabled(compile, "cpu")  # a bad flag raises here
     if retention is not None or cache_options:
         options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
         check_frame_level(options.policy, "stream_many")
     run = dict(
         lanes=int(lanes), outputs=tuple(outputs), device=device, cuda_graph=cuda_graph, dtype=dtype, stride=stride,
-        max_frames=max_frames, progress=progress,
+        max_frames=max_frames, progress=progress, compile=compile, heads_dtype=heads_dtype,
     )  # fmt: skip
     return _stream_many(model, list(sources), retention, cache_options, run)
 
@@ -152,8 +158,8 @@ class LaneRunner:
     model : StreamVGGT (patched)
     handle : StreamVGGTHandle
     sources : list
-    lanes, outputs, device, cuda_graph, dtype, stride, max_frames, progress
-        As in :func:`stream_many` (``progress`` off by default here).
+    lanes, outputs, device, cuda_graph, dtype, stride, max_frames, progress, compile, heads_dtype
+        As in :func:`stream_many` (``progress`` and ``compile`` off by default here).
 
     Attributes
     ----------
@@ -183,11 +189,14 @@ class LaneRunner:
         stride: int = 1,
         max_frames: int | None = None,
         progress: bool = False,
+        compile: bool | str = False,
+        heads_dtype: torch.dtype | None = None,
     ):
         self.model, self.handle, self.sources = model, handle, list(sources)
         self.lanes, self.outputs, self.cuda_graph = lanes, tuple(outputs), cuda_graph
         self.device, self.dtype, self.progress = device, dtype, progress
         self.stride, self.max_frames = stride, max_frames
+        self.compile, self.heads_dtype = compile, heads_dtype
         self.lane_sources: list[int | None] = [None] * lanes
         self.steps = self.frames = self.joins = 0
         self.graphed: GraphedFrameStep | None = None
@@ -255,7 +264,10 @@ class LaneRunner:
                     _, H, W = first.shape
                     self._check_size(images, joining, counts, (H, W))
                     batch = torch.zeros(B, 3, H, W, device=device)
-                    step = FrameStep(model, handle, (B, 3, H, W), device, amp_dtype, heads)
+                    step = FrameStep(
+                        model, handle, (B, 3, H, W), device, amp_dtype, heads,
+                        compile=compile_enabled(self.compile, device), heads_dtype=self.heads_dtype,
+                    )  # fmt: skip
                     step.new_stream()  # every lane starts at its first frame
                     runner = GraphedFrameStep(step, rewarm=True) if self.cuda_graph else step
                     self.graphed = runner if self.cuda_graph else None

@@ -48,19 +48,23 @@ AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.
 #: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
 ATTENTION_CHOICES = ("auto", "sdpa", "pool")
 #: Whether ``attention="auto"`` may run the pool-attention kernel on CUDA + Triton (where
-#: :func:`auto_prefers_pool_kernel` says it is faster). False until the adapter's GPU test of the kernel passes:
-#: on an H200 the kernel's own tests pass, and it beats cuDNN's SDPA where that rule says (docs/benchmarks.md).
-AUTO_USES_POOL_KERNEL = False
+#: :func:`auto_prefers_pool_kernel` says it is faster). True since the adapter's in-model fp32 GPU test of the
+#: kernel passed on an H200 (2026-12-21); benchmarks flip it to compare (``--auto-pool-kernel``).
+AUTO_USES_POOL_KERNEL = True
+#: The largest batch (lanes) at which the pool kernel was measured against cuDNN's SDPA.
+POOL_KERNEL_MEASURED_BATCH = 8
 
 
 def auto_prefers_pool_kernel(batch: int, masked: bool) -> bool:
     """Whether the pool kernel beat cuDNN's SDPA at this shape on the GPU measured (an H200, 24 layers, 26 slots).
 
     With empty slots (``masked``: warm-up, an anchor tier not yet full, a lane restarting) SDPA pays for a mask
-    over the whole pool and the kernel skips the slots: 2.7-4.6x faster at 1 to 8 streams. Over full pools the
-    kernel wins for one stream (1.58x: its split-KV grid fills the SMs) and cuDNN by 5-15 % at 2 to 8 streams.
+    over the whole pool and the kernel skips the slots: 2.7-4.6x faster at 1 to 8 streams. Over full pools,
+    with the split counts of :func:`fvkv.kernels.pool_attention.num_splits` (the 2026-12-21 sweep's), it took
+    0.335 / 0.657 / 1.270 / 2.468 ms per layer at 1 / 2 / 4 / 8 streams against cuDNN's 0.529 / 0.790 / 1.310 /
+    2.530: faster or level at every batch measured. Past 8 streams nothing was measured, and cuDNN keeps it.
     """
-    return masked or batch == 1
+    return masked or batch <= POOL_KERNEL_MEASURED_BATCH
 
 
 def _check_layout(model) -> None:
@@ -259,13 +263,12 @@ class StreamVGGTHandle:
         self._patches.restore()
 
     # -- called by the patched forwards of this module
-    def _begin_layer(
-        self, layer: int, x: torch.Tensor, value_dtype: torch.dtype, num_heads: int, head_dim: int, new_stream: bool
-    ) -> FrameKVCache | TokenKVCache:
+    def _begin_layer(self, layer: int, v: torch.Tensor, new_stream: bool) -> FrameKVCache | TokenKVCache:
+        """The cache for global layer ``layer`` of this frame, whose new values are ``v`` [B, H, N, D]."""
         if layer == 0:
-            B, N = x.shape[0], x.shape[1]
+            B, H, N, D = v.shape
             if new_stream or self.cache is None:
-                self._allocate(B, N, num_heads, head_dim, value_dtype, x.device)
+                self._allocate(B, N, H, D, v.dtype, v.device)
             elif self.frame_open:
                 self.cache.end_frame(None)  # the caller did not close the previous frame: close it now
             self.frame_open = True
@@ -292,6 +295,21 @@ class StreamVGGTHandle:
             self.camera = None
         self._all_slots = torch.ones(B, cfg.num_slots, dtype=torch.bool, device=device)
         self.frame_open = False
+
+    def cached_attention(self, layer: int, q, k, v, *, new_stream: bool = False):
+        """Global layer ``layer``'s attention of the new frame over the cache (package-internal).
+
+        Writes ``k``, ``v`` [B, H, N, D] (post-RoPE keys, values, in the compute dtype) into the cache
+        (``new_stream`` at layer 0 starts a new stream), runs the attention hooks and attends ``q`` [B, H, N, D]
+        over the pool. Returns ``(out [B, H, N, D], (k_all, v_all))``, the latter the pool views
+        ``cache.update`` returned. The patched global attention and the segmented frame step both call it.
+        """
+        cache = self._begin_layer(layer, v, new_stream)
+        k_all, v_all = cache.update(k, v, layer)
+        mask = cache.attn_mask()
+        if self._attention_hooks:  # a Python check only: nothing is recorded when no hook is registered
+            self._run_attention_hooks(layer, q, k_all, v_all, mask)
+        return self._attend(q, k_all, v_all, mask), (k_all, v_all)
 
     def _attend(self, q: torch.Tensor, k_all: torch.Tensor, v_all: torch.Tensor, mask) -> torch.Tensor:
         """q [B, H, N, D] over the layer's pool view k_all, v_all [B, H, P*N, D] -> [B, H, N, D]."""
@@ -364,7 +382,7 @@ class StreamVGGTHandle:
         return self.camera
 
 
-def new_frame_qkv(attn, x: torch.Tensor, pos: torch.Tensor | None):
+def new_frame_qkv(attn, x: torch.Tensor, pos: torch.Tensor | None, rotate=None):
     """q, k, v of one frame's tokens, with ``q_norm``/``k_norm`` and RoPE applied to this frame alone.
 
     What the patched attention computes before ``cache.update``: StreamVGGT normalises and rotates the
@@ -380,6 +398,8 @@ def new_frame_qkv(attn, x: torch.Tensor, pos: torch.Tensor | None):
         The frame's tokens as the attention module receives them (after the block's ``norm1``).
     pos : LongTensor[B, N, 2] or None
         The tokens' (y, x) positions; None (or a module without ``rope``) skips RoPE.
+    rotate : callable, optional
+        ``rotate(t) -> t`` in place of ``attn.rope(t, pos)`` (the frame step's RoPE from tables gathered once).
 
     Returns
     -------
@@ -394,14 +414,17 @@ def new_frame_qkv(attn, x: torch.Tensor, pos: torch.Tensor | None):
     q, k, v = attn.qkv(x).reshape(B, N, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
     q, k = attn.q_norm(q), attn.k_norm(k)
     rope = getattr(attn, "rope", None)
-    if rope is not None and pos is not None:
+    if rope is not None and rotate is not None:
+        q, k = rotate(q), rotate(k)
+    elif rope is not None and pos is not None:
         q, k = rope(q, pos), rope(k, pos)
     # Under bf16 autocast k_norm returns fp32 and SDPA would cast to bf16: storing the compute dtype
     # keeps exactly what SDPA receives, at half the size of the fp32 LayerNorm output.
     return q, k.to(v.dtype), v
 
 
-def _finish(attn, out: torch.Tensor, B: int, N: int) -> torch.Tensor:
+def finish_attention(attn, out: torch.Tensor, B: int, N: int) -> torch.Tensor:
+    """The attention module's output projection of ``out`` [B, H, N, D] -> [B, N, C]."""
     out = out.transpose(1, 2).reshape(B, N, attn.num_heads * attn.head_dim)
     out = attn.proj(out)
     drop = getattr(attn, "proj_drop", None)
@@ -416,15 +439,10 @@ def _global_forward(handle: StreamVGGTHandle, layer: int):
             )
         B, N, _ = x.shape
         q, k, v = new_frame_qkv(self, x, pos)
-        cache = handle._begin_layer(layer, x, v.dtype, self.num_heads, self.head_dim, past_key_values is None)
-        k_all, v_all = cache.update(k, v, layer)
-        mask = cache.attn_mask()
-        if handle.has_attention_hooks:  # a Python check only: nothing is recorded when no hook is registered
-            handle._run_attention_hooks(layer, q, k_all, v_all, mask)
-        out = handle._attend(q, k_all, v_all, mask)
-        P = cache.cfg.num_slots
+        out, (k_all, v_all) = handle.cached_attention(layer, q, k, v, new_stream=past_key_values is None)
+        P = handle.cache.cfg.num_slots
         view = (k_all.view(B, self.num_heads, P, N, self.head_dim), v_all.view(B, self.num_heads, P, N, self.head_dim))
-        return _finish(self, out, B, N), view
+        return finish_attention(self, out, B, N), view
 
     return forward
 
@@ -442,7 +460,7 @@ def _camera_forward(handle: StreamVGGTHandle, block: int):
         k_all, v_all, mask = handle._camera_for(self, v.dtype).update(block, k, v)
         out = F.scaled_dot_product_attention(q, k_all, v_all, attn_mask=mask)
         H, D = self.num_heads, self.head_dim
-        return _finish(self, out, B, N), (k_all.view(B, H, -1, 1, D), v_all.view(B, H, -1, 1, D))
+        return finish_attention(self, out, B, N), (k_all.view(B, H, -1, 1, D), v_all.view(B, H, -1, 1, D))
 
     return forward
 

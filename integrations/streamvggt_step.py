@@ -12,10 +12,12 @@ heads called the usual way; ``tests/test_streamvggt_adapter.py`` checks it.
 from __future__ import annotations
 
 import contextlib
+import warnings
 
 import torch
 
 from fvkv.config import FrameStats
+from fvkv.integrations.streamvggt_blocks import CastWeights, StepBlocks, needed_depths
 from fvkv.integrations.streamvggt_patch import StreamVGGTHandle
 
 
@@ -32,9 +34,25 @@ class FrameStep:
         Autocast dtype of the aggregator (None: no autocast); the heads run in fp32 as in StreamVGGT.
     heads : set of str
         Which heads to run: ``"depth"``, ``"points"``.
+    compile : bool
+        Run the aggregator's blocks as ``torch.compile``'d segments (:mod:`fvkv.integrations.streamvggt_blocks`).
+    heads_dtype : torch.dtype or None
+        Autocast dtype of the depth and point heads (None: fp32, as StreamVGGT runs them); the camera head always
+        runs in fp32.
+
+    Attributes
+    ----------
+    blocks : StepBlocks or None
+        The segmented blocks (None for an aggregator laid out otherwise: its blocks run as the model's own).
+    part : callable or None
+        ``part(name)`` -> context manager around each part of the frame (``"embed"``, ``"frame_blocks"``,
+        ``"global_blocks"``, ``"attention"``, ``"camera_head"``, ``"depth_head"``, ``"point_head"``,
+        ``"end_frame"``): the benchmarks' per-part timing. None (default) runs the frame fused.
     """
 
-    def __init__(self, model, handle: StreamVGGTHandle, image_shape, device, amp_dtype, heads):
+    def __init__(
+        self, model, handle: StreamVGGTHandle, image_shape, device, amp_dtype, heads, *, compile=False, heads_dtype=None
+    ):
         agg = model.aggregator
         if (
             list(getattr(agg, "aa_order", ["frame", "global"])) != ["frame", "global"]
@@ -62,6 +80,24 @@ class FrameStep:
             self._patch_rope(agg.rope, int(self.pos.max()) + 1)  # the one read-back, at set-up
         self._camera_past = [None] * len(model.camera_head.trunk)
         self._global_past = None
+        self.part = None
+        self.heads_dtype = heads_dtype
+        self.blocks = None
+        self._block_modules = [m for blocks in (agg.frame_blocks, agg.global_blocks) for m in blocks.modules()]
+        try:
+            q_dtype = _q_dtype(agg, self.device, amp_dtype)
+            needed = needed_depths(model, agg.depth, self.heads)
+            self.blocks = StepBlocks(agg, self.pos, q_dtype, compile=compile, needed=needed)
+        except ValueError as err:
+            if compile:
+                warnings.warn(f"fvkv: {err}; its blocks run uncompiled", RuntimeWarning, stacklevel=2)
+        # The aggregator's linear and convolution weights cast to the autocast dtype once (autocast would cast
+        # them at every call); the heads' convolutions channels-last on CUDA (the same values, NHWC kernels).
+        blocks = [agg.patch_embed, agg.frame_blocks, agg.global_blocks]
+        self.aggregator_weights = CastWeights(blocks, dtype=amp_dtype) if amp_dtype is not None else None
+        heads_layout = torch.channels_last if self.device.type == "cuda" else None
+        head_modules = [getattr(model, name) for name in ("depth_head", "point_head") if hasattr(model, name)]
+        self.head_weights = CastWeights(head_modules, dtype=heads_dtype, memory_format=heads_layout)
 
     def _patch_rope(self, rope, table_size: int) -> None:
         for name in ("_compute_frequency_components", "_apply_1d_rope"):
@@ -131,8 +167,44 @@ class FrameStep:
         register = torch.where(first, agg.register_token[:, 0], agg.register_token[:, 1])
         return camera.expand(B, -1, -1), register.expand(B, -1, -1)
 
-    def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
-        """images [B, 1, 3, H, W] -> (per-depth token lists [B, 1, P, 2C], patch_start_idx)."""
+    def _hooked(self) -> bool:
+        """Whether a forward hook sits on a block's module: the segmented step calls no block's forward, so the
+        model's own blocks run instead (as a hook would see them)."""
+        from torch.nn.modules import module as nn_module
+
+        if nn_module._global_forward_hooks or nn_module._global_forward_pre_hooks:
+            return True
+        return any(m._forward_hooks or m._forward_pre_hooks for m in self._block_modules)
+
+    def _part(self, name: str):
+        return contextlib.nullcontext() if self.part is None else self.part(name)
+
+    def _cached_attention(self, layer: int, q, k, v) -> torch.Tensor:
+        out, kv = self.handle.cached_attention(layer, q, k, v, new_stream=layer == 0 and self._global_past is None)
+        if layer == self.handle.num_layers - 1:
+            self._global_past = kv
+        return out
+
+    def aggregate(self, images: torch.Tensor) -> tuple[list[torch.Tensor | None], int]:
+        """images [B, 1, 3, H, W] -> (per-depth tokens [B, 1, P, 2C] or None where no head reads them,
+        patch_start_idx)."""
+        weights = contextlib.nullcontext() if self.aggregator_weights is None else self.aggregator_weights.swapped()
+        with weights:
+            if self.blocks is None or self._hooked():
+                return self._aggregate_by_blocks(images)
+            # Copied at every frame: the first frame's tokens are views of the parameters, the later ones computed
+            # per lane; one layout (dense strides, no autograd flag) keeps the compiled embed to one graph.
+            camera, register = (
+                t.detach().clone(memory_format=torch.contiguous_format)
+                for t in self._special_tokens(self.model.aggregator, images.shape[0])
+            )
+            outputs = self.blocks.run(
+                images, self.resnet_mean, self.resnet_std, camera, register, self._cached_attention, self.part
+            )
+        return outputs, self.model.aggregator.patch_start_idx
+
+    def _aggregate_by_blocks(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
+        """:meth:`aggregate` through the model's own blocks (an aggregator the segmented step cannot run)."""
         agg = self.model.aggregator
         B, S, C_in, H, W = images.shape
         x = ((images - self.resnet_mean) / self.resnet_std).reshape(B * S, C_in, H, W)
@@ -164,19 +236,37 @@ class FrameStep:
         ):
             tokens, start = self.aggregate(images)
         out: dict[str, torch.Tensor] = {}
-        with torch.autocast(self.device.type, enabled=False):
+        with torch.autocast(self.device.type, enabled=False), self._part("camera_head"):
             poses, self._camera_past = model.camera_head(
                 tokens, past_key_values_camera=self._camera_past, use_cache=True
             )
             out["pose_enc"] = poses[-1][:, 0]
+        heads_autocast = torch.autocast(
+            self.device.type,
+            dtype=self.heads_dtype or torch.float32,
+            enabled=self.heads_dtype is not None,
+            cache_enabled=False,
+        )
+        with heads_autocast, self.head_weights.swapped():
             if "depth" in self.heads:
-                depth, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
-                out["depth"], out["depth_conf"] = depth[:, 0, ..., 0], conf[:, 0]
+                with self._part("depth_head"):
+                    depth, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
+                    out["depth"], out["depth_conf"] = depth[:, 0, ..., 0].float(), conf[:, 0].float()
             if "points" in self.heads:
-                points, conf = model.point_head(tokens, images=images, patch_start_idx=start)
-                out["world_points"], out["world_points_conf"] = points[:, 0], conf[:, 0]
+                with self._part("point_head"):
+                    points, conf = model.point_head(tokens, images=images, patch_start_idx=start)
+                    out["world_points"], out["world_points_conf"] = points[:, 0].float(), conf[:, 0].float()
         stats = None
         if "depth_conf" in out:
             stats = FrameStats(confidence=out["depth_conf"], image=image, pose_enc=out["pose_enc"])
-        self.handle.end_frame(stats)
+        with self._part("end_frame"):
+            self.handle.end_frame(stats)
         return out
+
+
+def _q_dtype(agg, device: torch.device, amp_dtype: torch.dtype | None) -> torch.dtype:
+    """The dtype of the global layers' queries after their q-norm under the step's autocast (what RoPE sees)."""
+    attn = agg.global_blocks[0].attn
+    probe = torch.zeros(1, 1, 1, attn.head_dim, device=device)
+    with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+        return attn.q_norm(probe.to(amp_dtype or torch.float32)).dtype

@@ -9,8 +9,9 @@ import torch
 
 from fvkv._validate import device_for
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
-from fvkv.integrations._precision import autocast_dtype, check_dtype
+from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.streamvggt_blocks import compile_enabled
 from fvkv.integrations.streamvggt_patch import (
     apply_fvkv_to_streamvggt,
     patched_handle,
@@ -146,6 +147,8 @@ def stream(
     stride: int = 1,
     max_frames: int | None = None,
     retention: RetentionOptions | None = None,
+    compile: bool | str = True,
+    heads_dtype: torch.dtype | None = None,
     **overrides,
 ) -> Iterator[dict]:
     """Stream frames through StreamVGGT with fvkv's bounded cache; yield one result per frame.
@@ -180,6 +183,16 @@ def stream(
         stream yields (:func:`fvkv.integrations.frames.count_frames`: known for tensors, lists, folders
         and images; for a video or an unsized iterable ``max_frames`` is used as the bound) and raises
         ``ValueError`` when that number is unknown.
+    compile : bool or "always"
+        Run the aggregator's blocks ``torch.compile``'d (:mod:`fvkv.integrations.streamvggt_blocks`): True
+        (default) on CUDA, where the first frame compiles them (inductor's cache makes a later stream's first
+        frame shorter) and every replay runs inductor's fused kernels; on the CPU True compiles nothing, and
+        ``"always"`` compiles there too. A compiler that fails says so in one warning and the blocks run
+        uncompiled. Either way the aggregator's linear and convolution weights are cast to the autocast dtype
+        once per stream, not at every call (a copy, freed when the stream ends).
+    heads_dtype : torch.dtype, optional
+        Autocast dtype of the depth and point heads: None (default) runs them in fp32 as StreamVGGT does;
+        ``torch.bfloat16`` is faster, with the error against fp32 that docs/benchmarks.md gives.
     **overrides
         :class:`fvkv.RetentionOptions` fields on top of ``retention`` (``mid_capacity=16, num_anchors=4``, ...).
 
@@ -195,6 +208,8 @@ def stream(
     """
     check_outputs(outputs)
     check_dtype(dtype)
+    check_heads_dtype(heads_dtype)
+    compile_enabled(compile, "cpu")  # a bad flag raises here, before the model is patched
 
     def length():
         n = count_frames(frames, stride=stride, max_frames=max_frames)
@@ -207,7 +222,10 @@ def stream(
 
     handle, patched_here = patch_for_stream(model, retention, overrides, length)
     try:
-        yield from _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames)
+        yield from _run(
+            model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames,
+            compile, heads_dtype,
+        )  # fmt: skip
     finally:
         if patched_here:
             revert_fvkv(model)  # stream() patched the model, so it leaves it as it found it
@@ -269,17 +287,21 @@ def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tupl
     return device, amp_dtype, heads
 
 
-def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames):
+def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, compile, heads_dtype):
     from tqdm import tqdm
 
     device, amp_dtype, heads = frame_setup(model, handle, outputs, device, cuda_graph, dtype)
+    compiled = compile_enabled(compile, device)
     step = None
     bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream")
     with torch.no_grad():
         for i, image in enumerate(iter_frames(frames, stride=stride, max_frames=max_frames)):
             image = image.to(device)[None]
             if step is None:
-                step = FrameStep(model, handle, tuple(image.shape), device, amp_dtype, heads)
+                step = FrameStep(
+                    model, handle, tuple(image.shape), device, amp_dtype, heads,
+                    compile=compiled, heads_dtype=heads_dtype,
+                )  # fmt: skip
                 step.new_stream()
                 runner = GraphedFrameStep(step) if cuda_graph else step
             elif tuple(image.shape[2:]) != step.image_hw:

@@ -51,10 +51,13 @@ from fvkv.kernels._launch import (
 MAX_HEAD_DIM = 256
 #: Most splits of the key range: beyond this the merge's traffic outweighs the fuller grid.
 MAX_SPLITS = 16
-#: Programs the GPU runs at once per SM, as the split heuristic assumes: two 4-warp 128 x 64 programs
-#: (64 KiB of shared memory each at D = 64, 3 stages) fit an H100 SM. An assumption, not yet a measurement:
-#: ``benchmarks/bench_attention.py --sweep`` times every split count to check or retune it.
-_PROGRAMS_PER_SM = 2
+#: Programs (query tiles x heads x batch x splits) per SM that the split rule aims at, and the fewest slots a
+#: split walks. Fitted to the 2026-12-21 sweep on an NVIDIA H200 (132 SMs, 1041 queries, 16 heads, 26 slots,
+#: ``benchmarks/bench_attention.py --sweep``): the best split counts were 7 / 7 / 4 / 2 at 1 / 2 / 4 / 8 streams
+#: (0.335 / 0.657 / 1.270 / 2.468 ms), where a wave model with two resident programs per SM chose 7 / 1 / 1 / 1
+#: (1.41x slower at 2 streams). Many short programs balance the SMs better than the wave count predicts.
+_PROGRAMS_PER_SM_TARGET = 16
+_MIN_SLOTS_PER_SPLIT = 3
 _LOG2E = 1.4426950408889634
 
 
@@ -348,15 +351,13 @@ def tile_config(head_dim: int, dtype: torch.dtype, interpret: bool) -> dict:
     return {"BLOCK_M": 128, "BLOCK_N": 64, "BLOCK_D": block_d, "num_warps": 8, "num_stages": 2}
 
 
-def num_splits(programs: int, slots: int, sms: int, programs_per_sm: int = _PROGRAMS_PER_SM) -> int:
+def num_splits(programs: int, slots: int, sms: int) -> int:
     """How many splits of the key range (flash-decoding) fill a GPU of ``sms`` SMs; from shapes only.
 
-    A wave model: ``programs * s`` programs run ``programs_per_sm`` per SM at a time, each over
-    ``ceil(slots / s)`` slots, so the time is ``ceil(programs * s / (sms * programs_per_sm)) *
-    ceil(slots / s)`` slot passes against an ideal of ``programs * slots / (sms * programs_per_sm)``.
-    One split when the grid already fills the GPU at 80 % or more; otherwise the smallest ``s`` whose
-    time is within 10 % of the best over ``1..min(slots, MAX_SPLITS)`` (each split adds a merge and a
-    pipeline ramp).
+    About :data:`_PROGRAMS_PER_SM_TARGET` programs per SM in all, each split walking at least
+    :data:`_MIN_SLOTS_PER_SPLIT` slots, at most :data:`MAX_SPLITS`: ``round(target * sms / programs)`` clamped
+    to ``[1, min(slots // 3, MAX_SPLITS)]``. Fitted to a measured sweep (see the constants); the split count
+    depends on shapes and the SM count only, so a captured graph keeps it.
 
     Parameters
     ----------
@@ -367,16 +368,10 @@ def num_splits(programs: int, slots: int, sms: int, programs_per_sm: int = _PROG
     sms : int
         Streaming multiprocessors of the device.
     """
-    concurrent = sms * programs_per_sm
-    if programs >= 0.8 * concurrent or slots <= 1:
+    most = min(slots // _MIN_SLOTS_PER_SPLIT, MAX_SPLITS)
+    if most <= 1:
         return 1
-
-    def cost(s):
-        return -(-programs * s // concurrent) * -(-slots // s)
-
-    candidates = range(1, min(slots, MAX_SPLITS) + 1)
-    best = min(cost(s) for s in candidates)
-    return next(s for s in candidates if cost(s) <= 1.1 * best)
+    return max(1, min(round(_PROGRAMS_PER_SM_TARGET * sms / max(programs, 1)), most))
 
 
 def _pool_attention_launch(

@@ -101,14 +101,26 @@ class Block(nn.Module):
         self.attn = Attention(dim, num_heads, qk_norm=qk_norm, rope=rope)
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        # Layer scales as StreamVGGT's (init_values=0.01), not the identity, so that their order is tested.
+        self.ls1 = LayerScale(dim)
+        self.ls2 = LayerScale(dim)
 
     def forward(self, x, pos=None, attn_mask=None, past_key_values=None, use_cache=False):
         if use_cache:
             out, new_kv = self.attn(self.norm1(x), pos=pos, past_key_values=past_key_values, use_cache=True)
-            x = x + out
-            return x + self.mlp(self.norm2(x)), new_kv
-        x = x + self.attn(self.norm1(x), pos=pos, attn_mask=attn_mask)
-        return x + self.mlp(self.norm2(x))
+            x = x + self.ls1(out)
+            return x + self.ls2(self.mlp(self.norm2(x))), new_kv
+        x = x + self.ls1(self.attn(self.norm1(x), pos=pos, attn_mask=attn_mask))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class LayerScale(nn.Module):
+    def __init__(self, dim: int, init: float = 0.5):
+        super().__init__()
+        self.gamma = nn.Parameter(init * torch.ones(dim) + 0.1 * torch.randn(dim))
+
+    def forward(self, x):
+        return x * self.gamma
 
 
 class PatchEmbed(nn.Module):

@@ -55,12 +55,13 @@ def test_attention_choice_is_checked_and_fixed_inside_a_frame():
 
 @pytest.mark.parametrize(
     "batch, masked, kernel",
-    [(1, False, True), (1, True, True), (2, False, False), (8, False, False), (2, True, True), (8, True, True)],
+    [(1, False, True), (1, True, True), (2, False, True), (8, False, True), (9, False, False), (16, True, True)],
 )
 def test_auto_rule_follows_the_h200_measurements(batch, masked, kernel):
-    # benchmarks/results/attention_nvidia-h200_2026-12-19.csv: the kernel against cuDNN's SDPA, 24 layers
+    # The 2026-12-21 H200 split sweep against cuDNN's SDPA (benchmarks/results/attention_nvidia-h200_2026-12-19.csv):
+    # the kernel at every batch measured (1-8) and wherever slots are empty; cuDNN past the measurements.
     assert auto_prefers_pool_kernel(batch, masked) is kernel
-    assert AUTO_USES_POOL_KERNEL is False  # until the adapter's fp32 GPU test of the kernel has passed
+    assert AUTO_USES_POOL_KERNEL is True  # the adapter's fp32 in-model GPU test of the kernel passed (H200)
 
 
 def test_pool_attention_refuses_the_token_level_cache():

@@ -172,7 +172,9 @@ def test_nonfinite_stats_raise_while_filling_and_are_dropped_without_a_sync_once
     try:
         for i in range(4):
             stats = _stats(t)
-            (stats.confidence if i % 2 else stats.image)[0, 0, 0] = float("inf" if i % 2 else "nan")
+            # fill_ launches a kernel; `t[0, 0, 0] = x` on a 0-dim CUDA view copies a CPU scalar in, a blocking copy
+            # that the sync check flags (the H200 failure of 2026-12-21 was this line, not end_frame).
+            (stats.confidence if i % 2 else stats.image)[0, 0, 0].fill_(float("inf" if i % 2 else "nan"))
             frame(t, stats)
             t += 1
     finally:

@@ -155,7 +155,7 @@ def check_split_heuristic(device):
     from fvkv.kernels.pool_attention import num_splits, pool_attention, sm_count
 
     assert sm_count(torch.device(device)) == 8
-    assert num_splits(2, 6, 8) > 1 and num_splits(64, 6, 8) == 1
+    assert num_splits(2, 6, 8) > 1 and num_splits(256, 6, 8) == 1
     q, k, v, slot_valid, clean = make_inputs(1, 1, 7, 6, 9, 16, "bf16", device, seed=4)  # 1 program: splits
     out = pool_attention(q, k, v, slot_valid, 9)
     assert_close_to_reference(out, clean, slot_valid, 9, what="auto splits")
@@ -594,19 +594,19 @@ def test_ops_pool_attention_is_exported():
 
 
 def test_split_heuristic_at_streamvggt_shapes():
-    """Shapes only: no split where the query tiles fill an H100 (132 SMs), a few where B = 1 leaves it idle."""
+    """Shapes only: at StreamVGGT's shapes on 132 SMs the rule picks the 2026-12-21 H200 sweep's best split counts
+    (7 at 2 streams, 4 at 4, 2 at 8; at 1 stream 7 and 9 were level, 8 lies between), and never more splits than
+    the pool's slots allow (three slots a split) or MAX_SPLITS."""
     pytest.importorskip("triton")
     from fvkv.kernels.pool_attention import MAX_SPLITS, num_splits
 
     tiles = -(-1041 // 128)
-    for B in (2, 4, 8):
-        assert num_splits(tiles * 16 * B, 26, 132) == 1, B
-    s = num_splits(tiles * 16, 26, 132)
-    assert 1 <= s <= MAX_SPLITS
-    assert num_splits(1, 26, 132) > 1 and num_splits(1, 1, 132) == 1
-    for programs in range(1, 300, 7):  # never more splits than slots or MAX_SPLITS
-        for slots in (1, 3, 26, 40):
-            assert 1 <= num_splits(programs, slots, 132) <= min(slots, MAX_SPLITS)
+    assert [num_splits(tiles * 16 * B, 26, 132) for B in (1, 2, 4, 8)] == [8, 7, 4, 2]
+    assert num_splits(tiles * 16 * 32, 26, 132) == 1  # a grid of many waves is not split
+    assert num_splits(1, 26, 132) == 8 and num_splits(1, 1, 132) == 1 and num_splits(1, 5, 132) == 1
+    for programs in range(1, 300, 7):
+        for slots in (1, 3, 26, 40, 100):
+            assert 1 <= num_splits(programs, slots, 132) <= max(1, min(slots // 3, MAX_SPLITS))
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ Both need StreamVGGT's public source; the protocol test model covers the same pa
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib.util
 import json
@@ -110,3 +111,60 @@ def test_bench_lanes_refuses_the_full_model_without_cuda(tmp_path):
     done = subprocess.run([sys.executable, str(SCRIPT), "--out-dir", str(tmp_path)], capture_output=True, text=True)
     assert done.returncode == 2 and "needs a CUDA device" in done.stderr
     assert not list(tmp_path.iterdir())
+
+
+FULL_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
+
+
+@contextlib.contextmanager
+def _no_tf32():
+    """fp32 matmuls and convolutions in full fp32 (torch's default runs cuDNN convolutions in TF32)."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(
+    not torch.cuda.is_available(),
+    reason="needs a CUDA device (CPU sibling: test_tiny_streamvggt_lanes_equal_solo_runs)",
+)
+@needs_streamvggt
+def test_full_streamvggt_fp32_lanes_equal_solo_runs_on_the_gpu(monkeypatch):
+    """In fp32 (TF32 off), four CUDA-graph lanes equal each source's solo ``stream()`` within 1e-5 relative L2.
+
+    A lane is the solo run's math on 4 rows: other GEMM kernels for M = 4 x 1041 (and the camera head's 4 rows
+    against 1), the pool kernel's split count by batch. Under bf16 that is about one bf16 ulp in the aggregator's
+    tokens, which the camera head carries to pose_enc unaveraged (7.3e-3 on the 2026-12-21 H200 churn run, depth
+    6e-6: with random weights the depth head barely depends on its input); in fp32 it is ~1e-7. 1e-5 per frame
+    (the README's CPU promise) leaves 100x margin and still fails a lane reading another lane's rows, a stale
+    camera-cache row or a wrong mask by orders of magnitude.
+    """
+    if importlib.util.find_spec("streamvggt") is None:
+        monkeypatch.syspath_prepend(str(SRC))
+    from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
+    from fvkv.integrations.streamvggt import stream, stream_many
+
+    model = random_streamvggt("full", device="cuda", seed=0)
+    video = synthetic_video(24, *VIDEO_SIZES["full"], seed=0).cuda()
+    # Six sources through four lanes: two join mid-run; the 9-frame one evicts (M=3) while others warm up.
+    sources = [video[s : s + n] for s, n in ((0, 9), (5, 3), (11, 6), (2, 2), (14, 5), (7, 4))]
+    options = dict(mid_capacity=3, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0)
+    run = dict(outputs=FULL_OUTPUTS, cuda_graph=True, dtype=torch.float32, progress=False)
+    got = {i: [] for i in range(len(sources))}
+    worst = {}
+    with torch.no_grad(), _no_tf32():
+        for index, _, out in stream_many(model, sources, lanes=4, **run, **options):
+            got[index].append(out)
+        for i, source in enumerate(sources):
+            solo = list(stream(model, source, **run, **options))
+            assert len(solo) == len(got[i]) == len(source), f"source {i}"
+            for t, (a, b) in enumerate(zip(solo, got[i])):
+                for key in FULL_OUTPUTS:
+                    assert b[key].shape == a[key].shape, f"{key}: source {i} frame {t}"
+                    rel = float((b[key] - a[key]).norm() / a[key].norm().clamp_min(1e-30))
+                    worst[key] = max(worst.get(key, 0.0), rel)
+    assert max(worst.values()) <= 1e-5, worst
