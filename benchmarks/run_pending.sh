@@ -43,10 +43,11 @@ part tests 115 tests.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs -
 part tests_rest 170 tests_rest.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -v -rfEs --tb=short \
   -k "not test_interpreter" tests/test_adapter_pool_attention.py tests/test_kernels_pool_attention.py \
   tests/test_cache_gpu.py tests/test_streamvggt_adapter.py tests/test_streamvggt_real.py
-part gpu_perf 150 gpu_perf.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short -x \
-  -k "not test_interpreter" tests/test_cache_gpu.py tests/test_replay_with_anchors.py \
-  tests/test_adapter_pool_attention.py tests/test_stream_many.py tests/test_stream_many_bench.py \
-  tests/test_streamvggt_blocks.py tests/test_streamvggt_real.py
+part gpu_quick 90 gpu_quick.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short \
+  -k "not test_interpreter" tests/test_cache_gpu.py tests/test_replay_with_anchors.py tests/test_streamvggt_blocks.py
+part gpu_perf 200 gpu_perf.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -rfEs --tb=short \
+  -k "not test_interpreter" tests/test_adapter_pool_attention.py tests/test_stream_many.py \
+  tests/test_stream_many_bench.py tests/test_streamvggt_real.py tests/test_streamvggt_adapter.py
 part readme 260 readme.log python3 benchmarks/bench_stream.py --all --frames 110 \
   --modes full-fvkv-anchors,full-fvkv,full-unbounded --unbounded-cap 102 --mode-timeout 120 --out-dir $OUT/readme
 part frame 230 frame.log python3 benchmarks/bench_frame.py --sections parts,numerics --out-dir $OUT/frame

@@ -153,7 +153,8 @@ def test_full_streamvggt_fp32_lanes_equal_solo_runs_on_the_gpu(monkeypatch):
     # Six sources through four lanes: two join mid-run; the 9-frame one evicts (M=3) while others warm up.
     sources = [video[s : s + n] for s, n in ((0, 9), (5, 3), (11, 6), (2, 2), (14, 5), (7, 4))]
     options = dict(mid_capacity=3, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0)
-    run = dict(outputs=FULL_OUTPUTS, cuda_graph=True, dtype=torch.float32, progress=False)
+    # Uncompiled: what is compared is the lanes' batching, not inductor's kernels for two batch sizes.
+    run = dict(outputs=FULL_OUTPUTS, cuda_graph=True, dtype=torch.float32, progress=False, compile=False)
     got = {i: [] for i in range(len(sources))}
     worst = {}
     with torch.no_grad(), _no_tf32():
