@@ -187,7 +187,11 @@ def section_parts(args, device) -> dict:
 
     frames = args.warm + args.timed + args.replays
     model, video = _model_and_video(args, device, frames)
-    handle = apply_fvkv_to_streamvggt(model, mid_capacity=args.mid_capacity, num_anchors=args.anchors)
+    # check_finite="never": an eager update checks new keys until the pool is full (a host sync per layer), and with
+    # anchors it may never fill; the timed frames must not wait on the host (replays never check).
+    handle = apply_fvkv_to_streamvggt(
+        model, mid_capacity=args.mid_capacity, num_anchors=args.anchors, check_finite="never"
+    )
     outputs = OUTPUTS
     cuda = device.type == "cuda"
     _, amp, heads = frame_setup(model, handle, outputs, device, cuda, None)
@@ -257,6 +261,69 @@ def section_parts(args, device) -> dict:
     }
 
 
+def _timeline(trace: Path) -> dict:
+    """Busy and idle GPU time of one profiled replay from its chrome trace: span, kernel time, largest gaps."""
+    events = json.loads(trace.read_text())["traceEvents"]
+    kernels = sorted(
+        (e["ts"], e["ts"] + e["dur"], e["name"]) for e in events if e.get("cat") == "kernel" and "dur" in e
+    )
+    if not kernels:
+        return {}
+    gaps, end = [], kernels[0][1]
+    for (start, stop, name), (_, _, before) in zip(kernels[1:], kernels[:-1]):
+        if start > end:
+            gaps.append((start - end, before[:60], name[:60]))
+        end = max(end, stop)
+    busy = sum(stop - start for start, stop, _ in kernels)
+    gaps.sort(reverse=True)
+    return {
+        "kernels": len(kernels),
+        "span_ms": round((end - kernels[0][0]) / 1e3, 3),
+        "kernel_ms": round(busy / 1e3, 3),
+        "idle_ms": round(sum(g for g, _, _ in gaps) / 1e3, 3),
+        "gaps_over_5us": sum(1 for g, _, _ in gaps if g > 5),
+        "largest_gaps_us": [[round(g, 1), a, b] for g, a, b in gaps[:8]],
+    }
+
+
+def section_replay(args, device) -> dict:
+    """Host and GPU time of replayed frames, warm-up and steady program, and the GPU timeline of one of each."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from fvkv.integrations.streamvggt import stream
+
+    frames = args.warm + 30
+    model, video = _model_and_video(args, device, frames)
+    gen = stream(model, video, outputs=OUTPUTS, cuda_graph=True, progress=False, mid_capacity=args.mid_capacity)
+    result = {"num_anchors": 0, "mid_capacity": args.mid_capacity}
+    traces = Path(tempfile.mkdtemp(prefix="fvkv-trace-"))
+    with torch.no_grad():
+        next(gen)
+        for t in range(1, frames):
+            phase = "steady" if t > args.mid_capacity + 2 else "warmup"
+            profiled = t in (5, frames - 5)
+            _sync(device)
+            host = time.perf_counter()
+            if profiled:
+                with profile(activities=[ProfilerActivity.CUDA]) as prof:
+                    next(gen)
+                    _sync(device)
+                prof.export_chrome_trace(str(traces / f"{phase}.json"))
+                result[f"{phase}_timeline"] = _timeline(traces / f"{phase}.json")
+                continue
+            next(gen)
+            issued = time.perf_counter()
+            _sync(device)
+            done = time.perf_counter()
+            result.setdefault(f"{phase}_host_ms", []).append(round((issued - host) * 1e3, 3))
+            result.setdefault(f"{phase}_wall_ms", []).append(round((done - host) * 1e3, 3))
+        # Throughput without a sync between frames: the host may run ahead of the device.
+        list(gen)
+    for key in [k for k in result if k.endswith("_ms") and isinstance(result[k], list)]:
+        result[key] = round(statistics.median(result[key]), 3)
+    return result
+
+
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     a, b = a.double(), b.double()
     return float((a - b).norm() / b.norm().clamp_min(1e-30))
@@ -324,8 +391,10 @@ def section_numerics(args, device) -> dict:
         errors["own_bf16"][key] = _rel(torch.cat([r[key] for r in own]), ref)
         for name, runs in variants.items():
             errors.setdefault(name, {})[key] = _rel(torch.cat([r[key].float() for r in runs]), ref)
-    ratios = {
-        name: {key: round(errors[name][key] / max(errors["own_bf16"][key], 1e-30), 3) for key in OUTPUTS}
+    ratios = {  # None where the model's own bf16 run has no error (on the CPU: no autocast)
+        name: {
+            key: round(errors[name][key] / own, 3) if (own := errors["own_bf16"][key]) > 0 else None for key in OUTPUTS
+        }
         for name in variants
     }
     return {
@@ -396,7 +465,12 @@ def main(argv=None) -> int:
         return 0
     env = environment()
     result = {**env, "size": args.size}
-    sections = {"parts": section_parts, "numerics": section_numerics, "compile": section_compile}
+    sections = {
+        "parts": section_parts,
+        "numerics": section_numerics,
+        "compile": section_compile,
+        "replay": section_replay,
+    }
     for name in args.sections.split(","):
         begin = time.perf_counter()
         result[name] = sections[name](args, device)

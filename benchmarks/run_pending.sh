@@ -51,6 +51,13 @@ part gpu_perf 200 gpu_perf.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -
 part readme 260 readme.log python3 benchmarks/bench_stream.py --all --frames 110 \
   --modes full-fvkv-anchors,full-fvkv,full-unbounded --unbounded-cap 102 --mode-timeout 120 --out-dir $OUT/readme
 part frame 230 frame.log python3 benchmarks/bench_frame.py --sections parts,numerics --out-dir $OUT/frame
+part replay 120 replay.log python3 benchmarks/bench_frame.py --sections replay --out-dir $OUT/replay
+# main at 4bbf404 (the issue's baseline) on this card, in this run: its tree in .base/ (git archive 4bbf404), carried.
+if [ -d .base ]; then
+  part base 150 base.log bash -c "cd .base && python3 -m pip install -q --no-build-isolation --no-deps -e . && \
+    python3 benchmarks/bench_stream.py --all --frames 70 --modes full-fvkv-anchors,full-fvkv --auto-pool-kernel \
+    --mode-timeout 60 --out-dir $OUT/base; cd .. && python3 -m pip install -q --no-build-isolation --no-deps -e ."
+fi
 part frame_bf16 120 frame_bf16.log python3 benchmarks/bench_frame.py --sections parts --heads-dtype bf16 \
   --out-dir $OUT/frame_bf16
 part frame_compile 260 frame_compile.log python3 benchmarks/bench_frame.py --sections compile --out-dir $OUT/compile
@@ -70,7 +77,7 @@ part lanes_pool 110 lanes_pool.log python3 benchmarks/bench_lanes.py --lanes 1,4
 # against their solo runs).
 part churn 260 churn.log python3 benchmarks/bench_lanes.py --lanes 1 --frames 10 --skip-steps 2 --no-stream-baseline \
   --auto-pool-kernel --churn-steps 2000 --churn-lanes 4 --churn-sources 56 --check-sources 3 --out-dir $OUT/churn
-part lanes 90 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
+part lanes 180 lanes.log python3 benchmarks/bench_lanes.py --lanes 1,4,8 --frames 60 --skip-steps 20 \
   --no-stream-baseline --out-dir $OUT
 # LingBot-Map (issue 20): its GPU tests, the CUDA-graph replay among them, when its checkout was carried.
 if [ -d "$LINGBOT_SRC" ]; then
