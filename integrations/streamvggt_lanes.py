@@ -159,7 +159,7 @@ class LaneRunner:
     handle : StreamVGGTHandle
     sources : list
     lanes, outputs, device, cuda_graph, dtype, stride, max_frames, progress, compile, heads_dtype
-        As in :func:`stream_many` (``progress`` and ``compile`` off by default here).
+        As in :func:`stream_many` (``progress`` off by default here).
 
     Attributes
     ----------
@@ -189,7 +189,7 @@ class LaneRunner:
         stride: int = 1,
         max_frames: int | None = None,
         progress: bool = False,
-        compile: bool | str = False,
+        compile: bool | str = True,
         heads_dtype: torch.dtype | None = None,
     ):
         self.model, self.handle, self.sources = model, handle, list(sources)

@@ -96,8 +96,11 @@ class FrameStep:
         blocks = [agg.patch_embed, agg.frame_blocks, agg.global_blocks]
         self.aggregator_weights = CastWeights(blocks, dtype=amp_dtype) if amp_dtype is not None else None
         heads_layout = torch.channels_last if self.device.type == "cuda" else None
-        head_modules = [getattr(model, name) for name in ("depth_head", "point_head") if hasattr(model, name)]
-        self.head_weights = CastWeights(head_modules, dtype=heads_dtype, memory_format=heads_layout)
+        heads = [getattr(model, name, None) for name in ("depth_head", "point_head")]
+        self.depth_weights, self.point_weights = (
+            CastWeights([] if head is None else [head], dtype=heads_dtype, memory_format=heads_layout) for head in heads
+        )
+        self._side_streams: list[torch.cuda.Stream] = []
 
     def _patch_rope(self, rope, table_size: int) -> None:
         for name in ("_compute_frequency_components", "_apply_1d_rope"):
@@ -226,7 +229,6 @@ class FrameStep:
 
     def __call__(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """image [B, 3, H, W] -> every computed output of this frame; the frame is closed (end_frame)."""
-        model = self.model
         images = image[:, None]
         with torch.autocast(
             self.device.type,
@@ -235,33 +237,80 @@ class FrameStep:
             cache_enabled=False,
         ):
             tokens, start = self.aggregate(images)
-        out: dict[str, torch.Tensor] = {}
-        with torch.autocast(self.device.type, enabled=False), self._part("camera_head"):
-            poses, self._camera_past = model.camera_head(
-                tokens, past_key_values_camera=self._camera_past, use_cache=True
-            )
-            out["pose_enc"] = poses[-1][:, 0]
-        heads_autocast = torch.autocast(
-            self.device.type,
-            dtype=self.heads_dtype or torch.float32,
-            enabled=self.heads_dtype is not None,
-            cache_enabled=False,
-        )
-        with heads_autocast, self.head_weights.swapped():
-            if "depth" in self.heads:
-                with self._part("depth_head"):
-                    depth, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
-                    out["depth"], out["depth_conf"] = depth[:, 0, ..., 0].float(), conf[:, 0].float()
-            if "points" in self.heads:
-                with self._part("point_head"):
-                    points, conf = model.point_head(tokens, images=images, patch_start_idx=start)
-                    out["world_points"], out["world_points_conf"] = points[:, 0].float(), conf[:, 0].float()
+        out = self._run_heads(tokens, images, start)
         stats = None
         if "depth_conf" in out:
             stats = FrameStats(confidence=out["depth_conf"], image=image, pose_enc=out["pose_enc"])
         with self._part("end_frame"):
             self.handle.end_frame(stats)
         return out
+
+    def _head_branches(self, tokens, images, start) -> list:
+        """The heads of a frame as independent branches: ``(part, fn)``, ``fn() -> {output: tensor}``."""
+        model = self.model
+        heads_autocast = dict(dtype=self.heads_dtype or torch.float32, enabled=self.heads_dtype is not None)
+
+        def camera():
+            with torch.autocast(self.device.type, enabled=False):
+                poses, self._camera_past = model.camera_head(
+                    tokens, past_key_values_camera=self._camera_past, use_cache=True
+                )
+            return {"pose_enc": poses[-1][:, 0]}
+
+        def depth():
+            with torch.autocast(self.device.type, **heads_autocast, cache_enabled=False), self.depth_weights.swapped():
+                value, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
+            return {"depth": value[:, 0, ..., 0].float(), "depth_conf": conf[:, 0].float()}
+
+        def points():
+            with torch.autocast(self.device.type, **heads_autocast, cache_enabled=False), self.point_weights.swapped():
+                value, conf = model.point_head(tokens, images=images, patch_start_idx=start)
+            return {"world_points": value[:, 0].float(), "world_points_conf": conf[:, 0].float()}
+
+        branches = [("camera_head", camera)]
+        if "depth" in self.heads:
+            branches.append(("depth_head", depth))
+        if "points" in self.heads:
+            branches.append(("point_head", points))
+        return branches
+
+    def _run_heads(self, tokens, images, start) -> dict[str, torch.Tensor]:
+        """The camera, depth and point heads of a frame; on CUDA each on a stream of its own, concurrently.
+
+        The heads read the same tokens and nothing of each other, and none fills the GPU alone (the camera
+        head's fp32 matrix-vector products are bound by weight reads, the DPT heads' convolutions by
+        activations), so they overlap. The same kernels run as in sequence: the outputs are the same. Side
+        streams fork from the current stream and join it before the frame closes, so a CUDA-graph capture records
+        them as parallel branches. The benchmarks' per-part timing (``part``) runs them in sequence.
+        """
+        branches = self._head_branches(tokens, images, start)
+        out: dict[str, torch.Tensor] = {}
+        if self.device.type != "cuda" or self.part is not None or not HEADS_ON_SIDE_STREAMS:
+            for name, fn in branches:
+                with self._part(name):
+                    out.update(fn())
+            return out
+        main = torch.cuda.current_stream(self.device)
+        while len(self._side_streams) < len(branches) - 1:
+            self._side_streams.append(torch.cuda.Stream(self.device))
+        side = []
+        for (_, fn), stream in zip(branches[1:], self._side_streams):
+            stream.wait_stream(main)
+            with torch.cuda.stream(stream):
+                side.append((stream, fn()))
+        out.update(branches[0][1]())
+        capturing = torch.cuda.is_current_stream_capturing()
+        for stream, result in side:
+            main.wait_stream(stream)
+            for tensor in result.values():
+                if not capturing:  # made on the side stream, read on the main one (a replay's memory is static)
+                    tensor.record_stream(main)
+            out.update(result)
+        return out
+
+
+#: Whether the frame step runs its heads on CUDA streams of their own (see :meth:`FrameStep._run_heads`).
+HEADS_ON_SIDE_STREAMS = True
 
 
 def _q_dtype(agg, device: torch.device, amp_dtype: torch.dtype | None) -> torch.dtype:
