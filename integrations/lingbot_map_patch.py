@@ -32,6 +32,7 @@ from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
 from fvkv.integrations.lingbot_map_camera import CameraPool, camera_forward, camera_mask, write_and_attend
+from fvkv.integrations.lingbot_map_compile import GlobalParts
 from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map_tiers import SideTiers
 from fvkv.options import RetentionOptions
@@ -96,6 +97,9 @@ class LingBotMapHandle:
         Frames stored since the stream started (keyframes; LingBot-Map's frame count).
     frame_open : bool
         True between a frame's first global layer and its :meth:`end_frame`.
+    parts : GlobalParts
+        What each patched global block runs before the cache and after the attention: eager functions, or
+        compiled ones during a ``stream(..., compile=...)`` (:mod:`fvkv.integrations.lingbot_map_compile`).
     """
 
     def __init__(self, model, retention: RetentionOptions, options: LingBotOptions):
@@ -117,6 +121,7 @@ class LingBotMapHandle:
         self.camera: CameraPool | None = None
         self._shapes: tuple | None = None
         self._patches = InstancePatches()
+        self.parts = GlobalParts()  # the global blocks' segments around the memory; compiled ones while streamed
 
     # -- frame protocol
     def reset(self) -> None:
@@ -245,19 +250,22 @@ class LingBotMapHandle:
         self.frame_open = False
 
 
-def _qkv(attn, x: torch.Tensor, pos, enable_3d_rope: bool):
-    """q, k, v [B, H, T, D] of ``x`` [B, T, C] with q_norm/k_norm and RoPE, as LingBot-Map's attention computes them."""
-    B, T, _ = x.shape
-    q, k, v = attn.qkv(x).reshape(B, T, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-    q, k = attn.q_norm(q), attn.k_norm(k)
-    rope = getattr(attn, "rope", None)
-    if rope is not None and not enable_3d_rope:
-        q, k = rope(q, pos), rope(k, pos)
-    elif rope is not None:
-        # LingBot-Map's 3-D RoPE helper lives in its attention module; reached through the instance.
-        apply = getattr(sys.modules[type(attn).__module__], "apply_rotary_emb", None)
-        if apply is None:
-            raise RuntimeError(f"3-D RoPE requested but {type(attn).__module__} has no apply_rotary_emb")
+def _rope_3d(attn):
+    """LingBot-Map's 3-D RoPE helper, which lives in its attention module; reached through the instance."""
+    apply = getattr(sys.modules[type(attn).__module__], "apply_rotary_emb", None)
+    if apply is None:
+        raise RuntimeError(f"3-D RoPE requested but {type(attn).__module__} has no apply_rotary_emb")
+    return apply
+
+
+def _qkv(block, x: torch.Tensor, pos, enable_3d_rope: bool, parts: GlobalParts):
+    """q, k, v [B, H, T, D] of the block input ``x`` [B, T, C]: norm1, q_norm/k_norm and RoPE, as LingBot-Map's
+    attention computes them; ``parts.before`` does all but the 3-D RoPE (compiled or not)."""
+    has_rope = getattr(block.attn, "rope", None) is not None
+    q, k, v = parts.before(block, x, pos, has_rope and not enable_3d_rope)
+    if has_rope and enable_3d_rope:
+        # Eager: its positions are a complex tensor, which inductor does not take as a graph input.
+        apply = _rope_3d(block.attn)
         q, k = apply(q, pos), apply(k, pos)
     return q, k.to(v.dtype), v
 
@@ -279,7 +287,7 @@ def _global_forward(handle: LingBotMapHandle, layer: int):
     ):
         frames = int(num_frames) if num_frames else 1
         B, T, _ = x.shape
-        q, k, v = _qkv(self.attn, self.norm1(x), pos, enable_3d_rope)
+        q, k, v = _qkv(self, x, pos, enable_3d_rope, handle.parts)
         handle._open(layer, frames, x, v, self.attn)
         tiers = handle.tiers
         if handle._kind == "block":
@@ -301,12 +309,7 @@ def _global_forward(handle: LingBotMapHandle, layer: int):
             if layer == 0:
                 handle._evicts = mask is None  # a full pool drops one frame of every layer at end_frame
             out = tiers.attend(q, layer, k_all, v_all, mask)
-        attn = self.attn
-        out = out.transpose(1, 2).reshape(B, T, attn.num_heads * attn.head_dim)
-        out = attn.proj(out)
-        drop = getattr(attn, "proj_drop", None)
-        x = x + self.ls1(drop(out) if drop is not None else out)
-        return x + self.ls2(self.mlp(self.norm2(x)))
+        return handle.parts.after(self, x, out)
 
     return forward
 

@@ -17,6 +17,8 @@ from fvkv._validate import device_for
 from fvkv.config import FrameStats
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.lingbot_map_compile import resolve_compile
+from fvkv.integrations.lingbot_map_compile import start as start_compile
 from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
 from fvkv.integrations.lingbot_map_options import LINGBOT_FIELDS, split_options
 from fvkv.integrations.lingbot_map_patch import apply_fvkv_to_lingbot_map, patched_handle, revert_fvkv
@@ -65,6 +67,7 @@ def stream(
     outputs=DEFAULT_OUTPUTS,
     device=None,
     cuda_graph: bool = False,
+    compile: bool | str = True,
     progress: bool = True,
     dtype: torch.dtype | None = None,
     stride: int = 1,
@@ -93,6 +96,16 @@ def stream(
         (:class:`fvkv.integrations.lingbot_map_graph.GraphedLingBotStep`). Needs a CUDA device and
         ``camera="bounded"``. With anchors the warm-up replays too, and learns that the pool filled from an
         asynchronous read-back up to two frames late.
+    compile : bool or str
+        ``torch.compile`` the per-frame blocks (frame blocks, patch-embedding blocks, the global blocks around
+        fvkv's memory) for the stream, their ``nn.Linear`` weights cast to the autocast dtype once; the model is
+        given back as it was (:mod:`fvkv.integrations.lingbot_map_compile`). ``True`` (default): on CUDA, with
+        inductor's ``"default"`` mode (replays, if ``cuda_graph``, record its kernels); on the CPU accepted and
+        nothing compiled. ``False``: eager. ``"force"``: inductor on any device; a backend name
+        (``"aot_eager"``, ``"eager"``, ``"inductor"``): that backend on any device (the CPU tests). Without
+        inductor's toolchain (Triton on CUDA, a C++ compiler on the CPU) one warning line, and eager. The scale
+        phase runs eagerly; the first single-frame call compiles (tens of seconds at full size, less with
+        inductor's cache warm).
     progress : bool
         Show a tqdm progress bar.
     dtype : torch.dtype, optional
@@ -120,12 +133,18 @@ def stream(
     device = device_for(model, device)
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
+    resolve_compile(compile, device)  # a bad value raises before anything is patched
     handle, patched_here = _patch_for_stream(model, retention, overrides, frames, stride, max_frames)
+    compiled = None
     try:
+        compiled = start_compile(handle, device, autocast_dtype(dtype, device), compile)
         yield from _run(
-            model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, keyframe_interval
-        )
+            model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, keyframe_interval,
+            compiled=compiled,
+        )  # fmt: skip
     finally:
+        if compiled is not None:
+            compiled.close()  # the blocks' own forward and the user's weights back, before any revert
         if patched_here:
             revert_fvkv(model)
 
@@ -143,6 +162,7 @@ def _run(
     max_frames,
     keyframe_interval,
     graphs=None,
+    compiled=None,
 ):
     from tqdm import tqdm
 
@@ -197,6 +217,8 @@ def _run(
                     if len(first) == scale:
                         yield from _yield_block(forward, first, outputs, handle, bar)
                     continue
+                if compiled is not None:
+                    compiled.active = True  # single-frame calls only: the scale phase's shape is never compiled
                 pred = step(image, (index - scale) % keyframe_interval == 0)
                 bar.update(1)
                 yield {"frame": index, "cache_bytes": handle.nbytes(), **_frame_outputs(pred, 0, outputs)}
@@ -204,6 +226,8 @@ def _run(
             if 0 < len(first) < scale:  # a stream shorter than the scale phase
                 yield from _yield_block(forward, first, outputs, handle, bar)
     finally:
+        if compiled is not None:
+            compiled.active = False
         if cuda_graph:
             step.close()  # the RoPE modules get their own forward back (a model patched by the caller stays so)
         bar.close()
