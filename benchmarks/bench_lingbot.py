@@ -12,17 +12,31 @@ one call, then one call per frame, as its ``inference_streaming`` and ``gct_prof
               the retained frames unless ``--fvkv-camera host``)
   fvkv-fifo   the same with ``policy="fifo"`` (LingBot-Map's own window, in fvkv's static pool)
   fvkv-graph  fvkv with each single-frame step replayed as a CUDA graph (``GraphedLingBotStep``, what
-              ``stream(..., cuda_graph=True)`` runs); skipped without a CUDA device
+              ``stream(..., cuda_graph=True, compile=False)`` runs); skipped without a CUDA device
+  fvkv-graph-compiled
+              the same with the per-frame blocks compiled inside the replayed step and their linear weights cast
+              to bf16 once (``CompiledBlocks``, what ``stream(..., cuda_graph=True)`` runs on CUDA by default);
+              on the CPU (``--tiny``) it runs eagerly with the blocks traced by ``aot_eager``
+  sdpa-compiled, flashinfer-compiled
+              LingBot-Map's own ``--compile`` (``gct_profile.py``'s ``compile_model``: frame blocks and
+              patch-embedding blocks whole, the global blocks' ``attn_pre``, ``ffn_residual`` and ``attn.proj``,
+              each ``torch.compile(mode="reduce-overhead")``), warmed as ``gct_profile.py`` does (an eager
+              scale phase + 10 frames, then three compiled passes), ``cudagraph_mark_step_begin()`` before each
+              frame; GPU only
 
-Full size: 518x378 frames, bf16 autocast, 3-D RoPE, 8 scale frames, a 64-frame window, camera head with 4
-iterations (LingBot-Map's defaults; in sdpa and flashinfer its camera head keeps its own, growing cache). ``--tiny``
-runs every mode on a tiny GCTStream (28x42 frames, fp32, on the CPU when there is no GPU): the smoke test of the
-benchmark itself, not a timing.
+Full size: 518x378 frames (``--height``/``--width``; ``gct_profile.py`` measures 378x504), bf16 autocast,
+3-D RoPE, 8 scale frames, a 64-frame window, camera head with 4 iterations, point head unless
+``--no-point-head`` (LingBot-Map's defaults; in its own modes its camera head keeps its own, growing cache).
+``--tiny`` runs every mode on a tiny GCTStream (28x42 frames, fp32, on the CPU when there is no GPU): the smoke
+test of the benchmark itself, not a timing.
 
 Usage: python benchmarks/bench_lingbot.py --frames 2000            (GPU, full size)
        python benchmarks/bench_lingbot.py --tiny                    (anywhere)
-Writes benchmarks/results/lingbot_<gpu>_<date>.csv (one row per mode and frame: ms, allocated and peak MiB)
-and .json (per mode: steady ms/frame, ms at checkpoints, peak memory, fvkv's memory bytes, or why it skipped).
+Writes benchmarks/results/lingbot_<gpu>_<date>.csv (one row per mode and frame: GPU ms, wall ms, allocated and
+peak MiB) and .json (per mode: steady ms/frame over the first 150 frames and over the last 100, ms and memory at
+checkpoints, the allocated range after warm-up, fvkv's memory bytes, the first frames' wall time (compiles
+included), or why it skipped), rewritten after every mode so that a run cut short keeps what it finished.
+``--time-budget-s`` stops a mode's stream when it has run that long (the summary says at which frame).
 """
 
 from __future__ import annotations
@@ -42,8 +56,15 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, environment, package_version, results_path, write_csv  # noqa: E402
 
-MODES = ("sdpa", "flashinfer", "fvkv", "fvkv-fifo", "fvkv-graph")
-CHECKPOINTS = (1, 10, 50, 100, 500, 1000, 2000, 5000, 10000)
+MODES = (
+    "sdpa", "flashinfer", "fvkv", "fvkv-fifo", "fvkv-graph", "fvkv-graph-compiled", "sdpa-compiled",
+    "flashinfer-compiled",
+)  # fmt: skip
+CHECKPOINTS = (1, 10, 50, 100, 150, 500, 1000, 2000, 5000, 10000)
+#: The modes that run LingBot-Map's own --compile.
+OWN_COMPILED = ("sdpa-compiled", "flashinfer-compiled")
+#: Streamed frames whose wall time is reported apart: where a compiled mode compiles (graph captures included).
+FIRST_FRAMES = 3
 _CHECKOUT = Path(__file__).resolve().parents[1] / ".third_party" / "lingbot-map"
 
 
@@ -55,16 +76,22 @@ def _import_gct():
     return GCTStream
 
 
+def _own(mode: str) -> str:
+    """The host path a mode builds on: ``"flashinfer"`` for the FlashInfer modes, ``"sdpa"`` for the others."""
+    return "flashinfer" if mode.startswith("flashinfer") else "sdpa"
+
+
 def build_model(mode: str, args, device: torch.device):
-    """GCTStream with random weights for ``mode`` (SDPA blocks unless ``flashinfer``), eval, on ``device``."""
+    """GCTStream with random weights for ``mode`` (SDPA blocks unless a FlashInfer mode), eval, on ``device``."""
     GCTStream = _import_gct()
     torch.manual_seed(0)
     common = dict(
         kv_cache_sliding_window=args.window,
         kv_cache_scale_frames=args.scale_frames,
-        use_sdpa=mode != "flashinfer",
+        use_sdpa=_own(mode) == "sdpa",
         camera_num_iterations=args.camera_iterations,
         use_gradient_checkpoint=False,
+        enable_point=args.point_head,
     )
     if args.tiny:
         from lingbot_map.heads.dpt_head import DPTHead
@@ -88,21 +115,25 @@ def build_model(mode: str, args, device: torch.device):
             model, mid_capacity=args.window - 1, keep_first=False, policy=policy,
             special_capacity=args.special_capacity, camera=args.fvkv_camera,
         )  # fmt: skip
-    if args.compile:
-        _compile(model, mode)
     return model
 
 
-def _compile(model, mode: str) -> None:
-    """torch.compile (reduce-overhead) the per-frame modules no mode patches, and FlashInfer's block pieces."""
+def own_compile(model) -> None:
+    """LingBot-Map's ``--compile``, as its ``gct_profile.py`` applies it (its fastest path), on the same targets.
+
+    ``torch.compile(mode="reduce-overhead")`` (inductor with CUDA graphs of its own) of every frame block and
+    patch-embedding block, and of each global block's ``attn_pre``, ``ffn_residual`` (FlashInfer blocks) and
+    ``attn.proj``. (Its script also drops the point head; here ``--point-head`` decides that for every mode.)
+    """
     agg = model.aggregator
-    for blocks in (agg.frame_blocks, getattr(agg.patch_embed, "blocks", [])):
+    for blocks in (agg.frame_blocks, getattr(agg.patch_embed, "blocks", None) or []):
         for i, block in enumerate(blocks):
             blocks[i] = torch.compile(block, mode="reduce-overhead")
-    if mode == "flashinfer":
-        for block in agg.global_blocks:
-            for name in ("attn_pre", "ffn_residual"):
+    for block in agg.global_blocks:
+        for name in ("attn_pre", "ffn_residual"):
+            if hasattr(block, name):
                 setattr(block, name, torch.compile(getattr(block, name), mode="reduce-overhead"))
+        block.attn.proj = torch.compile(block.attn.proj, mode="reduce-overhead")
 
 
 def frame(i: int, hw: tuple[int, int], device: torch.device) -> torch.Tensor:
@@ -112,15 +143,21 @@ def frame(i: int, hw: tuple[int, int], device: torch.device) -> torch.Tensor:
 
 
 class Clock:
-    """Per-frame wall time: CUDA events with a sync per frame on the GPU, perf_counter on the CPU."""
+    """Per-frame GPU time (CUDA events, a sync per frame) and wall time; perf_counter alone on the CPU.
+
+    The GPU time of a frame counts from its first queued kernel to its last, host stalls between them included
+    (a compile inside the frame, too); the wall time adds what the host does before the first kernel.
+    """
 
     def __init__(self, device: torch.device):
         self.cuda = device.type == "cuda"
         if self.cuda:
             self.start, self.end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        self.wall: list[float] = []
 
     @contextlib.contextmanager
     def time(self, out: list):
+        t = time.perf_counter()
         if self.cuda:
             self.start.record()
             yield
@@ -128,37 +165,75 @@ class Clock:
             torch.cuda.synchronize()
             out.append(self.start.elapsed_time(self.end))
         else:
-            t = time.perf_counter()
             yield
             out.append((time.perf_counter() - t) * 1e3)
+        self.wall.append((time.perf_counter() - t) * 1e3)
 
 
-def _frame_runner(model, mode: str, scale: int):
-    """``(forward, step)``: ``forward(image [1, 1, 3, H, W])`` streams one frame of ``mode``; ``step`` is the
-    :class:`GraphedLingBotStep` that replays it in fvkv-graph (None in the other modes)."""
+def _frame_runner(model, mode: str, scale: int, device: torch.device, tiny: bool):
+    """``(forward, step, compiled)`` for ``mode``: ``forward(image [1, 1, 3, H, W])`` streams one frame; ``step``
+    is the :class:`GraphedLingBotStep` that replays it (fvkv-graph modes on CUDA, else None); ``compiled`` the
+    :class:`CompiledBlocks` of fvkv-graph-compiled (else None)."""
+    own_compiled = mode in OWN_COMPILED
 
     def forward(image: torch.Tensor):
+        if own_compiled:
+            torch.compiler.cudagraph_mark_step_begin()  # as gct_profile.py: a new step of its compiled graphs
         return model.forward(image, num_frame_for_scale=scale, num_frame_per_block=1, causal_inference=True)
 
-    if mode != "fvkv-graph":
-        return forward, None
+    if not mode.startswith("fvkv-graph"):
+        return forward, None, None
     from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
 
     handle = model._fvkv_lingbot_handle
+    compiled = None
+    if mode == "fvkv-graph-compiled":
+        from fvkv.integrations.lingbot_map_compile import start
+
+        # What stream() does on CUDA by default; on the CPU (--tiny) aot_eager traces the same segments.
+        amp_dtype = None if tiny else torch.bfloat16
+        compiled = start(handle, device, amp_dtype, True if device.type == "cuda" else "aot_eager")
 
     def run_frame(image: torch.Tensor, keyframe: bool) -> dict:
         pred = forward(image[:, None])
         handle.end_frame(None)
         return pred
 
+    if device.type != "cuda":  # no CUDA graphs: the compiled blocks, eagerly between them
+        return (lambda image: run_frame(image[:, 0], True)), None, compiled
     step = GraphedLingBotStep(model, handle, run_frame, keep=("pose_enc", "depth"))
-    return (lambda image: step(image[:, 0], True)), step
+    return (lambda image: step(image[:, 0], True)), step, compiled
+
+
+def _warm_own_compile(model, forward, scale: int, hw, device, amp) -> None:
+    """``gct_profile.py``'s warm-up around its compile: an eager pass, compile, three compiled passes (a pass: a
+    new stream, the scale phase, 10 streamed frames), so that the measured stream replays settled graphs."""
+
+    def passes(n: int, compiled: bool):
+        for _ in range(n):
+            model.clean_kv_cache()
+            images = torch.cat([frame(i, hw, device) for i in range(scale)], dim=1)
+            with torch.no_grad(), amp or contextlib.nullcontext():
+                if compiled:
+                    torch.compiler.cudagraph_mark_step_begin()
+                model.forward(images, num_frame_for_scale=scale, num_frame_per_block=scale, causal_inference=True)
+                for i in range(scale, scale + 10):
+                    forward(frame(i, hw, device))
+        torch.cuda.synchronize()
+
+    passes(1, False)
+    own_compile(model)
+    passes(3, True)
+
+
+def _median(values) -> float | None:
+    return round(statistics.median(values), 3) if values else None
 
 
 def run_mode(mode: str, args) -> dict:
     """Stream ``args.frames`` frames in ``mode``; per-frame ms and memory, and a summary."""
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if mode == "flashinfer":
+    if _own(mode) == "flashinfer":
         try:
             import flashinfer  # noqa: F401
         except Exception as err:  # an installed wheel that fails to load is a skip too
@@ -167,8 +242,10 @@ def run_mode(mode: str, args) -> dict:
             return {"mode": mode, "skipped": "flashinfer needs a CUDA device"}
     if mode == "fvkv-graph" and device.type != "cuda":
         return {"mode": mode, "skipped": "CUDA graphs need a CUDA device"}
+    if mode == "sdpa-compiled" and device.type != "cuda":
+        return {"mode": mode, "skipped": "LingBot-Map's compile (reduce-overhead) needs a CUDA device"}
     model = build_model(mode, args, device)
-    hw = (28, 42) if args.tiny else (378, 518)
+    hw = (28, 42) if args.tiny else (args.height, args.width)
     # No autocast cache: a captured graph must not read weight casts made (and freed) around its capture.
     amp = (
         torch.autocast("cuda", dtype=torch.bfloat16, cache_enabled=False)
@@ -176,40 +253,86 @@ def run_mode(mode: str, args) -> dict:
         else None
     )
     scale = args.scale_frames
-    forward, step = _frame_runner(model, mode, scale)
+    forward, step, compiled = _frame_runner(model, mode, scale, device, args.tiny)
+    if mode in OWN_COMPILED:
+        _warm_own_compile(model, forward, scale, hw, device, amp)
     clock, ms, rows = Clock(device), [], []
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     model.clean_kv_cache()
+    started, stopped_at, poses = time.perf_counter(), None, []
     with torch.no_grad(), amp or contextlib.nullcontext():
         first = torch.cat([frame(i, hw, device) for i in range(scale)], dim=1)
         with clock.time(ms):
+            if mode in OWN_COMPILED:
+                torch.compiler.cudagraph_mark_step_begin()
             model.forward(first, num_frame_for_scale=scale, num_frame_per_block=scale, causal_inference=True)
+        if compiled is not None:
+            compiled.active = True  # single-frame calls only, as stream() runs them
         for i in range(scale, args.frames):
+            if args.time_budget_s and time.perf_counter() - started > args.time_budget_s:
+                stopped_at = i
+                break
             image = frame(i, hw, device)
             with clock.time(ms):
-                forward(image)
-            row = {"mode": mode, "frame": i, "ms": round(ms[-1], 4)}
+                pred = forward(image)
+            poses.append(pred["pose_enc"][0, -1].float().cpu().tolist())  # after the frame's sync: no extra wait
+            row = {"mode": mode, "frame": i, "ms": round(ms[-1], 4), "wall_ms": round(clock.wall[-1], 4)}
             if device.type == "cuda":
                 row["allocated_mib"] = round(torch.cuda.memory_allocated() / 2**20, 1)
                 row["peak_mib"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
             rows.append(row)
-    steady = ms[1 + min(args.warmup, max(len(ms) - 2, 0)) :] or ms[1:]
+    streamed = ms[1:]
+    warm = min(args.warmup, max(len(streamed) - 1, 0))
+    steady = streamed[warm:] or streamed
+    allocated = [r["allocated_mib"] for r in rows[warm:] if "allocated_mib" in r]
     summary = {
         "mode": mode,
         "frames": args.frames,
+        "frames_streamed": len(rows),
+        "stopped_at_frame": stopped_at,
         "scale_phase_ms": round(ms[0], 3),
-        "steady_ms_median": round(statistics.median(steady), 3) if steady else None,
+        "first_frames_wall_s": [round(w / 1e3, 3) for w in clock.wall[1 : 1 + FIRST_FRAMES]],
+        "steady_ms_median": _median(steady),
+        "steady_ms_median_to_150": _median(streamed[warm : max(150 - scale, warm)]),
+        "steady_ms_median_last_100": _median(streamed[-100:]) if len(streamed) > warm + 100 else None,
         "ms_at": {str(c): rows[c - 1]["ms"] for c in CHECKPOINTS if c <= len(rows)},
         "peak_mib": rows[-1].get("peak_mib") if rows else None,
         "peak_mib_at": {str(c): rows[c - 1].get("peak_mib") for c in CHECKPOINTS if c <= len(rows)},
+        "allocated_mib_at": {str(c): rows[c - 1].get("allocated_mib") for c in CHECKPOINTS if c <= len(rows)},
+        # Constant memory: the allocated range from the end of the warm-up to the last frame (min, max).
+        "allocated_mib_range_after_warmup": [min(allocated), max(allocated)] if allocated else None,
     }
     handle = getattr(model, "_fvkv_lingbot_handle", None)
     if handle is not None:
         summary["fvkv_bytes"] = handle.nbytes()
     if step is not None:
         summary["replays"], summary["eager_frames"] = sum(step.replays.values()), step.eager_steps
-    return {"mode": mode, "summary": summary, "rows": rows}
+    if compiled is not None:
+        summary["compiled_blocks"], summary["compile_fallback"] = compiled.modules, compiled.fallback
+        summary["graph"] = step is not None
+    elif mode == "fvkv-graph-compiled":
+        summary["compile_fallback"] = "no toolchain (see the warning)"
+    return {"mode": mode, "summary": summary, "rows": rows, "poses": poses}
+
+
+def pose_differences(results: list[dict], poses: dict[str, list]) -> None:
+    """Add to each summary the rel L2 of its per-frame ``pose_enc`` against the same-path modes run before it.
+
+    ``fvkv-graph-compiled`` against ``fvkv-graph`` says what compiling (and the weights cast once) changes;
+    ``flashinfer-compiled`` against ``flashinfer``, what LingBot-Map's own compile changes. Frames both reached.
+    """
+    pairs = {"fvkv-graph-compiled": ("fvkv-graph", "fvkv"), "flashinfer-compiled": ("flashinfer",)}
+    pairs["sdpa-compiled"] = ("sdpa",)
+    for result in results:
+        mode = result["mode"]
+        for ref in pairs.get(mode, ()):
+            if mode in poses and ref in poses:
+                n = min(len(poses[mode]), len(poses[ref]))
+                if n:
+                    a, b = torch.tensor(poses[mode][:n]), torch.tensor(poses[ref][:n])
+                    rel = ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
+                    result["summary"][f"pose_enc_rel_l2_vs_{ref}"] = float(f"{rel:.3e}")
 
 
 def main(argv=None) -> int:
@@ -223,7 +346,13 @@ def main(argv=None) -> int:
     p.add_argument("--fvkv-camera", default="bounded", choices=("bounded", "host"), help="fvkv modes' camera head")
     p.add_argument("--policy", default="kcenter", help="fvkv mode's policy (fvkv-fifo is always fifo)")
     p.add_argument("--warmup", type=int, default=10, help="streamed frames left out of the steady median")
-    p.add_argument("--compile", action="store_true", help="torch.compile what no mode patches (see _compile)")
+    p.add_argument("--height", type=int, default=378, help="frame height, a multiple of 14 (full size)")
+    p.add_argument("--width", type=int, default=518, help="frame width, a multiple of 14 (gct_profile.py: 504)")
+    p.add_argument(
+        "--point-head", action=argparse.BooleanOptionalAction, default=True,
+        help="build the point head in every mode (--no-point-head: as gct_profile.py measures)",
+    )  # fmt: skip
+    p.add_argument("--time-budget-s", type=float, default=0.0, help="stop a mode's stream after this long (0: none)")
     p.add_argument("--tiny", action="store_true", help="tiny model, fp32: a smoke test that runs on the CPU")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one mode, print its JSON
@@ -236,6 +365,8 @@ def main(argv=None) -> int:
         p.error(f"--frames must exceed --scale-frames + 1 ({args.scale_frames + 1})")
     if args.window < 2:
         p.error("--window must be >= 2 (fvkv keeps window - 1 frames besides the current one)")
+    if args.height % 14 or args.width % 14:
+        p.error("--height and --width must be multiples of 14 (the patch size)")
     if args.one:
         print(json.dumps(run_mode(args.one, args)))
         return 0
@@ -244,22 +375,27 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown modes {unknown}; known: {MODES}")
     env = {**environment(), "flashinfer": package_version("flashinfer-python"), "lingbot_map": _lingbot_version()}
-    results, rows = [], []
+    results, rows, poses = [], [], {}
+    stem = "lingbot_tiny" if tiny else "lingbot"
+    csv_path = results_path(stem, env, directory=args.out_dir)
+    json_path = results_path(stem, env, ".json", directory=args.out_dir)
     for mode in modes:
         cmd = [sys.executable, str(Path(__file__).resolve()), *_child_argv(args), "--one", mode]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
         if proc.returncode != 0:
             results.append({"mode": mode, "failed": proc.stderr.strip().splitlines()[-1:] or ["?"]})
             print(f"{mode}: FAILED\n{proc.stderr[-2000:]}", file=sys.stderr)
-            continue
-        result = json.loads(proc.stdout.strip().splitlines()[-1])
-        rows += [{**row, **env} for row in result.pop("rows", [])]
-        results.append(result)
-        print(f"{mode}: {result.get('summary') or result.get('skipped')}")
-    stem = "lingbot_tiny" if tiny else "lingbot"
-    csv_path = write_csv(results_path(stem, env, directory=args.out_dir), rows)
-    json_path = results_path(stem, env, ".json", directory=args.out_dir)
-    json_path.write_text(json.dumps({"env": env, "config": _config(args), "results": results}, indent=2))
+        else:
+            result = json.loads(proc.stdout.strip().splitlines()[-1])
+            rows += [{**row, **env} for row in result.pop("rows", [])]
+            if "poses" in result:
+                poses[mode] = result.pop("poses")
+            results.append(result)
+            pose_differences([result], poses)
+            print(f"{mode}: {result.get('summary') or result.get('skipped')}", flush=True)
+        # After every mode: a run cut by a time limit keeps the modes it finished.
+        write_csv(csv_path, rows)
+        json_path.write_text(json.dumps({"env": env, "config": _config(args), "results": results}, indent=2))
     print(f"wrote {csv_path} and {json_path}")
     return 0 if all("failed" not in r for r in results) else 1
 
@@ -269,12 +405,14 @@ def _child_argv(args) -> list[str]:
     argv = ["--frames", str(args.frames), "--window", str(args.window), "--scale-frames", str(args.scale_frames)]
     argv += ["--camera-iterations", str(args.camera_iterations), "--special-capacity", str(args.special_capacity)]
     argv += ["--policy", args.policy, "--warmup", str(args.warmup), "--fvkv-camera", args.fvkv_camera]
-    return argv + (["--compile"] if args.compile else []) + (["--tiny"] if args.tiny else [])
+    argv += ["--height", str(args.height), "--width", str(args.width), "--time-budget-s", str(args.time_budget_s)]
+    argv += ["--point-head" if args.point_head else "--no-point-head"]
+    return argv + (["--tiny"] if args.tiny else [])
 
 
 def _config(args) -> dict:
     keys = ("frames", "window", "scale_frames", "camera_iterations", "special_capacity", "policy", "fvkv_camera")
-    keys += ("compile", "tiny")
+    keys += ("height", "width", "point_head", "time_budget_s", "warmup", "tiny")
     return {k: getattr(args, k) for k in keys}
 
 

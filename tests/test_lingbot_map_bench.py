@@ -55,3 +55,24 @@ def test_tiny_run_writes_rows_and_summaries(tmp_path, monkeypatch):
     assert {"gpu", "torch", "date", "flashinfer"} <= set(data["env"])
     (rows,) = tmp_path.glob("lingbot_tiny_*.csv")
     assert len(rows.read_text().splitlines()) == 1 + 2 * (5 - 2)  # header + streamed frames of two modes
+
+
+def test_the_gpu_script_parses_and_names_modes_and_tests_that_exist():
+    import ast
+    import re
+    import subprocess
+
+    script = ROOT / "benchmarks" / "run_lingbot_gpu.sh"
+    done = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    text = script.read_text()
+    (default_modes,) = re.findall(r'modes="\$\{MODES:-([^}]+)\}"', text)
+    tree = ast.parse((ROOT / "benchmarks" / "bench_lingbot.py").read_text())
+    (known,) = [
+        ast.literal_eval(node.value)
+        for node in tree.body
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "MODES" for t in node.targets)
+    ]
+    assert set(default_modes.split(",")) <= set(known)
+    for path in re.findall(r"\btests/\S+\.py\b", text):
+        assert (ROOT / path).is_file(), path
