@@ -231,7 +231,11 @@ def _median(values) -> float | None:
 
 
 def run_mode(mode: str, args) -> dict:
-    """Stream ``args.frames`` frames in ``mode``; per-frame ms and memory, and a summary."""
+    """Stream ``args.frames`` frames in ``mode``; per-frame ms and memory, and a summary.
+
+    The stream stops early once the mode has run ``args.time_budget_s`` (model build and compiles included).
+    """
+    started = time.perf_counter()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if _own(mode) == "flashinfer":
         try:
@@ -260,7 +264,7 @@ def run_mode(mode: str, args) -> dict:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     model.clean_kv_cache()
-    started, stopped_at, poses = time.perf_counter(), None, []
+    stopped_at, poses = None, []
     with torch.no_grad(), amp or contextlib.nullcontext():
         first = torch.cat([frame(i, hw, device) for i in range(scale)], dim=1)
         with clock.time(ms):
@@ -352,7 +356,14 @@ def main(argv=None) -> int:
         "--point-head", action=argparse.BooleanOptionalAction, default=True,
         help="build the point head in every mode (--no-point-head: as gct_profile.py measures)",
     )  # fmt: skip
-    p.add_argument("--time-budget-s", type=float, default=0.0, help="stop a mode's stream after this long (0: none)")
+    p.add_argument(
+        "--time-budget-s", type=float, default=0.0,
+        help="stop a mode's stream once the mode has run this long, build and compile included (0: no limit)",
+    )  # fmt: skip
+    p.add_argument(
+        "--total-budget-s", type=float, default=0.0,
+        help="the whole run's time: each mode gets what is left less 30 s for each later mode (0: no limit)",
+    )  # fmt: skip
     p.add_argument("--tiny", action="store_true", help="tiny model, fp32: a smoke test that runs on the CPU")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one mode, print its JSON
@@ -379,8 +390,21 @@ def main(argv=None) -> int:
     stem = "lingbot_tiny" if tiny else "lingbot"
     csv_path = results_path(stem, env, directory=args.out_dir)
     json_path = results_path(stem, env, ".json", directory=args.out_dir)
-    for mode in modes:
-        cmd = [sys.executable, str(Path(__file__).resolve()), *_child_argv(args), "--one", mode]
+    began = time.perf_counter()
+    for n, mode in enumerate(modes):
+        argv = _child_argv(args)
+        if args.total_budget_s:
+            # The later modes keep a share; a mode's own process stops its stream at its budget, so nothing
+            # is killed mid-frame and every mode's summary is written.
+            budget = args.total_budget_s - (time.perf_counter() - began) - 30 * (len(modes) - n - 1)
+            if budget < 30:
+                results.append({"mode": mode, "skipped": f"no time left of --total-budget-s {args.total_budget_s}"})
+                print(f"{mode}: skipped, no time left", flush=True)
+                continue
+            if args.time_budget_s:
+                budget = min(budget, args.time_budget_s)
+            argv[argv.index("--time-budget-s") + 1] = f"{budget:.0f}"
+        cmd = [sys.executable, str(Path(__file__).resolve()), *argv, "--one", mode]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
         if proc.returncode != 0:
             results.append({"mode": mode, "failed": proc.stderr.strip().splitlines()[-1:] or ["?"]})
@@ -412,7 +436,7 @@ def _child_argv(args) -> list[str]:
 
 def _config(args) -> dict:
     keys = ("frames", "window", "scale_frames", "camera_iterations", "special_capacity", "policy", "fvkv_camera")
-    keys += ("height", "width", "point_head", "time_budget_s", "warmup", "tiny")
+    keys += ("height", "width", "point_head", "time_budget_s", "total_budget_s", "warmup", "tiny")
     return {k: getattr(args, k) for k in keys}
 
 

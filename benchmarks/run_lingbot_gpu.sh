@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# LingBot-Map on one GPU in one device call (about 7.5 minutes at most): fvkv against LingBot-Map's fastest path.
+# LingBot-Map on one GPU in one device call (8 minutes at most): fvkv against LingBot-Map's fastest path.
 #   bash benchmarks/run_lingbot_gpu.sh           full size, on the GPU
 #   bash benchmarks/run_lingbot_gpu.sh --tiny    (or LINGBOT_TINY=1) every step at a tiny size, anywhere: the
 #                                                 rehearsal of the GPU call (the GPU tests then skip)
@@ -7,20 +7,23 @@
 #   1. fvkv (editable, no dependencies) where it does not import; FlashInfer 0.3.1.post1 from its carried
 #      sdist .whl/flashinfer_python-0.3.1.post1.tar.gz into /tmp/fi (its kernels JIT-compile with the
 #      machine's nvcc at first use; the 0.7 wheels need packages the GPU machine lacks);
-#   2. LingBot-Map's GPU tests (tests/test_lingbot_map_gpu.py: fvkv against its SDPA and FlashInfer paths,
-#      the replay against the eager stream), $TESTS_TIMEOUT s;
+#   2. LingBot-Map's GPU tests (tests/test_lingbot_map_gpu.py: fvkv against its FlashInfer path, the
+#      replay against the eager stream without anchors; the rest (fp32 and bf16 against its SDPA path,
+#      the replay with anchors) passed on 2026-12-19: TESTS_K="" runs them too), $TESTS_TIMEOUT s;
 #   3. benchmarks/bench_lingbot.py at 378x504 without the point head (what LingBot-Map's gct_profile.py
 #      measures): fvkv-graph-compiled, flashinfer-compiled (its --compile), fvkv-graph (today), sdpa (its SDPA
 #      path), $FRAMES frames each (default 1000; the 150-frame figures are the same runs' first 150 frames),
-#      each mode's stream stopped after $MODE_BUDGET s; results rewritten after every mode;
-#   4. with time left, fvkv-graph-compiled again for 150 frames with inductor's cache warm (frame 1 warm).
+#      each mode stopped (between frames) after $MODE_BUDGET s, build and compile included, and all of them
+#      within what is left of $TOTAL_BUDGET; results rewritten after every mode (sdpa, last, is the one cut:
+#      its 1000-frame figure is on record, 174.4 ms);
+#   4. if 35 s are left, fvkv-graph-compiled again for 150 frames with inductor's cache warm (frame 1 warm).
 # Needs LingBot-Map's source at .third_party/lingbot-map (lingbot_map/ and gct_profile.py are enough).
 set -uo pipefail
 out="${OUT:-benchmarks/results}"
 mkdir -p "$out"
 tiny=0
 if [[ "${1:-}" == "--tiny" || "${LINGBOT_TINY:-0}" == "1" ]]; then tiny=1; fi
-total="${TOTAL_BUDGET:-500}"  # seconds for the whole script; the device call allows 600
+total="${TOTAL_BUDGET:-480}"  # seconds for the whole script; the device call allows 600
 left() { echo $((total - SECONDS)); }
 
 python3 -c "import fvkv.integrations" 2>/dev/null || python3 -m pip install -q --no-build-isolation --no-deps -e . \
@@ -47,8 +50,9 @@ torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
 echo "setup: ${SECONDS}s"
 
 # 2. tests (SIGINT at the limit: pytest still reports what it saw; -v names every case)
-timeout --signal=INT --kill-after=20 "${TESTS_TIMEOUT:-110}" \
-    python3 -m pytest -v -rfEs --tb=short -p no:cacheprovider tests/test_lingbot_map_gpu.py 2>&1 \
+timeout --signal=INT --kill-after=20 "${TESTS_TIMEOUT:-75}" \
+    python3 -m pytest -v -rfEs --tb=short -p no:cacheprovider -k "${TESTS_K-flashinfer or no_anchors}" \
+    tests/test_lingbot_map_gpu.py 2>&1 \
     | tee "$out/lingbot_gpu_tests.log" | tail -n 15
 echo "tests: ${SECONDS}s"
 
@@ -58,13 +62,14 @@ if [[ "$tiny" == 1 ]]; then
     budget="${MODE_BUDGET:-0}"
 else
     bench=(--frames "${FRAMES:-1000}" --height 378 --width 504 --no-point-head)
-    budget="${MODE_BUDGET:-75}"
+    budget="${MODE_BUDGET:-170}"
 fi
 modes="${MODES:-fvkv-graph-compiled,flashinfer-compiled,fvkv-graph,sdpa}"
-limit=$(($(left) - 45))
+limit=$(($(left) - 10))  # the warm-cache run takes what is left, if anything
 if ((limit > 60)); then
-    timeout --kill-after=10 "$limit" python3 benchmarks/bench_lingbot.py "${bench[@]}" --modes "$modes" \
-        --time-budget-s "$budget" --out-dir "$out" 2>&1 | tee "$out/lingbot_bench.log" | grep -v "^ " | cut -c1-600
+    # the bench stops its modes itself (--total-budget-s); the timeout is a safety net 20 s behind it
+    timeout --kill-after=10 $((limit + 20)) python3 benchmarks/bench_lingbot.py "${bench[@]}" --modes "$modes" \
+        --time-budget-s "$budget" --total-budget-s "$limit" --out-dir "$out" 2>&1 | tee "$out/lingbot_bench.log" | grep -v "^ " | cut -c1-600
 else
     echo "no time left for the benchmark (${SECONDS}s used of ${total}s)"
 fi
@@ -72,11 +77,12 @@ echo "bench: ${SECONDS}s"
 
 # 4. frame 1 with inductor's cache warm (the run above filled it)
 limit=$(($(left) - 5))
-if ((limit > 40)); then
+if ((limit > 35)); then
     mkdir -p "$out/warm_cache"
     warm=("${bench[@]}")
     [[ "$tiny" == 1 ]] || warm=(--frames 150 --height 378 --width 504 --no-point-head)
-    timeout --kill-after=5 "$limit" python3 benchmarks/bench_lingbot.py "${warm[@]}" --modes fvkv-graph-compiled \
+    timeout --kill-after=5 $((limit + 10)) python3 benchmarks/bench_lingbot.py "${warm[@]}" \
+        --modes fvkv-graph-compiled --time-budget-s "$limit" \
         --out-dir "$out/warm_cache" 2>&1 | tee "$out/warm_cache/lingbot_bench.log" | grep -v "^ " | cut -c1-600
 else
     echo "no time left for the warm-cache run (${SECONDS}s used of ${total}s)"

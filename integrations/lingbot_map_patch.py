@@ -261,8 +261,10 @@ def _rope_3d(attn):
 def _qkv(block, x: torch.Tensor, pos, enable_3d_rope: bool, parts: GlobalParts):
     """q, k, v [B, H, T, D] of the block input ``x`` [B, T, C]: norm1, q_norm/k_norm and RoPE, as LingBot-Map's
     attention computes them; ``parts.before`` does all but the 3-D RoPE (compiled or not)."""
+    rope_2d = getattr(block.attn, "rope", None) is not None and not enable_3d_rope
+    # The 3-D positions (complex) never enter the compiled segment, not even as an unused argument.
+    q, k, v = parts.before(block, x, pos if rope_2d else None, rope_2d)
     has_rope = getattr(block.attn, "rope", None) is not None
-    q, k, v = parts.before(block, x, pos, has_rope and not enable_3d_rope)
     if has_rope and enable_3d_rope:
         # Eager: its positions are a complex tensor, which inductor does not take as a graph input.
         apply = _rope_3d(block.attn)
