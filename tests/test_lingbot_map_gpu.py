@@ -128,3 +128,30 @@ def test_full_size_cuda_graphs_equal_the_eager_stream(anchors):
                 # copy where the eager stream already splits: the same keys, summed in another order in bf16
                 rel = ((got[k] - want[k]).norm() / want[k].norm()).item()
                 assert rel < 2e-2, (i, k, rel)
+
+
+def test_full_size_compiled_replay_is_within_bf16_error_of_the_uncompiled_one():
+    """stream()'s default on CUDA (blocks compiled by inductor inside the replayed step, bf16 weights cast once)
+    against the same replay uncompiled; and the model given back bit for bit. Compiles for about a minute."""
+    from fvkv.integrations.lingbot_map import stream
+
+    torch.manual_seed(2)
+    frames = torch.rand(16, 3, 378, 518, device="cuda")
+    model = _model(3)
+    before = {name: (t, t.detach().clone()) for name, t in model.state_dict(keep_vars=True).items()}
+    options = dict(mid_capacity=2, special_capacity=2, progress=False, cuda_graph=True, outputs=("pose_enc", "depth"))
+
+    def run(compile_):
+        with torch.no_grad():
+            return [
+                {k: r[k].float() for k in ("pose_enc", "depth")}
+                for r in stream(model, frames, compile=compile_, **options)
+            ]
+
+    plain, compiled = run(False), run(True)
+    for i, (got, want) in enumerate(zip(compiled, plain)):
+        for k in got:
+            rel = ((got[k] - want[k]).norm() / want[k].norm()).item()
+            assert rel < 2e-2, (i, k, rel)  # the same bf16 products, fused and summed in another order
+    after = model.state_dict(keep_vars=True)
+    assert all(after[n] is t and torch.equal(after[n], v) for n, (t, v) in before.items())
