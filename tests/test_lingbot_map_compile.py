@@ -168,3 +168,35 @@ def test_compile_true_on_the_cpu_compiles_nothing(lingbot, monkeypatch):
     with pytest.raises(ValueError, match="compile must be"):
         _stream(model, torch.rand(4, 3, 28, 42), "fast")
     assert getattr(model, "_fvkv_lingbot_handle", None) is None  # refused before anything was patched
+
+
+def test_compiled_blocks_inside_the_replayed_step_equal_the_eager_stream(lingbot):
+    """The CPU sibling of the GPU test: compiled segments (aot_eager) recorded into emulated CUDA graphs, every
+    program replayed, against the eager uncompiled stream (3-D RoPE: the live positions stay outside)."""
+    from fvkv.integrations import lingbot_map_stream
+    from tests._graph_emulation import EmulatedGraphs
+    from tests.test_lingbot_map_graph import FRAMES, KEYS, _graph_model
+
+    torch.manual_seed(2)
+    images = torch.rand(FRAMES, 3, 28, 42)
+    model = _graph_model(rope3d=True)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, policy="kcenter", special_capacity=3)
+
+    def run(graphs=None, compiled=None):
+        args = (model, handle, images, KEYS, torch.device("cpu"), graphs is not None, False, None, 1, None, 1)
+        with torch.no_grad():
+            return [
+                {k: r[k].clone() for k in KEYS}
+                for r in lingbot_map_stream._run(*args, graphs=graphs, compiled=compiled)
+            ]
+
+    eager = run()
+    graphs, compiled = EmulatedGraphs(), CompiledBlocks(handle, None, backend="aot_eager")
+    replayed = run(graphs, compiled)
+    compiled.close()
+    assert compiled.fallback is None and compiled.modules == len(model.aggregator.frame_blocks)
+    assert {phase for phase, _ in graphs.step.replays} == {"warmup", "filling", "steady"}
+    for i, (got, want) in enumerate(zip(replayed, eager)):
+        for k in KEYS:
+            torch.testing.assert_close(got[k], want[k], atol=1e-5, rtol=0, msg=lambda m, i=i, k=k: f"{i} {k}: {m}")
+    revert_fvkv(model)
