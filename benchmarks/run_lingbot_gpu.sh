@@ -11,11 +11,12 @@
 #      replay against the eager stream without anchors; the rest (fp32 and bf16 against its SDPA path,
 #      the replay with anchors) passed on 2026-12-19: TESTS_K="" runs them too), $TESTS_TIMEOUT s;
 #   3. benchmarks/bench_lingbot.py at 378x504 without the point head (what LingBot-Map's gct_profile.py
-#      measures): fvkv-graph-compiled, flashinfer-compiled (its --compile), fvkv-graph (today), sdpa (its SDPA
+#      measures): flashinfer-compiled (its --compile), fvkv-graph-compiled, fvkv-graph (today), sdpa (its SDPA
 #      path), $FRAMES frames each (default 1000; the 150-frame figures are the same runs' first 150 frames),
 #      each mode stopped (between frames) after $MODE_BUDGET s, build and compile included, and all of them
 #      within what is left of $TOTAL_BUDGET; results rewritten after every mode (sdpa, last, is the one cut:
-#      its 1000-frame figure is on record, 174.4 ms);
+#      its 1000-frame figure is on record, 174.4 ms; a second call with TESTS=0 MODES=fvkv-graph,sdpa runs
+#      what a first one cut);
 #   4. if 35 s are left, fvkv-graph-compiled again for 150 frames with inductor's cache warm (frame 1 warm).
 # Needs LingBot-Map's source at .third_party/lingbot-map (lingbot_map/ and gct_profile.py are enough).
 set -uo pipefail
@@ -49,11 +50,13 @@ torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')"
 } | tee "$out/lingbot_env.txt"
 echo "setup: ${SECONDS}s"
 
-# 2. tests (SIGINT at the limit: pytest still reports what it saw; -v names every case)
-timeout --signal=INT --kill-after=20 "${TESTS_TIMEOUT:-75}" \
-    python3 -m pytest -v -rfEs --tb=short -p no:cacheprovider -k "${TESTS_K-flashinfer or no_anchors}" \
-    tests/test_lingbot_map_gpu.py 2>&1 \
-    | tee "$out/lingbot_gpu_tests.log" | tail -n 15
+# 2. tests (SIGINT at the limit: pytest still reports what it saw; -v names every case); TESTS=0 skips them
+if [[ "${TESTS:-1}" != "0" ]]; then
+    timeout --signal=INT --kill-after=20 "${TESTS_TIMEOUT:-60}" \
+        python3 -m pytest -v -rfEs --tb=short -p no:cacheprovider -k "${TESTS_K-flashinfer or no_anchors}" \
+        tests/test_lingbot_map_gpu.py 2>&1 \
+        | tee "$out/lingbot_gpu_tests.log" | tail -n 15
+fi
 echo "tests: ${SECONDS}s"
 
 # 3. the benchmark
@@ -62,9 +65,11 @@ if [[ "$tiny" == 1 ]]; then
     budget="${MODE_BUDGET:-0}"
 else
     bench=(--frames "${FRAMES:-1000}" --height 378 --width 504 --no-point-head)
-    budget="${MODE_BUDGET:-170}"
+    budget="${MODE_BUDGET:-210}"
 fi
-modes="${MODES:-fvkv-graph-compiled,flashinfer-compiled,fvkv-graph,sdpa}"
+# LingBot-Map's fastest path first: its cost grows with the stream (its special tokens), fvkv's does not, so
+# it is the one that must reach frame 1000
+modes="${MODES:-flashinfer-compiled,fvkv-graph-compiled,fvkv-graph,sdpa}"
 limit=$(($(left) - 10))  # the warm-cache run takes what is left, if anything
 if ((limit > 60)); then
     # the bench stops its modes itself (--total-budget-s); the timeout is a safety net 20 s behind it
