@@ -180,8 +180,8 @@ def head_flops(model, step, image) -> dict[str, int]:
 
 def section_parts(args, device) -> dict:
     from fvkv._spec import Tier
+    from fvkv.integrations._compile import compile_enabled
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt
-    from fvkv.integrations.streamvggt_blocks import compile_enabled
     from fvkv.integrations.streamvggt_step import FrameStep
     from fvkv.integrations.streamvggt_stream import GraphedFrameStep, frame_setup
 

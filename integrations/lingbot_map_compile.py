@@ -36,8 +36,10 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-#: ``compile`` values of :func:`fvkv.integrations.lingbot_map.stream` besides True and False.
-FORCE = "force"
+from fvkv.integrations._compile import COMPILE_ALWAYS
+
+#: ``compile`` of :func:`fvkv.integrations.lingbot_map.stream` besides True and False: the adapters' one word.
+FORCE = COMPILE_ALWAYS
 _BACKENDS = ("inductor", "aot_eager", "eager")
 
 
@@ -45,7 +47,7 @@ def resolve_compile(flag, device: torch.device) -> str | None:
     """``stream``'s ``compile`` argument -> the torch.compile backend to use, or None for no compile.
 
     ``True``: inductor on CUDA; accepted on the CPU, where it compiles nothing (a CPU stream is a test or a
-    demo, and inductor's C++ build takes minutes on a small machine). ``False``: nothing. ``"force"``: inductor
+    demo, and inductor's C++ build takes minutes on a small machine). ``False``: nothing. ``"always"``: inductor
     on any device. A backend name (``"inductor"``, ``"aot_eager"``, ``"eager"``): that backend on any device
     (``"aot_eager"`` traces exactly what inductor would get, without code generation: the CPU tests' choice).
     """

@@ -101,7 +101,7 @@ def stream(
         fvkv's memory) for the stream, their ``nn.Linear`` weights cast to the autocast dtype once; the model is
         given back as it was (:mod:`fvkv.integrations.lingbot_map_compile`). ``True`` (default): on CUDA, with
         inductor's ``"default"`` mode (replays, if ``cuda_graph``, record its kernels); on the CPU accepted and
-        nothing compiled. ``False``: eager. ``"force"``: inductor on any device; a backend name
+        nothing compiled. ``False``: eager. ``"always"``: inductor on any device; a backend name
         (``"aot_eager"``, ``"eager"``, ``"inductor"``): that backend on any device (the CPU tests). Without
         inductor's toolchain (Triton on CUDA, a C++ compiler on the CPU) one warning line, and eager. The scale
         phase runs eagerly; the first single-frame call compiles (tens of seconds at full size, less with

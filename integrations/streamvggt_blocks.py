@@ -180,26 +180,6 @@ def _embed(patch_embed, images, mean, std, camera, register):
     return torch.cat([camera, register, patches], dim=1)
 
 
-#: What ``stream(..., compile=)`` takes besides a bool: compile on any device (the CPU through inductor's C++ backend).
-COMPILE_ALWAYS = "always"
-
-
-def compile_enabled(flag, device: torch.device) -> bool:
-    """Whether a stream on ``device`` compiles its frame step: ``compile=True`` on CUDA only (on the CPU it
-    compiles nothing), ``"always"`` on any device, ``False`` never.
-
-    Raises
-    ------
-    TypeError
-        ``flag`` is neither a bool nor ``"always"``.
-    """
-    if isinstance(flag, bool):
-        return flag and torch.device(device).type == "cuda"
-    if flag == COMPILE_ALWAYS:
-        return True
-    raise TypeError(f"compile must be True, False or {COMPILE_ALWAYS!r}, got {flag!r}")
-
-
 #: Why a model cannot take the segmented step (checked by :func:`segmentable`), with what to check.
 def _segment_blockers(agg) -> list[str]:
     problems = []

@@ -22,9 +22,9 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
+from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt_blocks import compile_enabled
 from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import (

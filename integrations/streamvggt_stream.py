@@ -9,9 +9,9 @@ import torch
 
 from fvkv._validate import device_for
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
+from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt_blocks import compile_enabled
 from fvkv.integrations.streamvggt_patch import (
     apply_fvkv_to_streamvggt,
     patched_handle,

@@ -40,9 +40,9 @@ def test_resolve_compile_follows_the_device_and_refuses_unknown_values():
     assert resolve_compile(True, cuda) == "inductor"
     assert resolve_compile(True, cpu) is None  # accepted on the CPU, compiles nothing
     assert resolve_compile(False, cuda) is None and resolve_compile(False, cpu) is None
-    assert resolve_compile("force", cpu) == "inductor"
+    assert resolve_compile("always", cpu) == "inductor"
     assert resolve_compile("aot_eager", cpu) == "aot_eager"
-    with pytest.raises(ValueError, match="compile must be True, False, 'force'"):
+    with pytest.raises(ValueError, match="compile must be True, False, 'always'"):
         resolve_compile("fast", cpu)
 
 
@@ -52,7 +52,7 @@ def test_a_missing_toolchain_warns_in_one_line_and_runs_eagerly(monkeypatch):
     monkeypatch.delenv("CXX", raising=False)
     monkeypatch.setattr(lingbot_map_compile.shutil, "which", lambda name: None)
     with pytest.warns(RuntimeWarning) as record:
-        assert start(handle, torch.device("cpu"), None, "force") is None
+        assert start(handle, torch.device("cpu"), None, "always") is None
     (warning,) = record
     message = str(warning.message)
     assert "\n" not in message and "runs eagerly" in message and "C++ compiler" in message

@@ -59,7 +59,9 @@ def test_tiny_streamvggt_lanes_equal_solo_runs(tiny_streamvggt, num_anchors):
 
 @needs_streamvggt
 def test_bench_lanes_tiny_run_writes_tagged_rows(tmp_path):
-    env = {**os.environ, "STREAMVGGT_SRC": str(SRC), "OMP_NUM_THREADS": "1"}  # as the suite runs (conftest)
+    # As the suite runs (conftest), and on the CPU even where a GPU is (the checks below are fp32's: on CUDA the
+    # benchmark runs bf16, as the 2026-12-21 H200 run of this test showed).
+    env = {**os.environ, "STREAMVGGT_SRC": str(SRC), "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     done = subprocess.run(
         [
             sys.executable,

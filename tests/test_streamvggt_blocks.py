@@ -11,8 +11,9 @@ import pytest
 import torch
 
 from fvkv.integrations import streamvggt_blocks
+from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_blocks import CastWeights, apply_rope, compile_enabled, needed_depths, rope_tables
+from fvkv.integrations.streamvggt_blocks import CastWeights, apply_rope, needed_depths, rope_tables
 from fvkv.integrations.streamvggt_step import FrameStep
 from tests.fake_streamvggt import FakeStreamVGGT
 
@@ -100,7 +101,7 @@ def test_compile_flag_and_heads_dtype_are_checked_before_the_model_is_patched():
     assert compile_enabled(True, torch.device("cuda")) is True
     assert compile_enabled("always", torch.device("cpu")) is True and compile_enabled(False, "cuda") is False
     model = _model()
-    with pytest.raises(TypeError, match="compile must be True, False or 'always'"):
+    with pytest.raises(ValueError, match="compile must be True, False or 'always'"):
         next(stream(model, _frames(2), compile="yes", progress=False))
     with pytest.raises(ValueError, match="heads_dtype"):
         next(stream(model, _frames(2), heads_dtype=torch.float32, progress=False))
