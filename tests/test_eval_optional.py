@@ -91,7 +91,11 @@ def test_the_test_wrapper_skips_with_the_loaders_message(broken_open3d):
 
 
 def test_the_eval_suite_collects_and_skips_when_open3d_cannot_load(tmp_path):
-    """pytest.importorskip errored at collection here ("2 errors", no test run); now the modules skip."""
+    """pytest.importorskip errored at collection here ("2 errors", no test run); now only what needs open3d skips.
+
+    The recon metrics module skips whole (every test there scores clouds with open3d); in the runner module only
+    the reconstruction tests skip, each with the loader's message, and its depth runner and extras tests still run.
+    """
     fake = tmp_path / "site" / "open3d"
     fake.mkdir(parents=True)
     (fake / "__init__.py").write_text(
@@ -107,21 +111,34 @@ def test_the_eval_suite_collects_and_skips_when_open3d_cannot_load(tmp_path):
             sys.executable,
             "-m",
             "pytest",
-            "-q",
+            "-v",
             "-rs",
             "-p",
             "no:cacheprovider",
             "tests/test_eval_recon.py",
             "tests/test_eval_runner.py",
             "tests/test_eval_depth.py",
+            "-k",
+            "not test_eval_runner or recon_runner or depth_runner or missing_extras",
         ],
         capture_output=True,
         text=True,
         env=env,
-        timeout=300,
+        timeout=600,
         cwd=repo,
     )
     out = run.stdout + run.stderr
     assert run.returncode == 0, out
-    assert re.search(r"\d+ passed, 2 skipped in", out) and not re.search(r"\d+ errors?\b", out), out
-    assert "apt-get install libusb-1.0-0" in out, out
+    assert re.search(r"\d+ passed, 4 skipped(, \d+ deselected)? in", out) and not re.search(r"\d+ errors?\b", out), out
+    runner = dict(re.findall(r"^tests/test_eval_runner\.py::(\w+)\S* (PASSED|SKIPPED)", out, re.M))
+    assert {name for name, what in runner.items() if what == "SKIPPED"} == {
+        "test_recon_runner_with_ground_truth_predictor_scores_zero",
+        "test_recon_runner_long3d_and_depth_head_points_on_ground_truth",
+        "test_recon_runner_with_known_noise_matches_an_independent_computation",
+    }, out
+    assert runner.get("test_depth_runner_with_known_noise_matches_an_independent_computation") == "PASSED", out
+    assert runner.get("test_missing_extras_name_the_eval_extra") == "PASSED", out
+    assert "tests/test_eval_recon.py::" not in out, out  # that module skipped whole, at collection
+    skips = [line for line in out.splitlines() if line.startswith("SKIPPED")]
+    assert skips and all("apt-get install libusb-1.0-0" in line for line in skips), out
+    assert sum(int(n) for n in re.findall(r"^SKIPPED \[(\d+)\]", out, re.M)) == 4, out

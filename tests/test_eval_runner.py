@@ -1,4 +1,8 @@
-"""Runners end to end on synthetic datasets with stand-in predictors; sharding over 2 gloo ranks; the CLI."""
+"""Runners end to end on synthetic datasets with stand-in predictors; sharding over 2 gloo ranks; the CLI.
+
+Only the reconstruction tests need open3d: each asks for it (``require("open3d")``), so a machine where it cannot
+load (no libusb) still runs the depth, pose, sharding and CLI tests here.
+"""
 
 from __future__ import annotations
 
@@ -18,7 +22,8 @@ import torch
 from tests._cli import assert_user_error
 from tests._optional import require
 
-require("open3d")
+# Every test here but the last few writes its fixtures' images with OpenCV (tests.test_eval_readers), and
+# opencv-python-headless loads without system libraries: the module needs it. open3d is asked for per test.
 require("cv2", what="opencv (cv2)")
 
 from fvkv.eval.datasets import load_dataset  # noqa: E402
@@ -120,6 +125,7 @@ def recon_data(tmp_path_factory):
 
 
 def test_recon_runner_with_ground_truth_predictor_scores_zero(recon_data, tmp_path):
+    require("open3d")  # the recon metrics (normals, ICP) are open3d's; the other runners need none of it
     _, datasets = recon_data
     options = EvalOptions(task="recon")
     oracle = Oracle()
@@ -169,6 +175,7 @@ def rotmat_to_quat(rot: np.ndarray) -> np.ndarray:
 
 
 def test_recon_runner_long3d_and_depth_head_points_on_ground_truth(recon_data, tmp_path):
+    require("open3d")  # the recon metrics (normals, ICP) are open3d's; the other runners need none of it
     _, datasets = recon_data
     datasets = {"7scenes": datasets["7scenes"]}
     seq = datasets["7scenes"][0]
@@ -200,6 +207,7 @@ def test_recon_runner_long3d_and_depth_head_points_on_ground_truth(recon_data, t
 
 
 def test_recon_runner_with_known_noise_matches_an_independent_computation(recon_data, tmp_path):
+    require("open3d")  # the recon metrics (normals, ICP) are open3d's; the other runners need none of it
     _, datasets = recon_data
     options = EvalOptions(task="recon", icp=False, crop=24)
     rng = np.random.default_rng(0)
