@@ -73,6 +73,7 @@ def test_pool_attention_refuses_the_token_level_cache():
     revert_fvkv(model)
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the Triton pool-attention kernel runs on CUDA here")
 @pytest.mark.parametrize("cuda_graph", [False, True])
 def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_graph):

@@ -59,6 +59,7 @@ def test_fill_probe_waits_for_a_copy_only_after_max_lag_polls():
     assert probe.poll(torch.tensor(9)) == 1 and probe.waits == 2
 
 
+@pytest.mark.gpu
 @needs_cuda
 def test_fill_probe_never_waits_and_reports_a_landed_value():
     probe = FillProbe(torch.device("cuda"))
@@ -84,6 +85,7 @@ def _collect(results):
     return [{k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in r.items()} for r in results]
 
 
+@pytest.mark.gpu
 @needs_cuda
 def test_stream_with_anchors_replays_every_frame_after_the_first_without_a_host_sync(monkeypatch):
     model, frames = _model().cuda(), _frames(20).cuda()

@@ -230,6 +230,7 @@ def test_unbounded_retention_is_resolved_to_the_longest_source():
         )
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(
     not torch.cuda.is_available(),
     reason="CUDA graphs need a CUDA device (CPU siblings: test_lanes_equal_solo_runs_with_joins_mid_stream and "

@@ -299,6 +299,7 @@ def _stream_with_ids(model, handle, frames, **kwargs):
     return results
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(
     not torch.cuda.is_available(),
     reason="CUDA graphs need a CUDA device (CPU sibling: "
@@ -318,6 +319,7 @@ def test_cuda_graph_stream_equals_eager_through_warmup_and_eviction(num_anchors)
     revert_fvkv(model)
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(
     not torch.cuda.is_available(),
     reason="CUDA graphs need a CUDA device (CPU sibling: "
@@ -341,6 +343,7 @@ def test_cuda_graph_stream_with_an_attention_hook_runs_eagerly_and_calls_it():
     revert_fvkv(model)
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(
     not torch.cuda.is_available(),
     reason="needs a CUDA device (CPU sibling: test_frame_step_reads_the_normalisation_constants_once)",
