@@ -1,41 +1,24 @@
 """The adapter against LingBot-Map's own code (tiny configuration, random weights, fp32, CPU).
 
 LingBot-Map is imported from an installed ``lingbot_map`` package or from ``.third_party/lingbot-map`` (a
-checkout of github.com/Robbyant/lingbot-map, git-ignored); the tests skip with the reason when neither
-imports (LingBot-Map itself needs ``huggingface_hub``, ``einops``, ``safetensors``).
+checkout of github.com/Robbyant/lingbot-map, git-ignored); the tests skip with the reason when neither is
+there, or when a package LingBot-Map needs is not installed (``huggingface_hub``, ``einops``, ``safetensors``);
+a present checkout that does not import fails (``tests._host.import_lingbot``).
 """
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
 from fvkv.cache import FrameKVCache
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
-
-_CHECKOUT = Path(__file__).resolve().parents[1] / ".third_party" / "lingbot-map"
+from tests._host import import_lingbot
 
 
 def _import_lingbot():
-    try:
-        import lingbot_map  # noqa: F401
-    except ImportError:
-        if _CHECKOUT.is_dir() and str(_CHECKOUT) not in sys.path:
-            sys.path.insert(0, str(_CHECKOUT))
-    try:
-        from lingbot_map.heads.dpt_head import DPTHead
-        from lingbot_map.layers.rope import WanRotaryPosEmbed
-        from lingbot_map.models.gct_stream import GCTStream
-    except ImportError as err:
-        pytest.skip(
-            f"LingBot-Map does not import ({err}); install it, or fetch github.com/Robbyant/lingbot-map into "
-            ".third_party/lingbot-map and pip-install huggingface_hub",
-            allow_module_level=True,
-        )
-    return GCTStream, DPTHead, WanRotaryPosEmbed
+    """LingBot-Map's classes; skips when it is absent, fails when a present checkout does not import (tests._host)."""
+    return import_lingbot()
 
 
 GCTStream, DPTHead, WanRotaryPosEmbed = _import_lingbot()
