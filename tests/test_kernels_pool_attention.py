@@ -534,6 +534,29 @@ test_interpreter, test_gpu = CASES.pytest_tests()
 
 
 # -- plain tests (no Triton needed): the torch backend and the ops boundary --------------------------------------
+def _key_mask_by_hand(slot_valid: torch.Tensor, tokens_per_slot: int) -> torch.Tensor:
+    """[B, 1, 1, P*N] key mask built token by token: key j belongs to slot j // N (no repeat_interleave)."""
+    B, P = slot_valid.shape
+    mask = torch.zeros(B, 1, 1, P * tokens_per_slot, dtype=torch.bool)
+    for b in range(B):
+        for j in range(P * tokens_per_slot):
+            mask[b, 0, 0, j] = bool(slot_valid[b, j // tokens_per_slot])
+    return mask
+
+
+def _attention_over_valid_keys(q, k, v, slot_valid, tokens_per_slot, scale=None):
+    """Softmax attention in float64 over the keys of valid slots only, gathered by index: no mask at all."""
+    B, H, Nq, D = q.shape
+    scale = D**-0.5 if scale is None else scale
+    out = torch.empty(B, H, Nq, D, dtype=torch.float64)
+    for b in range(B):
+        keep = [j for j in range(k.shape[2]) if bool(slot_valid[b, j // tokens_per_slot])]
+        kb, vb = k[b][:, keep].double(), v[b][:, keep].double()
+        weights = torch.softmax(q[b].double() @ kb.transpose(-1, -2) * scale, dim=-1)
+        out[b] = weights @ vb
+    return out
+
+
 def test_torch_backend_equals_sdpa_with_the_mask():
     import torch.nn.functional as F
 
@@ -541,12 +564,40 @@ def test_torch_backend_equals_sdpa_with_the_mask():
 
     for dtype in ("fp32", "bf16"):
         q, k, v, slot_valid, (q0, k0, v0) = make_inputs(2, 3, 9, 4, 7, 16, dtype, seed=12)
-        mask = slot_valid.repeat_interleave(7, dim=1)[:, None, None, :]
+        assert not slot_valid.all() and slot_valid.any(dim=1).all()  # some slots empty, none of the rows
+        mask = _key_mask_by_hand(slot_valid, 7)
         want = F.scaled_dot_product_attention(q0, k0, v0, attn_mask=mask)
         got = ops.pool_attention(q0, k0, v0, slot_valid, 7, backend="torch")
         assert torch.equal(got, want), dtype
         want = F.scaled_dot_product_attention(q0, k0, v0, attn_mask=mask, scale=0.2)
         assert torch.equal(ops.pool_attention(q0, k0, v0, slot_valid, 7, 0.2, backend="torch"), want)
+        # An oracle that shares nothing with the code under test: the valid keys gathered, a float64 softmax.
+        tol = {"fp32": 1e-5, "bf16": 2e-2}[dtype]
+        for scale in (None, 0.2):
+            ref = _attention_over_valid_keys(q0, k0, v0, slot_valid, 7, scale)
+            got = ops.pool_attention(q0, k0, v0, slot_valid, 7, scale, backend="torch").double()
+            torch.testing.assert_close(got, ref, rtol=0, atol=tol, msg=f"{dtype} scale={scale}")
+
+
+def test_torch_path_gives_zeros_for_a_row_without_a_valid_slot_whatever_sdpa_returns(monkeypatch):
+    """The CPU SDPA happens to return 0 for a fully masked row, other backends NaN: the reference gives 0 either way."""
+    import torch.nn.functional as F
+
+    from fvkv import reference
+
+    q, _, _, _, (q0, k0, v0) = make_inputs(2, 3, 5, 4, 7, 16, "fp32", seed=3)
+    slot_valid = torch.tensor([[True, False, True, False], [False, False, False, False]])
+    real = F.scaled_dot_product_attention
+
+    def nan_where_nothing_is_valid(q, k, v, attn_mask=None, **kwargs):
+        out = real(q, k, v, attn_mask=attn_mask, **kwargs)
+        return torch.where(attn_mask.any(dim=-1, keepdim=True), out, float("nan"))
+
+    monkeypatch.setattr(F, "scaled_dot_product_attention", nan_where_nothing_is_valid)
+    out = reference.pool_attention(q0, k0, v0, slot_valid, 7)
+    assert torch.equal(out[1], torch.zeros_like(out[1]))
+    ref = _attention_over_valid_keys(q0[:1], k0[:1], v0[:1], slot_valid[:1], 7)
+    torch.testing.assert_close(out[:1].double(), ref, rtol=0, atol=1e-5)
 
 
 def test_ops_rejects_naming_the_argument():
