@@ -11,7 +11,7 @@ import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
 from fvkv.integrations.streamvggt_patch import ATTENTION_CHOICES, AUTO_USES_POOL_KERNEL, auto_prefers_pool_kernel
-from tests.test_streamvggt_adapter import _frames, _model
+from tests.test_streamvggt_adapter import _frames, _inference, _model
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf")
 
@@ -39,6 +39,18 @@ def _assert_same(a_run, b_run, rtol, atol):
 def test_pool_attention_equals_sdpa_in_the_patched_model_on_the_cpu():
     model, frames = _model(), _frames(12)
     _assert_same(_run(model, frames, "sdpa"), _run(model, frames, "pool"), rtol=1e-5, atol=1e-5)
+
+
+def test_pool_attention_with_nothing_evicted_equals_the_unpatched_model():
+    # An independent reference for the pool path: the host model's own loop (its own cache, its own attention).
+    model, frames = _model(), _frames(8)
+    ref = _inference(model, frames)
+    got = _run(model, frames, "pool", mid_capacity=8, num_anchors=0)
+    for t, (a, b) in enumerate(zip(ref, got, strict=True)):
+        assert b["ids"].tolist() == [list(range(t + 1))]
+        torch.testing.assert_close(b["pose_enc"], a["camera_pose"], rtol=1e-5, atol=1e-5, msg=f"frame {t}")
+        torch.testing.assert_close(b["depth"], a["depth"][..., 0], rtol=1e-5, atol=1e-5, msg=f"frame {t}")
+        torch.testing.assert_close(b["depth_conf"], a["depth_conf"], rtol=1e-5, atol=1e-5, msg=f"frame {t}")
 
 
 def test_attention_choice_is_checked_and_fixed_inside_a_frame():
@@ -88,7 +100,7 @@ def test_pool_attention_kernel_equals_sdpa_in_the_patched_model_on_the_gpu(cuda_
 _INTERPRETED_RUN = """
 import torch
 from tests.test_adapter_pool_attention import _assert_same, _run
-from tests.test_streamvggt_adapter import _frames, _model
+from tests.test_streamvggt_adapter import _frames, _inference, _model
 
 model, frames = _model(), _frames(8)
 _assert_same(_run(model, frames, "sdpa"), _run(model, frames, "pool", backend="triton"), rtol=1e-4, atol=1e-5)

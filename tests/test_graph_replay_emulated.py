@@ -15,7 +15,7 @@ from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import GraphedFrameStep
 from tests._graph_emulation import emulated_cuda_graphs
-from tests.test_streamvggt_adapter import H_IMG, W_IMG, _frames, _model
+from tests.test_streamvggt_adapter import H_IMG, W_IMG, _frames, _inference, _model
 
 # Anchors promoted every other frame with no thresholds: the tier fills, then cycles, within the stream.
 ANCHORS = dict(mid_capacity=3, num_anchors=2, anchor_gap=2, tau_conf=0.0, tau_novel=0.0)
@@ -53,6 +53,19 @@ def test_every_frame_after_the_first_replays_and_equals_the_eager_stream(options
     if options.get("num_anchors"):
         anchors = cache.tiers(cache.cfg.num_layers - 1)["anchors"][0]
         assert torch.equal(anchors, eager_tiers["anchors"][0]) and len(anchors) == 2
+    revert_fvkv(model)
+
+
+def test_a_replayed_stream_with_nothing_evicted_equals_the_unpatched_model():
+    # An independent reference for the replays: the host model's own loop, not fvkv's eager step.
+    model, frames = _model(), _frames(6)
+    ref = _inference(model, frames)
+    handle = apply_fvkv_to_streamvggt(model, mid_capacity=6)
+    with emulated_cuda_graphs():
+        replayed, runner = _stream(model, handle, frames, graphed=True)
+    assert runner.eager_steps == 1 and sum(runner.replays.values()) == 5
+    for t, (got, want) in enumerate(zip(replayed, ref, strict=True)):
+        torch.testing.assert_close(got["depth"], want["depth"][..., 0], rtol=1e-5, atol=1e-5, msg=f"frame {t}")
     revert_fvkv(model)
 
 
