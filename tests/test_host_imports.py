@@ -1,5 +1,5 @@
-"""tests._host: a host model that is absent skips, one whose package is missing a dependency skips naming it,
-and a present checkout that does not import fails (an upstream rename must not read as a skip)."""
+"""tests._host: a host model (LingBot-Map, StreamVGGT) that is absent skips, one missing a third-party dependency
+skips naming it, and a present checkout that does not import fails (an upstream rename must not read as a skip)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from tests._host import import_lingbot, missing_dependency
+from tests._host import import_lingbot, import_streamvggt, missing_dependency
 
 
 def _checkout(root, files: dict[str, str]):
@@ -79,3 +79,49 @@ def test_missing_dependency_names_only_other_packages():
     assert missing_dependency(ModuleNotFoundError("x", name="huggingface_hub.hub"), "lingbot_map") == "huggingface_hub"
     assert missing_dependency(ModuleNotFoundError("x", name="lingbot_map.models"), "lingbot_map") is None
     assert missing_dependency(ImportError("cannot import name 'GCTStream'"), "lingbot_map") is None
+
+
+_STREAMVGGT = ("streamvggt.models.aggregator", "streamvggt.heads.camera_head")
+
+
+@pytest.fixture
+def no_streamvggt(monkeypatch, tmp_path):
+    for name in [m for m in sys.modules if m == "streamvggt" or m.startswith("streamvggt.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setattr(sys, "path", [str(tmp_path)] + [p for p in sys.path if "third_party" not in p])
+    yield tmp_path
+    for name in [m for m in sys.modules if m == "streamvggt" or m.startswith("streamvggt.")]:
+        del sys.modules[name]
+
+
+def _streamvggt(root, heads: str | None):
+    for name, text in {"__init__.py": "", "models/__init__.py": "", "models/aggregator.py": "A = 1\n"}.items():
+        (root / "streamvggt" / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / "streamvggt" / name).write_text(text)
+    if heads is not None:
+        (root / "streamvggt" / "heads").mkdir()
+        (root / "streamvggt" / "heads" / "__init__.py").write_text("")
+        (root / "streamvggt" / "heads" / "camera_head.py").write_text(heads)
+
+
+def test_streamvggt_absent_skips(no_streamvggt):
+    with pytest.raises(pytest.skip.Exception, match="StreamVGGT is not installed"):
+        import_streamvggt(_STREAMVGGT)
+
+
+def test_streamvggt_present_imports_or_fails_or_names_a_dependency(no_streamvggt):
+    _streamvggt(no_streamvggt, None)  # its camera head is gone (a rename upstream): a failure, not a skip
+    with pytest.raises(ImportError, match=r"StreamVGGT is present \(.*\) but does not import"):
+        import_streamvggt(_STREAMVGGT)
+
+
+def test_streamvggt_present_and_complete_imports(no_streamvggt):
+    _streamvggt(no_streamvggt, "C = 2\n")
+    aggregator, camera = import_streamvggt(_STREAMVGGT)
+    assert (aggregator.A, camera.C) == (1, 2)
+
+
+def test_streamvggt_missing_a_third_party_package_skips_naming_it(no_streamvggt):
+    _streamvggt(no_streamvggt, "import fvkv_no_such_dependency\n")
+    with pytest.raises(pytest.skip.Exception, match="needs fvkv_no_such_dependency"):
+        import_streamvggt(_STREAMVGGT)

@@ -1,4 +1,5 @@
-"""The adapter against an installed StreamVGGT (its public source on PYTHONPATH); skipped when it is absent.
+"""The adapter against an installed StreamVGGT (its public source on PYTHONPATH); skipped when it is absent, failed
+when it is there but does not import.
 
 CPU: a small configuration (conv patch embed, 2 blocks). GPU (``FVKV_STREAMVGGT_FULL=1`` with CUDA): the full
 518x392 architecture with random weights, bf16 autocast as StreamVGGT's demo runs it.
@@ -8,17 +9,15 @@ from __future__ import annotations
 
 import os
 
-import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
+from tests._host import import_streamvggt
 
-aggregator_mod = pytest.importorskip(
-    "streamvggt.models.aggregator",
-    reason="StreamVGGT is not installed (put github.com/wzzheng/StreamVGGT's src/ on PYTHONPATH to run these)",
+# Absent: the module skips. Present but a module of its own missing or broken: it fails (tests/_host.py).
+aggregator_mod, camera_mod, dpt_mod = import_streamvggt(
+    ("streamvggt.models.aggregator", "streamvggt.heads.camera_head", "streamvggt.heads.dpt_head")
 )
-camera_mod = pytest.importorskip("streamvggt.heads.camera_head", reason="StreamVGGT's camera head is missing")
-dpt_mod = pytest.importorskip("streamvggt.heads.dpt_head", reason="StreamVGGT's DPT head is missing")
 
 FULL = os.environ.get("FVKV_STREAMVGGT_FULL") == "1" and torch.cuda.is_available()
 
