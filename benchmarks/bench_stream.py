@@ -17,9 +17,7 @@ pan over a texture of ``fvkv drift``); every mode sees the same frames:
   full-fvkv-anchors  ``fvkv.integrations.streamvggt.stream()`` with the README's options (mid_capacity=16,
                      num_anchors=4, cuda_graph=True), outputs checked against the eager stream (--check-frames)
   full-fvkv          the same with num_anchors=0
-  full-fvkv-compiled full-fvkv (--compiled-anchors 0) with each block's dense part (norm1; norm2 -> MLP ->
-                     layer scale) torch.compile'd from the benchmark's side (--compile-mode), replayed in the
-                     same CUDA graphs, checked against the eager uncompiled stream; its first frame compiles
+  full-fvkv-uncompiled full-fvkv with stream(..., compile=False): the blocks uncompiled, in the same run
   full-unbounded     StreamVGGT's own inference loop: its past_key_values grow by one frame per step
   full-fifo          the same loop, its cache sliced to the last --user-M frames after every step
 ``--model-size tiny`` runs these five on a 2-block StreamVGGT (70x56 frames), on the CPU when there is no GPU:
@@ -54,11 +52,9 @@ from _common import (  # noqa: E402
 from bench_stream_full import (  # noqa: E402
     CHECKPOINTS,  # noqa: F401 (bench_stream.CHECKPOINTS, as before the full modes moved)
     FULL_OUTPUTS,  # noqa: F401 (read by tests as bench_stream.FULL_OUTPUTS)
-    _CompiledPart,  # noqa: F401 (read by tests as bench_stream._CompiledPart)
     _record,
     _src_on_path,
     _steady,
-    compile_dense,  # noqa: F401 (read by tests as bench_stream.compile_dense)
     run_full_fvkv,
     run_full_streamvggt,
 )
@@ -75,12 +71,12 @@ ALL_MODES = (
     "soak",
     "full-fvkv-anchors",
     "full-fvkv",
-    "full-fvkv-compiled",
+    "full-fvkv-uncompiled",
     "full-unbounded",
     "full-fifo",
 )
 #: The full model as a user runs it (fvkv's stream(), StreamVGGT's own loop); the only modes --model-size tiny runs.
-FULL_MODES = ("full-fvkv-anchors", "full-fvkv", "full-fvkv-compiled", "full-unbounded", "full-fifo")
+FULL_MODES = ("full-fvkv-anchors", "full-fvkv", "full-fvkv-uncompiled", "full-unbounded", "full-fifo")
 
 
 def build_model(heads: bool):
@@ -293,8 +289,8 @@ def run_mode(args) -> dict:
         torch.backends.cudnn.allow_tf32 = True
         if args.mode.startswith("full-fvkv"):
             attention = apply_pool_kernel_flag(args)
-            anchors = {"full-fvkv": 0, "full-fvkv-compiled": args.compiled_anchors}.get(args.mode, args.anchors)
-            out = {**attention, **run_full_fvkv(args, anchors=anchors, compiled=args.mode == "full-fvkv-compiled")}
+            anchors = 0 if args.mode in ("full-fvkv", "full-fvkv-uncompiled") else args.anchors
+            out = {**attention, **run_full_fvkv(args, anchors=anchors, compile=args.mode != "full-fvkv-uncompiled")}
         else:
             out = run_full_streamvggt(args, fifo=args.mode == "full-fifo")
         return {"mode": args.mode, **environment(), **out}
@@ -337,18 +333,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anchors", type=int, default=4, help="num_anchors of the full-fvkv-anchors mode")
     for name, kind in (("anchor-gap", int), ("tau-conf", float), ("tau-novel", float)):
         p.add_argument(f"--{name}", type=kind, default=None, help="full-fvkv-anchors: this RetentionOptions field")
-    p.add_argument(
-        "--compile-mode",
-        default="default",
-        help="full-fvkv-compiled: torch.compile mode of the blocks' dense parts (e.g. max-autotune-no-cudagraphs)",
-    )
-    p.add_argument(
-        "--compiled-anchors",
-        type=int,
-        default=0,
-        help="num_anchors of full-fvkv-compiled (0: every frame after the first replays, as full-fvkv)",
-    )
-    p.add_argument("--compile-backend", default="inductor", help="full-fvkv-compiled: torch.compile backend")
     add_pool_kernel_flag(p)
     p.add_argument("--full-cap", type=int, default=None, help="frames of the full-fvkv* modes at most")
     p.add_argument("--steady-from", type=int, default=50, help="first frame (1-based) of the steady-state median")
@@ -394,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("frames", "user_M", "steady_from"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("anchors", "compiled_anchors", "check_frames"):
+    for name in ("anchors", "check_frames"):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.device == "cpu" and args.model_size != "tiny" and not args.combine:
@@ -531,7 +515,7 @@ def user_table(results: list[dict]) -> list[str]:
     by_mode = {r["mode"]: r for r in rows}
     reference = (by_mode.get("full-unbounded") or {}).get("ms_at_100")
     out.append("")
-    for mode in ("full-fvkv-anchors", "full-fvkv", "full-fvkv-compiled"):
+    for mode in ("full-fvkv-anchors", "full-fvkv", "full-fvkv-uncompiled"):
         steady = (by_mode.get(mode) or {}).get("steady_ms")
         if steady and reference:
             out.append(f"- {mode}: steady frame {reference / steady:.1f}x faster than full-unbounded at frame 100")

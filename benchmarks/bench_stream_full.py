@@ -9,7 +9,7 @@ cache holds (fvkv) or the frames StreamVGGT's cache holds (its own loop), and fo
 (and optionally compiled) stream against the eager stream.
 
   run_full_fvkv        ``fvkv.integrations.streamvggt.stream()`` with the README's options (full-fvkv-anchors,
-                       full-fvkv) or with each block's dense part torch.compile'd (full-fvkv-compiled)
+                       full-fvkv) or with its blocks uncompiled (full-fvkv-uncompiled)
   run_full_streamvggt  StreamVGGT's own loop, its cache unbounded (full-unbounded) or sliced to M frames (full-fifo)
 
 Also here, since bench_stream's other modes share them: the checkpoint medians (``_record``), the steady-state
@@ -154,55 +154,12 @@ def _relative_errors(got: list[dict], want: list[dict]) -> dict:
     return out
 
 
-def _ffn(norm, mlp, scale, x: torch.Tensor) -> torch.Tensor:
-    return scale(mlp(norm(x)))
+def run_full_fvkv(args, anchors: int, compile: bool = True) -> dict:
+    """fvkv's ``stream()`` as a user calls it (the README's options), timed per frame, checked against eager.
 
-
-def _norm(norm, x: torch.Tensor) -> torch.Tensor:
-    return norm(x)
-
-
-class _CompiledPart(torch.nn.Module):
-    """``fn(*parts, x)``: the modules it replaces, run through one compiled function shared by every block."""
-
-    def __init__(self, fn, *parts: torch.nn.Module):
-        super().__init__()
-        self.fn, self.parts = fn, torch.nn.ModuleList(parts)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fn(*self.parts, x)
-
-
-def compile_dense(model, mode: str = "default", backend: str = "inductor"):
-    """Compile the dense work of every aggregator block from the outside; returns the function that undoes it.
-
-    In each frame and global block, ``norm2 -> mlp -> ls2`` becomes one compiled function (layer norm, fc1 + GELU,
-    fc2, layer scale fused) and ``norm1`` another; attention (the adapter's patched global attention, the frame
-    blocks' own) and the residual adds stay as they are, so the cache's ops and the adapter's bookkeeping are
-    never traced. The 48 blocks share the two compiled functions (their modules are arguments): one compile each
-    per shape. The frame step itself (fvkv.integrations.streamvggt_step.FrameStep) is unchanged.
+    ``compile=False``: the same stream with its blocks uncompiled (``stream(..., compile=False)``), for the
+    compile's share of the frame in the same run.
     """
-    options = {"backend": backend, "dynamic": False}
-    if backend == "inductor":
-        options["mode"] = mode
-    ffn, norm = torch.compile(_ffn, **options), torch.compile(_norm, **options)
-    agg = model.aggregator
-    saved = []
-    for block in [*agg.frame_blocks, *agg.global_blocks]:
-        saved.append((block, block.norm1, block.norm2, block.mlp, block.ls2))
-        block.norm1 = _CompiledPart(norm, block.norm1)
-        block.mlp = _CompiledPart(ffn, block.norm2, block.mlp, block.ls2)
-        block.norm2, block.ls2 = torch.nn.Identity(), torch.nn.Identity()
-
-    def undo() -> None:
-        for block, norm1, norm2, mlp, ls2 in saved:
-            block.norm1, block.norm2, block.mlp, block.ls2 = norm1, norm2, mlp, ls2
-
-    return undo
-
-
-def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
-    """fvkv's ``stream()`` as a user calls it (the README's options), timed per frame, checked against eager."""
     from fvkv._spec import Tier
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
 
@@ -212,12 +169,9 @@ def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
     # Patched here (not by stream()) so that the handle, and so the cache's tiers, can be read afterwards.
     tuning = {k: getattr(args, k) for k in ("anchor_gap", "tau_conf", "tau_novel") if getattr(args, k) is not None}
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=args.user_M, num_anchors=anchors, **tuning)
-    if compiled:
-        torch._dynamo.reset()  # compiled from scratch, so the counts below are this stream's own
     compiled_before = dynamo_stats()
-    undo = compile_dense(model, args.compile_mode, args.compile_backend) if compiled else None
     graph = device.type == "cuda"  # cuda_graph=True needs CUDA; the tiny CPU run is the eager path
-    results = stream(model, video[:frames], outputs=FULL_OUTPUTS, cuda_graph=graph, progress=False)
+    results = stream(model, video[:frames], outputs=FULL_OUTPUTS, cuda_graph=graph, progress=False, compile=compile)
     timeline = _Timeline(device, args.profile_at)
     held: list[int] = []
     kept: list[dict] = []
@@ -239,17 +193,15 @@ def run_full_fvkv(args, anchors: int, compiled: bool = False) -> dict:
     out["anchors_held_end_by_layer"] = [int((x == Tier.ANCHOR).sum()) for x in tiers]
     out["anchor_tier_full_at"] = next((i + 1 for i, n in enumerate(held) if n >= anchors), None) if anchors else None
     out["cache_gib"] = _gib(handle.cache.nbytes())
-    if undo is not None:
-        # The first frame compiled (its wall time is frame1_ms); the reference below is the uncompiled model.
-        counted = {name: n - compiled_before[name] for name, n in dynamo_stats().items()}  # this stream's own
-        out["compile"] = {"mode": args.compile_mode, "backend": args.compile_backend, **counted}
-        undo()
+    # The first frame compiled what it needed (its wall time is frame1_ms): this stream's own counts.
+    out["compile"] = {"enabled": compile, **{name: n - compiled_before[name] for name, n in dynamo_stats().items()}}
     if kept:
-        # The same stream eagerly (no graph, nothing compiled): what the replays must reproduce (on a CPU run
-        # without compile, itself again).
+        # The same stream eagerly (no graph; compiled as the stream was): what the replays must reproduce.
         eager = [
             {k: r[k].float().cpu() for k in FULL_OUTPUTS}
-            for r in stream(model, video[: len(kept)], outputs=FULL_OUTPUTS, cuda_graph=False, progress=False)
+            for r in stream(
+                model, video[: len(kept)], outputs=FULL_OUTPUTS, cuda_graph=False, progress=False, compile=compile
+            )
         ]
         errors = _relative_errors(kept, eager)
         worst = max(e["max_rel_l2"] for e in errors.values())

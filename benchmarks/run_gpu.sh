@@ -108,7 +108,7 @@ tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_k
         # path (the 0.7x target), the compiled dense parts, the FIFO reference; every
         # mode stops at its own limit and keeps the frames it ran. 255 + 250 s: with the set-up within 540 s.
         : "${STREAM_TIMEOUT:=255}" "${FRAMES:=300}" \
-            "${MODES:=full-fvkv-anchors,full-unbounded,full-fvkv,fvkv-graph,full-fvkv-compiled,full-fifo}" \
+            "${MODES:=full-fvkv-anchors,full-unbounded,full-fvkv,fvkv-graph,full-fvkv-uncompiled,full-fifo}" \
             "${STREAM_ARGS:=--plot --unbounded-cap 105 --fifo-cap 100 --mode-timeout 70}"
         : "${DENSE_TIMEOUT:=250}" "${DENSE_ARGS:=--variant-timeout 90}"
         BENCH_TIMEOUT="$STREAM_TIMEOUT" run stream

@@ -185,33 +185,8 @@ def test_a_mode_past_its_time_limit_keeps_its_frames_and_the_next_mode_runs(tmp_
 
 
 @needs_streamvggt
-def test_compiled_dense_parts_trace_in_two_shared_graphs_and_match_the_eager_stream():
+def test_uncompiled_mode_streams_with_compile_off_and_matches_its_eager_stream():
     bench = _bench()
-    argv = ["--mode", "full-fvkv-compiled", *TINY, "--compiled-anchors", "1", "--compile-backend", "aot_eager"]
-    r = bench.run_mode(bench.build_parser().parse_args(argv))
-    # aot_eager traces without inductor: the same ops, so the outputs equal the uncompiled eager stream.
-    assert r["compile"]["graph_breaks"] == 0 and r["compile"]["graphs"] == 2  # ffn and norm1, shared by 4 blocks
-    assert r["vs_eager"]["within"] and r["vs_eager"]["worst_rel_l2"] == 0.0 and r["num_anchors"] == 1
-
-
-@needs_streamvggt
-def test_compile_dense_undo_restores_the_blocks():
-    bench = _bench()
-    sys.path.insert(0, str(SRC))
-    from fvkv.diagnostics.stand_ins import random_streamvggt
-
-    model = random_streamvggt("tiny")
-    blocks = [*model.aggregator.frame_blocks, *model.aggregator.global_blocks]
-    before = [(b.norm1, b.norm2, b.mlp, b.ls2) for b in blocks]
-    x = torch.randn(1, 25, 64)  # the tiny model's frame: 1 camera + 4 register + 4 x 5 patch tokens
-    grid = model.aggregator.position_getter(1, 4, 5, device=x.device) + 1
-    pos = torch.cat([torch.zeros(1, 5, 2, dtype=grid.dtype), grid], dim=1)
-    with torch.no_grad():
-        want = [b(x, pos=pos) for b in blocks]
-    undo = bench.compile_dense(model, backend="aot_eager")
-    assert all(isinstance(b.mlp, bench._CompiledPart) and isinstance(b.norm2, torch.nn.Identity) for b in blocks)
-    with torch.no_grad():
-        for b, w in zip(blocks, want):
-            torch.testing.assert_close(b(x, pos=pos), w, rtol=0, atol=0)
-    undo()
-    assert [(b.norm1, b.norm2, b.mlp, b.ls2) for b in blocks] == before
+    r = bench.run_mode(bench.build_parser().parse_args(["--mode", "full-fvkv-uncompiled", *TINY]))
+    assert r["compile"]["enabled"] is False and r["compile"]["graphs"] == 0 and r["num_anchors"] == 0
+    assert r["vs_eager"]["within"] and r["vs_eager"]["worst_rel_l2"] == 0.0
