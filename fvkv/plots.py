@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from fvkv._files import save_figure
+
 
 def _pyplot():
     import matplotlib
@@ -33,7 +35,7 @@ def plot_demo(path: Path, rows: list[dict], timeline: list[list[int]], policy: s
     axes[2].plot(t, [r["cache_bytes"] / mib for r in rows], lw=1.5, label="fvkv pool")
     axes[2].set(title="K/V memory", xlabel="stream frame", ylabel="MiB")
     axes[2].legend()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -116,7 +118,7 @@ def plot_policy_series(
             title=f"difference to {reference}, frame by frame (thin) and smoothed (bold)",
         )
         diff_ax.legend(fontsize="small")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -195,7 +197,7 @@ def plot_drift(
         axes[k // cols, k % cols].axis("off")
     if suptitle:
         fig.suptitle(textwrap.fill(suptitle, 100 if cols == 1 else 150), fontsize="medium")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -206,7 +208,7 @@ def plot_retention_heatmap(path: Path, matrix, policy: str, layer: int) -> None:
     image = ax.imshow(matrix, origin="lower", aspect="auto", cmap="magma", vmin=0.0, vmax=1.0, interpolation="nearest")
     ax.set(title=f"what layer {layer} retains ({policy})", xlabel="retained frame", ylabel="stream frame")
     fig.colorbar(image, ax=ax, label="share of the frame's tokens retained")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -221,5 +223,5 @@ def plot_memory(path: Path, frames: list, cache_bytes: dict[str, list], unbounde
         ax.plot(frames, [b / mib for b in values], lw=max(2.5 - 0.6 * i, 0.8), ls=("-", "--", ":")[i % 3], label=policy)
     ax.set(title="K/V memory (global layers)", xlabel="stream frame", ylabel="MiB")
     ax.legend()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)

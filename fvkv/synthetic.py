@@ -264,17 +264,18 @@ def compare_policies(
 def write_comparison(result: PolicyComparison, out, *, plot: bool = True) -> list:
     """Write ``demo.csv``, ``summary.json`` and (``plot``) ``demo.png`` under ``out``; return their paths."""
     import csv
-    import json
     from pathlib import Path
+
+    from fvkv._files import open_atomic, write_json
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "demo.csv", out / "summary.json"]
-    with written[0].open("w", newline="") as f:
+    with open_atomic(written[0], "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(result.rows[0]))
         writer.writeheader()
         writer.writerows(result.rows)
-    written[1].write_text(json.dumps(result.summary, indent=2))
+    write_json(written[1], result.summary, indent=2)
     if plot:
         from fvkv.plots import plot_demo
 

@@ -11,6 +11,7 @@ import json
 import math
 from pathlib import Path
 
+from fvkv._files import open_atomic, write_json, write_text
 from fvkv.diagnostics.drift import ATTENTION_FIELDS, OUTPUT_FIELDS, PLOT_FLOOR, DriftResult
 from fvkv.options import RetentionOptions
 
@@ -31,26 +32,26 @@ def write_drift_outputs(result: DriftResult, out: Path, *, plot: bool = True) ->
         return f"{v:.6g}" if isinstance(v, float) else v
 
     written = [out / "drift_attention.csv"]
-    with written[0].open("w", newline="") as f:
+    with open_atomic(written[0], "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(ATTENTION_FIELDS))
         writer.writeheader()
         writer.writerows({k: fmt(v) for k, v in r.items()} for r in result.attention_rows)
     if result.output_rows:
         written.append(out / "drift_outputs.csv")
-        with written[-1].open("w", newline="") as f:
+        with open_atomic(written[-1], "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(OUTPUT_FIELDS))
             writer.writeheader()
             writer.writerows({k: fmt(v) for k, v in r.items()} for r in result.output_rows)
     summary = result.summary()
     summary["retention"] = {name: options.to_dict() for name, options in result.variants.items()}
     written.append(out / "drift_summary.json")
-    written[-1].write_text(json.dumps(summary, indent=2, allow_nan=False))
+    write_json(written[-1], summary, indent=2, allow_nan=False)
     return written + _write_text_and_plots(result, out, plot=plot)
 
 
 def _write_text_and_plots(result: DriftResult, out: Path, *, plot: bool = True) -> list[Path]:
     text = out / "drift_summary.txt"
-    text.write_text(result.summary_text() + "\n")
+    write_text(text, result.summary_text() + "\n")
     return [text, *(_plot(result, out) if plot else ())]
 
 

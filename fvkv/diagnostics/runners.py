@@ -14,12 +14,12 @@ Every cache holds the same number of tokens per layer: first frame + M frames + 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
+from fvkv._files import open_atomic, write_json, write_text
 from fvkv._validate import device_for
 from fvkv.config import FrameKVConfig
 from fvkv.diagnostics.probe import CSV_FIELDS, DiagnoseResult, PolicyProbe, finite_mean, query_index
@@ -329,13 +329,13 @@ def write_outputs(result: DiagnoseResult, out: Path, *, plot: bool = True) -> li
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "diagnose.csv", out / "summary.txt", out / "summary.json"]
-    with written[0].open("w", newline="") as f:
+    with open_atomic(written[0], "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(CSV_FIELDS))
         writer.writeheader()
         for row in result.rows():
             writer.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()})
-    written[1].write_text(result.summary_text() + "\n")
-    written[2].write_text(json.dumps(result.summary(), indent=2))
+    write_text(written[1], result.summary_text() + "\n")
+    write_json(written[2], result.summary(), indent=2)
     if plot:
         written += _plot(result, out)
     return written

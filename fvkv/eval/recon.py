@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fvkv._files import atomic_path, open_atomic
 from fvkv.eval._util import OptionalDependencyError, array, choice, points, require_open3d, to_numpy
 
 METRIC_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
@@ -321,7 +322,6 @@ def write_ply(path, pts, colors) -> None:
     colors : array [N, 3], uint8
         RGB per point.
     """
-    from pathlib import Path
 
     pts = points("pts", pts, min_points=0)
     colors = array("colors", colors, shape=(pts.shape[0], 3), dtype=np.uint8)
@@ -332,7 +332,9 @@ def write_ply(path, pts, colors) -> None:
     if o3d is not None:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
         cloud.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
-        o3d.io.write_point_cloud(str(path), cloud)
+        with atomic_path(path) as tmp:
+            if not o3d.io.write_point_cloud(str(tmp), cloud):
+                raise OSError(f"open3d could not write {path}")
         return
     vertex = np.empty(
         len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
@@ -346,6 +348,6 @@ def write_ply(path, pts, colors) -> None:
         f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    with Path(path).open("wb") as f:
+    with open_atomic(path, "wb") as f:
         f.write(header.encode())
         f.write(vertex.tobytes())

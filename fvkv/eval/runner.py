@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fvkv._files import write_text
 from fvkv.eval import tables
 from fvkv.eval.sequence import Sequence
 from fvkv.eval.tables import TITLES
@@ -284,7 +285,7 @@ def write_outputs(
             f"**Incomplete data: {len(missing)} dataset(s)/sequence(s) of the protocol were not found and not "
             f"evaluated; the scores below are over what was found.**\n{lines}\n\n"
         )
-    (out_dir / "summary.md").write_text(text + summary_md)
+    write_text(out_dir / "summary.md", text + summary_md)
     summary_rows = []
     for name in names:
         ref = tables.paper_numbers(name, mid) or {}
@@ -306,10 +307,10 @@ def write_outputs(
         csv_header = ["dataset", "sequence", "frames", *[k for k, _ in tables.COLUMNS[name]]]
         csv_header += [k for k in ("valid_pixels", "scale") if name == "bonn"]
         csv_rows += [[name, *row] for row in body]
-    (out_dir / "sequences.md").write_text("\n".join(md_parts))
+    write_text(out_dir / "sequences.md", "\n".join(md_parts))
     tables.write_csv(out_dir / "sequences.csv", csv_header, csv_rows)
     tables.write_csv(out_dir / "log.csv", list(LOG_FIELDS), [[log.get(k) for k in LOG_FIELDS] for log in logs])
-    (out_dir / "config.json").write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
+    write_text(out_dir / "config.json", json.dumps(info, indent=2, default=_json_default) + "\n")
     print(summary_md, flush=True)
     if missing:
         print(

@@ -6,6 +6,8 @@ import csv
 import math
 from pathlib import Path
 
+from fvkv._files import open_atomic
+
 # Columns of each dataset's table: (metric key, header). Arrows: lower / higher is better.
 COLUMNS = {
     "7scenes": (
@@ -100,7 +102,7 @@ def sequence_rows(dataset: str, rows: list[dict]) -> tuple[list[str], list[list]
 
 def write_csv(path: Path, header: list[str], rows: list[list]) -> None:
     """Write ``rows`` under ``header``; floats keep full precision."""
-    with open(path, "w", newline="") as handle:
+    with open_atomic(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(header)
         writer.writerows(rows)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fvkv._files import open_atomic
 from fvkv.eval.pose import quat_to_rotmat, rotmat_to_quat_xyzw
 from fvkv.eval.sequence import (
     Missing,
@@ -160,6 +161,6 @@ def write_tum(path, timestamps, c2w) -> None:
     if len(timestamps) != c2w.shape[0]:
         raise ValueError(f"timestamps must hold one entry per pose ({c2w.shape[0]}), got {len(timestamps)}")
     quats = rotmat_to_quat_xyzw(c2w[:, :3, :3])
-    with Path(path).open("w") as f:
+    with open_atomic(path, "w") as f:
         for t, m, q in zip(timestamps, c2w, quats):
             f.write(f"{t} {m[0, 3]:.6f} {m[1, 3]:.6f} {m[2, 3]:.6f} {q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n")

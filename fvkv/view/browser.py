@@ -23,6 +23,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from fvkv._files import write_bytes
+
 #: Names Chromium goes by on Debian/Ubuntu and elsewhere; ``FVKV_CHROMIUM`` overrides.
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 HEADLESS_FLAGS = (
@@ -237,7 +239,7 @@ def capture(
                 png = base64.b64decode(page("Page.captureScreenshot", {"format": "png"}).get("data", ""))
                 if not png:
                     raise chrome.failed("captured an empty screenshot")
-                path.write_bytes(png)
+                write_bytes(path, png)
 
             shot = False
             while True:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fvkv._files import write_bytes
 from fvkv.eval._util import array, optional_import
 from fvkv.eval._util import points as checked_points
 
@@ -102,7 +103,4 @@ def export_glb(
         role = (roles or {}).get(frame)
         name = f"camera_{frame:06d}" + (f"_{role}" if role else "")
         scene.add_geometry(trimesh.load_path(segs), geom_name=name)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(scene.export(file_type="glb"))
-    return path
+    return write_bytes(path, scene.export(file_type="glb"))
