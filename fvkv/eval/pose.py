@@ -125,12 +125,18 @@ def umeyama(src, dst, with_scale: bool = True) -> tuple[float, np.ndarray, np.nd
     return scale, rot, t
 
 
+#: Smallest field of view (radians) :func:`pose_enc_to_c2w` reads: a focal length of about 1000 image widths.
+FOV_MIN = 1e-3
+
+
 def pose_enc_to_c2w(pose_enc, image_hw) -> tuple[np.ndarray, np.ndarray]:
     """Decode StreamVGGT's 9-number pose encoding into camera-to-world matrices and intrinsics.
 
     The encoding is ``T (3), quaternion XYZW (4), fov_h, fov_w``; ``[R(q) | T]`` is world-to-camera,
     so ``c2w = [R^T | -R^T T]``. ``fy = (H/2)/tan(fov_h/2)``, ``fx = (W/2)/tan(fov_w/2)``, principal point
-    at the image centre ``(W/2, H/2)``.
+    at the image centre ``(W/2, H/2)``. A field of view outside (0, pi) has no finite focal length; it is
+    clamped to ``[FOV_MIN, pi - FOV_MIN]`` (StreamVGGT's camera head ends in a ReLU, so a model with random
+    weights predicts ``fov = 0`` for about half its frames).
 
     Parameters
     ----------
@@ -150,7 +156,7 @@ def pose_enc_to_c2w(pose_enc, image_hw) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"image_hw must be (height, width), got {image_hw!r}") from err
     if height <= 0 or width <= 0:
         raise ValueError(f"image_hw must be positive, got {image_hw!r}")
-    fov_h, fov_w = enc[:, 7], enc[:, 8]
+    fov_h, fov_w = (np.clip(enc[:, k], FOV_MIN, np.pi - FOV_MIN) for k in (7, 8))
     rot_w2c = quat_to_rotmat(enc[:, 3:7])
     rot_c2w = np.swapaxes(rot_w2c, -1, -2)
     c2w = np.tile(np.eye(4), (enc.shape[0], 1, 1))
