@@ -10,6 +10,11 @@ batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.
 run up to the difference between a batched and an unbatched computation of the same math (and a lane that
 is full running under a mask of all-True while another lane warms up).
 
+A source that fails (its iterator raises, a frame is refused: 0-255 values, NaN, another size) ends its own lane
+only: the lane goes to the next queued source and the other lanes run on. ``stream_many`` raises
+:class:`SourcesFailed` once every other source has run to its end, with one :class:`SourceError` per failed
+source, naming it and the frame (see :func:`stream_many`).
+
 Under ``torchrun`` the CLI deals sources over ranks with :func:`shard_indices` (round-robin, like the eval
 runners); ``stream_many`` itself runs what it is given.
 """
@@ -23,7 +28,7 @@ from collections.abc import Iterator, Sequence
 import torch
 
 from fvkv.integrations._precision import check_dtype
-from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.frames import _check_read_options, count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import (
@@ -35,6 +40,30 @@ from fvkv.integrations.streamvggt_stream import (
     patch_for_stream,
 )
 from fvkv.options import RetentionOptions
+
+
+class SourceError(RuntimeError):
+    """One source of :func:`stream_many` failed: ``source`` (its index), ``frame`` (the frame it could not give,
+    counted after the stride) and the error (``__cause__``, when the source's own iterator or frame check raised).
+    """
+
+    def __init__(self, source: int, frame: int, message: str):
+        super().__init__(message)
+        self.source, self.frame = source, frame
+
+
+class SourcesFailed(RuntimeError):
+    """Raised by :func:`stream_many` after its last step when sources failed; the others ran to their end.
+
+    ``errors`` maps each failed source's index to its :class:`SourceError`, in the order they failed.
+    """
+
+    def __init__(self, errors: dict[int, SourceError]):
+        self.errors = dict(errors)
+        listed = "; ".join(str(e) for e in self.errors.values())
+        super().__init__(
+            f"{len(self.errors)} source(s) failed, {sorted(self.errors)} (every other source ran to its end): {listed}"
+        )
 
 
 def stream_many(
@@ -100,8 +129,16 @@ def stream_many(
     Raises
     ------
     TypeError, ValueError
-        ``lanes`` not a positive int, ``sources`` not a list or tuple, unknown ``outputs`` or ``dtype``, a token-level
-        policy (the camera head follows frame slots), or ``cuda_graph`` off CUDA (at the first step).
+        At the call: ``lanes`` not a positive int, ``sources`` not a list or tuple, ``stride`` or ``max_frames`` not
+        a positive int, unknown ``outputs`` or ``dtype``, a token-level policy (the camera head follows frame
+        slots); at the first step: ``cuda_graph`` off CUDA.
+    SourcesFailed
+        After the last step, when sources failed: a source whose iterator raised (a camera unplugged, a corrupt
+        image) or whose frame was refused (not RGB in [0, 1], NaN, a size other than the lanes' or than its own
+        first frame) ends there, its lane goes to the next queued source, and every other source runs to its end
+        first; its frames before the failure were yielded. ``SourcesFailed.errors`` holds one
+        :class:`SourceError` per failed source (``"frame 3 of sources[1]: ..."``). An error of the batched step
+        itself (the model) still ends the whole run at once: it belongs to no one source.
     """
     if isinstance(lanes, bool) or not isinstance(lanes, numbers.Integral):
         raise TypeError(f"lanes must be an int (streams per batched step), got {type(lanes).__name__}")
@@ -111,6 +148,7 @@ def stream_many(
         raise TypeError(
             f"sources must be a list or tuple of frame sources (one per stream), got {type(sources).__name__}"
         )
+    _check_read_options(stride, max_frames)  # here, not at the first step
     check_outputs(outputs)
     check_dtype(dtype)
     if retention is not None or cache_options:
@@ -167,6 +205,9 @@ class LaneRunner:
         Lane restarts: sources started after the first step (each in a lane that ran before, idle or not).
     graphed : GraphedFrameStep or None
         The CUDA-graph runner (``replays``, ``eager_steps``), with ``cuda_graph=True``.
+    failures : dict[int, SourceError]
+        Sources that failed so far (each ended its own lane only); iterating raises :class:`SourcesFailed` with
+        them after the last step.
     """
 
     def __init__(
@@ -192,6 +233,7 @@ class LaneRunner:
         self.steps = self.frames = self.joins = 0
         self.graphed: GraphedFrameStep | None = None
         self._masks: dict[tuple[bool, ...], torch.Tensor] = {}
+        self.failures: dict[int, SourceError] = {}
 
     def _lane_mask(self, joining: list[bool], device) -> torch.Tensor:
         """``joining`` as a BoolTensor[B] on the device, made once per pattern: a host-to-device copy waits for
@@ -201,37 +243,60 @@ class LaneRunner:
             self._masks[key] = torch.tensor(joining, dtype=torch.bool, device=device)
         return self._masks[key]
 
-    def _next_frames(self, iters: list, queue: deque) -> tuple[list, list[bool]]:
+    def _fail(self, index: int, frame: int, message: str, cause: BaseException | None = None) -> None:
+        """Record that source ``index`` failed at ``frame`` (its lane is freed by the caller)."""
+        error = SourceError(index, frame, message)
+        error.__cause__ = cause
+        self.failures[index] = error
+
+    def _pull(self, it, index: int, frame: int):
+        """The next frame of source ``index`` (None at its end, or when it failed: then it is recorded)."""
+        try:
+            return next(it, None)
+        except Exception as err:  # a source's own failure ends its lane; KeyboardInterrupt ends the run
+            it.close()
+            text = " ".join(str(err).split()) or type(err).__name__
+            self._fail(index, frame, f"frame {frame} of sources[{index}]: {text}", err)
+            return None
+
+    def _next_frames(self, iters: list, queue: deque, counts: list[int]) -> tuple[list, list[bool]]:
         """Each lane's frame of this step (None: idle) and which lanes start a new source with it."""
         images, joining = [None] * self.lanes, [False] * self.lanes
         for lane in range(self.lanes):
-            frame = next(iters[lane], None) if iters[lane] is not None else None
+            frame = None
+            if iters[lane] is not None:
+                frame = self._pull(iters[lane], self.lane_sources[lane], counts[lane])
             if frame is None:
                 iters[lane], self.lane_sources[lane] = None, None
-            while frame is None and queue:  # an empty source gives its lane to the next one
+            while frame is None and queue:  # an empty or failed source gives its lane to the next one
                 index = queue.popleft()
                 it = iter_frames(self.sources[index], stride=self.stride, max_frames=self.max_frames, empty_ok=True)
-                frame = next(it, None)
+                frame = self._pull(it, index, 0)
                 if frame is not None:
                     iters[lane], self.lane_sources[lane], joining[lane] = it, index, True
             images[lane] = frame
         return images, joining
 
-    def _check_size(self, images: list, joining: list[bool], counts: list[int], image_hw) -> None:
+    def _check_size(self, images: list, joining: list[bool], counts: list[int], image_hw, iters: list) -> None:
+        """Fail the sources whose frame of this step is not of ``image_hw``: their lanes idle for this step."""
         for lane, frame in enumerate(images):
             if frame is None or tuple(frame.shape[1:]) == image_hw:
                 continue
             index = self.lane_sources[lane]
             if joining[lane]:
-                raise ValueError(
+                message = (
                     f"sources[{index}] has frames of shape {list(frame.shape)}, the lanes run "
                     f"{[3, *image_hw]}: frames of different sizes cannot share a lane batch; call stream_many "
                     "once per frame size"
                 )
-            raise ValueError(
-                f"frame {counts[lane]} of sources[{index}] has shape {list(frame.shape)}, the source started "
-                f"with {[3, *image_hw]}: every frame of a stream must have one size"
-            )
+            else:
+                message = (
+                    f"frame {counts[lane]} of sources[{index}] has shape {list(frame.shape)}, the source started "
+                    f"with {[3, *image_hw]}: every frame of a stream must have one size"
+                )
+            self._fail(index, 0 if joining[lane] else counts[lane], message)
+            iters[lane].close()
+            images[lane], joining[lane], iters[lane], self.lane_sources[lane] = None, False, None, None
 
     def __iter__(self) -> Iterator[tuple[int, int, dict]]:
         from tqdm import tqdm
@@ -247,20 +312,20 @@ class LaneRunner:
         batch = runner = None
         with torch.no_grad():
             while True:
-                images, joining = self._next_frames(iters, queue)
+                images, joining = self._next_frames(iters, queue, counts)
                 if all(frame is None for frame in images):
                     break
                 if batch is None:
                     first = next(frame for frame in images if frame is not None)
                     _, H, W = first.shape
-                    self._check_size(images, joining, counts, (H, W))
+                    self._check_size(images, joining, counts, (H, W), iters)
                     batch = torch.zeros(B, 3, H, W, device=device)
                     step = FrameStep(model, handle, (B, 3, H, W), device, amp_dtype, heads)
                     step.new_stream()  # every lane starts at its first frame
                     runner = GraphedFrameStep(step, rewarm=True) if self.cuda_graph else step
                     self.graphed = runner if self.cuda_graph else None
                 else:
-                    self._check_size(images, joining, counts, tuple(batch.shape[2:]))
+                    self._check_size(images, joining, counts, tuple(batch.shape[2:]), iters)
                     if any(joining):
                         # Every lane has run since the first step (an idle one on zero images), so a joining
                         # source restarts its lane: between steps, eagerly (never captured), on the device.
@@ -285,6 +350,8 @@ class LaneRunner:
                     self.frames += 1
                     bar.update(1)
         bar.close()
+        if self.failures:
+            raise SourcesFailed(self.failures)
 
 
 def shard_indices(count: int) -> tuple[list[int], int, int, bool]:

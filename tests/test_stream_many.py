@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, patched_handle, revert_fvkv, stream, stream_many
-from fvkv.integrations.streamvggt_lanes import LaneRunner
+from fvkv.integrations.streamvggt_lanes import LaneRunner, SourcesFailed
 from tests.fake_streamvggt import FakeStreamVGGT
 
 H_IMG, W_IMG = 28, 42
@@ -200,11 +200,11 @@ def test_sources_of_another_frame_size_are_refused_when_they_join():
     model = _model()
     other = torch.rand(2, 3, 2 * H_IMG, W_IMG)
     run = stream_many(model, [_source(2, 0), other], lanes=2, progress=False, mid_capacity=2)
-    with pytest.raises(ValueError, match=r"sources\[1\] has frames of shape \[3, 56, 42\].*once per frame size"):
+    with pytest.raises(SourcesFailed, match=r"sources\[1\] has frames of shape \[3, 56, 42\].*once per frame size"):
         list(run)
     assert patched_handle(model) is None
     mixed = [torch.rand(3, H_IMG, W_IMG), torch.rand(3, 2 * H_IMG, W_IMG)]
-    with pytest.raises(ValueError, match=r"frame 1 of sources\[0\].*one size"):
+    with pytest.raises(SourcesFailed, match=r"frame 1 of sources\[0\].*one size"):
         list(stream_many(model, [mixed], lanes=2, progress=False, mid_capacity=2))
 
 
