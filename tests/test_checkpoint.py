@@ -41,7 +41,7 @@ def test_another_models_weights_are_refused_and_the_model_keeps_its_own():
     with pytest.raises(ValueError, match="shares no weight name with Sequential"):
         load_weights(model, {"foo": torch.zeros(1)}, "other.pth", strict=False)
     assert all(torch.equal(model.state_dict()[k], v) for k, v in before.items())
-    with pytest.raises(RuntimeError, match="Missing key"):
+    with pytest.raises(ValueError, match="shares no weight name with Sequential"):  # strict too: the short line
         load_weights(model, {"foo": torch.zeros(1)}, "other.pth", strict=True)
 
 
