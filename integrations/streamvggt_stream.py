@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from fvkv._validate import device_for
-from fvkv.integrations._checkpoint import load_weights, read_state_dict
+from fvkv.integrations._checkpoint import load_weights, meta_weights, read_state_dict
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import (
@@ -37,6 +37,9 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
     checkpoint : path or None
         A ``torch.save``'d state dict (optionally under ``"model"``); None keeps random weights.
     device : str or torch.device
+        ``"meta"`` builds the architecture only (names and shapes, no memory, no initialisation: seconds
+        instead of a minute on a CPU), to check a checkpoint against it before the real build; ``checkpoint``
+        must then be None.
 
     Returns
     -------
@@ -46,6 +49,11 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
         from streamvggt.models.streamvggt import StreamVGGT
     except ImportError as err:
         raise ImportError(STREAMVGGT_MISSING) from err
+    if torch.device(device).type == "meta":
+        if checkpoint is not None:
+            raise ValueError("load_streamvggt(device='meta') builds no weights to load a checkpoint into: pass None")
+        with meta_weights():
+            return StreamVGGT().eval()
     model = StreamVGGT()
     if checkpoint is not None:
         load_weights(model, read_state_dict(checkpoint, weights_only=True), checkpoint, strict=True)

@@ -12,7 +12,7 @@ import torch
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
 from fvkv.eval.pose import rotmat_to_quat_xyzw
-from tests._cli import assert_user_error
+from tests._cli import assert_user_error, write_test_checkpoint
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 
@@ -26,7 +26,7 @@ def test_stream_cli_writes_every_output(tmp_path, folder, monkeypatch):
     torch.manual_seed(0)
     monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: FakeStreamVGGT().eval())
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"stand-in")
+    write_test_checkpoint(ckpt)
     out = tmp_path / "out"
     assert (
         main(

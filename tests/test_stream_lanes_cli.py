@@ -13,7 +13,7 @@ import torch
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
 from fvkv.cli.stream import folder_names
-from tests._cli import assert_user_error
+from tests._cli import assert_user_error, write_test_checkpoint
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 
@@ -29,7 +29,7 @@ def _fake_loader(checkpoint, device):
 def inputs(tmp_path):
     folders = [write_image_folder(tmp_path / name, n, seed=i) for i, (name, n) in enumerate(LENGTHS.items())]
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"stand-in")
+    write_test_checkpoint(ckpt)
     return folders, ckpt
 
 
@@ -88,7 +88,7 @@ def test_inputs_of_different_frame_sizes_run_in_groups(tmp_path, monkeypatch, ca
     tall = write_image_folder(tmp_path / "tall", 1, size=(40, 30), seed=1)
     wide2 = write_image_folder(tmp_path / "wide2", 1, size=(30, 40), seed=2)
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"stand-in")
+    write_test_checkpoint(ckpt)
     assert main(_argv([wide, tall, wide2], ckpt, tmp_path / "o", "--lanes", "2")) == 0
     assert "4 frames" in capsys.readouterr().out
     heights = {

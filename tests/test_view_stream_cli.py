@@ -11,7 +11,7 @@ import torch
 
 import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import main
-from tests._cli import assert_user_error
+from tests._cli import assert_user_error, write_test_checkpoint
 from tests._optional import require
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
@@ -22,7 +22,7 @@ def run_stream(tmp_path, monkeypatch):
     torch.manual_seed(0)
     monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: FakeStreamVGGT().eval())
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"stand-in")
+    write_test_checkpoint(ckpt)
     folder = write_image_folder(tmp_path / "frames", 6)
 
     def run(*extra):
@@ -88,7 +88,7 @@ def test_stream_lanes_export_one_glb_per_input(tmp_path, monkeypatch):
     torch.manual_seed(0)
     monkeypatch.setattr(adapter, "load_streamvggt", lambda checkpoint, device: FakeStreamVGGT().eval())
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"stand-in")
+    write_test_checkpoint(ckpt)
     a, b = write_image_folder(tmp_path / "a", 3), write_image_folder(tmp_path / "b", 4)
     out = tmp_path / "out"
     argv = ["stream", str(a), str(b), "--checkpoint", str(ckpt), "--out", str(out), "--mid-capacity", "2"]

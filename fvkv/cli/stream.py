@@ -5,19 +5,34 @@ camera trajectory in TUM format (``poses_tum.txt``: ``t tx ty tz qx qy qz qw``, 
 point cloud (``points.ply``, the most confident points of every ``--cloud-every``-th frame) and a JSON log
 of per-frame latency and memory (``log.json``).
 
+Every file is written under a temporary name and renamed when whole. ``log.json`` says whether the run
+finished: ``"complete": true`` once every file is written; a run that failed or was interrupted leaves
+``"complete": false``, its ``"status"`` and ``"error"``, and ``"frames"``: how many frames' files it wrote
+(with the trajectory and cloud of those frames). An ``--out`` that holds files is refused unless
+``--overwrite``, which deletes the earlier run there first (and refuses a folder holding anything else).
+Inputs, the checkpoint and ``--out`` are checked before the model is built.
+
 One INPUT writes these into ``--out``. Several (or ``--lanes B``) run the inputs as independent streams,
 B at a time in one batched step (lanes that inputs join and leave), and write each input's files into its
 own folder ``--out/<name>`` (the input's file or folder name), with ``summary.json`` and the aggregate
 frames/s over all inputs. Inputs whose frames differ in size cannot share a batch: they are grouped by frame
-size and each group runs through the lanes in turn. Under ``torchrun --nproc_per_node G -m fvkv stream ...``
+size and each group runs through the lanes in turn. An input that fails mid-stream (a corrupt image, a refused
+frame) ends alone: the others run to their end, each input's ``log.json`` says how it ended, and the command
+exits with status 1 naming the inputs that failed. Under ``torchrun --nproc_per_node G -m fvkv stream ...``
 the inputs are dealt round-robin over the G processes (one GPU each, each with its own lanes).
+
+``--random-weights`` runs a StreamVGGT with random weights instead of a checkpoint (``--model-size tiny``: a
+2-block model whose frames are resized to 70 pixels wide, for a whole run on a CPU in seconds; without INPUT
+it streams a synthetic pan). It exercises the pipeline, not the model's quality.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
+from fvkv.cli._out import check_fresh, check_writable, clear
 from fvkv.cli.options import (
     add_device_argument,
     add_retention_arguments,
@@ -30,6 +45,10 @@ from fvkv.view.cli import add_view_arguments
 
 #: What the stream writes: every output StreamVGGT's heads give.
 _OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
+#: What one input's run writes into its folder (``--overwrite`` deletes only these).
+RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "log.json")
+#: Frames of the synthetic pan that ``--random-weights`` streams without INPUT (unless ``--max-frames``).
+SYNTHETIC_FRAMES = 16
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -43,11 +62,29 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "input",
         type=Path,
-        nargs="+",
-        help="folder of images, video file, image, camera index (0) or stream URL (rtsp://...); several: lanes",
+        nargs="*",
+        help="folder of images, video file, image, camera index (0) or stream URL (rtsp://...); several: lanes "
+        "(optional with --random-weights: a synthetic pan)",
     )
-    p.add_argument("--checkpoint", type=Path, required=True, help="StreamVGGT checkpoint (torch state dict)")
+    model = p.add_mutually_exclusive_group()
+    model.add_argument("--checkpoint", type=Path, default=None, help="StreamVGGT checkpoint (torch state dict)")
+    model.add_argument(
+        "--random-weights",
+        action="store_true",
+        help="a StreamVGGT with random weights instead of a checkpoint (built from the installed streamvggt "
+        "package's classes): try the pipeline without weights",
+    )
+    p.add_argument(
+        "--model-size",
+        choices=("full", "tiny"),
+        default="full",
+        help="with --random-weights: StreamVGGT's architecture, or a 2-block model with frames resized to 70 "
+        "pixels wide (a CPU run in seconds)",
+    )
     p.add_argument("--out", type=Path, default=Path("fvkv-stream"), help="output folder")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the earlier run in --out (deleted first) instead of refusing"
+    )
     # The camera head's cache follows frame slots: token-level policies do not apply here.
     add_retention_arguments(p, frame_policies_only=True)
     p.add_argument("--stride", type=int_at_least(1), default=1, help="keep every n-th frame")
@@ -75,12 +112,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return text or type(err).__name__
+
+
 class SourceWriter:
     """Writes one stream's files into ``out`` as its frames come (depth/, conf/, then poses, cloud, log).
 
-    ``add`` takes each yielded result with the frame's image (for the point colours); ``finish`` writes the
-    trajectory, the point cloud and ``log.json``. Only the frame in flight and the cloud's kept points are
-    held, never the whole stream.
+    ``start`` writes ``log.json`` as ``"complete": false`` (a marker until the run ends); ``add`` takes each
+    yielded result with the frame's image (for the point colours); ``finish`` writes the trajectory, the point
+    cloud and ``log.json`` with ``"complete": true``; ``fail`` (a failed or interrupted run) writes the
+    trajectory and cloud of the frames so far where it can and ``log.json`` with ``"complete": false``, the
+    status and the error. Only the frame in flight and the cloud's kept points are held, never the whole stream.
+    Folders are made at their first file.
 
     ``view`` (optional) is told of every frame and of the end: an object with ``on_result(result, image)``,
     ``finish(out, points, colors, c2w, K, image_hw)`` (exports beside ``points.ply``) and ``stats()`` (a
@@ -89,18 +134,27 @@ class SourceWriter:
 
     def __init__(self, out: Path, name: str, args: argparse.Namespace, view=None):
         self.out, self.name, self.args, self.view = out, name, args, view
-        (out / "depth").mkdir(parents=True, exist_ok=True)
-        (out / "conf").mkdir(exist_ok=True)
         self.poses, self.log, self.cloud_pts, self.cloud_rgb = [], [], [], []
         self.image_shape = None
+
+    def _log(self, **facts) -> None:
+        from fvkv._files import write_json
+
+        write_json(self.out / "log.json", {"input": self.name, **facts}, indent=1, default=str)
+
+    def start(self) -> None:
+        """Mark the folder as holding a run that has not finished."""
+        self._log(complete=False, status="running", frames=0)
 
     def add(self, r: dict, image, ms: float, gpu_allocated_bytes: int | None) -> None:
         """One frame: ``r`` as ``stream()`` yields it, ``image`` Tensor[3, H, W], its latency in ms."""
         import numpy as np
 
+        from fvkv._files import save_npy
+
         i, out, args = r["frame"], self.out, self.args
-        np.save(out / "depth" / f"{i:06d}.npy", r["depth"][0].float().cpu().numpy())
-        np.save(out / "conf" / f"{i:06d}.npy", r["depth_conf"][0].float().cpu().numpy())
+        save_npy(out / "depth" / f"{i:06d}.npy", r["depth"][0].float().cpu().numpy())
+        save_npy(out / "conf" / f"{i:06d}.npy", r["depth_conf"][0].float().cpu().numpy())
         self.poses.append(r["pose_enc"][0].float().cpu().numpy())
         if i % args.cloud_every == 0:
             conf = r["world_points_conf"][0].float().cpu().numpy()
@@ -120,69 +174,252 @@ class SourceWriter:
             }
         )
 
-    def finish(self, info: dict) -> int:
-        """Write poses, cloud and ``log.json`` (``info``: the run's facts); return the frame count."""
-        import json
-
+    def _write_geometry(self):
         import numpy as np
 
         from fvkv.eval.pose import pose_enc_to_c2w
         from fvkv.eval.recon import write_ply
         from fvkv.eval.tum import write_tum
 
-        if not self.poses:
-            raise SystemExit(f"fvkv stream: no frames in {self.name}")
         c2w, K = pose_enc_to_c2w(np.stack(self.poses), self.image_shape)
         write_tum(self.out / "poses_tum.txt", [i * self.args.stride for i in range(len(self.poses))], c2w)
         points, colors = np.concatenate(self.cloud_pts), np.concatenate(self.cloud_rgb)
         write_ply(self.out / "points.ply", points, colors)
-        summary = {"frames": len(self.poses), **info}
+        return points, colors, c2w, K
+
+    def finish(self, info: dict) -> int:
+        """Write poses, cloud and ``log.json`` (``info``: the run's facts); return the frame count."""
+        if not self.poses:
+            raise SystemExit(f"fvkv stream: no frames in {self.name}")
+        points, colors, c2w, K = self._write_geometry()
+        summary = {"complete": True, "status": "complete", "frames": len(self.poses), **info}
         if self.view is not None:
             self.view.finish(self.out, points, colors, c2w, K, self.image_shape)
             stats = self.view.stats()
             if stats is not None:
                 summary["view"] = stats
         summary["per_frame"] = self.log
-        (self.out / "log.json").write_text(json.dumps(summary, indent=1, default=str))
+        self._log(**summary)  # last: the run is complete once this is written
         return len(self.poses)
 
+    def fail(self, error: BaseException | str, info: dict | None = None) -> None:
+        """Leave the marker of a run that did not finish (and the trajectory and cloud of its frames so far)."""
+        interrupted = isinstance(error, KeyboardInterrupt)
+        facts = {
+            "complete": False,
+            "status": "interrupted" if interrupted else "failed",
+            "error": "interrupted" if interrupted else (error if isinstance(error, str) else _one_line(error)),
+            "frames": len(self.log),
+        }
+        if self.poses:
+            try:
+                self._write_geometry()
+            except Exception as err:  # the marker matters more than the partial geometry
+                facts["geometry_error"] = _one_line(err)
+        self._log(**facts, **(info or {}), per_frame=self.log)
 
-def _frames(path: Path, args: argparse.Namespace, images: list):
+
+class _Synthetic:
+    """The synthetic pan ``--random-weights`` streams without INPUT (a stand-in for a path in the inputs)."""
+
+    name = stem = "synthetic"
+
+    def __init__(self, frames: int, size: str, seed: int):
+        self.frames, self.size, self.seed = frames, size, seed
+
+    def __str__(self) -> str:
+        return f"synthetic pan ({self.frames} frames)"
+
+    def is_dir(self) -> bool:
+        return False
+
+    def exists(self) -> bool:
+        return True
+
+    def video(self):
+        from fvkv.diagnostics.stand_ins import VIDEO_SIZES, synthetic_video
+
+        return synthetic_video(self.frames, *VIDEO_SIZES[self.size], seed=self.seed)
+
+
+def _frames(path, args: argparse.Namespace, images: list):
     """The frames of one input; each is appended to ``images`` as it is read (for the point colours)."""
     from fvkv.integrations.frames import iter_frames
 
-    for frame in iter_frames(path, stride=args.stride, max_frames=args.max_frames):
+    source = path.video() if isinstance(path, _Synthetic) else path
+    tiny = args.random_weights and args.model_size == "tiny"
+    for frame in iter_frames(source, stride=args.stride, max_frames=args.max_frames):
+        if tiny:
+            from fvkv.diagnostics.stand_ins import fit_frame
+
+            frame = fit_frame(frame, "tiny")
         images.append(frame)
         yield frame
 
 
-def folder_names(inputs: list[Path]) -> list[str]:
+def _length(path, args: argparse.Namespace) -> int | None:
+    from fvkv.integrations.frames import count_frames
+
+    if isinstance(path, _Synthetic):
+        count = -(-path.frames // args.stride)
+        return count if args.max_frames is None else min(count, args.max_frames)
+    return count_frames(path, stride=args.stride, max_frames=args.max_frames)
+
+
+def folder_names(inputs: list) -> list[str]:
     """One output folder name per input: its file stem or folder name, made unique by ``-<index>``."""
     stems = [p.name if p.is_dir() else p.stem for p in inputs]
     stems = [s or "input" for s in stems]
     return [s if stems.count(s) == 1 else f"{s}-{i}" for i, s in enumerate(stems)]
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``fvkv stream`` for parsed arguments; returns the exit status."""
+def _is_run_output(path: Path) -> bool:
+    return path.name in RUN_FILES
 
-    # The module, not the names, so a test can stand in a small model for load_streamvggt.
+
+def _is_lanes_output(path: Path) -> bool:
+    """What a run of several inputs leaves in --out: ``summary.json`` and one run folder per input."""
+    if path.name == "summary.json":
+        return True
+    return path.is_dir() and all(_is_run_output(p) or p.name.startswith(".") for p in path.iterdir())
+
+
+# ------------------------------------------------------------------------------------ checks before the model
+def _check_model_args(args: argparse.Namespace) -> None:
+    if args.checkpoint is None and not args.random_weights:
+        raise SystemExit("fvkv stream: give --checkpoint PATH (StreamVGGT's weights), or --random-weights to try it")
+    if args.model_size != "full" and not args.random_weights:
+        raise SystemExit("fvkv stream: --model-size applies to --random-weights only (a checkpoint fixes the model)")
+    if not args.input and not args.random_weights:
+        raise SystemExit("fvkv stream: give an INPUT (a folder of images, a video, an image, a camera or a URL)")
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        what = "is a folder, not a file" if args.checkpoint.is_dir() else "not found"
+        raise SystemExit(f"fvkv stream: checkpoint {what}: {args.checkpoint}")
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """(height, width) of an image file as fvkv reads it (518 wide), from its header; SystemExit if unreadable."""
+    from PIL import Image, UnidentifiedImageError
+
+    from fvkv.integrations.frames import TARGET_WIDTH, _resized_height
+
+    try:
+        with Image.open(path) as img:
+            w, h = img.size
+    except (OSError, UnidentifiedImageError) as err:
+        raise SystemExit(f"fvkv stream: could not decode image {path}: {_one_line(err)}") from None
+    return min(_resized_height(h, w), TARGET_WIDTH), TARGET_WIDTH
+
+
+def check_input(path, args: argparse.Namespace) -> None:
+    """Refuse an INPUT that is not there, does not decode, or is a folder of images of different sizes.
+
+    Cameras and stream URLs are not opened here (once is all a live source gives); a video's first frame and a
+    folder's first image are decoded, the other images' sizes read from their headers.
+    """
+    from fvkv.integrations.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES, iter_frames, live_source
+
+    if isinstance(path, _Synthetic) or live_source(path) is not None:
+        return
+    path = Path(path)
+    if not path.exists():
+        raise SystemExit(f"fvkv stream: input not found: {path}")
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:: args.stride]
+        files = files[: args.max_frames] if args.max_frames else files
+        if not files:
+            raise SystemExit(f"fvkv stream: no images ({', '.join(IMAGE_SUFFIXES)}) in folder {path}")
+        first = _image_size(files[0])
+        for other in files[1:]:
+            size = _image_size(other)
+            if size != first:
+                raise SystemExit(
+                    f"fvkv stream: the images of {path} differ in size: {files[0].name} reads as "
+                    f"{first[1]}x{first[0]}, {other.name} as {size[1]}x{size[0]}; a stream's frames must share one "
+                    "size (resize them, or split the folder)"
+                )
+        candidates = [files[0]]
+    elif path.suffix.lower() in VIDEO_SUFFIXES + IMAGE_SUFFIXES:
+        candidates = [path]
+    else:
+        raise SystemExit(f"fvkv stream: input is neither a folder, an image nor a video: {path}")
+    try:
+        frames = iter_frames(candidates[0] if path.is_dir() else path, max_frames=1)
+        next(frames)
+        frames.close()
+    except (OSError, ValueError) as err:
+        kind = "video" if path.suffix.lower() in VIDEO_SUFFIXES else "image"
+        raise SystemExit(f"fvkv stream: could not decode {kind} {candidates[0]}: {_one_line(err)}") from None
+
+
+def _check_checkpoint(args: argparse.Namespace) -> None:
+    """StreamVGGT importable; the checkpoint a torch file holding StreamVGGT's weights (names and shapes).
+
+    Built on the meta device (no weights), so the minute-long build of the real model comes after this.
+    """
+    import fvkv.integrations.streamvggt as adapter
+    from fvkv.integrations._checkpoint import check_state_dict, read_state_dict
+
+    try:
+        skeleton = adapter.load_streamvggt(None, device="meta")
+    except ImportError as err:
+        raise SystemExit(f"fvkv stream: {err}") from None
+    state = read_state_dict(args.checkpoint, weights_only=True, mmap=True)
+    check_state_dict(skeleton, state, args.checkpoint, strict=True)
+
+
+def _check_random_weights() -> None:
+    from fvkv.integrations.streamvggt_stream import STREAMVGGT_MISSING
+
+    try:
+        import streamvggt.models.aggregator  # noqa: F401
+    except ImportError:
+        raise SystemExit(f"fvkv stream: {STREAMVGGT_MISSING}") from None
+
+
+def _build_model(args: argparse.Namespace, device, seed: int):
+    # The modules, not the names, so that a test can stand in a small model.
+    import fvkv.diagnostics.stand_ins as stand_ins
     import fvkv.integrations.streamvggt as adapter
 
+    try:
+        if args.random_weights:
+            return stand_ins.random_streamvggt(args.model_size, device=device, seed=seed)
+        return adapter.load_streamvggt(args.checkpoint, device=device)
+    except ImportError as err:
+        raise SystemExit(f"fvkv stream: {err}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``fvkv stream`` for parsed arguments; returns the exit status."""
+    from fvkv.view.cli import StreamView
+
     retention = retention_from_args(args, command="stream")
-    if not args.checkpoint.is_file():
-        raise SystemExit(f"fvkv stream: checkpoint not found: {args.checkpoint}")
+    _check_model_args(args)
     device = resolve_device(args.device, command="stream")
+    if not args.input:
+        args.input = [_Synthetic(args.max_frames or SYNTHETIC_FRAMES, args.model_size, retention.seed)]
     many = len(args.input) > 1 or args.lanes is not None
     if many and args.view:
         raise SystemExit("fvkv stream: --view shows one input; drop --view or pass one INPUT without --lanes")
+    StreamView.check_args(args)
+    # Everything that needs no model, before the model: a full-size build takes a minute on a CPU.
+    for path in args.input:
+        check_input(path, args)
+    check_writable(args.out, command="stream")
+    if args.random_weights:
+        _check_random_weights()
+    else:
+        _check_checkpoint(args)
     if many:
         return _run_many(args, retention, device)
-    try:
-        model = adapter.load_streamvggt(args.checkpoint, device=device)
-    except ImportError as err:
-        raise SystemExit(f"fvkv stream: {err}") from None
+    check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_run_output)
+    model = _build_model(args, device, retention.seed)
+    import fvkv.integrations.streamvggt as adapter
+
     handle = adapter.apply_fvkv_to_streamvggt(model, retention=retention)
+    if args.overwrite:
+        clear(args.out)
     return _run_one(args, model, handle, device, retention)
 
 
@@ -192,8 +429,14 @@ def _gpu_bytes(device) -> int | None:
     return torch.cuda.memory_allocated(device) if device.type == "cuda" else None
 
 
+def _bar(args: argparse.Namespace, total: int | None, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(disable=args.no_progress, total=total, unit="frame", desc=desc)
+
+
 def _run_one(args, model, handle, device, retention) -> int:
-    """Today's one-input run: the files straight into ``--out``."""
+    """One input: the files straight into ``--out``."""
     import time
 
     import torch
@@ -206,22 +449,27 @@ def _run_one(args, model, handle, device, retention) -> int:
     view = StreamView.from_args(args, cache=handle)
     writer = SourceWriter(out, str(path), args, view=view)
     images: list = []
+    bar = _bar(args, _length(path, args), "fvkv stream")
     with view:  # closes the live view if the stream fails
-        start = time.perf_counter()
-        results = adapter.stream(
-            model,
-            _frames(path, args, images),
-            outputs=_OUTPUTS,
-            cuda_graph=args.cuda_graph,
-            progress=not args.no_progress,
-        )
-        for r in results:
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            now = time.perf_counter()
-            writer.add(r, images.pop(0), (now - start) * 1e3, _gpu_bytes(device))
+        writer.start()
+        try:
             start = time.perf_counter()
-        frames = writer.finish(_run_info(retention, handle, device))
+            results = adapter.stream(
+                model, _frames(path, args, images), outputs=_OUTPUTS, cuda_graph=args.cuda_graph, progress=False
+            )
+            for r in results:
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                now = time.perf_counter()
+                writer.add(r, images.pop(0), (now - start) * 1e3, _gpu_bytes(device))
+                bar.update(1)
+                start = time.perf_counter()
+            bar.close()  # before the exports' and the view's messages
+            frames = writer.finish(_run_info(retention, handle, device))
+        except BaseException as err:
+            bar.close()  # the error is printed on a line of its own, not onto the bar's
+            writer.fail(err)
+            raise
     print(f"wrote {frames} frames to {out} (depth/, conf/, poses_tum.txt, points.ply, log.json)")
     return 0
 
@@ -240,26 +488,36 @@ def _run_info(retention, handle, device, **extra) -> dict:
 
 
 def _run_many(args, retention, device) -> int:
-    import json
     import traceback
 
-    import fvkv.integrations.streamvggt as adapter
+    from fvkv._files import write_json
     from fvkv.integrations.streamvggt_lanes import shard_indices
 
     lanes = args.lanes or 1
     names = folder_names(list(args.input))
     mine, rank, world, created = shard_indices(len(args.input))
     try:
-        error, frames, wall, done = None, 0, 0.0, {}
+        error, frames, wall, done, failed = None, 0, 0.0, {}, {}
         try:
+            check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_lanes_output)
+            if args.overwrite and rank == 0:
+                clear(args.out)
+            if world > 1:
+                import torch.distributed as dist
+
+                dist.barrier()  # rank 0 has cleared --out before any rank writes there
             if mine:
                 if device.type == "cuda":
                     import torch
 
                     torch.cuda.set_device(device)  # CUDA graphs are captured on the current device: this rank's
-                model = adapter.load_streamvggt(args.checkpoint, device=device)
+                model = _build_model(args, device, retention.seed)
+                import fvkv.integrations.streamvggt as adapter
+
                 handle = adapter.apply_fvkv_to_streamvggt(model, retention=retention)
-                frames, wall, done = _stream_lanes(args, model, handle, device, retention, mine, names, lanes, rank)
+                frames, wall, done, failed = _stream_lanes(
+                    args, model, handle, device, retention, mine, names, lanes, rank
+                )
         except ImportError as err:
             if world == 1:
                 raise SystemExit(f"fvkv stream: {err}") from None
@@ -268,13 +526,13 @@ def _run_many(args, retention, device) -> int:
             if world == 1:
                 raise
             error = f"rank {rank}: {err!r}\n{traceback.format_exc()}"
-        parts = [(frames, wall, done, error)]
+        parts = [(frames, wall, done, failed, error)]
         if world > 1:
             import torch.distributed as dist
 
             parts = [None] * world
             # all_gather (not gather): every rank learns of a failure elsewhere and stops too.
-            dist.all_gather_object(parts, (frames, wall, done, error))
+            dist.all_gather_object(parts, (frames, wall, done, failed, error))
         failures = [e for *_, e in parts if e is not None]
         if failures:
             raise RuntimeError("fvkv stream failed on " + "\n".join(failures))
@@ -283,24 +541,34 @@ def _run_many(args, retention, device) -> int:
         total = sum(p[0] for p in parts)
         seconds = max(p[1] for p in parts)  # the ranks run side by side: the slowest bounds the run
         ran = {name: n for p in parts for name, n in p[2].items()}
+        bad = {name: why for p in parts for name, why in p[3].items()}
         per_source = {name: ran[name] for name in names if name in ran}  # in the order of the inputs
         fps = total / seconds if seconds > 0 else float("inf")
         summary = {
             "inputs": [str(p) for p in args.input],
             "folders": names,
+            "complete": not bad,
             "frames": per_source,
+            "failed": {name: bad[name] for name in names if name in bad},
             "total_frames": total,
             "lanes": lanes,
             "world_size": world,
             "wall_s": round(seconds, 3),
             "frames_per_s": round(fps, 3),
         }
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+        write_json(args.out / "summary.json", summary, indent=1)
         print(
             f"wrote {len(per_source)} inputs ({total} frames) to {args.out}/<name>/; {total} frames in "
             f"{seconds:.2f} s: {fps:.2f} frames/s over all lanes ({lanes} lane(s) x {world} process(es))"
         )
+        if bad:
+            listed = "; ".join(f"{name} ({why[:200]})" for name, why in summary["failed"].items())
+            print(
+                f"fvkv stream: error: {len(bad)} of {len(names)} inputs failed, the others ran to their end: "
+                f"{listed}; their log.json says how far they got",
+                file=sys.stderr,
+            )
+            return 1
         return 0
     finally:
         if created:
@@ -309,53 +577,88 @@ def _run_many(args, retention, device) -> int:
             dist.destroy_process_group()
 
 
-def _frame_size(path: Path, args: argparse.Namespace):
+def _frame_size(path, args: argparse.Namespace):
     """(H, W) of a file or folder input's first frame as the stream reads it; None when it has none, or is not
     on disk (a live source is not opened twice: such inputs share one group, which refuses mixed sizes)."""
-    from fvkv.integrations.frames import iter_frames
-
     if not path.exists():
         return None
-    frames = iter_frames(path, stride=args.stride, max_frames=args.max_frames)
+    frames = _frames(path, args, [])
     first = next(frames, None)
     frames.close()
     return None if first is None else tuple(first.shape[1:])
 
 
-def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, rank) -> tuple[int, float, dict]:
-    """Run this process's inputs through ``lanes`` lanes; return (frames, wall seconds, {name: frames}).
+def _source_failure(path, error) -> str:
+    """One line for an input that failed in the lanes: the frame and what was wrong, named by the input."""
+    cause = error.__cause__
+    if cause is not None:
+        return f"frame {error.frame}: {_one_line(cause)}"
+    return _one_line(error).replace(f"sources[{error.source}]", str(path))
+
+
+def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, rank) -> tuple:
+    """Run this process's inputs through ``lanes`` lanes; return (frames, wall seconds, {name: frames},
+    {name: why it failed}).
 
     The lanes of one step are rows of one batch, so inputs are grouped by frame size (the size of each
-    input's first frame, in the order sizes first appear) and each group runs through its own lanes.
+    input's first frame, in the order sizes first appear) and each group runs through its own lanes. An input
+    that fails (``SourcesFailed`` at the end of its group) ends alone; its folder's ``log.json`` says so.
     """
     import time
 
     import torch
 
     import fvkv.integrations.streamvggt as adapter
+    from fvkv.integrations.streamvggt_lanes import SourcesFailed
     from fvkv.view.cli import StreamView
 
     export = StreamView.from_args(args)  # --export glb for each input (checked now); no live view with lanes
     groups: dict = {}
     for i in mine:
         groups.setdefault(_frame_size(args.input[i], args), []).append(i)
-    wall, done = 0.0, {}
-    for group in groups.values():
-        images = [[] for _ in group]
-        writers = [SourceWriter(args.out / names[i], str(args.input[i]), args, view=export) for i in group]
-        sources = [_frames(args.input[i], args, images[k]) for k, i in enumerate(group)]
-        start = last = time.perf_counter()
-        seen = {}  # source -> when its previous frame was yielded (its lane's frame latency)
-        results = adapter.stream_many(
-            model, sources, lanes=lanes, outputs=_OUTPUTS, cuda_graph=args.cuda_graph, progress=not args.no_progress
-        )
-        for k, _, r in results:
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            now = time.perf_counter()
-            writers[k].add(r, images[k].pop(0), (now - seen.get(k, last)) * 1e3, _gpu_bytes(device))
-            seen[k] = last = time.perf_counter()
-        wall += time.perf_counter() - start
-        for k, writer in enumerate(writers):
-            done[names[group[k]]] = writer.finish(_run_info(retention, handle, device, lanes=lanes, rank=rank))
-    return sum(done.values()), wall, {names[i]: done[names[i]] for i in mine}
+    lengths = [_length(args.input[i], args) for i in mine]
+    bar = _bar(args, None if None in lengths else sum(lengths), f"fvkv stream x{lanes} lanes")
+    wall, done, failed = 0.0, {}, {}
+    try:
+        for group in groups.values():
+            images = [[] for _ in group]
+            writers = [SourceWriter(args.out / names[i], str(args.input[i]), args, view=export) for i in group]
+            for writer in writers:
+                writer.start()
+            sources = [_frames(args.input[i], args, images[k]) for k, i in enumerate(group)]
+            start = last = time.perf_counter()
+            seen = {}  # source -> when its previous frame was yielded (its lane's frame latency)
+            results = adapter.stream_many(
+                model, sources, lanes=lanes, outputs=_OUTPUTS, cuda_graph=args.cuda_graph, progress=False
+            )
+            errors = {}
+            try:
+                for k, _, r in results:
+                    if device.type == "cuda":
+                        torch.cuda.synchronize(device)
+                    now = time.perf_counter()
+                    writers[k].add(r, images[k].pop(0), (now - seen.get(k, last)) * 1e3, _gpu_bytes(device))
+                    bar.update(1)
+                    seen[k] = last = time.perf_counter()
+            except SourcesFailed as err:
+                errors = err.errors
+            except BaseException as err:  # the batched step itself, or Ctrl-C: every input of the group ends
+                bar.close()
+                for writer in writers:
+                    writer.fail(err)
+                raise
+            wall += time.perf_counter() - start
+            for k, writer in enumerate(writers):
+                name = names[group[k]]
+                if k in errors:
+                    failed[name] = _source_failure(args.input[group[k]], errors[k])
+                    writer.fail(failed[name])
+                    continue
+                try:
+                    done[name] = writer.finish(_run_info(retention, handle, device, lanes=lanes, rank=rank))
+                except (SystemExit, Exception) as err:  # its export, or no frame: this input alone
+                    failed[name] = _one_line(err)
+                    writer.fail(failed[name])
+    finally:
+        bar.close()
+    return sum(done.values()), wall, {names[i]: done[names[i]] for i in mine if names[i] in done}, failed

@@ -94,3 +94,20 @@ def synthetic_video(frames: int, height: int = 392, width: int = 518, *, seed: i
         offset = round((width - 1) * (1 - math.cos(2 * math.pi * phase)) / 2)  # 0 -> width - 1 -> 0
         out[t] = texture[0, :, :, offset : offset + width]
     return out
+
+
+def fit_frame(frame: torch.Tensor, size: str) -> torch.Tensor:
+    """A frame ``[3, H, W]`` at the width :func:`random_streamvggt` of ``size`` is made for (:data:`VIDEO_SIZES`).
+
+    ``"full"``: unchanged (fvkv's frame readers already give 518-wide frames). ``"tiny"``: resized to 70 pixels
+    wide, the aspect kept, the height rounded to a multiple of 14 (at least 14), so that a CPU run of the tiny
+    model on a real folder or video takes a fraction of a second per frame.
+    """
+    if size not in VIDEO_SIZES:
+        raise ValueError(f"size must be one of {sorted(VIDEO_SIZES)}, got {size!r}")
+    width = VIDEO_SIZES[size][1]
+    if size == "full" or frame.shape[-1] == width:
+        return frame
+    height = max(14, round(frame.shape[-2] * width / frame.shape[-1] / 14) * 14)
+    resized = F.interpolate(frame[None].float(), size=(height, width), mode="bilinear", antialias=True)
+    return resized[0].clamp(0, 1)

@@ -59,12 +59,11 @@ class StreamView:
         self.command = command
         self._roles: dict[int, str] = {}
 
-    @classmethod
-    def from_args(cls, args: argparse.Namespace, cache=None, command: str = "stream") -> StreamView:
-        """Open the viewer if ``--view`` was given (prints its address); raise SystemExit on a bad option."""
+    @staticmethod
+    def check_args(args: argparse.Namespace, command: str = "stream") -> None:
+        """Raise SystemExit (one line) on a bad view or export option, or a missing extra; opens nothing."""
         from fvkv.eval._util import OptionalDependencyError, optional_import
 
-        export = tuple(dict.fromkeys(args.export or ()))
         if not 0 < args.view_port < 65536:
             raise SystemExit(f"fvkv {command}: --view-port must be in 1..65535, got {args.view_port}")
         if args.view_points < 1:
@@ -72,8 +71,19 @@ class StreamView:
         if args.view_linger is not None and args.view_linger < 0:
             raise SystemExit(f"fvkv {command}: --view-linger must be >= 0 seconds, got {args.view_linger}")
         try:
-            if "glb" in export:
+            if "glb" in (args.export or ()):
                 optional_import("trimesh", "view")
+        except OptionalDependencyError as err:
+            raise SystemExit(f"fvkv {command}: {err}") from None
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, cache=None, command: str = "stream") -> StreamView:
+        """Open the viewer if ``--view`` was given (prints its address); raise SystemExit on a bad option."""
+        from fvkv.eval._util import OptionalDependencyError
+
+        export = tuple(dict.fromkeys(args.export or ()))
+        cls.check_args(args, command)
+        try:
             viewer = None
             if args.view:
                 from fvkv.view.viewer import Viewer
