@@ -67,7 +67,7 @@ def test_stream_cli_names_what_is_missing(tmp_path, folder, monkeypatch, capsys)
         "checkpoint not found",
     )
     ckpt = tmp_path / "model.pt"
-    ckpt.write_bytes(b"x")
+    write_test_checkpoint(ckpt)  # a readable checkpoint: StreamVGGT is imported after the file is read
     monkeypatch.setitem(sys.modules, "streamvggt.models.streamvggt", None)
     assert_user_error(
         capsys,

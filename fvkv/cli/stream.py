@@ -242,18 +242,35 @@ class _Synthetic:
         return synthetic_video(self.frames, *VIDEO_SIZES[self.size], seed=self.seed)
 
 
+class FrameReadError(OSError):
+    """A frame of an input could not be read (a corrupt image in a folder, a video that breaks off): names the
+    input, the frame and, for a folder, the file."""
+
+
 def _frames(path, args: argparse.Namespace, images: list):
     """The frames of one input; each is appended to ``images`` as it is read (for the point colours)."""
-    from fvkv.integrations.frames import iter_frames
+    from fvkv.integrations.frames import IMAGE_SUFFIXES, iter_frames
 
     source = path.video() if isinstance(path, _Synthetic) else path
     tiny = args.random_weights and args.model_size == "tiny"
-    for frame in iter_frames(source, stride=args.stride, max_frames=args.max_frames):
+    frames, index = iter_frames(source, stride=args.stride, max_frames=args.max_frames), 0
+    while True:
+        try:
+            frame = next(frames, None)
+        except Exception as err:
+            where = ""
+            if isinstance(path, Path) and path.is_dir():
+                files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:: args.stride]
+                where = f" ({files[index].name})" if index < len(files) else ""
+            raise FrameReadError(f"could not read frame {index} of {path}{where}: {_one_line(err)}") from err
+        if frame is None:
+            return
         if tiny:
             from fvkv.diagnostics.stand_ins import fit_frame
 
             frame = fit_frame(frame, "tiny")
         images.append(frame)
+        index += 1
         yield frame
 
 
@@ -360,11 +377,11 @@ def _check_checkpoint(args: argparse.Namespace) -> None:
     import fvkv.integrations.streamvggt as adapter
     from fvkv.integrations._checkpoint import check_state_dict, read_state_dict
 
+    state = read_state_dict(args.checkpoint, weights_only=True, mmap=True)  # first: it takes no import
     try:
         skeleton = adapter.load_streamvggt(None, device="meta")
     except ImportError as err:
         raise SystemExit(f"fvkv stream: {err}") from None
-    state = read_state_dict(args.checkpoint, weights_only=True, mmap=True)
     check_state_dict(skeleton, state, args.checkpoint, strict=True)
 
 
@@ -591,6 +608,8 @@ def _frame_size(path, args: argparse.Namespace):
 def _source_failure(path, error) -> str:
     """One line for an input that failed in the lanes: the frame and what was wrong, named by the input."""
     cause = error.__cause__
+    if isinstance(cause, FrameReadError):
+        return _one_line(cause)
     if cause is not None:
         return f"frame {error.frame}: {_one_line(cause)}"
     return _one_line(error).replace(f"sources[{error.source}]", str(path))
