@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fvkv.cli._out import check_writable
 from fvkv.cli.options import add_device_argument, add_retention_arguments, resolve_device, retention_from_args
 
 
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     for option in ("frames", "layers", "heads", "tokens", "head_dim", "places"):
         if getattr(args, option) < 1:
             raise SystemExit(f"fvkv demo: --{option.replace('_', '-')} must be >= 1, got {getattr(args, option)}")
+    check_writable(args.out, command="demo")  # before the run, not after it
     if device.type == "cpu":
         # The cache's ops are tiny; intra-op threads only add wake-up latency (and stall when the cores are
         # shared), so the CPU demo runs them on one thread.

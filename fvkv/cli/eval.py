@@ -271,7 +271,9 @@ def find_data(args, task: str, options):
     when nothing at all is found, or with ``--strict`` when anything is missing, FileNotFoundError lists every
     missing dataset, scene or sequence with the paths looked for.
     """
-    from fvkv.eval.datasets import load_dataset, resolve_roots
+    from pathlib import Path
+
+    from fvkv.eval.datasets import DATASETS, folder_candidates, load_dataset, resolve_roots
 
     missing: list = []
     roots = resolve_roots(args.data, task, args.dataset, missing=missing)
@@ -293,7 +295,15 @@ def find_data(args, task: str, options):
     datasets = {name: seqs for name, seqs in datasets.items() if seqs}
     listing = "\n".join(f"  {item}" for item in missing)
     if not datasets:
-        raise FileNotFoundError(f"nothing to evaluate under {args.data}: {len(missing)} missing:\n{listing}")
+        # A task of one dataset also reads --data as that dataset's own folder: name the folders looked for in it.
+        looked = [
+            f"no folder {' or '.join(map(str, folder_candidates(args.data, name)))}, so {args.data} was read as "
+            f"the {DATASETS[name].title} folder itself"
+            for name, root in roots.items()
+            if Path(root) == Path(args.data)
+        ]
+        head = f"nothing to evaluate under {args.data}: " + "".join(f"{text}; " for text in looked)
+        raise FileNotFoundError(f"{head}{len(missing)} missing:\n{listing}")
     if missing and args.strict:
         raise FileNotFoundError(f"--strict: {len(missing)} missing under {args.data}:\n{listing}")
     return datasets, missing

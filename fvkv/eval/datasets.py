@@ -108,7 +108,8 @@ def resolve_roots(root, task: str, datasets=None, *, missing: list | None = None
             raise ValueError(f"dataset {name!r} is not evaluated by task {task!r} (choose from {TASKS[task]})")
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"expected the data directory {root} (not found)")
+        what = "a file, not a folder" if root.exists() else "not found"
+        raise FileNotFoundError(f"expected the data directory {root} ({what})")
     single = len(wanted) == 1
     found = {name: find_root(root, name, allow_self=single) for name in wanted}
     absent = [name for name, path in found.items() if path is None]

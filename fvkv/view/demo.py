@@ -128,6 +128,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=10.0, help="frames per second of the synthetic stream")
     p.add_argument("--screenshot", default=None, help="write a PNG of the page (headless Chromium) and exit")
     args = p.parse_args(argv)
+    if args.screenshot:
+        from fvkv.view.browser import CHROMIUM_NAMES, find_chromium
+
+        if find_chromium() is None:  # before the page and the stream, in one line
+            print(
+                f"{p.prog}: error: --screenshot needs Chromium: none of {', '.join(CHROMIUM_NAMES)} is on PATH "
+                "(install one, e.g. apt-get install chromium, or set FVKV_CHROMIUM to its path)",
+                file=sys.stderr,
+            )
+            return 2
     with Viewer(port=args.port, confidence=0.0) as viewer:
         print(f"live view at {viewer.url}", flush=True)
         for update in synthetic_updates(args.frames):
@@ -139,7 +149,12 @@ def main(argv: list[str] | None = None) -> int:
 
             # Taken once the memory panel has rendered (it comes over the page's websocket after the canvas).
             shown = lambda dom: "memory holds" in dom or "does not report its frames" in dom  # noqa: E731
-            if not shown(capture(viewer.url, args.screenshot, size=(1280, 760), timeout=90.0, until=shown)):
+            try:
+                dom = capture(viewer.url, args.screenshot, size=(1280, 760), timeout=90.0, until=shown)
+            except (OSError, RuntimeError) as err:  # Chromium failed, or the PNG could not be written
+                print(f"{p.prog}: error: {' '.join(str(err).split())[:300]}", file=sys.stderr)
+                return 1
+            if not shown(dom):
                 print(f"the memory panel did not render within 90 s; {args.screenshot} lacks it", file=sys.stderr)
                 return 1
             print(f"wrote {args.screenshot}")
