@@ -28,7 +28,7 @@ from collections.abc import Iterator, Sequence
 import torch
 
 from fvkv.integrations._precision import check_dtype
-from fvkv.integrations.frames import _check_read_options, count_frames, iter_frames
+from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.integrations.streamvggt_stream import (
@@ -148,6 +148,8 @@ def stream_many(
         raise TypeError(
             f"sources must be a list or tuple of frame sources (one per stream), got {type(sources).__name__}"
         )
+    from fvkv.integrations.frames import _check_read_options
+
     _check_read_options(stride, max_frames)  # here, not at the first step
     check_outputs(outputs)
     check_dtype(dtype)

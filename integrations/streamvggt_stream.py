@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from fvkv._validate import device_for
-from fvkv.integrations._checkpoint import load_weights, meta_weights, read_state_dict
+from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt_patch import (
@@ -52,6 +52,8 @@ def load_streamvggt(checkpoint: str | Path | None, device: str | torch.device = 
     if torch.device(device).type == "meta":
         if checkpoint is not None:
             raise ValueError("load_streamvggt(device='meta') builds no weights to load a checkpoint into: pass None")
+        from fvkv.integrations._checkpoint import meta_weights
+
         with meta_weights():
             return StreamVGGT().eval()
     model = StreamVGGT()
