@@ -355,18 +355,18 @@ def check_input(path, args: argparse.Namespace) -> None:
                     f"{first[1]}x{first[0]}, {other.name} as {size[1]}x{size[0]}; a stream's frames must share one "
                     "size (resize them, or split the folder)"
                 )
-        candidates = [files[0]]
+        first_file = files[0]
     elif path.suffix.lower() in VIDEO_SUFFIXES + IMAGE_SUFFIXES:
-        candidates = [path]
+        first_file = path
     else:
         raise SystemExit(f"fvkv stream: input is neither a folder, an image nor a video: {path}")
     try:
-        frames = iter_frames(candidates[0] if path.is_dir() else path, max_frames=1)
+        frames = iter_frames(first_file, max_frames=1)
         next(frames)
         frames.close()
     except (OSError, ValueError) as err:
-        kind = "video" if path.suffix.lower() in VIDEO_SUFFIXES else "image"
-        raise SystemExit(f"fvkv stream: could not decode {kind} {candidates[0]}: {_one_line(err)}") from None
+        kind = "video" if first_file.suffix.lower() in VIDEO_SUFFIXES else "image"
+        raise SystemExit(f"fvkv stream: could not decode {kind} {first_file}: {_one_line(err)}") from None
 
 
 def _check_checkpoint(args: argparse.Namespace) -> None:
