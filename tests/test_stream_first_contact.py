@@ -182,6 +182,25 @@ def test_an_interrupted_run_into_a_finished_one_does_not_look_complete(tmp_path,
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.npy"]  # none of the first run's
 
 
+def test_a_killed_run_leaves_a_marker_with_the_frames_so_far(tmp_path, ckpt, built, monkeypatch):
+    import fvkv.cli.stream as cli
+
+    monkeypatch.setattr(cli, "MARKER_EVERY_S", 0.0)
+    add = cli.SourceWriter.add
+    monkeypatch.setattr(cli.SourceWriter, "fail", lambda self, error, info=None: None)  # killed: no last word
+
+    def killed(self, r, *rest):
+        if r["frame"] == 3:
+            raise SystemError("killed")
+        return add(self, r, *rest)
+
+    monkeypatch.setattr(cli.SourceWriter, "add", killed)
+    out = tmp_path / "out"
+    with pytest.raises(SystemError):
+        main(_argv([write_image_folder(tmp_path / "a", 5)], ckpt, out))
+    assert (_log(out)["complete"], _log(out)["status"], _log(out)["frames"]) == (False, "running", 3)
+
+
 # ------------------------------------------------------------------------------------------------ progress bar
 def test_the_bar_has_a_total_and_errors_get_their_own_line(tmp_path, ckpt, built, capsys):
     folder = write_image_folder(tmp_path / "frames", 4)

@@ -8,7 +8,8 @@ of per-frame latency and memory (``log.json``).
 Every file is written under a temporary name and renamed when whole. ``log.json`` says whether the run
 finished: ``"complete": true`` once every file is written; a run that failed or was interrupted leaves
 ``"complete": false``, its ``"status"`` and ``"error"``, and ``"frames"``: how many frames' files it wrote
-(with the trajectory and cloud of those frames). An ``--out`` that holds files is refused unless
+(with the trajectory and cloud of those frames); a killed process leaves the running marker, whose ``"frames"``
+is refreshed every second. An ``--out`` that holds files is refused unless
 ``--overwrite``, which deletes the earlier run there first (and refuses a folder holding anything else).
 Inputs, the checkpoint and ``--out`` are checked before the model is built.
 
@@ -47,6 +48,9 @@ from fvkv.view.cli import add_view_arguments
 _OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 #: What one input's run writes into its folder (``--overwrite`` deletes only these).
 RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "log.json")
+#: Seconds between two refreshes of a running stream's marker (``log.json``, ``"frames"`` so far): what a killed
+#: process (no chance to write its own end) leaves.
+MARKER_EVERY_S = 1.0
 #: Frames of the synthetic pan that ``--random-weights`` streams without INPUT (unless ``--max-frames``).
 SYNTHETIC_FRAMES = 16
 
@@ -136,6 +140,7 @@ class SourceWriter:
         self.out, self.name, self.args, self.view = out, name, args, view
         self.poses, self.log, self.cloud_pts, self.cloud_rgb = [], [], [], []
         self.image_shape = None
+        self._marked = 0.0
 
     def _log(self, **facts) -> None:
         from fvkv._files import write_json
@@ -144,7 +149,10 @@ class SourceWriter:
 
     def start(self) -> None:
         """Mark the folder as holding a run that has not finished."""
+        import time
+
         self._log(complete=False, status="running", frames=0)
+        self._marked = time.monotonic()
 
     def add(self, r: dict, image, ms: float, gpu_allocated_bytes: int | None) -> None:
         """One frame: ``r`` as ``stream()`` yields it, ``image`` Tensor[3, H, W], its latency in ms."""
@@ -173,6 +181,11 @@ class SourceWriter:
                 "cache_bytes": r["cache_bytes"],
             }
         )
+        import time
+
+        if time.monotonic() - self._marked >= MARKER_EVERY_S:  # what a killed run leaves: the frames so far
+            self._log(complete=False, status="running", frames=len(self.log))
+            self._marked = time.monotonic()
 
     def _write_geometry(self):
         import numpy as np
