@@ -354,24 +354,15 @@ def _own_loop(model, video, device, amp: bool) -> list[dict]:
     return results
 
 
-@contextlib.contextmanager
-def _no_tf32():
-    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    try:
-        yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
-
-
 def section_numerics(args, device) -> dict:
+    from fvkv.integrations._precision import strict_fp32
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
 
     n = args.check_frames
     model, video = _model_and_video(args, device, n)
     cuda = device.type == "cuda"
     with torch.no_grad():
-        with _no_tf32():
+        with strict_fp32():
             reference = _own_loop(model, video, device, amp=False)
         own = _own_loop(model, video, device, amp=cuda)
         variants = {}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 #: What ``dtype`` may name: autocast in bfloat16 or half precision, or ``torch.float32`` for none.
@@ -30,3 +32,15 @@ def check_heads_dtype(heads_dtype) -> None:
     """Raise ``ValueError`` naming ``heads_dtype`` unless it is None (fp32 heads), bf16 or fp16."""
     if heads_dtype is not None and heads_dtype not in (torch.bfloat16, torch.float16):
         raise ValueError(f"heads_dtype must be None (fp32), torch.bfloat16 or torch.float16, got {heads_dtype!r}")
+
+
+@contextlib.contextmanager
+def strict_fp32():
+    """fp32 matrix products and convolutions in full fp32 inside the block (TF32 off for both; torch's default
+    runs cuDNN convolutions in TF32): the reference precision of fvkv's numerics checks."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved

@@ -5,7 +5,6 @@ Both need StreamVGGT's public source; the protocol test model covers the same pa
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import importlib.util
 import json
@@ -118,17 +117,6 @@ def test_bench_lanes_refuses_the_full_model_without_cuda(tmp_path):
 FULL_OUTPUTS = ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf")
 
 
-@contextlib.contextmanager
-def _no_tf32():
-    """fp32 matmuls and convolutions in full fp32 (torch's default runs cuDNN convolutions in TF32)."""
-    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
-    try:
-        yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
-
-
 @pytest.mark.gpu
 @pytest.mark.skipif(
     not torch.cuda.is_available(),
@@ -148,6 +136,7 @@ def test_full_streamvggt_fp32_lanes_equal_solo_runs_on_the_gpu(monkeypatch):
     if importlib.util.find_spec("streamvggt") is None:
         monkeypatch.syspath_prepend(str(SRC))
     from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
+    from fvkv.integrations._precision import strict_fp32
     from fvkv.integrations.streamvggt import stream, stream_many
 
     model = random_streamvggt("full", device="cuda", seed=0)
@@ -159,7 +148,7 @@ def test_full_streamvggt_fp32_lanes_equal_solo_runs_on_the_gpu(monkeypatch):
     run = dict(outputs=FULL_OUTPUTS, cuda_graph=True, dtype=torch.float32, progress=False, compile=False)
     got = {i: [] for i in range(len(sources))}
     worst = {}
-    with torch.no_grad(), _no_tf32():
+    with torch.no_grad(), strict_fp32():
         for index, _, out in stream_many(model, sources, lanes=4, **run, **options):
             got[index].append(out)
         for i, source in enumerate(sources):
