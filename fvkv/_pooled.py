@@ -385,7 +385,13 @@ class PooledKVCache:
             "full": self._full,
             "updated": list(self._updated),
         }
-        sd.update({name: t.detach().clone() for name, t in self._state_tensors().items()})
+        tensors = {name: t.detach().clone() for name, t in self._state_tensors().items()}
+        # K/V that nothing holds (empty slots: a reset lane's or an evicted frame's old entries) are exported as
+        # zeros, as load_state_dict stores them: the snapshot is canonical, whatever the pool's dead entries held.
+        held = self._held_entries(tensors, self._updated)
+        for name in ("k_pool", "v_pool"):
+            tensors[name].masked_fill_(~held, 0)
+        sd.update(tensors)
         return sd
 
     #: Configuration fields that are host-side policy, not stream state: a state made under one value loads
@@ -408,8 +414,14 @@ class PooledKVCache:
             Naming the key that is missing, malformed or inconsistent.
         """
         tensors, host = self._validated_state(state_dict)
+        # Entries nothing holds are stored as zeros, as in a fresh pool: attention masks them, but a masked NaN
+        # (or a key so large that q @ k overflows) still poisons SDPA's softmax (-inf + NaN is NaN).
+        held = self._held_entries(tensors, host[2])
         for name, target in self._state_tensors().items():
-            target.copy_(tensors[name])
+            if name in ("k_pool", "v_pool"):
+                target.copy_(tensors[name].masked_fill(~held, 0))
+            else:
+                target.copy_(tensors[name])
         self._frames_seen, self._full, self._updated = host
         # The host's fill level counts from the most recent lane reset: the youngest lane's frame count.
         self._fill_origin = self._frames_seen - int(tensors["step"].min())
@@ -479,23 +491,24 @@ class PooledKVCache:
                 )
             tensors[name] = value.detach()
         self._check_state_values(tensors, int(frames_seen), full)
-        self._require_finite_where_retained(tensors)
+        self._require_finite_where_held(tensors, list(updated))
         return tensors, (int(frames_seen), full, list(updated))
 
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         """Subclass hook: raise ``ValueError`` naming the key when loaded values contradict each other."""
 
-    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Subclass hook: a bool mask, broadcastable to ``tensors["k_pool"]``, of the entries a retained frame or
-        token holds (what attention reads; empty slots and a reset lane's old K/V are never read)."""
+    def _held_entries(self, tensors: dict[str, torch.Tensor], updated: list[bool]) -> torch.Tensor:
+        """Subclass hook: a bool mask, broadcastable to ``tensors["k_pool"]``, of the entries the stream holds: its
+        retained frames or tokens, and the current frame's, written to the write slots of the ``updated`` layers
+        (what attention reads). Everything else (empty slots, a reset lane's old K/V) is never read."""
         raise NotImplementedError
 
-    def _require_finite_where_retained(self, tensors: dict[str, torch.Tensor]) -> None:
-        """What ``update`` refuses to store is refused here too, where it is retained (a host sync: state loads
-        are not on the hot path)."""
-        retained = self._retained_entries(tensors)
+    def _require_finite_where_held(self, tensors: dict[str, torch.Tensor], updated: list[bool]) -> None:
+        """What ``update`` refuses to store is refused here too, where it is held (a host sync: state loads are not
+        on the hot path)."""
+        held = self._held_entries(tensors, updated)
         for name in ("k_pool", "v_pool"):
-            if bool((~torch.isfinite(tensors[name]) & retained).any()):
+            if bool((~torch.isfinite(tensors[name]) & held).any()):
                 raise ValueError(
                     f"state_dict[{name!r}] holds NaN or inf in a retained slot (keys stored with "
                     "check_finite='never', or unchecked on CUDA): the stream it resumes is corrupt"

@@ -349,9 +349,13 @@ class FrameKVCache(PooledKVCache):
         tensors.update(self._anchors.tensors())
         return tensors
 
-    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
-        # slot_tier [L, B, P] against the pool [L, B, H, P, N, D]
-        return (tensors["slot_tier"] != _EMPTY)[:, :, None, :, None, None]
+    def _held_entries(self, tensors: dict[str, torch.Tensor], updated: list[bool]) -> torch.Tensor:
+        # slot_tier [L, B, P] and write_slot [L, B] against the pool [L, B, H, P, N, D]
+        tiers = tensors["slot_tier"]
+        slots = torch.arange(tiers.shape[-1], device=tiers.device)
+        written = torch.tensor(updated, dtype=torch.bool, device=tiers.device)[:, None, None]
+        current = (slots == tensors["write_slot"][..., None]) & written
+        return ((tiers != _EMPTY) | current)[:, :, None, :, None, None]
 
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         cfg = self.cfg
@@ -383,7 +387,10 @@ class FrameKVCache(PooledKVCache):
         self._mask.zero_()
 
     def _clear_lanes(self, lanes: torch.Tensor) -> None:
-        # The K/V of a reset lane are left as they are: its slots are empty, so never attended (the mask
-        # hides them) nor read by the selection (which reads only the slot each new frame is written to).
+        # A reset lane's K/V are zeroed, as in a fresh pool: its slots are empty and masked, but SDPA's softmax
+        # would still turn a masked NaN (or a key whose q @ k overflows) into NaN for the restarted stream.
+        lane = lanes[None, :, None, None, None, None]
+        self._k_pool.masked_fill_(lane, 0)
+        self._v_pool.masked_fill_(lane, 0)
         self._state.clear_lanes(lanes)
         self._anchors.reset_lanes(lanes)

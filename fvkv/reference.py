@@ -214,6 +214,10 @@ def pool_attention(
         without any valid slot (whatever the SDPA backend would give).
     """
     mask = slot_valid.repeat_interleave(tokens_per_slot, dim=1)[:, None, None, :]
+    # Empty slots are zeroed first: SDPA's mask adds -inf to their scores, which leaves a NaN key's score NaN (and
+    # a 0 weight times a NaN value is NaN); their contents must not matter, as on the Triton path.
+    keep = mask.transpose(2, 3)  # [B, 1, P*N, 1]
+    k, v = torch.where(keep, k, 0.0), torch.where(keep, v, 0.0)
     out = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)
     return torch.where(
         slot_valid.any(dim=1)[:, None, None, None], out, torch.zeros((), dtype=out.dtype, device=out.device)

@@ -98,8 +98,9 @@ class TokenKVCache(PooledKVCache):
         One layer at a time, so the fp32 copy of the keys is one layer's, not the whole pool's.
         """
         unit = F.normalize(self._k_pool[layer].float(), dim=-1)  # [B, H, T, D]
-        weights = candidate.expand_as(unit[..., 0]).to(unit.dtype)
-        mean = (unit * weights[..., None]).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)
+        weights = candidate.expand_as(unit[..., 0])
+        # A where, not a product with 0/1 weights: an empty slot's key (whatever it holds) must not reach the mean.
+        mean = torch.where(weights[..., None], unit, 0.0).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)
         score = (unit * F.normalize(mean, dim=-1)[:, :, None, :]).sum(dim=-1)
         return score.mean(dim=1, keepdim=True) if candidate.shape[1] == 1 else score  # shared by heads
 
@@ -115,9 +116,13 @@ class TokenKVCache(PooledKVCache):
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
 
-    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
-        # slot_frame [L, B, S, T] (S: 1, or H with per-head selection) against the pool [L, B, H, T, D]
-        return (tensors["slot_frame"] >= 0)[..., None]
+    def _held_entries(self, tensors: dict[str, torch.Tensor], updated: list[bool]) -> torch.Tensor:
+        # slot_frame [L, B, S, T] (S: 1, or H with per-head selection) and write_idx [L, B, S, N] against the
+        # pool [L, B, H, T, D]; the current frame's tokens are in the write slots of the updated layers.
+        frames = tensors["slot_frame"]
+        current = torch.zeros_like(frames, dtype=torch.bool).scatter_(3, tensors["write_idx"], True)
+        current &= torch.tensor(updated, device=frames.device)[:, None, None, None]
+        return ((frames >= 0) | current)[..., None]
 
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         cfg = self.cfg
@@ -144,7 +149,10 @@ class TokenKVCache(PooledKVCache):
         self._mask.zero_()
 
     def _clear_lanes(self, lanes: torch.Tensor) -> None:
-        # The K/V of a reset lane stay: its slots are empty (never attended, weight 0 in the scores).
+        # A reset lane's K/V are zeroed, as in a fresh pool: masked entries still poison SDPA's softmax when they
+        # hold NaN, and the scores must see what a fresh stream's would.
+        self._k_pool.masked_fill_(lanes[None, :, None, None, None], 0)
+        self._v_pool.masked_fill_(lanes[None, :, None, None, None], 0)
         rows = lanes[None, :, None, None]
         self._slot_frame.masked_fill_(rows, -1)
         self._slot_token.masked_fill_(rows, -1)
