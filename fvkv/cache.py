@@ -370,6 +370,8 @@ class FrameKVCache(PooledKVCache):
         self._require_range(tensors, "anchor_frame", -1, max(frames_seen, 1), "frame indices (-1: none)")
         self._require_range(tensors, "anchor_last", 0, max(frames_seen, 1), "frame indices")
         self._require_range(tensors, "anchor_stats_seen", 0, frames_seen + 1, "frame counts")
+        self._check_slot_tables(tensors)
+        self._check_anchor_tables(tensors)
         # Full exactly when the last end_frame left one empty slot per stream (the write slot), with or
         # without anchors (the fill level _pool_full reads, or the frame count it follows from).
         filled = int((tensors["slot_tier"][0] == _EMPTY).sum()) <= B
@@ -377,6 +379,107 @@ class FrameKVCache(PooledKVCache):
             raise ValueError(
                 f"state_dict['full'] ({full}) disagrees with the slot tables, which say the pool is "
                 f"{'' if filled else 'not '}full"
+            )
+
+    def _check_slot_tables(self, tensors: dict[str, torch.Tensor]) -> None:
+        """The slot tables describe a stream this cache could have made (their ranges are checked already).
+
+        Per layer and lane: every frame below the lane's own counter and held once; the first frame (with
+        ``keep_first``) in the one first-frame slot, which every lane past its frame 0 has; no more mid-term
+        frames than ``mid_capacity`` nor anchors than ``num_anchors``; and the write slot empty (the next frame,
+        or the open frame's layers already written, go there: a slot that holds a frame would lose it).
+        """
+        cfg = self.cfg
+        frames, tiers, write = tensors["slot_frame"], tensors["slot_tier"], tensors["write_slot"]
+        step = tensors["step"]
+
+        def where(mask: torch.Tensor) -> str:
+            l, b, *rest = (int(i) for i in mask.nonzero()[0])
+            return f"layer {l}, lane {b}" + (f", slot {rest[0]}" if rest else "")
+
+        ahead = frames >= step[None, :, None]
+        if bool(ahead.any()):
+            raise ValueError(
+                f"state_dict['slot_frame'] holds a frame its lane has not seen yet ({where(ahead)}: frame "
+                f"{int(frames[ahead][0])}, lane counter state_dict['step'] = {step.tolist()})"
+            )
+        ordered = frames.sort(dim=-1).values
+        twice = (ordered[..., 1:] == ordered[..., :-1]) & (ordered[..., 1:] >= 0)
+        if bool(twice.any()):
+            l, b, _ = (int(i) for i in twice.nonzero()[0])
+            frame = int(ordered[l, b, 1:][twice[l, b]][0])
+            raise ValueError(f"state_dict['slot_frame'] holds frame {frame} twice in layer {l}, lane {b}")
+        first = tiers == _FIRST
+        if cfg.keep_first:
+            wrong = (first & (frames != 0)) | (~first & (frames == 0))
+            if bool(wrong.any()):
+                raise ValueError(
+                    f"state_dict['slot_tier'] and state_dict['slot_frame'] disagree on the first frame ({where(wrong)} "
+                    "holds another frame in the first-frame tier, or frame 0 in another tier)"
+                )
+            lacking = first.sum(dim=-1) != (step > 0)[None, :]
+            if bool(lacking.any()):
+                raise ValueError(
+                    f"state_dict['slot_tier'] must hold one first-frame slot in each lane past its frame 0 (and none "
+                    f"before), {where(lacking)} holds {int(first.sum(dim=-1)[lacking][0])}"
+                )
+        elif bool(first.any()):
+            raise ValueError(f"state_dict['slot_tier'] has a first-frame slot ({where(first)}) but keep_first=False")
+        for code, cap, what in ((_MID, cfg.mid_capacity, "mid_capacity"), (_ANCHOR, cfg.num_anchors, "num_anchors")):
+            over = (tiers == code).sum(dim=-1) > cap
+            if bool(over.any()):
+                raise ValueError(
+                    f"state_dict['slot_tier'] holds more slots of a tier than {what}={cap} at {where(over)}"
+                )
+        taken = tiers.gather(-1, write[..., None])[..., 0] != _EMPTY
+        if bool(taken.any()):
+            l, b = (int(i) for i in taken.nonzero()[0])
+            slot = int(write[l, b])
+            raise ValueError(
+                f"state_dict['write_slot'] of layer {l}, lane {b} is slot {slot}, which holds frame "
+                f"{int(frames[l, b, slot])} ({Tier(int(tiers[l, b, slot])).name} tier): the next frame would "
+                "overwrite it"
+            )
+
+    def _check_anchor_tables(self, tensors: dict[str, torch.Tensor]) -> None:
+        """The anchor tier agrees with itself and with the slot tables (the same anchors in every layer)."""
+        cfg = self.cfg
+        frames, tiers, step = tensors["slot_frame"], tensors["slot_tier"], tensors["step"]
+        entries = tensors["anchor_frame"]
+        first, hist = entries[:, 0], entries[:, 1:]
+        bad_first = (first != -1) & ((first != 0) | (not cfg.keep_first))
+        if bool(bad_first.any()):
+            raise ValueError(
+                "state_dict['anchor_frame'][:, 0] is the first frame's entry: 0 or -1 (always -1 without keep_first), "
+                f"got {first.tolist()}"
+            )
+        ahead = hist >= step[:, None]
+        ordered = hist.sort(dim=-1).values
+        twice = (ordered[:, 1:] == ordered[:, :-1]) & (ordered[:, 1:] >= 0)
+        if bool(ahead.any()) or bool(twice.any()):
+            raise ValueError(
+                "state_dict['anchor_frame'] must hold distinct frames each lane has seen (below state_dict['step'] = "
+                f"{step.tolist()}), got {hist.tolist()}"
+            )
+        is_anchor = tiers == _ANCHOR
+        listed = (frames[..., None] == hist[None, :, None, :]).any(dim=-1)  # [L, B, P]
+        count = (hist >= 0).sum(dim=-1)[None, :]
+        if bool((is_anchor & ~listed).any()) or bool((is_anchor.sum(dim=-1) != count).any()):
+            raise ValueError(
+                "state_dict['slot_tier'] and state_dict['anchor_frame'] disagree on the anchors (the anchor tier's "
+                "slots of every layer hold exactly the frames of anchor_frame[:, 1:])"
+            )
+        newest = hist.clamp_min(0).amax(dim=-1) if hist.shape[-1] else torch.zeros_like(step)
+        if not torch.equal(tensors["anchor_last"], newest):
+            raise ValueError(
+                f"state_dict['anchor_last'] ({tensors['anchor_last'].tolist()}) must be each lane's newest anchor "
+                f"(0 for none): {newest.tolist()} by state_dict['anchor_frame']"
+            )
+        seen = tensors["anchor_stats_seen"]
+        if bool((seen > step).any()):
+            raise ValueError(
+                f"state_dict['anchor_stats_seen'] ({seen.tolist()}) counts more frames than its lanes saw "
+                f"(state_dict['step'] = {step.tolist()})"
             )
 
     def _clear(self) -> None:

@@ -132,11 +132,45 @@ class TokenKVCache(PooledKVCache):
         self._require_range(tensors, "slot_token", -1, cfg.tokens_per_frame, "token indices (-1: empty)")
         if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_token"] < 0):
             raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] disagree on which slots are empty")
+        self._check_token_tables(tensors)
         filled = int(tensors["step"].min()) >= cfg.num_slots - 1
         if full != filled and not self._lane_was_reset(full, filled, tensors, frames_seen):
             raise ValueError(
                 f"state_dict['full'] ({full}) disagrees with state_dict['step'] ({tensors['step'].tolist()}): "
                 f"the pool is full once every lane's frame counter reaches {cfg.num_slots - 1}"
+            )
+
+    def _check_token_tables(self, tensors: dict[str, torch.Tensor]) -> None:
+        """The token tables describe a stream this cache could have made (their ranges are checked already).
+
+        Per layer, lane and selection: every frame below the lane's own counter, no (frame, token) held twice, the
+        first frame's N tokens all held in every lane past its frame 0 (with ``keep_first``: never evicted), and
+        the N write slots distinct and empty (the next frame goes there: a held token would be lost).
+        """
+        cfg = self.cfg
+        N, T = cfg.tokens_per_frame, self.num_tokens
+        frames, tokens, write, step = (tensors[k] for k in ("slot_frame", "slot_token", "write_idx", "step"))
+        if bool((frames >= step[None, :, None, None]).any()):
+            raise ValueError(
+                f"state_dict['slot_frame'] holds a frame its lane has not seen yet (lane counters state_dict['step'] "
+                f"= {step.tolist()})"
+            )
+        key = torch.where(frames >= 0, frames * N + tokens, -1).sort(dim=-1).values
+        if bool(((key[..., 1:] == key[..., :-1]) & (key[..., 1:] >= 0)).any()):
+            raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] hold one token of a frame twice")
+        if cfg.keep_first:
+            firsts = (frames == 0).sum(dim=-1)
+            if bool((firsts != torch.where(step > 0, N, 0)[None, :, None]).any()):
+                raise ValueError(
+                    f"state_dict['slot_frame'] must hold the first frame's {N} tokens in every lane past its frame 0 "
+                    "(keep_first: they are never evicted)"
+                )
+        ordered = write.sort(dim=-1).values
+        held = frames.gather(-1, write) >= 0
+        if bool((ordered[..., 1:] == ordered[..., :-1]).any()) or bool(held.any()):
+            raise ValueError(
+                f"state_dict['write_idx'] must hold {N} distinct empty token slots of the {T} per layer and lane "
+                "(the next frame's): a held token would be overwritten"
             )
 
     def _clear(self) -> None:

@@ -282,6 +282,11 @@ FRAME_BAD = COMMON_BAD + [
     ("anchor_conf_window", _tensor("anchor_conf_window", lambda t: t[:, :-1])),
     ("anchor_stats_seen", _tensor("anchor_stats_seen", lambda t: t + 1000)),
     ("anchor_signature", _tensor("anchor_signature", lambda t: t.half())),
+    # NaN/inf in every float field a stream reads (issue 29: not only proto)
+    ("dist", _tensor("dist", lambda t: t.index_fill(3, torch.tensor([1]), float("nan")))),
+    ("anchor_signature", _tensor("anchor_signature", lambda t: t.index_fill(2, torch.tensor([0]), float("nan")))),
+    ("anchor_conf_window", _tensor("anchor_conf_window", lambda t: t.index_fill(1, torch.tensor([0]), float("inf")))),
+    ("anchor_sharp_window", _tensor("anchor_sharp_window", lambda t: t.index_fill(1, torch.tensor([0]), float("nan")))),
 ]
 #: Non-finite K/V where a frame is retained. Kept out of COMMON_BAD: the property test's random states may
 #: retain no frame, where the pools may hold anything.
@@ -292,6 +297,64 @@ POOL_BAD = [
     ),
     ("v_pool", _tensor("v_pool", lambda t: torch.full_like(t, float("inf")))),
 ]
+
+
+def _at(key, index, value):
+    """Set ``sd[key][index] = value`` on a copy."""
+
+    def edit(sd):
+        sd[key] = sd[key].clone()
+        sd[key][index] = value
+
+    return edit
+
+
+def _edits(*edits):
+    def edit(sd):
+        for e in edits:
+            e(sd)
+
+    return edit
+
+
+#: Slot tables that contradict themselves (issue 29), made from the frame source's state (7 frames, 2 lanes):
+#: layer 0, lane 0 holds frames [0, 1, 5, 3, -1, 6] in tiers [first, mid, anchor, anchor, empty, mid] (codes 1, 3, 2,
+#: 2, 0, 3); the anchors are [0 | 3, 5] and [0 | 2, 6]; the write slots [[4, 5], [2, 5]]. Each names its check.
+FRAME_TABLE_BAD = [
+    ("disagree on the first frame", _at("slot_frame", (0, 0, 0), 2)),  # the first-frame slot holds frame 2
+    ("disagree on the first frame", _at("slot_tier", (0, 0, 0), 3)),  # frame 0 as a mid-term frame
+    ("disagree on which slots are empty", _at("slot_frame", (0, 0, 1), -1)),  # a mid-term slot without a frame
+    ("frame 3 twice in layer 0, lane 0", _at("slot_frame", (0, 0, 1), 3)),
+    ("one first-frame slot", _edits(_at("slot_frame", (1, 1, 0), -1), _at("slot_tier", (1, 1, 0), 0))),
+    ("write_slot.* holds frame 0", _at("write_slot", (0, 0), 0)),  # frame 0 would be dropped
+    ("write_slot.* holds frame 5", _at("write_slot", (0, 0), 2)),  # an anchor's slot
+    ("write_slot.* holds frame 1", _at("write_slot", (0, 0), 1)),  # a mid-term frame's
+    ("more slots of a tier than mid_capacity", _at("slot_tier", (0, 0, 2), 3)),
+    ("more slots of a tier than num_anchors", _edits(_at("slot_tier", (0, 0, 1), 2))),
+    ("disagree on the anchors", _edits(_at("anchor_frame", (0, 2), 4), _at("anchor_last", 0, 4))),
+    ("anchor_frame.*first frame's entry", _at("anchor_frame", (1, 0), 4)),
+    ("anchor_frame.*distinct", _edits(_at("anchor_frame", (0, 1), 5))),
+    ("anchor_last", _at("anchor_last", 0, 10**6)),
+    ("anchor_last.*newest anchor", _at("anchor_last", 0, 3)),
+]
+#: Per-lane counters, made from a state whose lane 1 restarted 3 frames ago (state_dict['step'] = [10, 3]): lane 1's
+#: tables may name frames below 3 only, whatever the host's count (10).
+RESET_TABLE_BAD = [
+    ("slot_frame.* has not seen yet", _at("slot_frame", (0, 1, 1), 5)),
+    ("anchor_frame.*distinct frames each lane has seen", _at("anchor_frame", (1, 1), 5)),
+    ("anchor_stats_seen.*counts more frames than its lanes saw", _at("anchor_stats_seen", 1, 5)),
+]
+#: The token cache's tables, from the token source's state (6 frames, 3 tokens a frame, 12 token slots): layer 0,
+#: lane 0 holds frames [0, 0, 0, -1, 1, 1, 2, -1, -1, 4, 4, 4] (tokens [0, 1, 2, -1, 1, 2, 0, -1, -1, 0, 1, 2]) and
+#: writes slots [3, 7, 8] next.
+TOKEN_TABLE_BAD = [
+    ("one token of a frame twice", _edits(_at("slot_frame", (0, 0, 0, 3), 1), _at("slot_token", (0, 0, 0, 3), 1))),
+    ("first frame's 3 tokens", _at("slot_frame", (0, 0, 0, 1), 3)),  # frame 0's token 1 replaced
+    ("write_idx.*distinct empty", _at("write_idx", (0, 0, 0, 1), 3)),  # twice slot 3
+    ("write_idx.*distinct empty", _at("write_idx", (0, 0, 0, 0), 4)),  # frame 1's token 1 would be overwritten
+    # frame 0's token 2 dropped (an empty slot)
+    ("first frame's 3 tokens", _edits(_at("slot_frame", (0, 0, 0, 2), -1), _at("slot_token", (0, 0, 0, 2), -1))),
+]
 TOKEN_BAD = COMMON_BAD + [
     ("write_idx", _drop("write_idx")),
     ("write_idx", _tensor("write_idx", lambda t: t + 1000)),
@@ -299,10 +362,47 @@ TOKEN_BAD = COMMON_BAD + [
 ]
 
 
-@pytest.mark.parametrize("kind", ["frame", "token"])
+def _reset_source_and_target():
+    rng = np.random.default_rng(8)
+    target, source = FrameKVCache(_cfg()), FrameKVCache(_cfg())
+    for _ in range(3):
+        _frame(target, rng, random_stats(rng, B))
+    for t in range(10):
+        if t == 7:
+            source.reset(lanes=[1])
+        _frame(source, rng, random_stats(rng, B))
+    return target, source.state_dict()
+
+
+def _token_reset_source_and_target():
+    rng = np.random.default_rng(9)
+    cfg = _cfg(policy="token_diversity", num_anchors=0, recent=0, mid_capacity=2)
+    target, source = TokenKVCache(cfg), TokenKVCache(cfg)
+    _frame(target, rng)
+    for t in range(8):
+        if t == 6:
+            source.reset(lanes=[1])
+        _frame(source, rng)
+    return target, source.state_dict()
+
+
+#: The token source's lane 1 restarted 2 frames ago (state_dict['step'] = [8, 2]).
+TOKEN_RESET_TABLE_BAD = [("slot_frame.* has not seen yet", _at("slot_frame", (0, 1, 0, 5), 4))]
+
+
+@pytest.mark.parametrize(
+    "kind", ["frame", "token", "frame_tables", "token_tables", "reset_tables", "token_reset_tables"]
+)
 def test_load_state_dict_is_atomic(kind):
-    make, cases = {"frame": (_frame_source_and_target, FRAME_BAD), "token": (_token_source_and_target, TOKEN_BAD)}[kind]
-    for name, edit in cases + POOL_BAD:
+    make, cases = {
+        "frame": (_frame_source_and_target, FRAME_BAD + POOL_BAD),
+        "token": (_token_source_and_target, TOKEN_BAD + POOL_BAD),
+        "frame_tables": (_frame_source_and_target, FRAME_TABLE_BAD),
+        "token_tables": (_token_source_and_target, TOKEN_TABLE_BAD),
+        "reset_tables": (_reset_source_and_target, RESET_TABLE_BAD),
+        "token_reset_tables": (_token_reset_source_and_target, TOKEN_RESET_TABLE_BAD),
+    }[kind]
+    for name, edit in cases:
         target, good = make()
         before = full_state(target)
         bad = dict(good)
