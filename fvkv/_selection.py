@@ -4,7 +4,8 @@
 tables, prototypes, distances, the write slot, the frame counter); :class:`SelectionRule` holds the
 scalars that fix how a stream selects (capacity, the protected newest frames, the policy's kernel branch).
 The cache owns one of each and hands them to the torch path or to the fused Triton ``end_frame``
-(``fvkv.kernels.end_frame.end_frame``). This module imports nothing of fvkv but :mod:`fvkv._spec`.
+(``fvkv.kernels.end_frame.end_frame``). This module imports nothing of fvkv but :mod:`fvkv._spec` and
+:mod:`fvkv.reference` (torch only).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from fvkv._spec import PolicyCode, Tier, protected_newest
+from fvkv.reference import distance_tie_eps
 
 #: The state-dict key, dtype and shape (in L, B, P, D) of each state tensor, in state-dict order.
 _FIELDS = (
@@ -155,6 +157,9 @@ class SelectionRule:
         Whether the anchor tier may promote frames (``num_anchors > 0``).
     seed : int
         Seed of the ``random`` policy.
+    tie_eps : float
+        Cosine distances within this of 0 are stored as exactly 0 (ties under the documented tie rule, not rounding
+        noise): ``fvkv.reference.distance_tie_eps(head_dim)``.
     """
 
     mid_capacity: int
@@ -163,6 +168,7 @@ class SelectionRule:
     policy_code: PolicyCode | None
     has_anchors: bool
     seed: int
+    tie_eps: float = 0.0
 
     @classmethod
     def for_config(cls, cfg, policy_code: PolicyCode | None) -> SelectionRule:
@@ -174,4 +180,5 @@ class SelectionRule:
             policy_code=policy_code,
             has_anchors=cfg.num_anchors > 0,
             seed=int(cfg.seed),
+            tie_eps=distance_tie_eps(cfg.head_dim),
         )

@@ -119,7 +119,7 @@ class FrameSelector:
         proto_new = reference.segment_mean(keys.flatten(0, 1))
         protos = state.proto.view(G, P, D)
         protos.copy_(torch.where(is_new[:, :, None], proto_new[:, None, :], protos))
-        row = reference.cosine_distance(protos, proto_new[:, None, :])[:, :, 0]
+        row = reference.snap_ties(reference.cosine_distance(protos, proto_new[:, None, :])[:, :, 0], rule.tie_eps)
         dist = state.dist.view(G, P, P)
         dist.copy_(torch.where(is_new[:, :, None], row[:, None, :], dist))
         dist.copy_(torch.where(is_new[:, None, :], row[:, :, None], dist))

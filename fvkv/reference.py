@@ -12,6 +12,43 @@ import torch
 
 #: Floor of the L2 norm in the prototype normalisation: an all-zero segment gets prototype 0.
 NORM_FLOOR = 1e-12
+#: Smallest normal fp32: the divisor of the max-abs scaling below never goes under it (a subnormal divisor would
+#: be flushed to zero on some GPUs; the scaling stays exact either way, see :func:`floor_normalize`).
+_SCALE_FLOOR = 2.0**-126
+#: fp32 units in the last place of 1, per head-dim element, within which a cosine distance counts as 0.
+DISTANCE_TIE_ULPS = 4
+
+
+def prescale(dtype: torch.dtype, count: int) -> float:
+    """The power of two that keys are multiplied by before ``count`` of them are summed in fp32.
+
+    ``2**-ceil(log2(count))``, so that a sum of ``count`` finite keys never overflows fp32 (its magnitude stays
+    under the largest key's), for fp32 and bf16 keys (fp32's range); 1 for fp16, whose sums cannot overflow.
+    A power of two is exact (outside the subnormal range): the sum is the unscaled one times it, bit for bit.
+    """
+    return 1.0 if dtype == torch.float16 else 2.0 ** -max(0, int(count - 1).bit_length())
+
+
+def floor_normalize(total: torch.Tensor, floor: float) -> torch.Tensor:
+    """``total / max(|total|, floor)`` over the last dim, in fp32, for every finite ``total``.
+
+    The norm is taken of ``total / m`` with ``m = max(max_i |total_i|, 2**-126)``, whose entries are at most 1: it
+    neither overflows (finite keys near 1e20 square to inf) nor underflows, and ``u / max(|u|, floor / m)`` with
+    ``u = total / m`` is the same quotient. An all-zero row gives 0.
+
+    Parameters
+    ----------
+    total : Tensor[..., D], float32
+    floor : float
+        The norm floor in ``total``'s units.
+
+    Returns
+    -------
+    Tensor[..., D], float32
+    """
+    m = total.abs().amax(dim=-1, keepdim=True).clamp_min(_SCALE_FLOOR)
+    u = total / m
+    return u / torch.maximum(u.norm(dim=-1, keepdim=True), floor / m)
 
 
 def segment_mean(keys: torch.Tensor) -> torch.Tensor:
@@ -25,11 +62,34 @@ def segment_mean(keys: torch.Tensor) -> torch.Tensor:
     Returns
     -------
     Tensor[G, D], float32
-        ``v / max(|v|, 1e-12)`` with ``v = mean_{h, n} keys[g, h, n]`` (fp32 accumulation).
+        ``v / max(|v|, 1e-12)`` with ``v = mean_{h, n} keys[g, h, n]`` (fp32 accumulation). The keys are scaled by
+        :func:`prescale` before they are summed and the norm is taken of a max-abs scaled copy
+        (:func:`floor_normalize`), so finite keys give a finite prototype, of norm 1 unless their mean is (near) 0.
     """
     count = keys.shape[1] * keys.shape[2]
-    mean = keys.sum(dim=(1, 2), dtype=torch.float32) / count
-    return mean / mean.norm(dim=-1, keepdim=True).clamp_min(NORM_FLOOR)
+    shift = prescale(keys.dtype, count)
+    total = (keys if shift == 1.0 else keys * shift).sum(dim=(1, 2), dtype=torch.float32)
+    # |mean| >= NORM_FLOOR  <=>  |total| >= NORM_FLOOR * count * shift (total = mean * count * shift).
+    return floor_normalize(total, NORM_FLOOR * count * shift)
+
+
+def distance_tie_eps(head_dim: int) -> float:
+    """Cosine distances within this of 0 are ties (the same direction, up to fp32 rounding).
+
+    ``1 - <u, v>`` of two unit prototypes computed in fp32 is off by at most about ``D + 2`` units of ``2**-24``
+    (the accumulation of the D-term dot product, plus each product's rounding), plus each prototype's own
+    normalisation error (about ``D / 2 + 2`` units each): under ``2 D + 6`` units in all. Keys that are scaled
+    copies of one direction measure +-1.8e-7 (a few units) instead of 0. ``DISTANCE_TIE_ULPS * (D + 2)`` units (4
+    (D + 2), above that bound for every D) make them exactly 0, so that the documented tie rule (ties -> the older
+    frame), not rounding, decides what stays, on the torch path and the Triton path alike. At D = 64 that is
+    1.6e-5: prototypes closer than 0.33 degrees are one direction.
+    """
+    return DISTANCE_TIE_ULPS * (int(head_dim) + 2) * 2.0**-24
+
+
+def snap_ties(dist: torch.Tensor, eps: float) -> torch.Tensor:
+    """``dist`` with every entry within ``eps`` of 0 set to exactly 0 (see :func:`distance_tie_eps`)."""
+    return dist.masked_fill(dist.abs() <= eps, 0.0)
 
 
 def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
@@ -44,6 +104,7 @@ def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None) -> torch.Ten
     Returns
     -------
     Tensor[G, C, C2], float32
+        Raw (the selection snaps near-zero entries to ties with :func:`snap_ties`).
     """
     a32 = a.float()
     b32 = a32 if b is None else b.float()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from fvkv import reference
 from fvkv._pooled import PooledKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 
@@ -97,7 +98,9 @@ class TokenKVCache(PooledKVCache):
 
         One layer at a time, so the fp32 copy of the keys is one layer's, not the whole pool's.
         """
-        unit = F.normalize(self._k_pool[layer].float(), dim=-1)  # [B, H, T, D]
+        # Max-abs scaled before the norm (reference.floor_normalize, F.normalize's x / max(|x|, 1e-12)): the norm of
+        # finite keys near 1e20 overflows fp32 and F.normalize would make them 0.
+        unit = reference.floor_normalize(self._k_pool[layer].float(), reference.NORM_FLOOR)  # [B, H, T, D]
         weights = candidate.expand_as(unit[..., 0])
         # A where, not a product with 0/1 weights: an empty slot's key (whatever it holds) must not reach the mean.
         mean = torch.where(weights[..., None], unit, 0.0).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)

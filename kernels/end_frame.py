@@ -40,7 +40,7 @@ from fvkv.kernels._launch import (
     require,
 )
 from fvkv.kernels.kcenter import _farthest, masked_argbest
-from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, slot_partials
+from fvkv.kernels.segment_mean import _TILE_ELEMS, finish_prototype, prototype_floor, slot_partials
 
 # The contract's codes and constants as constexpr globals (the only globals a @triton.jit function may read).
 _EMPTY = tl.constexpr(int(Tier.EMPTY))
@@ -82,8 +82,9 @@ def _end_frame_kernel(
     promote,
     dropped,
     B,
-    count,
+    floor,
     seed,
+    tie_eps,
     P: tl.constexpr,
     D: tl.constexpr,
     R: tl.constexpr,
@@ -108,7 +109,7 @@ def _end_frame_kernel(
     is_new = idx == new
 
     # 1. The prototype, finished from the partials exactly as segment_mean finishes it.
-    p_new = finish_prototype(part, g, D, count, R, BLOCK_R, BLOCK_D)
+    p_new = finish_prototype(part, g, D, floor, R, BLOCK_R, BLOCK_D)
     # Every other slot's prototype; the new slot's row is replaced in registers (no store-then-load).
     pmask = inside[:, None] & col_ok[None, :]
     protos = tl.load(proto + (g * P + idx)[:, None] * D + cols[None, :], mask=pmask, other=0.0)
@@ -117,6 +118,8 @@ def _end_frame_kernel(
 
     # 2. The distance row of the new frame, written as a row and a column of the group's matrix.
     row = 1.0 - tl.sum(protos * p_new[None, :], axis=1)
+    # Within tie_eps of 0 is one direction up to rounding: exactly 0, a tie (reference.snap_ties).
+    row = tl.where(tl.abs(row) <= tie_eps, 0.0, row)
     dmask = inside[:, None] & inside[None, :]
     dtile = tl.load(dist + g * P * P + idx[:, None] * P + idx[None, :], mask=dmask, other=0.0)
     dtile = tl.where(is_new[:, None], row[None, :], tl.where(is_new[None, :], row[:, None], dtile))
@@ -216,6 +219,7 @@ def _end_frame_launch(
     policy: int,
     has_anchors: bool,
     seed: int,
+    tie_eps: float,
 ) -> None:
     """The launches of :func:`end_frame` (the registered op's body, also called directly when eager)."""
     L, B, H, P, N, D = k_pool.shape
@@ -234,8 +238,9 @@ def _end_frame_launch(
             promote.view(torch.uint8),
             dropped,
             B,
-            float(H * N),
+            prototype_floor(k_pool.dtype, H * N),
             seed,
+            tie_eps,
             P=P,
             D=D,
             R=R,
@@ -276,6 +281,7 @@ def _(
     policy,
     has_anchors,
     seed,
+    tie_eps,
 ):
     return None
 
@@ -346,4 +352,5 @@ def end_frame(
         int(rule.policy_code),
         rule.has_anchors,
         rule.seed,
+        rule.tie_eps,
     )

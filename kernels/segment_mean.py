@@ -24,9 +24,12 @@ from fvkv.kernels._launch import (
     next_pow2,
     require,
 )
+from fvkv.reference import NORM_FLOOR, prescale
 
 #: Elements of one load tile: 4096 fp32 accumulators are 32 registers per thread at 4 warps.
 _TILE_ELEMS = 4096
+#: Smallest normal fp32: the max-abs divisor's floor (as reference._SCALE_FLOOR).
+_SCALE_FLOOR = tl.constexpr(2.0**-126)
 #: Load tiles per program: 4 tiles of 64 x 64 bf16 = 32 KiB read per program at StreamVGGT shapes.
 _TILES_PER_PROGRAM = 4
 
@@ -49,6 +52,7 @@ def _segment_mean_kernel(
     s_d,
     t_l,
     t_b,
+    shift,
     HAS_SLOTS: tl.constexpr,
     ROWS: tl.constexpr,
     BLOCK_N: tl.constexpr,
@@ -76,8 +80,9 @@ def _segment_mean_kernel(
         rows = c * ROWS + i + tl.arange(0, BLOCK_N)
         mask = tl.where(slot_ok, (rows < N)[:, None] & col_ok[None, :], False)
         ptrs = src + base + rows.to(tl.int64)[:, None] * s_n + cols[None, :] * s_d
-        # Cast at once: fp32 accumulation for every input dtype (and the interpreter's numpy has no bf16).
-        acc += tl.load(ptrs, mask=mask, other=0.0).to(tl.float32)
+        # Cast at once: fp32 accumulation for every input dtype (and the interpreter's numpy has no bf16). The
+        # power-of-two shift (reference.prescale) is exact and keeps the sum of finite keys finite.
+        acc += tl.load(ptrs, mask=mask, other=0.0).to(tl.float32) * shift
     total = tl.sum(acc, axis=0)
     if HAS_SLOTS:
         total = tl.where(slot_ok, total, float("nan"))
@@ -86,18 +91,23 @@ def _segment_mean_kernel(
 
 
 @triton.jit
-def _segment_mean_finalize_kernel(part, out, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
+def _segment_mean_finalize_kernel(part, out, D, floor, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
     g = tl.program_id(0).to(tl.int64)
     cols = tl.arange(0, BLOCK_D)
-    tl.store(out + g * D + cols, finish_prototype(part, g, D, count, R, BLOCK_R, BLOCK_D), mask=cols < D)
+    tl.store(out + g * D + cols, finish_prototype(part, g, D, floor, R, BLOCK_R, BLOCK_D), mask=cols < D)
 
 
 @triton.jit
-def finish_prototype(part, g, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
-    """Prototype [BLOCK_D] of segment ``g`` from its R fp32 partials (shared with the fused end_frame)."""
+def finish_prototype(part, g, D, floor, R: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_D: tl.constexpr):
+    """Prototype [BLOCK_D] of segment ``g`` from its R fp32 partials (shared with the fused end_frame).
+
+    ``floor`` is the norm floor in the partials' units (``NORM_FLOOR * count * shift``, see
+    ``fvkv.reference.segment_mean``): the result is ``total / max(|total|, floor)``, computed as
+    ``fvkv.reference.floor_normalize`` does (no overflow of the norm for finite keys).
+    """
     # R is a constexpr because the interpreter of triton 3.6 cannot run a loop with a runtime bound under
     # numpy >= 2.4 (it converts the bound with int() of a 1-element array); it is fixed per model anyway.
-    # Adds the R partials of segment g in a fixed order (deterministic), then mean and L2 floor-normalise.
+    # Adds the R partials of segment g in a fixed order (deterministic), then L2 floor-normalises.
     cols = tl.arange(0, BLOCK_D)
     col_ok = cols < D
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
@@ -105,14 +115,18 @@ def finish_prototype(part, g, D, count, R: tl.constexpr, BLOCK_R: tl.constexpr, 
         rows = r0 + tl.arange(0, BLOCK_R)
         mask = (rows < R)[:, None] & col_ok[None, :]
         acc += tl.load(part + (g * R + rows)[:, None] * D + cols[None, :], mask=mask, other=0.0)
-    # IEEE division and square root (tl.sqrt / `/` are approximate on NVIDIA), as in the reference.
-    mean = tl.div_rn(tl.sum(acc, axis=0), count)
-    norm = tl.sqrt_rn(tl.sum(mean * mean, axis=0))
-    return tl.div_rn(mean, tl.maximum(norm, 1e-12))
+    # IEEE division and square root (tl.sqrt / `/` are approximate on NVIDIA), as in the reference. The norm is
+    # taken of the max-abs scaled total (entries <= 1): the squares of finite keys near 1e20 overflow fp32.
+    total = tl.sum(acc, axis=0)
+    m = tl.maximum(tl.max(tl.abs(total), axis=0), _SCALE_FLOOR)
+    u = tl.div_rn(total, m)
+    norm = tl.sqrt_rn(tl.sum(u * u, axis=0))
+    return tl.div_rn(u, tl.maximum(norm, tl.div_rn(floor, m)))
 
 
 def _partials(src, slots, L, B, H, P, N, D, strides, slot_strides) -> torch.Tensor:
-    """First launch: fp32 partial sums ``[L*B, H * chunks, D]`` of ``L * B`` segments of ``H x N`` rows."""
+    """First launch: fp32 partial sums ``[L*B, H * chunks, D]`` of ``L * B`` segments of ``H x N`` rows, each key
+    scaled by ``reference.prescale(src.dtype, H * N)``."""
     block_d = next_pow2(D)
     block_n = min(max(1, _TILE_ELEMS // block_d), next_pow2(N))
     rows = block_n * _TILES_PER_PROGRAM
@@ -130,6 +144,7 @@ def _partials(src, slots, L, B, H, P, N, D, strides, slot_strides) -> torch.Tens
             n_chunks,
             *strides,
             *slot_strides,
+            prescale(src.dtype, H * N),
             HAS_SLOTS=slots is not None,
             ROWS=rows,
             BLOCK_N=block_n,
@@ -149,16 +164,21 @@ def slot_partials(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
     Returns
     -------
     Tensor[L*B, R, D], float32
-        Partial sums of each frame; the prototype of group ``g`` is the in-order sum over ``R`` divided
-        by ``H * N``, then floor-normalised (see ``_segment_mean_finalize_kernel``). A slot outside
-        ``[0, P)`` gives NaN partials.
+        Partial sums of each frame, its keys scaled by ``reference.prescale(pool.dtype, H * N)``; the prototype of
+        group ``g`` is the in-order sum over ``R``, floor-normalised with :func:`prototype_floor` (see
+        ``finish_prototype``). A slot outside ``[0, P)`` gives NaN partials.
     """
     L, B, H, P, N, D = pool.shape
     return _partials(pool, slots, L, B, H, P, N, D, pool.stride(), slots.stride())
 
 
-def _finalize(part: torch.Tensor, count: int) -> torch.Tensor:
-    """Second launch: in-order sum of each segment's partials, mean and floor-normalisation; [G, D]."""
+def prototype_floor(dtype: torch.dtype, count: int) -> float:
+    """The norm floor of ``finish_prototype`` for ``count`` keys of ``dtype``: NORM_FLOOR in the partials' units."""
+    return NORM_FLOOR * count * prescale(dtype, count)
+
+
+def _finalize(part: torch.Tensor, floor: float) -> torch.Tensor:
+    """Second launch: in-order sum of each segment's partials and floor-normalisation; [G, D]."""
     G, R, D = part.shape
     block_d = next_pow2(D)
     out = torch.empty((G, D), dtype=torch.float32, device=part.device)
@@ -167,7 +187,7 @@ def _finalize(part: torch.Tensor, count: int) -> torch.Tensor:
             part,
             out,
             D,
-            float(count),
+            float(floor),
             R=R,
             BLOCK_R=min(next_pow2(R), max(1, _TILE_ELEMS // block_d)),
             BLOCK_D=block_d,
@@ -180,7 +200,7 @@ def _segment_mean_launch(keys: torch.Tensor) -> torch.Tensor:
     s = keys.stride()
     # A plain [G, H, N, D] tensor is a pool with one stream and one slot: L = G, B = P = 1.
     part = _partials(keys, None, G, 1, H, 1, N, D, (s[0], 0, s[1], 0, s[2], s[3]), (0, 0))
-    return _finalize(part, H * N)
+    return _finalize(part, prototype_floor(keys.dtype, H * N))
 
 
 _segment_mean_op = torch.library.custom_op("fvkv::segment_mean", _segment_mean_launch, mutates_args=())
@@ -193,7 +213,7 @@ def _(keys):
 
 def _segment_mean_slots_launch(pool: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
     L, B, H, _, N, D = pool.shape
-    return _finalize(slot_partials(pool, slots), H * N).view(L, B, D)
+    return _finalize(slot_partials(pool, slots), prototype_floor(pool.dtype, H * N)).view(L, B, D)
 
 
 _segment_mean_slots_op = torch.library.custom_op(
