@@ -334,6 +334,35 @@ def _check_table(table: torch.Tensor, slots: int, *, write: bool) -> None:
         raise ValueError("table must hold distinct slot indices for a write (two blocks into one slot)")
 
 
+#: Largest finite fp32, the ceiling of every attention score (the kernel works in base 2: scores times log2 e).
+_FP32_MAX = float(torch.finfo(torch.float32).max)
+_LOG2E = 1.4426950408889634
+
+
+def _check_score_range(q, k, slot_valid, tokens_per_slot: int, scale: float, default: bool) -> None:
+    """Raise ``ValueError`` naming ``scale`` when ``q @ k * scale`` could leave fp32's range (then softmax is NaN).
+
+    Bound: ``|q . k| <= D max|q| max|k|`` over the valid slots' keys (an empty slot's never count), times
+    ``max(1, |scale| log2 e)`` (the dot product itself, then the base-2 score the kernel exponentiates), must stay
+    <= the largest fp32. Checked where the values can be read (:func:`_values_readable`); a NaN input is not
+    refused here (NaN in gives NaN out, as SDPA).
+    """
+    if not (_values_readable(q) and _values_readable(k) and _values_readable(slot_valid)) or not q.numel():
+        return
+    B, H, T, D = k.shape
+    q_max = float(q.abs().amax())
+    keys = k.unflatten(2, (T // tokens_per_slot, tokens_per_slot)).abs()
+    k_max = float(torch.where(slot_valid[:, None, :, None, None], keys, 0).amax())
+    bound = D * q_max * k_max * max(1.0, abs(scale) * _LOG2E)
+    if bound > _FP32_MAX:  # False for NaN
+        what = f"scale (the default 1/sqrt({D}))" if default else f"scale={scale:g}"
+        raise ValueError(
+            f"{what} lets q @ k * scale overflow fp32: with |q| up to {q_max:.3g} and the valid keys' |k| up to "
+            f"{k_max:.3g}, scores reach {bound:.3g} > {_FP32_MAX:.3g} and softmax would be NaN; scale must keep "
+            "q @ k * scale finite in fp32 (a smaller scale, or smaller q and k)"
+        )
+
+
 def pool_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -366,7 +395,9 @@ def pool_attention(
     tokens_per_slot : int
         N, >= 1; ``k.shape[2]`` must be a multiple of it.
     scale : float, optional
-        Softmax scale, default ``1 / sqrt(D)``.
+        Softmax scale, default ``1 / sqrt(D)``; finite, and (where the values can be read, as for the empty-row
+        check) small enough that ``q @ k * scale`` stays finite in fp32: ``D max|q| max|k| max(1, |scale| log2 e)``
+        at most fp32's largest value, over the valid slots' keys. Past it a ``ValueError`` names ``scale``.
     backend : str
         ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= 256``: ``"auto"`` runs torch for
         wider heads, ``"triton"`` raises.
@@ -402,6 +433,7 @@ def pool_attention(
     empty_rows = _rows_without_valid_slot(slot_valid)
     if empty_rows:
         raise ValueError(f"slot_valid: batch rows {empty_rows} have no valid slot (every row needs one to attend to)")
+    _check_score_range(q, k, slot_valid, tokens_per_slot, D**-0.5 if scale is None else scale, scale is None)
     unsupported = None
     if D > POOL_ATTENTION_MAX_HEAD_DIM:
         unsupported = f"head dim {D} > {POOL_ATTENTION_MAX_HEAD_DIM} (the pool-attention kernel's limit)"
