@@ -46,7 +46,7 @@ class Candidates:
     protected : BoolTensor[G, P]
         The newest frame and the ``recent`` newest candidates.
     layer, stream : LongTensor[G]
-        Layer and stream of each group (the random policy hashes them).
+        Layer and stream (lane) of each group (the random policy hashes the layer, never the lane).
     step : LongTensor[G]
         Stream index of the frame just written, per group (each lane has its own frame counter).
     capacity : int
@@ -127,17 +127,19 @@ def hash32(x: torch.Tensor) -> torch.Tensor:
     return (x >> 16) ^ x
 
 
-def random_scores(
-    seed: int, step: torch.Tensor, layer: torch.Tensor, stream: torch.Tensor, frame: torch.Tensor
-) -> torch.Tensor:
+def random_scores(seed: int, step: torch.Tensor, layer: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
     """Counter-based pseudo-random score of each candidate (a resumed stream draws the same).
+
+    Keyed by the lane's own stream only (the seed, the lane's frame counter, which ``reset(lanes=...)`` restarts,
+    the layer and the candidate frame), never by the lane (batch row) itself: a source draws the same in any lane
+    of a batch as in a solo run, as separate processes with the same seed would.
 
     Parameters
     ----------
     seed : int
     step : LongTensor[G] (or a scalar)
-        Frame being processed, per group.
-    layer, stream : LongTensor[G]
+        Frame being processed, per group (its lane's own frame index).
+    layer : LongTensor[G]
     frame : LongTensor[G, P]
         Candidate frame indices.
 
@@ -147,14 +149,13 @@ def random_scores(
     """
     h = hash32((step * HASH_GOLDEN + seed) & HASH_MASK32)
     h = hash32(h ^ (layer & HASH_MASK32))
-    h = hash32(h ^ (stream & HASH_MASK32))
     return hash32(h[:, None] ^ (frame & HASH_MASK32))
 
 
 @register
 @dataclass
 class RandomPolicy(MidPolicy):
-    """Evict a uniformly drawn candidate (seeded, counter-based: the same draw after a resume)."""
+    """Evict a uniformly drawn candidate (seeded, counter-based: the same draw after a resume and in any lane)."""
 
     seed: int = 0
     name = "random"
@@ -165,7 +166,7 @@ class RandomPolicy(MidPolicy):
         return cls(seed=seed)
 
     def evict(self, c: Candidates) -> torch.Tensor:
-        score = random_scores(self.seed, c.step, c.layer, c.stream, c.frame)
+        score = random_scores(self.seed, c.step, c.layer, c.frame)
         return masked_argbest(score.double(), c.evictable, c.frame)
 
 

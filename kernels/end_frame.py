@@ -176,10 +176,9 @@ def _end_frame_kernel(
         evict = masked_argbest(frames.to(tl.float64), avail, key, True)
     elif POLICY == _FIFO:  # fifo: the oldest evictable candidate
         evict = masked_argbest(frames.to(tl.float64), evictable, key, False)
-    elif POLICY == _RANDOM:  # random: counter-based hash of (seed, step, layer, stream, frame)
+    elif POLICY == _RANDOM:  # random: counter-based hash of (seed, step, layer, frame); the lane never enters
         h = _hash32((t * _GOLDEN + seed) & _MASK32)
         h = _hash32(h ^ (layer & _MASK32))
-        h = _hash32(h ^ (stream & _MASK32))
         score = _hash32(h ^ (frames & _MASK32))
         evict = masked_argbest(score.to(tl.float64), evictable, key, True)
     else:  # temporal: the candidate whose neighbours in time are closest (the oldest counts from 0)

@@ -49,9 +49,9 @@ def _mix(x: int) -> int:
 
 
 def random_score(seed: int, step: int, layer: int, stream: int, frame: int) -> int:
+    # The lane (stream) does not enter the draw (issue 29): a source draws the same in any lane as alone.
     h = _mix((step * HASH_GOLDEN + seed) & HASH_MASK32)
     h = _mix(h ^ layer)
-    h = _mix(h ^ stream)
     return _mix(h ^ frame)
 
 
