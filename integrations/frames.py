@@ -88,6 +88,13 @@ def prepare_tensor(image: torch.Tensor, index: int | None = None) -> torch.Tenso
     if image.dtype == torch.float64:
         image = image.float()
     if image.device.type == "cpu" and image.numel():
+        finite = torch.isfinite(image)
+        if not bool(finite.all()):
+            # Say what is wrong: aminmax of a NaN frame reads "values in [nan, nan]", which names no value.
+            nans = int(torch.isnan(image).sum())
+            what = "NaN" if nans else "inf"
+            bad = nans if nans else int((~finite).sum())
+            raise ValueError(f"{name} must be RGB in [0, 1] but holds {what} ({bad} of {image.numel()} values)")
         low, high = (float(x) for x in torch.aminmax(image.float()))
         if not (FRAME_RANGE[0] <= low and high <= FRAME_RANGE[1]):  # NaN compares False
             hint = " (0-255 values? divide by 255)" if high > 2 else ""
