@@ -58,7 +58,9 @@ def segment_mean(keys: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
     -------
     Tensor[G, D], float32
         ``v / max(|v|, 1e-12)`` with ``v = mean_{h, n} keys[g, h, n]``, accumulated in fp32 (an all-zero
-        segment has prototype 0). The kernel's partial sums are added in a fixed order: deterministic.
+        segment has prototype 0). Finite keys of any size give a finite prototype, of norm 1 unless their mean
+        is below the floor (scaled by a power of two before the sum, the norm taken after a max-abs scaling: see
+        :func:`fvkv.reference.segment_mean`). The kernel's partial sums are added in a fixed order: deterministic.
 
     Raises
     ------
@@ -90,7 +92,8 @@ def cosine_distance(a: torch.Tensor, b: torch.Tensor | None = None, *, backend: 
     -------
     Tensor[G, C, C2], float32
         True fp32 products (no tf32), every entry reduced in the same order on the Triton path, so equal
-        prototypes give exactly equal distances.
+        prototypes give exactly equal distances. Raw: the cache's selection additionally stores distances within
+        :func:`fvkv.reference.distance_tie_eps` of 0 as 0 (:func:`fvkv.reference.snap_ties`).
 
     Raises
     ------
