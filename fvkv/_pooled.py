@@ -296,7 +296,8 @@ class PooledKVCache:
             sync for a bool tensor; the other lanes are untouched. A lane reset is not captured in a CUDA
             graph (a replay would clear the lanes without the host's switch to the masked program): it is
             refused while capturing.
-            Their K/V are not zeroed: their slots are empty, so the attention mask hides them. The host's
+            Their K/V are zeroed too, as in a fresh pool: their slots are empty and masked, but SDPA's softmax
+            would still turn a masked NaN (stored with ``check_finite="never"``) into NaN. The host's
             ``frames_seen`` keeps counting frame steps; the pool is no longer full for the host (the masked
             program runs) until the reset lanes fill again.
 
@@ -403,8 +404,11 @@ class PooledKVCache:
 
         The whole dict is validated before anything is copied (the configuration, every host field's type
         and range, every tensor's shape, dtype and layout, and the values' consistency: counters, slot
-        codes, indices), so a load that raises leaves the cache exactly as it was. The attention mask is
-        rebuilt from the loaded state, so a stream snapshotted between two updates of a frame goes on
+        codes, indices, the slot tables against each other and each lane's own frame counter, NaN/inf in
+        every float field and in the K/V the stream holds), so a load that raises leaves the cache exactly as
+        it was. K/V entries the stream does not hold (empty slots) are stored as zeros, as in a fresh pool,
+        whatever the dict holds there: the loaded stream attends exactly as a fresh one would. The attention
+        mask is rebuilt from the loaded state, so a stream snapshotted between two updates of a frame goes on
         exactly. A snapshot taken between CUDA-graph replays without :meth:`replayed` (host and device
         frame counters apart) is refused.
 
