@@ -44,8 +44,9 @@ def test_end_frame_compiles_for_hopper(policy, has_anchors):
         "promote": "*u8",
         "dropped": "*i64",
         "B": "i32",
-        "count": "fp32",
+        "floor": "fp32",
         "seed": "i32",
+        "tie_eps": "fp32",
     }
     # StreamVGGT's pool with M = 24 and 4 anchors: P = 1 + 4 + 24 + 1 slots, D = 64.
     consts = dict(
