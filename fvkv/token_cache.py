@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from fvkv import reference
 from fvkv._pooled import PooledKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 
@@ -97,9 +98,12 @@ class TokenKVCache(PooledKVCache):
 
         One layer at a time, so the fp32 copy of the keys is one layer's, not the whole pool's.
         """
-        unit = F.normalize(self._k_pool[layer].float(), dim=-1)  # [B, H, T, D]
-        weights = candidate.expand_as(unit[..., 0]).to(unit.dtype)
-        mean = (unit * weights[..., None]).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)
+        # Max-abs scaled before the norm (reference.floor_normalize, F.normalize's x / max(|x|, 1e-12)): the norm of
+        # finite keys near 1e20 overflows fp32 and F.normalize would make them 0.
+        unit = reference.floor_normalize(self._k_pool[layer].float(), reference.NORM_FLOOR)  # [B, H, T, D]
+        weights = candidate.expand_as(unit[..., 0])
+        # A where, not a product with 0/1 weights: an empty slot's key (whatever it holds) must not reach the mean.
+        mean = torch.where(weights[..., None], unit, 0.0).sum(dim=2) / weights.sum(dim=2, keepdim=True).clamp_min(1)
         score = (unit * F.normalize(mean, dim=-1)[:, :, None, :]).sum(dim=-1)
         return score.mean(dim=1, keepdim=True) if candidate.shape[1] == 1 else score  # shared by heads
 
@@ -115,9 +119,13 @@ class TokenKVCache(PooledKVCache):
     def _state_tensors(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, attr) for name, attr in _STATE_KEYS.items()}
 
-    def _retained_entries(self, tensors: dict[str, torch.Tensor]) -> torch.Tensor:
-        # slot_frame [L, B, S, T] (S: 1, or H with per-head selection) against the pool [L, B, H, T, D]
-        return (tensors["slot_frame"] >= 0)[..., None]
+    def _held_entries(self, tensors: dict[str, torch.Tensor], updated: list[bool]) -> torch.Tensor:
+        # slot_frame [L, B, S, T] (S: 1, or H with per-head selection) and write_idx [L, B, S, N] against the
+        # pool [L, B, H, T, D]; the current frame's tokens are in the write slots of the updated layers.
+        frames = tensors["slot_frame"]
+        current = torch.zeros_like(frames, dtype=torch.bool).scatter_(3, tensors["write_idx"], True)
+        current &= torch.tensor(updated, device=frames.device)[:, None, None, None]
+        return ((frames >= 0) | current)[..., None]
 
     def _check_state_values(self, tensors: dict[str, torch.Tensor], frames_seen: int, full: bool) -> None:
         cfg = self.cfg
@@ -127,11 +135,45 @@ class TokenKVCache(PooledKVCache):
         self._require_range(tensors, "slot_token", -1, cfg.tokens_per_frame, "token indices (-1: empty)")
         if not torch.equal(tensors["slot_frame"] < 0, tensors["slot_token"] < 0):
             raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] disagree on which slots are empty")
+        self._check_token_tables(tensors)
         filled = int(tensors["step"].min()) >= cfg.num_slots - 1
         if full != filled and not self._lane_was_reset(full, filled, tensors, frames_seen):
             raise ValueError(
                 f"state_dict['full'] ({full}) disagrees with state_dict['step'] ({tensors['step'].tolist()}): "
                 f"the pool is full once every lane's frame counter reaches {cfg.num_slots - 1}"
+            )
+
+    def _check_token_tables(self, tensors: dict[str, torch.Tensor]) -> None:
+        """The token tables describe a stream this cache could have made (their ranges are checked already).
+
+        Per layer, lane and selection: every frame below the lane's own counter, no (frame, token) held twice, the
+        first frame's N tokens all held in every lane past its frame 0 (with ``keep_first``: never evicted), and
+        the N write slots distinct and empty (the next frame goes there: a held token would be lost).
+        """
+        cfg = self.cfg
+        N, T = cfg.tokens_per_frame, self.num_tokens
+        frames, tokens, write, step = (tensors[k] for k in ("slot_frame", "slot_token", "write_idx", "step"))
+        if bool((frames >= step[None, :, None, None]).any()):
+            raise ValueError(
+                f"state_dict['slot_frame'] holds a frame its lane has not seen yet (lane counters state_dict['step'] "
+                f"= {step.tolist()})"
+            )
+        key = torch.where(frames >= 0, frames * N + tokens, -1).sort(dim=-1).values
+        if bool(((key[..., 1:] == key[..., :-1]) & (key[..., 1:] >= 0)).any()):
+            raise ValueError("state_dict['slot_frame'] and state_dict['slot_token'] hold one token of a frame twice")
+        if cfg.keep_first:
+            firsts = (frames == 0).sum(dim=-1)
+            if bool((firsts != torch.where(step > 0, N, 0)[None, :, None]).any()):
+                raise ValueError(
+                    f"state_dict['slot_frame'] must hold the first frame's {N} tokens in every lane past its frame 0 "
+                    "(keep_first: they are never evicted)"
+                )
+        ordered = write.sort(dim=-1).values
+        held = frames.gather(-1, write) >= 0
+        if bool((ordered[..., 1:] == ordered[..., :-1]).any()) or bool(held.any()):
+            raise ValueError(
+                f"state_dict['write_idx'] must hold {N} distinct empty token slots of the {T} per layer and lane "
+                "(the next frame's): a held token would be overwritten"
             )
 
     def _clear(self) -> None:
@@ -144,7 +186,10 @@ class TokenKVCache(PooledKVCache):
         self._mask.zero_()
 
     def _clear_lanes(self, lanes: torch.Tensor) -> None:
-        # The K/V of a reset lane stay: its slots are empty (never attended, weight 0 in the scores).
+        # A reset lane's K/V are zeroed, as in a fresh pool: masked entries still poison SDPA's softmax when they
+        # hold NaN, and the scores must see what a fresh stream's would.
+        self._k_pool.masked_fill_(lanes[None, :, None, None, None], 0)
+        self._v_pool.masked_fill_(lanes[None, :, None, None, None], 0)
         rows = lanes[None, :, None, None]
         self._slot_frame.masked_fill_(rows, -1)
         self._slot_token.masked_fill_(rows, -1)
