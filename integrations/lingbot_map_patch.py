@@ -179,8 +179,14 @@ class LingBotMapHandle:
             if not self.frame_open:
                 raise RuntimeError(f"global layer {layer} ran before global layer 0 in this frame")
             return
-        self.end_frame(None)  # the caller did not close the previous frame: close it now
         B, N = x.shape[0], x.shape[1] // frames
+        if self._shapes is not None and (self.stored or self.frame_open) and N != self._shapes[1]:
+            # A new memory here would desynchronise LingBot-Map's own RoPE positions and camera frame index.
+            raise ValueError(
+                f"a frame of {N} tokens after frames of {self._shapes[1]} in this stream (an image of another "
+                "size): every frame of a stream must have one size; call model.clean_kv_cache() to start a new one"
+            )
+        self.end_frame(None)  # the caller did not close the previous frame: close it now
         self._allocate(B, N, attn.num_heads, attn.head_dim, v.dtype, x.device)
         if frames > 1:
             if self.stored:

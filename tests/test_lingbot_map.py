@@ -240,6 +240,31 @@ def test_a_frame_of_another_size_is_refused_not_a_new_memory(images):
     revert_fvkv(model)
 
 
+def test_the_patched_per_frame_loop_refuses_a_frame_of_another_size(images):
+    model = _model(window=3)
+    handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2)
+    other = torch.rand(1, 1, 3, images.shape[-2] + 14, images.shape[-1])
+    model.clean_kv_cache()
+    with torch.no_grad():
+        model.forward(images[None, :SCALE], num_frame_for_scale=SCALE, num_frame_per_block=SCALE, causal_inference=True)
+        model.forward(
+            images[None, SCALE : SCALE + 1], num_frame_for_scale=SCALE, num_frame_per_block=1, causal_inference=True
+        )
+        handle.end_frame()  # what the next call does first: the frame before is complete
+        stored, cache = handle.stored, handle.cache
+        with pytest.raises(ValueError, match=r"a frame of \d+ tokens after frames of \d+ .*another size"):
+            model.forward(other, num_frame_for_scale=SCALE, num_frame_per_block=1, causal_inference=True)
+        assert handle.cache is cache and handle.stored == stored  # no new memory was started
+        model.clean_kv_cache()  # a new stream may have the other size
+        model.forward(
+            other.expand(1, SCALE, -1, -1, -1),
+            num_frame_for_scale=SCALE,
+            num_frame_per_block=SCALE,
+            causal_inference=True,
+        )
+    revert_fvkv(model)
+
+
 def test_stream_feeds_the_anchor_tier(images):
     model = _model(window=3)
     handle = apply_fvkv_to_lingbot_map(model, mid_capacity=2, num_anchors=2, anchor_gap=1, tau_conf=0.0, tau_novel=0.0)
