@@ -172,7 +172,9 @@ def _last_segment(previous_global, x_frame, attended):
     return torch.cat([x_frame, _global_after(previous_global, x_frame, attended)], dim=-1)
 
 
-def _embed(patch_embed, images, mean, std, camera, register):
+def embed_tokens(patch_embed, images, mean, std, camera, register) -> torch.Tensor:
+    """images [B, S, 3, H, W] -> the aggregator's input tokens [B*S, 1 + R + patches, C]: normalised, patch-embedded,
+    after the camera [B, 1, C] and register [B, R, C] tokens (both frame-step paths)."""
     B, S, C_in, H, W = images.shape
     patches = patch_embed(((images - mean) / std).reshape(B * S, C_in, H, W))
     if isinstance(patches, dict):
@@ -180,8 +182,8 @@ def _embed(patch_embed, images, mean, std, camera, register):
     return torch.cat([camera, register, patches], dim=1)
 
 
-#: Why a model cannot take the segmented step (checked by :func:`segmentable`), with what to check.
 def _segment_blockers(agg) -> list[str]:
+    """Why ``agg``'s blocks cannot run as segments (empty: they can): what :class:`StepBlocks` refuses."""
     problems = []
     for kind in ("frame_blocks", "global_blocks"):
         for i, block in enumerate(getattr(agg, kind)):
@@ -250,7 +252,7 @@ class StepBlocks:
             head_dim = agg.global_blocks[0].attn.head_dim
             self.tables = rope_tables(rope, positions, head_dim, q_dtype)
             check_rope(rope, positions, self.tables, head_dim, q_dtype)
-        self.embed = _Compiled(_embed, compile)
+        self.embed = _Compiled(embed_tokens, compile)
         self.first = _Compiled(_first_segment, compile)
         self.middle = _Compiled(_middle_segment, compile)
         self.last = _Compiled(_last_segment, compile)

@@ -17,7 +17,7 @@ import warnings
 import torch
 
 from fvkv.config import FrameStats
-from fvkv.integrations.streamvggt_blocks import CastWeights, StepBlocks, needed_depths
+from fvkv.integrations.streamvggt_blocks import CastWeights, StepBlocks, embed_tokens, needed_depths
 from fvkv.integrations.streamvggt_patch import StreamVGGTHandle
 
 
@@ -209,13 +209,9 @@ class FrameStep:
     def _aggregate_by_blocks(self, images: torch.Tensor) -> tuple[list[torch.Tensor], int]:
         """:meth:`aggregate` through the model's own blocks (an aggregator the segmented step cannot run)."""
         agg = self.model.aggregator
-        B, S, C_in, H, W = images.shape
-        x = ((images - self.resnet_mean) / self.resnet_std).reshape(B * S, C_in, H, W)
-        patches = agg.patch_embed(x)
-        if isinstance(patches, dict):
-            patches = patches["x_norm_patchtokens"]
+        B, S = images.shape[:2]
         camera, register = self._special_tokens(agg, B)
-        tokens = torch.cat([camera, register, patches], dim=1)
+        tokens = embed_tokens(agg.patch_embed, images, self.resnet_mean, self.resnet_std, camera, register)
         _, P, C = tokens.shape
         outputs = []
         past = self._global_past  # None at a stream's first frame: layer 0 then starts a new stream

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fvkv import FrameStats
+from fvkv import FrameKVConfig, FrameStats
 
 
 def frame_keys(
@@ -53,3 +53,17 @@ def write_image_folder(path, count: int, size: tuple[int, int] = (30, 40), seed:
     for i in range(count):
         Image.fromarray(rng.uniform(0, 255, size=(*size, 3)).astype(np.uint8)).save(path / f"{i:02d}.png")
     return path
+
+
+#: The small cache shapes of the state and numerics tests: layers, heads, tokens per frame, head dim.
+SMALL_SHAPES = (2, 2, 3, 8)
+
+
+def small_config(**opts) -> FrameKVConfig:
+    """A FrameKVConfig of :data:`SMALL_SHAPES`, M = 3, two lanes, fp32 on the torch path; ``opts`` override."""
+    L, H, N, D = SMALL_SHAPES
+    base = dict(
+        num_layers=L, num_heads=H, head_dim=D, tokens_per_frame=N, mid_capacity=3, batch_size=2,
+        dtype=torch.float32, backend="torch",
+    )  # fmt: skip
+    return FrameKVConfig(**{**base, **opts})

@@ -19,24 +19,13 @@ import torch.nn.functional as F
 
 from fvkv import FrameKVCache, FrameKVConfig, ops, reference
 from fvkv.token_cache import TokenKVCache
-from tests.streams import frame_keys
+from tests.streams import SMALL_SHAPES, frame_keys, small_config
 
-L, H, N, D = 2, 2, 3, 8
+L, H, N, D = SMALL_SHAPES
 
 
 def _cfg(**opts) -> FrameKVConfig:
-    base = dict(
-        num_layers=L,
-        num_heads=H,
-        head_dim=D,
-        tokens_per_frame=N,
-        mid_capacity=3,
-        batch_size=2,
-        dtype=torch.float32,
-        backend="torch",
-    )
-    base.update(opts)
-    return FrameKVConfig(**base)
+    return small_config(**opts)
 
 
 def _token_cfg(**opts) -> FrameKVConfig:

@@ -16,26 +16,14 @@ try:  # under pytest (tests/ is a package)
 except ImportError:  # run as a script: python tests/test_kernels_fresh_state.py
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
     from tests.test_kernels_harness import CaseSet
+from tests.streams import SMALL_SHAPES, small_config
 
 CASES = CaseSet(__file__)
-L, H, N, D = 2, 2, 3, 8
+L, H, N, D = SMALL_SHAPES
 
 
 def _cfg(backend, **opts):
-    from fvkv import FrameKVConfig
-
-    base = dict(
-        num_layers=L,
-        num_heads=H,
-        head_dim=D,
-        tokens_per_frame=N,
-        mid_capacity=3,
-        batch_size=2,
-        dtype=torch.float32,
-        backend=backend,
-    )
-    base.update(opts)
-    return FrameKVConfig(**base)
+    return small_config(backend=backend, **opts)
 
 
 def _ids(cache, layer, lane):
