@@ -126,10 +126,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="sweep only the first N tile configs (the first is tile_config's choice at bf16, D = 64)",
     )
+    parser.add_argument(
+        "--sweep-grid",
+        choices=("short", "wide"),
+        default="short",
+        help="short: the few configs tile_config was fitted among; wide: the whole Hopper tile grid",
+    )
+    parser.add_argument(
+        "--sweep-splits",
+        choices=("list", "auto"),
+        default="list",
+        help="list: the split counts of SWEEP_SPLITS per batch; auto: num_splits' choice for each tile config only",
+    )
     parser.add_argument("--out", type=Path, default=None, help="results directory (default benchmarks/results)")
     args = parser.parse_args(argv)
-    if args.sweep_tiles is not None and not 1 <= args.sweep_tiles <= len(SWEEP_CONFIGS):
-        parser.error(f"--sweep-tiles must be in [1, {len(SWEEP_CONFIGS)}]")
+    grid = sweep_configs(args.sweep_grid)
+    if args.sweep_tiles is not None and not 1 <= args.sweep_tiles <= len(grid):
+        parser.error(f"--sweep-tiles must be in [1, {len(grid)}]")
     for name in ("slots", "tokens", "heads", "head_dim", "layers"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -279,14 +292,30 @@ SWEEP_CONFIGS = (
     (64, 64, 4, 3, False),
     (128, 128, 8, 2, False),
 )
+#: ``--sweep-grid wide``: every BLOCK_M x BLOCK_N x num_warps x num_stages of Hopper-sized tiles (tail block apart),
+#: and the tail-in-loop variant of each 128-query config, for retuning ``tile_config`` on a new card or triton.
+WIDE_SWEEP_CONFIGS = tuple(
+    (bm, bn, warps, stages, tail_in_loop)
+    for tail_in_loop in (False, True)
+    for bm in (64, 128)
+    for bn in (32, 64, 128)
+    for warps in (4, 8)
+    for stages in (2, 3, 4)
+    if not (tail_in_loop and bm == 64)
+)
 #: Split counts the sweep tries, by batch size: where a grid of a few waves ends in a nearly empty one
 #: (B = 2: 288 programs of 128 queries on 132 SMs), more splits may pay for their merge.
 SWEEP_SPLITS = {1: (1, 2, 3, 4, 7, 9, 13), 2: (1, 2, 3, 4, 7, 9, 13), 4: (1, 2, 3, 4, 7), 8: (1, 2, 3, 4)}
 
 
+def sweep_configs(grid: str) -> tuple:
+    """The tile configs of ``--sweep-grid`` (``"short"`` or ``"wide"``)."""
+    return WIDE_SWEEP_CONFIGS if grid == "wide" else SWEEP_CONFIGS
+
+
 def _sweep_batch(args, B: int, env) -> list[dict]:
     """Triton kernel over tile configs x split counts, full pool: the data behind tile_config / num_splits."""
-    from fvkv.kernels.pool_attention import launch
+    from fvkv.kernels.pool_attention import launch, num_splits, sm_count
 
     H, P, N, D = args.heads, args.slots, args.tokens, args.head_dim
     q, k, v = _inputs(args, B)
@@ -296,7 +325,7 @@ def _sweep_batch(args, B: int, env) -> list[dict]:
         return lambda: launch(q, k, v, valid, N, D**-0.5, splits, cfg)
 
     rows = []
-    for bm, bn, warps, stages, tail_in_loop in SWEEP_CONFIGS[: args.sweep_tiles]:
+    for bm, bn, warps, stages, tail_in_loop in sweep_configs(args.sweep_grid)[: args.sweep_tiles]:
         cfg = {
             "BLOCK_M": bm,
             "BLOCK_N": bn,
@@ -306,7 +335,11 @@ def _sweep_batch(args, B: int, env) -> list[dict]:
             "TAIL_IN_LOOP": tail_in_loop,
         }
         name = f"{bm}x{bn} w{warps} s{stages}" + (" tail-in-loop" if tail_in_loop else "")
-        for splits in SWEEP_SPLITS.get(B, (1, 2)):
+        if args.sweep_splits == "auto":
+            split_counts = (num_splits(-(-N // bm) * B * H, P, sm_count(q.device)),)
+        else:
+            split_counts = SWEEP_SPLITS.get(B, (1, 2))
+        for splits in split_counts:
             row = {
                 "op": "pool_attention-sweep",
                 "provider": "triton",

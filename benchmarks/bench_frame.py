@@ -49,6 +49,7 @@ PARTS = (
     "point_head",
     "end_frame",
 )
+HEAD_PARTS = ("camera_head", "depth_head", "point_head")
 OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 
 
@@ -69,21 +70,27 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
-def matmul_peak_tflops(device) -> float | None:
-    """bf16 8192^3 matrix products on random data, TFLOP/s (median of 10 after 3 warm-ups); None off CUDA."""
+def matmul_peak_tflops(device, dtype: torch.dtype = torch.bfloat16) -> float | None:
+    """8192^3 matrix products of ``dtype`` on random data, TFLOP/s (median of 10 after 3 warm-ups); None off CUDA.
+
+    float32 runs in full fp32 (TF32 off): the peak of the heads' default precision.
+    """
     if device.type != "cuda":
         return None
-    a, b = (torch.randn(8192, 8192, device=device, dtype=torch.bfloat16) for _ in range(2))
-    for _ in range(3):
-        a @ b
-    times = []
-    for _ in range(10):
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        a @ b
-        end.record()
-        end.synchronize()
-        times.append(start.elapsed_time(end) / 1e3)
+    from fvkv.integrations._precision import strict_fp32
+
+    a, b = (torch.randn(8192, 8192, device=device, dtype=dtype) for _ in range(2))
+    with strict_fp32():
+        for _ in range(3):
+            a @ b
+        times = []
+        for _ in range(10):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            a @ b
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end) / 1e3)
     return 2 * 8192**3 / statistics.median(times) / 1e12
 
 
@@ -234,9 +241,12 @@ def section_parts(args, device) -> dict:
     tokens = cache.cfg.tokens_per_frame
     flops = {**block_flops(model, 1, tokens, valid), **counted, "end_frame": 0}
     peak = matmul_peak_tflops(device)
+    # The heads run in fp32 by default: their own ceiling is the fp32 peak, not the bf16 one.
+    fp32_peak = matmul_peak_tflops(device, torch.float32) if heads_dtype is None else None
     rows = []
     for name in PARTS:
         tflops = flops.get(name, 0) / (ms[name] / 1e3) / 1e12 if ms[name] > 0 else None
+        own_fp32 = name in HEAD_PARTS and fp32_peak is not None and tflops is not None
         rows.append(
             {
                 "part": name,
@@ -244,6 +254,7 @@ def section_parts(args, device) -> dict:
                 "gflop": round(flops.get(name, 0) / 1e9, 2),
                 "tflops": None if tflops is None else round(tflops, 1),
                 "of_bf16_peak": None if tflops is None or peak is None else round(tflops / peak, 3),
+                "of_fp32_peak": round(tflops / fp32_peak, 3) if own_fp32 else None,
             }
         )
     replay = statistics.median(replay_ms) if replay_ms else None
@@ -253,6 +264,7 @@ def section_parts(args, device) -> dict:
         "attention": handle.attention,
         "valid_slots_per_layer": valid,
         "bf16_matmul_peak_tflops": None if peak is None else round(peak, 1),
+        "fp32_matmul_peak_tflops": None if fp32_peak is None else round(fp32_peak, 1),
         "parts": rows,
         "parts_sum_ms": round(sum(ms.values()), 3),
         "fused_replay_ms": None if replay is None else round(replay, 3),
@@ -276,6 +288,10 @@ def _timeline(trace: Path) -> dict:
         end = max(end, stop)
     busy = sum(stop - start for start, stop, _ in kernels)
     gaps.sort(reverse=True)
+    by_name: dict[str, list[float]] = {}
+    for start, stop, name in kernels:
+        by_name.setdefault(name, []).append(stop - start)
+    top = sorted(by_name.items(), key=lambda item: -sum(item[1]))[:30]
     return {
         "kernels": len(kernels),
         "span_ms": round((end - kernels[0][0]) / 1e3, 3),
@@ -283,6 +299,10 @@ def _timeline(trace: Path) -> dict:
         "idle_ms": round(sum(g for g, _, _ in gaps) / 1e3, 3),
         "gaps_over_5us": sum(1 for g, _, _ in gaps if g > 5),
         "largest_gaps_us": [[round(g, 1), a, b] for g, a, b in gaps[:8]],
+        # Which kernels the frame's time goes to (names tell the precision: tf32, bf16, f32 FFMA ...).
+        "top_kernels": [
+            {"name": name[:160], "calls": len(durs), "ms": round(sum(durs) / 1e3, 3)} for name, durs in top
+        ],
     }
 
 

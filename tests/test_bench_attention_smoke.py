@@ -33,9 +33,16 @@ def test_parses_lists_and_rejects_unknown_names(capsys):
     assert args.batch == [2, 4] and args.providers == ["triton"] and args.backends == ["cudnn", "flash"]
     assert args.sweep and args.out == Path("/tmp/x") and args.sweep_tiles is None
     assert bench_attention.parse_args(["--sweep", "--sweep-tiles", "1"]).sweep_tiles == 1
+    wide = len(bench_attention.WIDE_SWEEP_CONFIGS)
+    args = bench_attention.parse_args(
+        ["--sweep", "--sweep-grid", "wide", "--sweep-splits", "auto", "--sweep-tiles", str(wide)]
+    )
+    assert (args.sweep_grid, args.sweep_splits, args.sweep_tiles) == ("wide", "auto", wide)
     for bad in (
         ["--sweep-tiles", "0"],
         ["--sweep-tiles", str(len(bench_attention.SWEEP_CONFIGS) + 1)],
+        ["--sweep-grid", "wide", "--sweep-tiles", str(len(bench_attention.WIDE_SWEEP_CONFIGS) + 1)],
+        ["--sweep-splits", "some"],
         ["--backends", "xformers"],
         ["--batch", "0"],
         ["--batch", "a"],
@@ -45,6 +52,14 @@ def test_parses_lists_and_rejects_unknown_names(capsys):
         with pytest.raises(SystemExit):
             bench_attention.parse_args(bad)
     assert "unknown ['torch']" in capsys.readouterr().err  # argparse names what it rejected
+
+
+def test_wide_grid_holds_the_fitted_configs_and_no_duplicate():
+    wide = bench_attention.WIDE_SWEEP_CONFIGS
+    assert len(set(wide)) == len(wide)
+    assert set(bench_attention.SWEEP_CONFIGS) <= set(wide)
+    assert bench_attention.sweep_configs("short") == bench_attention.SWEEP_CONFIGS
+    assert bench_attention.sweep_configs("wide") == wide
 
 
 def test_flop_count():
