@@ -12,6 +12,7 @@ from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.read_ahead import OneAhead, PinnedUpload, stored_source
 from fvkv.integrations.streamvggt_patch import (
     apply_fvkv_to_streamvggt,
     patched_handle,
@@ -304,9 +305,15 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
     compiled = compile_enabled(compile, device)
     step = None
     bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream")
+    # On CUDA, a stored source's next frame is read, checked and uploaded while the GPU runs this one.
+    ahead = device.type == "cuda" and stored_source(frames)
+    upload = PinnedUpload(device) if ahead else None
+    feed = OneAhead(
+        upload(f) if ahead else f.to(device) for f in iter_frames(frames, stride=stride, max_frames=max_frames)
+    )
     with torch.no_grad():
-        for i, image in enumerate(iter_frames(frames, stride=stride, max_frames=max_frames)):
-            image = image.to(device)[None]
+        for i, frame in enumerate(feed):
+            image = frame[None]
             if step is None:
                 step = FrameStep(
                     model, handle, tuple(image.shape), device, amp_dtype, heads,
@@ -320,6 +327,9 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
                     f"{[3, *step.image_hw]}: every frame of a stream must have one size"
                 )
             result = runner(image)
+            if ahead:
+                upload.consumed(frame)
+                feed.fetch()
             bar.update(1)
             yield {"frame": i, "cache_bytes": handle.cache.nbytes(), **{name: result[name] for name in outputs}}
     bar.close()
