@@ -185,6 +185,11 @@ def head_flops(model, step, image) -> dict[str, int]:
     return counts
 
 
+def _lanes(video: torch.Tensor, t: int, lanes: int) -> torch.Tensor:
+    """Frame ``t`` of ``video`` in every one of ``lanes`` lanes: [lanes, 3, H, W] (the same work in each row)."""
+    return video[t][None].expand(lanes, *video.shape[1:]).contiguous()
+
+
 def section_parts(args, device) -> dict:
     from fvkv._spec import Tier
     from fvkv.integrations._compile import compile_enabled
@@ -203,8 +208,9 @@ def section_parts(args, device) -> dict:
     cuda = device.type == "cuda"
     _, amp, heads = frame_setup(model, handle, outputs, device, cuda, None)
     heads_dtype = torch.bfloat16 if args.heads_dtype == "bf16" else None
+    B = args.batch
     step = FrameStep(
-        model, handle, (1, *video.shape[1:]), device, amp, heads,
+        model, handle, (B, *video.shape[1:]), device, amp, heads,
         compile=compile_enabled(args.compile, device), heads_dtype=heads_dtype,
     )  # fmt: skip
     step.new_stream()
@@ -214,32 +220,32 @@ def section_parts(args, device) -> dict:
     t = 0
     with torch.no_grad():
         for t in range(args.warm):
-            runner(video[t][None])
+            runner(_lanes(video, t, B))
         for t in range(args.warm, args.warm + args.timed):
             step.part = timer
             if cuda:
                 torch.cuda._sleep(int(args.sleep_cycles))  # the host queues the whole frame while the GPU sleeps
-            step(video[t][None])
+            step(_lanes(video, t, B))
             step.part = None
             per_frame.append(timer.totals_ms())
         for t in range(args.warm + args.timed, frames):  # the fused frame as stream() replays it
             if cuda:
                 start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
                 start.record()
-                runner(video[t][None])
+                runner(_lanes(video, t, B))
                 end.record()
                 end.synchronize()
                 replay_ms.append(start.elapsed_time(end))
             else:
                 begin = time.perf_counter()
-                runner(video[t][None])
+                runner(_lanes(video, t, B))
                 replay_ms.append((time.perf_counter() - begin) * 1e3)
         cache = handle.cache
         valid = [int((cache.frame_ids(layer)[0] >= 0).sum()) + 1 for layer in range(cache.cfg.num_layers)]
-        counted = head_flops(model, step, video[t][None])
+        counted = head_flops(model, step, _lanes(video, t, B))
     ms = {name: statistics.median(f[name] for f in per_frame) for name in PARTS}
     tokens = cache.cfg.tokens_per_frame
-    flops = {**block_flops(model, 1, tokens, valid), **counted, "end_frame": 0}
+    flops = {**block_flops(model, B, tokens, valid), **counted, "end_frame": 0}
     peak = matmul_peak_tflops(device)
     # The heads run in fp32 by default: their own ceiling is the fp32 peak, not the bf16 one.
     fp32_peak = matmul_peak_tflops(device, torch.float32) if heads_dtype is None else None
@@ -260,6 +266,7 @@ def section_parts(args, device) -> dict:
     replay = statistics.median(replay_ms) if replay_ms else None
     return {
         "options": {"mid_capacity": args.mid_capacity, "num_anchors": args.anchors, "heads_dtype": args.heads_dtype},
+        "lanes": B,
         "compile": compile_enabled(args.compile, device),
         "attention": handle.attention,
         "valid_slots_per_layer": valid,
@@ -268,6 +275,7 @@ def section_parts(args, device) -> dict:
         "parts": rows,
         "parts_sum_ms": round(sum(ms.values()), 3),
         "fused_replay_ms": None if replay is None else round(replay, 3),
+        "lane_frames_per_s": None if not replay else round(B * 1e3 / replay, 1),
         "total_gflop": round(sum(flops.values()) / 1e9, 1),
         "anchors_held": int((cache.slot_tiers(0) == Tier.ANCHOR).sum()),
     }
@@ -459,6 +467,7 @@ def main(argv=None) -> int:
     p.add_argument("--anchors", type=int, default=4)
     p.add_argument("--warm", type=int, default=24, help="frames before the timed ones (the pool fills)")
     p.add_argument("--timed", type=int, default=5)
+    p.add_argument("--batch", type=int, default=1, help="parts: lanes of the batched step (one frame in each)")
     p.add_argument("--replays", type=int, default=10)
     p.add_argument("--sleep-cycles", type=float, default=4e8)
     p.add_argument("--compile", default="true", choices=("true", "false", "always"))

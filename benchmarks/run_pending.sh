@@ -51,6 +51,8 @@ part gpu_perf 200 gpu_perf.log env FVKV_STREAMVGGT_FULL=1 python3 -m pytest -q -
 part readme 260 readme.log python3 benchmarks/bench_stream.py --all --frames 110 \
   --modes full-fvkv-anchors,full-fvkv,full-unbounded --unbounded-cap 102 --mode-timeout 120 --out-dir $OUT/readme
 part frame 230 frame.log python3 benchmarks/bench_frame.py --sections parts,numerics --out-dir $OUT/frame
+# frame_b8: the same parts at 8 lanes (one batched step), for the lanes target's budget by part.
+part frame_b8 150 frame_b8.log python3 benchmarks/bench_frame.py --sections parts --batch 8 --out-dir $OUT/frame_b8
 part replay 120 replay.log python3 benchmarks/bench_frame.py --sections replay --out-dir $OUT/replay
 # main at 4bbf404 (the baseline) on this card, in this run: its tree in .base/ (git archive 4bbf404), carried.
 if [ -d .base ]; then
