@@ -375,7 +375,8 @@ def pool_attention(
     scale: float | None = None,
     *,
     backend: str = "auto",
-) -> torch.Tensor:
+    return_lse: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Attention of queries over the valid slots of a K/V cache pool (empty slots are never attended).
 
     Equals ``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)`` with
@@ -404,11 +405,16 @@ def pool_attention(
     backend : str
         ``"auto"``, ``"triton"`` or ``"torch"``. The kernel takes ``D <= 256``: ``"auto"`` runs torch for
         wider heads, ``"triton"`` raises.
+    return_lse : bool
+        Also return each query's log-sum-exp over the valid keys, to merge this attention with attention over
+        other keys exactly (as flash-attention's split-KV merge does).
 
     Returns
     -------
     Tensor[B, H, Nq, D]
         In ``q``'s dtype (contiguous on the Triton path).
+    Tensor[B, H, Nq], only with ``return_lse``
+        fp32: ``logsumexp_j(scale * q . k_j)`` over the valid keys (natural log).
     """
     check.tensor("q", q, ndim=4, dtypes=check.FLOAT_DTYPES)
     B, H, Nq, D = q.shape
@@ -445,5 +451,5 @@ def pool_attention(
         # attention sits inside compiled frame steps).
         from fvkv.kernels.pool_attention import pool_attention as kernel
 
-        return kernel(q, k, v, slot_valid, tokens_per_slot, scale)
-    return reference.pool_attention(q, k, v, slot_valid, tokens_per_slot, scale)
+        return kernel(q, k, v, slot_valid, tokens_per_slot, scale, return_lse=bool(return_lse))
+    return reference.pool_attention(q, k, v, slot_valid, tokens_per_slot, scale, return_lse=bool(return_lse))

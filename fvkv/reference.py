@@ -252,7 +252,9 @@ def pool_attention(
     slot_valid: torch.Tensor,
     tokens_per_slot: int,
     scale: float | None = None,
-) -> torch.Tensor:
+    *,
+    return_lse: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Attention of queries over the valid slots of a K/V pool: SDPA with the matching key mask.
 
     Parameters
@@ -266,6 +268,8 @@ def pool_attention(
         N.
     scale : float, optional
         Softmax scale, default ``1 / sqrt(D)``.
+    return_lse : bool
+        Also return the log-sum-exp of each query's scaled scores over the valid keys.
 
     Returns
     -------
@@ -273,6 +277,9 @@ def pool_attention(
         ``F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)`` with
         ``mask[b, 0, 0, p*N:(p+1)*N] = slot_valid[b, p]``, in ``q``'s dtype; zeros for a batch row
         without any valid slot (whatever the SDPA backend would give).
+    Tensor[B, H, Nq], only with ``return_lse``
+        fp32 ``logsumexp`` of ``scale * q @ k^T`` (computed in fp32) over the valid keys; ``-inf`` for a row
+        without any valid slot.
     """
     mask = slot_valid.repeat_interleave(tokens_per_slot, dim=1)[:, None, None, :]
     # Empty slots are zeroed first: SDPA's mask adds -inf to their scores, which leaves a NaN key's score NaN (and
@@ -280,6 +287,12 @@ def pool_attention(
     keep = mask.transpose(2, 3)  # [B, 1, P*N, 1]
     k, v = torch.where(keep, k, 0.0), torch.where(keep, v, 0.0)
     out = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=scale)
-    return torch.where(
+    out = torch.where(
         slot_valid.any(dim=1)[:, None, None, None], out, torch.zeros((), dtype=out.dtype, device=out.device)
     )
+    if not return_lse:
+        return out
+    s = q.shape[-1] ** -0.5 if scale is None else scale
+    scores = (q.float() @ k.float().transpose(-1, -2)) * s
+    scores = scores.masked_fill(~mask, float("-inf"))  # [B, 1, 1, P*N] broadcasts over heads and queries
+    return out, torch.logsumexp(scores, dim=-1)

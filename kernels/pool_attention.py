@@ -59,6 +59,7 @@ MAX_SPLITS = 16
 _PROGRAMS_PER_SM_TARGET = 16
 _MIN_SLOTS_PER_SPLIT = 3
 _LOG2E = 1.4426950408889634
+_LN2 = 0.6931471805599453
 
 
 @triton.jit
@@ -142,6 +143,7 @@ def _pool_attention_kernel(
     out,
     part_o,
     part_lse,
+    lse_out,
     H,
     Nq,
     qk_scale,
@@ -174,6 +176,7 @@ def _pool_attention_kernel(
     IEEE: tl.constexpr,
     NEGATE_Q: tl.constexpr,
     TAIL_IN_LOOP: tl.constexpr,
+    WRITE_LSE: tl.constexpr,
 ):
     # P, N and SPLITS are constexprs: every loop bound is static (the triton 3.6 interpreter cannot run a
     # loop with a runtime bound under numpy >= 2.4), and they are fixed for a stream anyway.
@@ -267,6 +270,9 @@ def _pool_attention_kernel(
     if SPLITS == 1:
         o_ptrs = out + b * s_ob + h * s_oh + offs_m[:, None].to(tl.int64) * s_om + offs_d[None, :] * s_od
         tl.store(o_ptrs, o.to(out.dtype.element_ty), mask=o_mask)
+        if WRITE_LSE:  # [B*H, Nq] fp32, base 2 (the launcher converts)
+            lse = tl.where(empty, float("-inf"), m_i + tl.math.log2(tl.where(empty, 1.0, l_i)))
+            tl.store(lse_out + pid_bh.to(tl.int64) * Nq + offs_m, lse, mask=row_ok)
     else:
         # Workspace [SPLITS, B*H, Nq, D] (and [SPLITS, B*H, Nq] for the lse), contiguous fp32.
         row = (split * tl.num_programs(1) + pid_bh).to(tl.int64) * Nq + offs_m
@@ -280,6 +286,7 @@ def _merge_splits_kernel(
     part_o,
     part_lse,
     out,
+    lse_out,
     H,
     Nq,
     s_ob,
@@ -290,6 +297,7 @@ def _merge_splits_kernel(
     D: tl.constexpr,
     BLOCK_M: tl.constexpr,
     BLOCK_D: tl.constexpr,
+    WRITE_LSE: tl.constexpr,
 ):
     # out = sum_s w_s o_s / sum_s w_s with w_s = 2^(lse_s - max_s lse_s): the exact softmax over all keys.
     pid_m = tl.program_id(0)
@@ -318,6 +326,9 @@ def _merge_splits_kernel(
     h = (pid_bh % H).to(tl.int64)
     o_ptrs = out + b * s_ob + h * s_oh + offs_m[:, None].to(tl.int64) * s_om + offs_d[None, :] * s_od
     tl.store(o_ptrs, o.to(out.dtype.element_ty), mask=mask)
+    if WRITE_LSE:  # log2 of the whole row's sum: m + log2(sum_s 2^(lse_s - m)); -inf for a row with no key
+        lse = tl.where(w_sum == 0.0, float("-inf"), m_safe + tl.math.log2(tl.where(w_sum == 0.0, 1.0, w_sum)))
+        tl.store(lse_out + pid_bh.to(tl.int64) * Nq + offs_m, lse, mask=row_ok)
 
 
 _SM_COUNTS: dict[int, int] = {}
@@ -386,15 +397,40 @@ def _pool_attention_launch(
     return launch(q, k, v, slot_valid, tokens_per_slot, scale, splits)
 
 
-def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int = 0, cfg: dict | None = None):
+def _pool_attention_lse_launch(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    slot_valid: torch.Tensor,
+    tokens_per_slot: int,
+    scale: float,
+    splits: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    return launch(q, k, v, slot_valid, tokens_per_slot, scale, splits, return_lse=True)
+
+
+def launch(
+    q,
+    k,
+    v,
+    slot_valid,
+    tokens_per_slot: int,
+    scale: float,
+    splits: int = 0,
+    cfg: dict | None = None,
+    return_lse: bool = False,
+):
     """The launcher without checks: ``splits`` (0: :func:`num_splits`) and ``cfg`` (None: :func:`tile_config`)
-    can be forced, for tests and for retuning on a new card (``benchmarks/bench_attention.py --sweep``)."""
+    can be forced, for tests and for retuning on a new card (``benchmarks/bench_attention.py --sweep``).
+    ``return_lse``: also each query's log-sum-exp of its scaled scores (natural log, fp32 [B, H, Nq]; -inf for
+    a row with no valid slot), as flash-attention returns it, for merging with attention over other keys."""
     B, H, Nq, D = q.shape
     N = tokens_per_slot
     P = k.shape[2] // N
     out = torch.empty((B, H, Nq, D), dtype=q.dtype, device=q.device)
+    lse = torch.empty((B, H, Nq), dtype=torch.float32, device=q.device) if return_lse else out
     if out.numel() == 0:
-        return out
+        return (out, lse) if return_lse else out
     interpret = q.device.type != "cuda" or triton_interpreting()
     cfg = tile_config(D, q.dtype, interpret) if cfg is None else cfg
     block_m, block_n, block_d = cfg["BLOCK_M"], cfg["BLOCK_N"], cfg["BLOCK_D"]
@@ -422,6 +458,7 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
             out,
             part_o,
             part_lse,
+            lse,
             H,
             Nq,
             abs(float(scale)) * _LOG2E,
@@ -441,6 +478,7 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
             IEEE=q.dtype == torch.float32,
             NEGATE_Q=float(scale) < 0,
             TAIL_IN_LOOP=cfg.get("TAIL_IN_LOOP", False),
+            WRITE_LSE=return_lse,
             num_warps=cfg["num_warps"],
             num_stages=cfg["num_stages"],
         )
@@ -450,6 +488,7 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
                 part_o,
                 part_lse,
                 out,
+                lse,
                 H,
                 Nq,
                 *out.stride(),
@@ -457,8 +496,11 @@ def launch(q, k, v, slot_valid, tokens_per_slot: int, scale: float, splits: int 
                 D=D,
                 BLOCK_M=merge_m,
                 BLOCK_D=block_d,
+                WRITE_LSE=return_lse,
                 num_warps=4,
             )
+    if return_lse:
+        return out, lse.mul_(_LN2)  # base 2 in the kernels: ln x = log2 x * ln 2
     return out
 
 
@@ -470,6 +512,16 @@ def _(q, k, v, slot_valid, tokens_per_slot, scale, splits):
     return q.new_empty(q.shape)
 
 
+_pool_attention_lse_op = torch.library.custom_op(
+    "fvkv::pool_attention_lse", _pool_attention_lse_launch, mutates_args=()
+)
+
+
+@_pool_attention_lse_op.register_fake
+def _(q, k, v, slot_valid, tokens_per_slot, scale, splits):
+    return q.new_empty(q.shape), q.new_empty(q.shape[:3], dtype=torch.float32)
+
+
 def pool_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -478,8 +530,9 @@ def pool_attention(
     tokens_per_slot: int,
     scale: float | None = None,
     *,
+    return_lse: bool = False,
     _splits: int = 0,
-) -> torch.Tensor:
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Attention of ``q`` over the valid slots of a K/V pool; empty slots cost nothing. One or two launches.
 
     Checks metadata only (no host synchronisation; a row without a valid slot gives zeros, unchecked), so
@@ -498,6 +551,8 @@ def pool_attention(
         N.
     scale : float, optional
         Softmax scale, default ``1 / sqrt(D)``.
+    return_lse : bool
+        Also return each query's log-sum-exp of its scaled scores over the valid keys.
     _splits : int
         Private, for tests: force this many splits of the key range (0: the shape heuristic).
 
@@ -505,6 +560,8 @@ def pool_attention(
     -------
     Tensor[B, H, Nq, D]
         Contiguous, ``q``'s dtype.
+    Tensor[B, H, Nq], only with ``return_lse``
+        fp32, natural log (as flash-attention's), ``-inf`` for a row without a valid slot.
     """
     check_tensor("q", q, ndim=4, dtypes=FLOAT_DTYPES)
     B, H, Nq, D = q.shape
@@ -527,6 +584,9 @@ def pool_attention(
     require(tuple(slot_valid.shape) == (B, P), f"slot_valid must have shape [{B}, {P}], got {list(slot_valid.shape)}")
     check_same_device(q=q, k=k, v=v, slot_valid=slot_valid)
     scale = D**-0.5 if scale is None else float(scale)
-    return eager_or_registered(_pool_attention_op, _pool_attention_launch, q)(
-        q, k, v, slot_valid, tokens_per_slot, scale, int(_splits)
+    op, eager = (
+        (_pool_attention_lse_op, _pool_attention_lse_launch)
+        if return_lse
+        else (_pool_attention_op, _pool_attention_launch)
     )
+    return eager_or_registered(op, eager, q)(q, k, v, slot_valid, tokens_per_slot, scale, int(_splits))

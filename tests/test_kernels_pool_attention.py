@@ -150,6 +150,50 @@ def check_empty_row(device):
         assert_close_to_reference(out[keep], tuple(t[keep] for t in clean), slot_valid[keep], 11)
 
 
+def check_lse(device, dtype, B=2, H=3, Nq=19, P=5, N=13, D=32, scale=None, seed=5):
+    """``return_lse``: the output is unchanged, and the log-sum-exp equals the fp32 reference's on the same
+    inputs. The kernel's scores are fp32 sums of exact products of the same values (IEEE dots for fp32, fp32
+    accumulation otherwise), so the two differ by fp32 summation error only: 1e-4 absolute at these sizes. A
+    row without a valid slot gives -inf, split or not."""
+    from fvkv import reference
+    from fvkv.kernels.pool_attention import pool_attention
+
+    q, k, v, slot_valid, clean = make_inputs(B, H, Nq, P, N, D, dtype, device, seed)
+    slot_valid[0] = False  # an empty row
+    _poison(k, slot_valid, N, float("nan"))
+    _, want = reference.pool_attention(*(t.float() for t in clean), slot_valid, N, scale, return_lse=True)
+    for s in (1, 3):
+        plain = pool_attention(q, k, v, slot_valid, N, scale, _splits=s)
+        out, lse = pool_attention(q, k, v, slot_valid, N, scale, return_lse=True, _splits=s)
+        assert torch.equal(out, plain), f"splits={s}: return_lse changed the output"
+        assert lse.dtype == torch.float32 and lse.shape == (B, H, Nq), (lse.dtype, lse.shape)
+        assert torch.equal(lse[0].cpu(), torch.full((H, Nq), float("-inf"))), f"splits={s}: empty row"
+        err = (lse[1:].cpu() - want[1:].cpu()).abs().max().item()
+        assert err <= 1e-4, f"splits={s}: lse error {err:.3g}"
+
+
+def check_lse_merge(device, dtype="bf16", seed=6):
+    """Attention over two pools merged by their log-sum-exps equals attention over both (what LingBot-Map's
+    tiers do): within the same bound as one call, against the fp32 reference over the concatenated keys."""
+    from fvkv.kernels.pool_attention import pool_attention
+
+    B, H, Nq, D = 2, 2, 11, 32
+    qa, ka, va, valid_a, clean_a = make_inputs(B, H, Nq, 3, 9, D, dtype, device, seed)
+    _, kb, vb, valid_b, clean_b = make_inputs(B, H, Nq, 1, 23, D, dtype, device, seed + 1, valid="all")
+    outs, lses = zip(
+        pool_attention(qa, ka, va, valid_a, 9, return_lse=True),
+        pool_attention(qa, kb, vb, valid_b, 23, return_lse=True),
+    )
+    top = torch.maximum(*lses)
+    weights = [torch.exp(lse - top)[..., None] for lse in lses]
+    merged = (sum(w * o.float() for w, o in zip(weights, outs)) / sum(weights)).to(qa.dtype)
+    # the same keys as one pool of slots of 1 token: slots valid where their token is
+    keys = torch.cat([clean_a[1], clean_b[1]], dim=2)
+    values = torch.cat([clean_a[2], clean_b[2]], dim=2)
+    token_valid = torch.cat([valid_a.repeat_interleave(9, dim=1), valid_b.repeat_interleave(23, dim=1)], dim=1)
+    assert_close_to_reference(merged, (clean_a[0], keys, values), token_valid, 1, what="lse merge")
+
+
 def check_split_heuristic(device):
     """Auto splits on the interpreter's nominal 8 SMs: a small grid is split, a big one is not."""
     from fvkv.kernels.pool_attention import num_splits, pool_attention, sm_count
@@ -416,6 +460,10 @@ for scale in (-0.4, 0.0):  # a negative scale negates q in the kernel; zero: a u
 CASES.add_cpu("tail-in-loop", check_tail_in_loop, device="cpu")
 CASES.add_cpu("empty-row-zeros", check_empty_row, device="cpu")
 CASES.add_cpu("split-heuristic", check_split_heuristic, device="cpu")
+for dt in DTYPES:
+    CASES.add_cpu(f"lse-{dt}", check_lse, device="cpu", dtype=dt)
+CASES.add_cpu("lse-negative-scale", check_lse, device="cpu", dtype="fp32", scale=-0.3)
+CASES.add_cpu("lse-merge", check_lse_merge, device="cpu")
 
 # -- GPU cases: StreamVGGT's global attention (H=16, N=Nq=1041, D=64, P=26 slots), bf16 --------------------
 SVGGT = {"H": 16, "Nq": 1041, "P": 26, "N": 1041, "D": 64}
@@ -515,6 +563,10 @@ CASES.add_gpu(
 )
 CASES.add_gpu("tail-in-loop", check_tail_in_loop, device="cuda")
 CASES.add_gpu("empty-row-zeros", check_empty_row, device="cuda")
+for dt in DTYPES:
+    CASES.add_gpu(f"lse-{dt}", check_lse, device="cuda", dtype=dt)
+CASES.add_gpu("lse-merge", check_lse_merge, device="cuda")
+CASES.add_gpu("lse-streamvggt-shape", check_lse, device="cuda", dtype="bf16", B=1, H=16, Nq=1041, P=26, N=1041, D=64)
 for B in (1, 2):
     CASES.add_gpu(f"cuda-graph-B{B}", check_cuda_graph, device="cuda", B=B, valid="random")
 CASES.add_gpu("cuda-graph-prefix", check_cuda_graph, device="cuda", B=1, valid="prefix")
