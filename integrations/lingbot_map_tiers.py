@@ -90,6 +90,7 @@ class SideTiers:
         self._slots_before = torch.zeros(L, B, pool_slots, **i64)  # slot_frame before end_frame
         self._write_before = torch.zeros(L, B, **i64)  # write_slot before end_frame
         self.split_attention = split_attention and _lse_attention_op(device) is not None
+        self._pool_valid: torch.Tensor | None = None  # every slot, once the pool is full (made at first use)
         self.T = T_ring + T_fixed + T_pool
         self._segments = (T_ring, T_fixed, T_pool)
         self._buf_k = torch.zeros(B, H, self.T, D, **zeros)  # the attention input, reused by every layer
@@ -218,7 +219,11 @@ class SideTiers:
         if not T_ring and not T_fixed:
             return F.scaled_dot_product_attention(q, pool_k, pool_v, attn_mask=pool_mask)
         if mask is None and self.split_attention:
-            return split_attention(q, (self.side_k[layer], self.side_v[layer]), (pool_k, pool_v))
+            if self._pool_valid is None or self._pool_valid.shape[0] != pool_k.shape[0]:
+                self._pool_valid = torch.ones(pool_k.shape[0], T_pool // self.N, dtype=torch.bool, device=q.device)
+            return split_attention(
+                q, (self.side_k[layer], self.side_v[layer]), (pool_k, pool_v), pool=(self.N, self._pool_valid)
+            )
         # While a mask is needed: one copy of the retained keys into a static buffer, since SDPA takes one key
         # tensor and the pool is FrameKVCache's own allocation.
         torch.cat([self.side_k[layer], pool_k], dim=2, out=self._buf_k)
@@ -232,13 +237,20 @@ def _lse_attention_op(device):
     return getattr(torch.ops.aten, name, None) if torch.device(device).type in ("cpu", "cuda") else None
 
 
-def split_attention(q: torch.Tensor, *segments: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+def split_attention(
+    q: torch.Tensor,
+    *segments: tuple[torch.Tensor, torch.Tensor],
+    pool: tuple[int, torch.Tensor] | None = None,
+) -> torch.Tensor:
     """SDPA of ``q`` over the concatenation of ``segments`` (each ``(k, v)`` [B, H, T_i, D]), without concatenating.
 
-    Each segment is attended alone with torch's flash SDPA, which also returns each query's log-sum-exp
-    ``lse_i``; the outputs are merged with weights ``exp(lse_i - max_i lse_i)`` in fp32. The flash kernel takes
-    fp16/bf16 on CUDA (queries are cast to the keys' dtype, as autocast would) and any float dtype on the CPU;
-    anything else falls back to one SDPA over the concatenated keys.
+    Each segment is attended alone by a kernel that also returns each query's log-sum-exp ``lse_i``, and the
+    outputs are merged with weights ``exp(lse_i - max_i lse_i)`` in fp32. The kernel is torch's flash SDPA,
+    except for the last segment when ``pool = (N, slot_valid)`` says it is a frame pool (slots of ``N`` tokens,
+    ``slot_valid`` [B, P]): that one goes through :func:`fvkv.ops.pool_attention` with ``return_lse`` (on CUDA
+    the Triton kernel, whose split of the key range fills the GPU where flash's query tiles alone cannot; on the
+    CPU the torch reference). Flash takes fp16/bf16 on CUDA (queries are cast to the keys' dtype, as autocast
+    would) and any float dtype on the CPU; anything else falls back to one SDPA over the concatenated keys.
 
     Returns
     -------
@@ -252,11 +264,28 @@ def split_attention(q: torch.Tensor, *segments: tuple[torch.Tensor, torch.Tensor
         return F.scaled_dot_product_attention(q.to(k0.dtype), keys, values)
     q = q.to(k0.dtype).contiguous()
     outs, lses = [], []
-    for k, v in segments:
-        out, lse = op(q, k, v)[:2]
+    for i, (k, v) in enumerate(segments):
+        if pool is not None and i == len(segments) - 1:
+            out, lse = _pool_lse_attention(q, k, v, *pool)
+        else:
+            out, lse = op(q, k, v)[:2]
         outs.append(out.float())
         lses.append(lse.float())
     top = torch.stack(lses).amax(dim=0)
     weights = [torch.exp(lse - top)[..., None] for lse in lses]
     total = sum(w * o for w, o in zip(weights, outs))
     return (total / sum(weights)).to(k0.dtype)
+
+
+def _pool_lse_attention(q, k, v, tokens_per_slot: int, slot_valid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pool attention and its log-sum-exp: the Triton kernel on CUDA (metadata checks only, so no host sync and
+    graph-safe), the torch reference elsewhere."""
+    from fvkv import reference
+    from fvkv.backend import resolve_backend
+
+    unsupported = None if q.shape[-1] <= 256 else "head dim > 256"
+    if q.device.type == "cuda" and resolve_backend("auto", q.device, unsupported) == "triton":
+        from fvkv.kernels.pool_attention import pool_attention
+
+        return pool_attention(q, k, v, slot_valid, tokens_per_slot, return_lse=True)
+    return reference.pool_attention(q, k, v, slot_valid, tokens_per_slot, return_lse=True)

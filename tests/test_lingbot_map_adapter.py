@@ -323,6 +323,27 @@ def test_split_attention_equals_one_sdpa_over_the_concatenation(dtype):
     torch.testing.assert_close(got.float(), want, atol=1e-5 if dtype == torch.float32 else 2e-2, rtol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_split_attention_with_a_pool_segment_equals_one_masked_sdpa(dtype):
+    # The last segment as a frame pool (slots of N = 5 tokens, slot 1 empty and poisoned): the pool-attention op
+    # with its log-sum-exp (the torch reference here, the Triton kernel on CUDA) merged with flash's.
+    from fvkv.integrations.lingbot_map_tiers import split_attention
+
+    torch.manual_seed(6)
+    q = torch.randn(2, 3, 7, 8)
+    side = (torch.randn(2, 3, 6, 8, dtype=dtype), torch.randn(2, 3, 6, 8, dtype=dtype))
+    pool_k, pool_v = (torch.randn(2, 3, 4 * 5, 8, dtype=dtype) for _ in range(2))
+    valid = torch.tensor([[True, False, True, True], [True, True, True, False]])
+    pool_k.view(2, 3, 4, 5, 8).transpose(1, 2)[~valid] = float("nan")
+    keys, values = torch.cat([side[0], pool_k], dim=2), torch.cat([side[1], pool_v], dim=2)
+    keep = torch.cat([torch.ones(2, 6, dtype=torch.bool), valid.repeat_interleave(5, dim=1)], dim=1)
+    keys, values = (torch.where(keep[:, None, :, None], t, 0.0).float() for t in (keys, values))
+    want = F.scaled_dot_product_attention(q.to(dtype).float(), keys, values, attn_mask=keep[:, None, None, :])
+    got = split_attention(q, side, (pool_k, pool_v), pool=(5, valid))
+    assert got.dtype == dtype and torch.isfinite(got).all()
+    torch.testing.assert_close(got.float(), want, atol=1e-5 if dtype == torch.float32 else 2e-2, rtol=0)
+
+
 def test_side_tiers_split_and_copy_paths_agree():
     L, B, H, D, P = 1, 2, 2, 4, 3
     torch.manual_seed(4)
