@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# One device call of about 9.5 minutes for what the 2026-12-22 changes need measured, in priority order:
+#   kernels  the GPU cases of the pool kernel (its log-sum-exp output among them) and of the read-ahead;
+#   lingbot  LingBot-Map's bf16 and replay GPU tests, then its fastest own path (FlashInfer + its compile) and
+#            fvkv's default (compiled replay, the pool kernel on the pool tier) over $LINGBOT_FRAMES frames;
+#   readme   the README example through stream() (read-ahead on), fvkv without anchors, StreamVGGT's own loop;
+#   sweep    the pool kernel's wide tile sweep.
+# STEPS picks them (default "kernels lingbot readme"); each step runs under its own cap of what BUDGET_S leaves.
+# Everything is written under $WORK and packed into $OUT/results.tgz after every step (the device returns at
+# most 8 files). Needs .third_party/src (StreamVGGT) and .third_party/lingbot-map, .whl (FlashInfer's sdist).
+set -u
+DEST="${OUT:-benchmarks/results}"
+WORK="${WORK:-/tmp/fvkv_call}"
+mkdir -p "$DEST" "$WORK"
+pack() { tar -czf "$DEST/results.tgz" --exclude='./.pack_*' -C "$WORK" . ; }
+STEPS="${STEPS:-kernels lingbot readme}"
+BUDGET_S="${BUDGET_S:-560}"
+t0=$(date +%s)
+left() { echo $(( BUDGET_S - ($(date +%s) - t0) )); }
+want() { case " $STEPS " in *" $1 "*) return 0 ;; esac; return 1; }
+cap() { local l; l=$(left); echo $(( l < $1 ? l : $1 )); }
+# pending NAME PART CAP: run_pending.sh's PART with its files under $WORK/NAME (its own pack goes to a scratch dir).
+pending() {
+  local files="$WORK/$1" scratch="$WORK/.pack_$1"
+  WORK="$files" OUT="$scratch" PARTS="$2" BUDGET_S="$(cap "$3")" bash benchmarks/run_pending.sh >"$WORK/$1.log" 2>&1
+  rm -rf "$scratch"; pack
+}
+
+if want kernels && (( $(left) > 60 )); then
+  pending kernels kernels_gpu 110; tail -6 "$WORK/kernels.log"
+fi
+if want lingbot && (( $(left) > 120 )); then
+  OUT="$WORK/lingbot" TOTAL_BUDGET="$(cap 380)" TESTS_K="bf16" TESTS_TIMEOUT="${LINGBOT_TESTS_S:-75}" \
+    MODES="flashinfer-compiled,fvkv-graph-compiled" FRAMES="${LINGBOT_FRAMES:-1000}" MODE_BUDGET=150 \
+    bash benchmarks/run_lingbot_gpu.sh >"$WORK/lingbot.log" 2>&1
+  pack; grep -v "^ " "$WORK/lingbot.log" | tail -12 | cut -c1-400
+fi
+if want readme && (( $(left) > 90 )); then
+  pending readme readme 230; tail -14 "$WORK/readme.log"
+fi
+if want sweep && (( $(left) > 90 )); then
+  pending sweep sweep_wide 330; tail -8 "$WORK/sweep.log"
+fi
+echo "done in $(( $(date +%s) - t0 ))s"
