@@ -98,6 +98,49 @@ class CameraFollowerCache:
         self.v_pool[block, :, :, :, j][self._rows, :, slots] = value[:, :, 0]
         return self._k_views[block], self._v_views[block], self._masks[j]
 
+    def state_dict(self) -> dict:
+        """A snapshot (copies) of the camera head's entries: ``k_pool``, ``v_pool`` [T, B, H, P, I, D], ``iterations``.
+
+        The masks and the per-block call counts are rebuilt at every frame (:meth:`begin_frame`), so they are no
+        part of the state; take it between frames.
+        """
+        return {"iterations": self.iterations, "k_pool": self.k_pool.clone(), "v_pool": self.v_pool.clone()}
+
+    def check_state_dict(self, state) -> None:
+        """Raise ``TypeError``/``ValueError`` naming the key unless ``state`` is a :meth:`state_dict` of this cache's
+        shape and dtype, with finite entries; nothing is changed."""
+        if not isinstance(state, dict):
+            raise TypeError(
+                f"the camera state must be a dict (CameraFollowerCache.state_dict()), got {type(state).__name__}"
+            )
+        keys = {"iterations", "k_pool", "v_pool"}
+        if set(state) != keys:
+            raise ValueError(f"the camera state must have the keys {sorted(keys)}, got {sorted(map(str, state))}")
+        if state["iterations"] != self.iterations:
+            raise ValueError(
+                f"the camera state has {state['iterations']!r} refinement iterations per frame, the camera head "
+                f"runs {self.iterations}"
+            )
+        for name in ("k_pool", "v_pool"):
+            value, target = state[name], getattr(self, name)
+            want = f"a {target.dtype} tensor of shape {list(target.shape)}"
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"camera state[{name!r}] must be {want}, got {type(value).__name__}")
+            if value.shape != target.shape or value.dtype != target.dtype or value.layout != torch.strided:
+                raise ValueError(
+                    f"camera state[{name!r}] must be {want}, got a {value.dtype} tensor of shape {list(value.shape)}"
+                )
+            if value.device.type == "meta" or not bool(torch.isfinite(value).all()):
+                raise ValueError(f"camera state[{name!r}] holds NaN, inf or no data: the stream it resumes is corrupt")
+
+    def load_state_dict(self, state: dict) -> None:
+        """Copy a :meth:`state_dict` in (in place: views and captured graphs stay valid); checked first
+        (:meth:`check_state_dict`), so a load that raises changes nothing."""
+        self.check_state_dict(state)
+        self.k_pool.copy_(state["k_pool"])
+        self.v_pool.copy_(state["v_pool"])
+        self._calls = [0] * len(self._calls)
+
     def reset(self) -> None:
         self.k_pool.zero_()
         self.v_pool.zero_()

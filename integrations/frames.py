@@ -211,7 +211,7 @@ def _video_frames(path, stride: int, live: bool = False) -> Iterator[torch.Tenso
 
 
 def iter_frames(
-    source, *, stride: int = 1, max_frames: int | None = None, empty_ok: bool = False
+    source, *, stride: int = 1, max_frames: int | None = None, empty_ok: bool = False, start: int = 0
 ) -> Iterator[torch.Tensor]:
     """Frames [3, H, W] in [0, 1] from tensors, image paths, a folder of images or a video file.
 
@@ -227,8 +227,18 @@ def iter_frames(
     empty_ok : bool
         A source with no frame ends quietly (one of many, as in ``stream_many``); by default it raises
         ``ValueError``, after the last read (an empty tensor or list, a used-up iterator, an unreadable video).
+    start : int
+        Skip the first ``start`` frames (counted after the stride; ``max_frames`` still counts them): where a
+        resumed stream goes on. Skipped images and tensors are not read or prepared (a video's frames are decoded
+        and dropped). A source that ends before frame ``start``, or a ``max_frames`` below it, raises
+        ``ValueError``; one that ends exactly there yields nothing.
     """
     _check_read_options(stride, max_frames)
+    if isinstance(start, bool) or not isinstance(start, numbers.Integral) or start < 0:
+        raise ValueError(f"start must be an int >= 0 (frames to skip), got {start!r}")
+    if max_frames is not None and start > max_frames:
+        raise ValueError(f"start ({start}) is past max_frames ({max_frames}): there is no frame {start} to go on at")
+    skipped = start
     frames: Iterable
     live = live_source(source)
     if live is not None:
@@ -239,27 +249,34 @@ def iter_frames(
             files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
             if not files:
                 raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in folder {path}")
-            frames = (load_image(p) for p in files[::stride])
+            frames = (load_image(p) for p in _skipped(files[::stride], start, source))
+            start = 0
         elif path.suffix.lower() in VIDEO_SUFFIXES:
             frames = _video_frames(path, stride)
         elif path.suffix.lower() in IMAGE_SUFFIXES:
-            frames = [load_image(path)]
+            frames = (load_image(p) for p in _skipped([path], start, source))
+            start = 0
         else:
             raise FileNotFoundError(f"frames source is neither a folder, an image nor a video: {path}")
     elif isinstance(source, torch.Tensor) and source.dim() == 4:
-        frames = (prepare_tensor(f, i * stride) for i, f in enumerate(source[::stride]))
+        kept = _skipped(source[::stride], start, source)
+        frames = (prepare_tensor(f, (i + start) * stride) for i, f in enumerate(kept))
+        start = 0
     elif isinstance(source, torch.Tensor) or not isinstance(source, Iterable):
         raise TypeError(
             "frames must be a [T, 3, H, W] tensor, an iterable of [3, H, W] tensors or paths, a folder, a video, "
             f"a camera index or a stream URL, got {_describe(source)}"
         )
     else:
+        # Skipped entries are counted, not read: a path is not opened, a tensor not prepared.
         frames = (
             load_image(Path(f)) if isinstance(f, (str, Path)) else prepare_tensor(f, i)
-            for i, f in enumerate(source)
-            if i % stride == 0
+            for i, f in _skipped_lazily(((i, f) for i, f in enumerate(source) if i % stride == 0), start, source)
         )
-    count = 0
+        start = 0
+    if start:  # a video or a camera: decoded, then dropped
+        frames = _skipped_lazily(frames, start, source)
+    count = skipped
     for frame in frames:
         if max_frames is not None and count >= max_frames:
             return
@@ -267,6 +284,24 @@ def iter_frames(
         yield frame
     if count == 0 and not empty_ok:
         raise ValueError(f"frames holds no frame: {_describe(source)}")
+
+
+def _skipped(frames, start: int, source) -> list:
+    """``frames`` (a sequence) without its first ``start``; ``ValueError`` when it holds fewer than ``start``."""
+    if len(frames) < start:
+        raise ValueError(f"frames holds {len(frames)} frames, fewer than the {start} to skip: {_describe(source)}")
+    return frames[start:]
+
+
+def _skipped_lazily(frames, start: int, source) -> Iterator:
+    """``frames`` (an iterator) without its first ``start``; ``ValueError`` when it ends before them."""
+    for seen in range(start):
+        if next(frames, _END) is _END:
+            raise ValueError(f"frames ended after {seen} frames, before the {start} to skip: {_describe(source)}")
+    yield from frames
+
+
+_END = object()
 
 
 def _check_read_options(stride, max_frames) -> None:

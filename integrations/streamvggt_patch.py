@@ -212,6 +212,131 @@ class StreamVGGTHandle:
         finally:
             self.frame_open, self._camera_pending, self._camera_iterations = saved
 
+    # -- resuming a stream
+    #: The ``"format"`` and ``"version"`` of :meth:`state_dict`'s result.
+    STATE_FORMAT, STATE_VERSION = "fvkv.streamvggt.handle", 1
+
+    def state_dict(self) -> dict:
+        """Everything a stream needs to continue, as copies: resume it with :meth:`load_state_dict`.
+
+        Take it between frames: after a frame's result came back (``stream()`` yields it once the frame is closed;
+        a replayed CUDA-graph frame has booked its replay by then), never inside an open frame or a capture.
+
+        Returns
+        -------
+        dict
+            ``format``, ``version``; ``model``: the model's fingerprint
+            (:func:`fvkv.integrations._resume.model_fingerprint`); ``retention``: the options' stream-defining
+            fields; ``frames``: frames the stream has run (the next one is frame ``frames``); ``cache``: the global
+            layers' cache (``FrameKVCache.state_dict()``: K/V, slot tables, tiers, anchor tier and its statistics
+            window, frame counters), ``camera``: the camera head's cache (its entries per refinement iteration);
+            both None before the stream's first frame.
+
+        Raises
+        ------
+        RuntimeError
+            Inside an open frame, or while a CUDA graph is being captured.
+        """
+        from fvkv.integrations._resume import model_fingerprint, retention_state
+
+        if self.frame_open:
+            raise RuntimeError("state_dict() inside an open frame: take it between frames (after handle.end_frame)")
+        device = self.cache.device if self.cache is not None else torch.device("cpu")
+        if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+            raise RuntimeError("state_dict() during CUDA-graph capture: take it between replays")
+        return {
+            "format": self.STATE_FORMAT,
+            "version": self.STATE_VERSION,
+            "model": model_fingerprint(self.model),
+            "retention": retention_state(self.retention),
+            "frames": 0 if self.cache is None else self.cache.frames_seen,
+            "cache": None if self.cache is None else self.cache.state_dict(),
+            "camera": None if self.camera is None else self.camera.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue the stream :meth:`state_dict` snapshotted: the next frame run is its frame ``state["frames"]``.
+
+        Everything is checked before anything changes (the format, the model's fingerprint, the retention, the
+        shapes, the cache's and the camera cache's whole state), so a load that raises leaves the handle exactly as
+        it was. The cache is loaded in place when it has the state's configuration (views and captured graphs stay
+        valid), else made anew on the model's device. Call it between frames. A caller driving the model itself
+        with StreamVGGT's ``past_key_values`` must pass non-None pasts on the next frame (None starts a new
+        stream); :func:`fvkv.integrations.streamvggt.stream` with ``resume=`` does this.
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming what is missing, malformed or made for another model, other options or other shapes.
+        RuntimeError
+            Inside an open frame.
+        """
+        from fvkv.integrations._resume import cache_for_state, check_handle_state
+
+        if self.frame_open:
+            raise RuntimeError("load_state_dict() inside an open frame: load between frames")
+        check_handle_state(
+            state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, model=self.model, retention=self.retention
+        )
+        if set(state) != {"format", "version", "model", "retention", "frames", "cache", "camera"}:
+            raise ValueError(
+                f"state has the keys {sorted(map(str, state))}, not those of StreamVGGTHandle.state_dict()"
+            )
+        if state["cache"] is None:
+            if state["camera"] is not None or state["frames"] != 0:
+                raise ValueError("state has no cache but a camera cache or frames: not made by state_dict()")
+            self.reset()
+            return
+        attn = self.model.aggregator.global_blocks[0].attn
+        device = next(self.model.parameters()).device
+        cache = cache_for_state(
+            self.cache,
+            state["cache"],
+            self.retention,
+            device,
+            num_layers=self.num_layers,
+            num_heads=attn.num_heads,
+            head_dim=attn.head_dim,
+        )
+        if state["frames"] != state["cache"].get("frames_seen"):
+            raise ValueError(f"state['frames'] ({state['frames']!r}) is not its cache's frames_seen")
+        if any(state["cache"].get("updated") or ()):
+            raise ValueError("state was taken inside an open frame (some layer updated): take it between frames")
+        camera = self._camera_for_state(cache, state["camera"])
+        cache.load_state_dict(state["cache"])  # validates the whole cache state first: nothing changed if it raises
+        if camera is not None:
+            camera.load_state_dict(state["camera"])  # checked above: cannot raise now
+        if cache is not self.cache:
+            self.cache = cache
+            self._all_slots = torch.ones(cache.cfg.batch_size, cache.cfg.num_slots, dtype=torch.bool, device=device)
+        self.camera = camera
+        self._camera_iterations = 0 if camera is None else camera.iterations
+        self._camera_pending = False
+        self.frame_open = False
+
+    def _camera_for_state(self, cache, camera_state) -> CameraFollowerCache | None:
+        """The camera cache ``camera_state`` loads into (reused when it matches, else made), checked; or None."""
+        if camera_state is None:
+            return None
+        if isinstance(cache, TokenKVCache):
+            raise ValueError("state has a camera cache, but a token-level cache has no frame slots for it to follow")
+        if not isinstance(camera_state, dict) or not isinstance(camera_state.get("k_pool"), torch.Tensor):
+            raise ValueError("state['camera'] must be a CameraFollowerCache.state_dict(), or None")
+        iterations, dtype = camera_state.get("iterations"), camera_state["k_pool"].dtype
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"state['camera']['iterations'] must be an int >= 1, got {iterations!r}")
+        if not dtype.is_floating_point:
+            raise ValueError(f"state['camera']['k_pool'] must be a float tensor, got {dtype}")
+        camera = self.camera
+        if camera is None or camera.frames is not cache or camera.iterations != iterations or camera.dtype != dtype:
+            attn = self.model.camera_head.trunk[0].attn
+            blocks = len(self.model.camera_head.trunk)
+            camera = CameraFollowerCache(
+                cache, self.num_layers - 1, blocks, attn.num_heads, attn.head_dim, iterations, dtype
+            )
+        camera.check_state_dict(camera_state)
+        return camera
+
     # -- extension points
     def register_attention_hook(self, fn: AttentionHook) -> RemovableHandle:
         """Call ``fn`` in every cached global layer, right after ``cache.update``, before SDPA.

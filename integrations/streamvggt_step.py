@@ -129,6 +129,31 @@ class FrameStep:
         self._camera_past = [None] * len(self.model.camera_head.trunk)
         self._global_past = None
 
+    def resume(self, state: dict) -> None:
+        """Continue the stream ``state`` (a :meth:`StreamVGGTHandle.state_dict`) holds: the next step is its frame
+        ``state["frames"]``.
+
+        Loads the handle's state (checked whole first: see :meth:`StreamVGGTHandle.load_state_dict`) and sets the
+        pasts the step hands from frame to frame as a running stream has them: they say only that the stream has
+        started (the patched attention reads the cache, not them), so they are the pools' views. Raises
+        ``ValueError`` when the state's frames have another token count than this step's.
+        """
+        cache_state = state.get("cache") if isinstance(state, dict) else None
+        if isinstance(cache_state, dict) and isinstance(cache_state.get("config"), dict):
+            agg = self.model.aggregator
+            H, W = self.image_hw
+            tokens = agg.patch_start_idx + (H // agg.patch_size) * (W // agg.patch_size)
+            theirs = cache_state["config"].get("tokens_per_frame")
+            if theirs != tokens:
+                raise ValueError(
+                    f"the resumed state's frames have {theirs} tokens each; frames of {H}x{W} have {tokens}: "
+                    "resume a stream with frames of the size it started with"
+                )
+        self.handle.load_state_dict(state)
+        started = self.handle.cache is not None
+        self._global_past = list(self.handle.cache)[-1] if started else None
+        self._camera_past = [None] * len(self.model.camera_head.trunk)
+
     @contextlib.contextmanager
     def rehearsal(self, *, full: bool | None = None):
         """Steps run inside are undone on exit (see :meth:`StreamVGGTHandle.rehearsal`); ``full`` picks the phase.

@@ -79,6 +79,9 @@ class GraphedFrameStep:
     (they never run at the same time) and both live as long as the runner: freeing the warm-up graph would give back
     only its outputs, and destroying a graph may release the cuBLAS workspace the other one records.
 
+    A runner made for a resumed stream (:meth:`FrameStep.resume`) treats its first frame as a stream's first:
+    eager, then both phases captured ahead, so the graphs record the loaded state's buffers.
+
     While an attention hook is registered (:meth:`StreamVGGTHandle.register_attention_hook`) frames run
     eagerly, and a stream that starts with one is not captured: a hook is Python, which a replay skips.
 
@@ -112,7 +115,8 @@ class GraphedFrameStep:
             self.eager_steps += 1
             return self.step(image)
         cache = handle.cache
-        if cache is None or cache.frames_seen == 0:
+        # A stream's first frame, or the first this runner sees of a resumed one (its graphs are captured then).
+        if cache is None or cache.frames_seen == 0 or (self.eager_steps == 0 and not self.graphs):
             self.eager_steps += 1
             out = self.step(image)
             self._capture_ahead(image)
@@ -159,6 +163,8 @@ def stream(
     retention: RetentionOptions | None = None,
     compile: bool | str = True,
     heads_dtype: torch.dtype | None = None,
+    resume: dict | None = None,
+    skip_resumed: bool = True,
     **overrides,
 ) -> Iterator[dict]:
     """Stream frames through StreamVGGT with fvkv's bounded cache; yield one result per frame.
@@ -203,6 +209,18 @@ def stream(
     heads_dtype : torch.dtype, optional
         Autocast dtype of the depth and point heads: None (default) runs them in fp32 as StreamVGGT does;
         ``torch.bfloat16`` is faster, with the error against fp32 that docs/benchmarks.md gives.
+    resume : dict, optional
+        A :meth:`StreamVGGTHandle.state_dict` taken between two frames of an earlier run of this stream (same model,
+        options and ``frames``, ``stride``, ``max_frames``): the stream goes on from frame ``n = resume["frames"]``.
+        ``frames`` is the whole input, as for the earlier run: its first ``n`` frames are skipped unread where the
+        source allows (:func:`fvkv.integrations.frames.iter_frames`' ``start``); frame indices, the anchor tier and
+        the selection go on from ``n``, and the results equal the uninterrupted run's (fp32 on the CPU: bit for
+        bit). A state of another model, other options or frames of another size raises ``ValueError`` before the
+        first frame runs.
+    skip_resumed : bool
+        With ``resume``: ``frames`` is the whole input and its first ``n`` frames are skipped (True, default), or
+        it starts at frame ``n`` already (False: the caller skipped them, as ``fvkv stream --resume`` does; ``stride``
+        then applies from there, and ``max_frames`` still counts the whole stream).
     **overrides
         :class:`fvkv.RetentionOptions` fields on top of ``retention`` (``mid_capacity=16, num_anchors=4``, ...).
 
@@ -214,12 +232,23 @@ def stream(
     Notes
     -----
     If ``model`` is not patched yet, ``stream`` patches it and reverts it when the generator finishes or
-    is closed; patch it yourself (:func:`apply_fvkv_to_streamvggt`) to inspect ``handle.cache`` afterwards.
+    is closed; patch it yourself (:func:`apply_fvkv_to_streamvggt`) to inspect ``handle.cache`` afterwards, or to
+    checkpoint the stream: ``handle.state_dict()`` between two results (the frame just yielded is closed) is what
+    ``resume=`` takes.
     """
     check_outputs(outputs)
     check_dtype(dtype)
     check_heads_dtype(heads_dtype)
     compile_enabled(compile, "cpu")  # a bad flag raises here, before the model is patched
+    start = _resume_start(resume)
+    skip = start if skip_resumed else 0
+    if not skip_resumed and max_frames is not None:
+        # max_frames counts the whole stream; frames that start at frame `start` hold at most the rest of it.
+        if max_frames < start:
+            raise ValueError(f"resume['frames'] ({start}) is past max_frames ({max_frames})")
+        if max_frames == start:
+            return
+        max_frames -= start
 
     def length():
         n = count_frames(frames, stride=stride, max_frames=max_frames)
@@ -234,11 +263,24 @@ def stream(
     try:
         yield from _run(
             model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames,
-            compile, heads_dtype,
+            compile, heads_dtype, resume, start, skip,
         )  # fmt: skip
     finally:
         if patched_here:
             revert_fvkv(model)  # stream() patched the model, so it leaves it as it found it
+
+
+def _resume_start(resume) -> int:
+    """The frame a resumed stream goes on at (0 without ``resume``); ``TypeError``/``ValueError`` naming ``resume``
+    when it is no handle state (the state itself is checked whole when it is loaded, at the first frame)."""
+    if resume is None:
+        return 0
+    if not isinstance(resume, dict):
+        raise TypeError(f"resume must be a handle.state_dict() (a dict), got {type(resume).__name__}")
+    frames = resume.get("frames")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise ValueError(f"resume['frames'] must be an int >= 0 (the frames the stream ran), got {frames!r}")
+    return frames
 
 
 def check_outputs(outputs) -> None:
@@ -297,15 +339,31 @@ def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tupl
     return device, amp_dtype, heads
 
 
-def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, compile, heads_dtype):
+def _run(
+    model,
+    handle,
+    frames,
+    outputs,
+    device,
+    cuda_graph,
+    progress,
+    dtype,
+    stride,
+    max_frames,
+    compile,
+    heads_dtype,
+    resume,
+    start,
+    skip,
+):
     from tqdm import tqdm
 
     device, amp_dtype, heads = frame_setup(model, handle, outputs, device, cuda_graph, dtype)
     compiled = compile_enabled(compile, device)
     step = None
-    bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream")
+    bar = tqdm(disable=not progress, unit="frame", desc="fvkv stream", initial=start)
     with torch.no_grad():
-        for i, image in enumerate(iter_frames(frames, stride=stride, max_frames=max_frames)):
+        for i, image in enumerate(iter_frames(frames, stride=stride, max_frames=max_frames, start=skip), start):
             image = image.to(device)[None]
             if step is None:
                 step = FrameStep(
@@ -313,6 +371,8 @@ def _run(model, handle, frames, outputs, device, cuda_graph, progress, dtype, st
                     compile=compiled, heads_dtype=heads_dtype,
                 )  # fmt: skip
                 step.new_stream()
+                if resume is not None:
+                    step.resume(resume)
                 runner = GraphedFrameStep(step) if cuda_graph else step
             elif tuple(image.shape[2:]) != step.image_hw:
                 raise ValueError(

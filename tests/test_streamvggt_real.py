@@ -104,3 +104,34 @@ def test_stream_matches_the_models_own_loop_and_bounds_memory():
     list(stream(model, torch.rand(10, 3, h, w, device=device), progress=False, outputs=("pose_enc",)))
     assert handle.cache.frame_ids(0).shape == (1, 3) and handle.cache.frame_ids(0)[0, 0].item() == 0
     revert_fvkv(model)
+
+
+def test_a_resumed_stream_equals_the_uninterrupted_one():
+    # StreamVGGT's own classes: the state (frame cache, camera cache, counters, anchors) cut at frame 5 of 10 and
+    # resumed in a fresh patch gives the uninterrupted stream's outputs, bit for bit in fp32 on the CPU.
+    import io
+
+    model, (h, w) = _model()
+    device = next(model.parameters()).device
+    frames = torch.rand(10, 3, h, w, device=device)
+    options = dict(mid_capacity=2, num_anchors=1, anchor_gap=2, tau_conf=0.0, tau_novel=0.0)
+    keys = ("depth", "pose_enc")
+    whole = [{k: r[k].clone() for k in keys} for r in stream(model, frames, outputs=keys, progress=False, **options)]
+    handle = apply_fvkv_to_streamvggt(model, **options)
+    for r in stream(model, frames, outputs=keys, progress=False):
+        if r["frame"] == 4:
+            buffer = io.BytesIO()
+            torch.save(handle.state_dict(), buffer)
+            break
+    revert_fvkv(model)
+    buffer.seek(0)
+    state = torch.load(buffer, weights_only=True)
+    rest = list(stream(model, frames, outputs=keys, progress=False, resume=state, **options))
+    assert [r["frame"] for r in rest] == list(range(5, 10))
+    exact = device.type == "cpu" and not FULL
+    for got, want in zip(rest, whole[5:], strict=True):
+        for k in keys:
+            if exact:
+                assert torch.equal(got[k], want[k]), k
+            else:  # bf16 on the GPU: the same kernels on the same inputs, but allow for nondeterministic reductions
+                torch.testing.assert_close(got[k], want[k], rtol=1e-2, atol=1e-2)
