@@ -95,6 +95,8 @@ class LingBotMapHandle:
         Fixed tier and special-token ring (allocated at the first frame).
     stored : int
         Frames stored since the stream started (keyframes; LingBot-Map's frame count).
+    frames_run : int
+        Frames run since the stream started, stored or not (the next frame's index in the stream).
     frame_open : bool
         True between a frame's first global layer and its :meth:`end_frame`.
     parts : GlobalParts
@@ -112,6 +114,7 @@ class LingBotMapHandle:
         self.tiers: SideTiers | None = None
         self.num_layers = len(model.aggregator.global_blocks)
         self.stored = 0
+        self.frames_run = 0
         self.frame_open = False
         self._kind = "pool"  # of the open frame: "fixed", "pool" or "block" (a multi-frame call)
         self._keyframe = True
@@ -131,6 +134,7 @@ class LingBotMapHandle:
         if self.tiers is not None:
             self.tiers.reset()
         self.stored = 0
+        self.frames_run = 0
         self.frame_open = False
         self._pending = []
 
@@ -143,6 +147,7 @@ class LingBotMapHandle:
         if not self.frame_open:
             return
         self.frame_open = False
+        self.frames_run += 1
         if self._kind == "fixed":
             if self._keyframe:
                 self.tiers.fixed_count += 1
@@ -159,6 +164,174 @@ class LingBotMapHandle:
         """Bytes of the preallocated memory: frame pool, fixed tier, special ring, attention buffer."""
         parts = (self.cache, self.tiers, self.camera)
         return sum(p.nbytes() for p in parts if p is not None)
+
+    # -- resuming a stream
+    #: The ``"format"`` and ``"version"`` of :meth:`state_dict`'s result.
+    STATE_FORMAT, STATE_VERSION = "fvkv.lingbot_map.handle", 1
+
+    def state_dict(self) -> dict:
+        """Everything a stream needs to continue, as copies: resume it with :meth:`load_state_dict`.
+
+        Take it between frames (after a frame's result came back; after the scale phase, not inside it).
+
+        Returns
+        -------
+        dict
+            ``format``, ``version``, ``model`` (the model's fingerprint), ``retention`` and ``options`` (the
+            stream-defining fields); ``stored``: frames stored (LingBot-Map's frame count); ``frames``: frames run,
+            stored or not (the next frame is frame ``frames``); ``cache``: the frame pool's
+            ``FrameKVCache.state_dict()``; ``tiers``: the fixed tier, the special-token ring and their counters;
+            ``camera``: the bounded camera head's entries; ``host``: the host model's own counters (the aggregator's
+            ``total_frames_processed`` and the camera head's ``frame_idx``, which place the 3-D RoPE positions) and,
+            with ``camera="host"``, the camera head's own cache. ``cache``, ``tiers`` and ``camera`` are None before
+            the stream's first frame (``camera`` also without a bounded camera head).
+
+        Raises
+        ------
+        RuntimeError
+            Inside an open frame.
+        """
+        import dataclasses
+
+        from fvkv.integrations._resume import model_fingerprint, retention_state
+
+        if self.frame_open:
+            raise RuntimeError("state_dict() inside an open frame: take it between frames (after handle.end_frame)")
+        tiers = self.tiers
+        return {
+            "format": self.STATE_FORMAT,
+            "version": self.STATE_VERSION,
+            "model": model_fingerprint(self.model),
+            "retention": retention_state(self.retention),
+            "options": dataclasses.asdict(self.options),
+            "stored": self.stored,
+            "frames": self.frames_run,
+            "cache": None if self.cache is None else self.cache.state_dict(),
+            "tiers": None if tiers is None else tiers.state_dict(),
+            "camera": None if self.camera is None else {"k": self.camera.k.clone(), "v": self.camera.v.clone()},
+            "host": _host_state(self.model, self.options.camera == "host"),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue the stream :meth:`state_dict` snapshotted (the model's own counters included).
+
+        Everything is checked before anything changes (format, fingerprint, options, every tensor's shape, dtype
+        and values), so a load that raises leaves the handle and the model as they were. Call it between frames,
+        then go on calling the model frame by frame as LingBot-Map's streaming loop does (without
+        ``clean_kv_cache()``, which starts a new stream).
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming what is missing, malformed or made for another model, other options or other shapes.
+        RuntimeError
+            Inside an open frame.
+        """
+        import dataclasses
+
+        from fvkv.integrations._resume import cache_for_state, check_handle_state
+
+        if self.frame_open:
+            raise RuntimeError("load_state_dict() inside an open frame: load between frames")
+        check_handle_state(
+            state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, model=self.model, retention=self.retention
+        )
+        keys = {
+            "format",
+            "version",
+            "model",
+            "retention",
+            "options",
+            "stored",
+            "frames",
+            "cache",
+            "tiers",
+            "camera",
+            "host",
+        }
+        if set(state) != keys:
+            raise ValueError(
+                f"state has the keys {sorted(map(str, state))}, not those of LingBotMapHandle.state_dict()"
+            )
+        if state["options"] != dataclasses.asdict(self.options):
+            diff = sorted(k for k, v in dataclasses.asdict(self.options).items() if state["options"].get(k) != v)
+            raise ValueError(f"state was made with other LingBot-Map options (differs in {diff})")
+        stored, frames = state["stored"], state["frames"]
+        for name, value in (("stored", stored), ("frames", frames)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"state[{name!r}] must be an int >= 0, got {value!r}")
+        if frames < stored:
+            raise ValueError(f"state['frames'] ({frames}) counts fewer frames than state['stored'] ({stored})")
+        host = _checked_host_state(self.model, state["host"], self.options.camera == "host")
+        if state["cache"] is None:
+            if state["tiers"] is not None or state["camera"] is not None or stored or frames:
+                raise ValueError("state has no cache but tiers, a camera or stored frames: not made by state_dict()")
+            self.reset()
+            _load_host_state(self.model, host)
+            return
+        attn = self.model.aggregator.global_blocks[0].attn
+        device = next(self.model.parameters()).device
+        cache = cache_for_state(
+            self.cache,
+            state["cache"],
+            self.retention,
+            device,
+            num_layers=self.num_layers,
+            num_heads=attn.num_heads,
+            head_dim=attn.head_dim,
+        )
+        if any(state["cache"].get("updated") or ()):
+            raise ValueError("state was taken inside an open frame (some layer updated): take it between frames")
+        cfg = cache.cfg
+        tiers = self.tiers if cache is self.cache and self.tiers is not None else self._new_tiers(cfg, device)
+        tiers.check_state_dict(state["tiers"])
+        if stored < tiers.F and stored != state["tiers"]["fixed_count"]:
+            raise ValueError(f"state['stored'] ({stored}) disagrees with the fixed tier's count")
+        camera = self._camera_for_state(state["camera"], cfg, device)
+        cache.load_state_dict(state["cache"])  # validates the whole cache state first: nothing changed if it raises
+        tiers.load_state_dict(state["tiers"])  # checked above: cannot raise now
+        if camera is not None:
+            camera.k.copy_(state["camera"]["k"])
+            camera.v.copy_(state["camera"]["v"])
+        _load_host_state(self.model, host)
+        self.cache, self.tiers, self.camera = cache, tiers, camera
+        self._shapes = (
+            cfg.batch_size,
+            cfg.tokens_per_frame,
+            cfg.num_heads,
+            cfg.head_dim,
+            cfg.dtype,
+            torch.device(device),
+        )
+        self.stored, self.frames_run = stored, frames
+        self.frame_open = False
+        self._pending = []
+
+    def _camera_for_state(self, camera_state, cfg: FrameKVConfig, device) -> CameraPool | None:
+        """The camera pool ``camera_state`` loads into (reused when it matches, else made), checked; or None."""
+        if camera_state is None:
+            return None
+        if not isinstance(camera_state, dict) or set(camera_state) != {"k", "v"}:
+            raise ValueError("state['camera'] must be {'k': Tensor, 'v': Tensor} (a bounded camera pool), or None")
+        k = camera_state["k"]
+        if not isinstance(k, torch.Tensor) or k.dim() != 6 or not k.dtype.is_floating_point:
+            raise ValueError("state['camera']['k'] must be a float tensor [I, J, B, H, S, D]")
+        I, J, B, H, S, D = k.shape
+        F_, P = self.options.scale_frames, cfg.num_slots
+        if (B, S) != (cfg.batch_size, F_ + P):
+            raise ValueError(
+                f"state['camera'] holds {S} frame slots of {B} lanes; this stream has {F_ + P} of {cfg.batch_size}"
+            )
+        pool = self.camera
+        if pool is None or tuple(pool.k.shape) != tuple(k.shape) or pool.k.dtype != k.dtype:
+            pool = CameraPool(I, J, B, H, D, F_, P, k.dtype, device)
+        for name in ("k", "v"):
+            value = camera_state[name]
+            if not isinstance(value, torch.Tensor) or value.shape != k.shape or value.dtype != k.dtype:
+                raise ValueError(f"state['camera'][{name!r}] must be a {k.dtype} tensor of shape {list(k.shape)}")
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"state['camera'][{name!r}] holds NaN or inf: the stream it resumes is corrupt")
+        return pool
 
     # -- patching
     def patch_method(self, module, name: str, function) -> None:
@@ -213,14 +386,17 @@ class LingBotMapHandle:
         if self.cache is not None and self.cache.cfg == cfg and self.cache.device == torch.device(device):
             return
         self.cache = FrameKVCache(cfg, device=device)
+        self.tiers = self._new_tiers(cfg, device)
+        self.stored = 0
+
+    def _new_tiers(self, cfg: FrameKVConfig, device) -> SideTiers:
+        """The fixed tier and special-token ring beside a frame pool of configuration ``cfg``."""
         opts = self.options
         n_special = int(self.model.aggregator.num_special_tokens)
         index = slice(0, 1) if opts.special_tokens == "camera" else slice(0, n_special)
         ring = 0 if opts.special_tokens == "none" else opts.special_capacity
-        self.tiers = SideTiers(
-            self.num_layers, B, H, N, D, opts.scale_frames, index, ring, cfg.num_slots, dtype, device
-        )
-        self.stored = 0
+        B, N, H, D = cfg.batch_size, cfg.tokens_per_frame, cfg.num_heads, cfg.head_dim
+        return SideTiers(self.num_layers, B, H, N, D, opts.scale_frames, index, ring, cfg.num_slots, cfg.dtype, device)
 
     def _camera_pool(self, iterations: int, blocks: int, B: int, H: int, D: int, dtype, device) -> CameraPool:
         if self.cache is None:
@@ -252,8 +428,70 @@ class LingBotMapHandle:
             self.cache.end_frame(None)
             self.tiers.capture_evicted(self.cache, known=evicts)
         self.stored = frames
+        self.frames_run = frames
         self._pending = []
         self.frame_open = False
+
+
+#: The host model's counters a resumed stream needs: (module path, attribute).
+_HOST_COUNTERS = (("aggregator", "total_frames_processed"), ("camera_head", "frame_idx"))
+
+
+def _host_state(model, host_camera: bool) -> dict:
+    """The host model's own stream counters (None where the model has none) and, with ``camera="host"``, its
+    camera head's cache (copied)."""
+    out = {}
+    for owner, name in _HOST_COUNTERS:
+        value = getattr(getattr(model, owner, None), name, None)
+        out[name] = None if value is None else int(value)
+    head = getattr(model, "camera_head", None)
+    cache = getattr(head, "kv_cache", None) if host_camera else None
+    out["camera_kv_cache"] = (
+        None
+        if cache is None
+        else [{k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in d.items()} for d in cache]
+    )
+    return out
+
+
+def _checked_host_state(model, host, host_camera: bool) -> dict:
+    """``host`` (a state's ``"host"`` entry) checked against ``model``'s counters; returned as it is."""
+    if not isinstance(host, dict) or set(host) != {name for _, name in _HOST_COUNTERS} | {"camera_kv_cache"}:
+        raise ValueError("state['host'] must hold the host model's counters, as state_dict() writes them")
+    for owner, name in _HOST_COUNTERS:
+        has = getattr(getattr(model, owner, None), name, None) is not None
+        value = host[name]
+        if has != (value is not None):
+            raise ValueError(
+                f"state['host'][{name!r}] is {value!r}, but this model {'has' if has else 'has no'} {owner}.{name}"
+            )
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise ValueError(f"state['host'][{name!r}] must be an int >= 0, got {value!r}")
+    cache = host["camera_kv_cache"]
+    if cache is not None and (
+        not host_camera or not isinstance(cache, list) or not all(isinstance(d, dict) for d in cache)
+    ):
+        raise ValueError("state['host']['camera_kv_cache'] must be the camera head's own cache (camera='host' only)")
+    if cache is not None:
+        for d in cache:
+            for k, v in d.items():
+                if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all()):
+                    raise ValueError(f"state['host']['camera_kv_cache'] holds NaN or inf in {k!r}")
+    return host
+
+
+def _load_host_state(model, host: dict) -> None:
+    """Set the host model's counters (and camera cache) from a checked ``host`` entry."""
+    for owner, name in _HOST_COUNTERS:
+        if host[name] is not None:
+            setattr(getattr(model, owner), name, host[name])
+    head = getattr(model, "camera_head", None)
+    if host["camera_kv_cache"] is not None:
+        device = next(model.parameters()).device
+        head.kv_cache = [
+            {k: v.to(device, copy=True) if isinstance(v, torch.Tensor) else v for k, v in d.items()}
+            for d in host["camera_kv_cache"]
+        ]
 
 
 def _rope_3d(attn):

@@ -74,6 +74,7 @@ def stream(
     max_frames: int | None = None,
     keyframe_interval: int = 1,
     retention: RetentionOptions | None = None,
+    resume: dict | None = None,
     **overrides,
 ) -> Iterator[dict]:
     """Stream frames through LingBot-Map with fvkv's bounded memory; yield one result per frame.
@@ -118,6 +119,12 @@ def stream(
         predicted but not stored (LingBot-Map's ``--keyframe_interval``).
     retention : RetentionOptions, optional
         ``RetentionOptions.unbounded()`` keeps every frame (resolved from the number of frames).
+    resume : dict, optional
+        A :meth:`LingBotMapHandle.state_dict` taken between two frames after the scale phase of an earlier run of
+        this stream (same model, options, ``frames``, ``stride``, ``max_frames``, ``keyframe_interval``): the
+        stream goes on from frame ``n = resume["frames"]``, skipping the first ``n`` of ``frames``; frame indices
+        and the keyframe rhythm go on from ``n``, and the results equal the uninterrupted run's (fp32 on the CPU:
+        bit for bit).
     **overrides
         RetentionOptions fields and the :class:`LingBotOptions` fields (``scale_frames``, ``special_tokens``,
         ``special_capacity``, ``camera``).
@@ -134,13 +141,15 @@ def stream(
     if cuda_graph and device.type != "cuda":
         raise ValueError("cuda_graph=True needs the model on a CUDA device")
     resolve_compile(compile, device)  # a bad value raises before anything is patched
+    if resume is not None and not isinstance(resume, dict):
+        raise TypeError(f"resume must be a handle.state_dict() (a dict), got {type(resume).__name__}")
     handle, patched_here = _patch_for_stream(model, retention, overrides, frames, stride, max_frames)
     compiled = None
     try:
         compiled = start_compile(handle, device, autocast_dtype(dtype, device), compile)
         yield from _run(
             model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, keyframe_interval,
-            compiled=compiled,
+            compiled=compiled, resume=resume,
         )  # fmt: skip
     finally:
         if compiled is not None:
@@ -163,13 +172,22 @@ def _run(
     keyframe_interval,
     graphs=None,
     compiled=None,
+    resume=None,
 ):
     from tqdm import tqdm
 
     amp_dtype = autocast_dtype(dtype, device)
     scale = max(handle.options.scale_frames, 1)
     model.clean_kv_cache()
-    bar = tqdm(disable=not progress, unit="frame", desc="fvkv lingbot-map")
+    start = 0
+    if resume is not None:
+        start = resume.get("frames")
+        if isinstance(start, int) and 0 < start < scale:
+            raise ValueError(
+                f"resume was taken after {start} frames, inside the scale phase of {scale}: take it after frame {scale}"
+            )
+        handle.load_state_dict(resume)  # checked whole first: a bad state raises before any frame runs
+    bar = tqdm(disable=not progress, unit="frame", desc="fvkv lingbot-map", initial=start)
 
     def forward(images: torch.Tensor, n: int) -> dict:
         # No autocast cache: a captured program must not read weight casts that the context frees on exit.
@@ -201,9 +219,9 @@ def _run(
     try:
         with torch.no_grad():
             first: list[torch.Tensor] = []
-            index = 0
+            index = start
             size = None
-            for image in iter_frames(frames, stride=stride, max_frames=max_frames):
+            for image in iter_frames(frames, stride=stride, max_frames=max_frames, start=start):
                 image = image.to(device)[None]  # [1, 3, H, W]
                 size = size or tuple(image.shape[1:])
                 if tuple(image.shape[1:]) != size:  # the model would start a new memory for it, silently

@@ -111,6 +111,67 @@ class SideTiers:
         self._ring_next.zero_()
         self._ring_valid.zero_()
 
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        """The tiers' stream state as copies: keys and values ``side_k``, ``side_v`` [L, B, H, T_ring + T_fixed, D],
+        the counters and the ring's device bookkeeping (the attention buffers are rebuilt at every layer)."""
+        return {
+            "side_k": self.side_k.clone(),
+            "side_v": self.side_v.clone(),
+            "fixed_count": self.fixed_count,
+            "ring_count": self.ring_count,
+            "ring_next": self._ring_next.clone(),
+            "ring_valid": self._ring_valid.clone(),
+        }
+
+    def check_state_dict(self, state) -> None:
+        """Raise ``TypeError``/``ValueError`` naming the key unless ``state`` is a :meth:`state_dict` of tiers of this
+        shape (counters in range, ring positions below R, finite keys and values); nothing is changed."""
+        keys = {"side_k", "side_v", "fixed_count", "ring_count", "ring_next", "ring_valid"}
+        if not isinstance(state, dict) or set(state) != keys:
+            got = sorted(map(str, state)) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"state['tiers'] must have the keys {sorted(keys)}, got {got}")
+        targets = {
+            "side_k": self.side_k,
+            "side_v": self.side_v,
+            "ring_next": self._ring_next,
+            "ring_valid": self._ring_valid,
+        }
+        for name, target in targets.items():
+            value = state[name]
+            if not isinstance(value, torch.Tensor) or value.shape != target.shape or value.dtype != target.dtype:
+                got = (
+                    f"a {value.dtype} tensor of shape {list(value.shape)}" if isinstance(value, torch.Tensor) else value
+                )
+                raise ValueError(
+                    f"state['tiers'][{name!r}] must be a {target.dtype} tensor of shape {list(target.shape)}, got {got}"
+                )
+        for name in ("side_k", "side_v"):
+            if not bool(torch.isfinite(state[name]).all()):
+                raise ValueError(f"state['tiers'][{name!r}] holds NaN or inf: the stream it resumes is corrupt")
+        ring = state["ring_next"]
+        if ring.numel() and (int(ring.min()) < 0 or int(ring.max()) >= max(self.R, 1)):
+            raise ValueError(f"state['tiers']['ring_next'] must hold ring positions in [0, {max(self.R, 1)})")
+        for name, high in (("fixed_count", self.F), ("ring_count", None)):
+            value = state[name]
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int)
+                or value < 0
+                or (high is not None and value > high)
+            ):
+                bound = f"in [0, {high}]" if high is not None else ">= 0"
+                raise ValueError(f"state['tiers'][{name!r}] must be an int {bound}, got {value!r}")
+
+    def load_state_dict(self, state: dict) -> None:
+        """Copy a :meth:`state_dict` in (in place), checked first: a load that raises changes nothing."""
+        self.check_state_dict(state)
+        self.side_k.copy_(state["side_k"])
+        self.side_v.copy_(state["side_v"])
+        self._ring_next.copy_(state["ring_next"])
+        self._ring_valid.copy_(state["ring_valid"])
+        self.fixed_count, self.ring_count = state["fixed_count"], state["ring_count"]
+
     # ------------------------------------------------------------------ writes
     def write_fixed(self, layer: int, first: int, k: torch.Tensor, v: torch.Tensor) -> None:
         """Store ``k.shape[2] // N`` frames of one layer into fixed slots ``first, first + 1, ...``.

@@ -351,3 +351,34 @@ def test_split_attention_path_equals_the_copy_path(images):
     handle.tiers.split_attention = False
     _assert_close(_run(model, images), split)
     revert_fvkv(model)
+
+
+@pytest.mark.parametrize("rope3d", [False, True], ids=["rope2d", "rope3d"])
+def test_a_resumed_stream_equals_the_uninterrupted_one_bit_for_bit(images, rope3d):
+    # LingBot-Map's own classes, camera head (bounded) and 3-D RoPE positions included: the handle's state taken
+    # after frame 5 and loaded into a fresh model's stream goes on exactly (tests/test_lingbot_map_resume.py is the
+    # stand-in sibling).
+    import io
+
+    options = dict(
+        mid_capacity=2, policy="kcenter", special_capacity=2, num_anchors=1, anchor_gap=2, tau_conf=0.0, tau_novel=0.0
+    )
+    whole = list(stream(_model(window=3, rope3d=rope3d), images, progress=False, keyframe_interval=2, **options))
+    model = _model(window=3, rope3d=rope3d)
+    handle = apply_fvkv_to_lingbot_map(model, **options)
+    buffer = io.BytesIO()
+    for r in stream(model, images, progress=False, keyframe_interval=2):
+        if r["frame"] == 5:
+            torch.save(handle.state_dict(), buffer)
+            break
+    buffer.seek(0)
+    state = torch.load(buffer, weights_only=True)
+    assert state["frames"] == 6 and state["host"]["frame_idx"] == 6
+    fresh = _model(window=3, rope3d=rope3d)
+    rest = list(stream(fresh, images, progress=False, keyframe_interval=2, resume=state, **options))
+    assert [r["frame"] for r in rest] == list(range(6, FRAMES))
+    for got, want in zip(rest, whole[6:], strict=True):
+        for key in KEYS:
+            assert torch.equal(got[key], want[key]), key
+    with pytest.raises(ValueError, match="inside the scale phase"):
+        next(stream(_model(window=3), images, progress=False, resume={**state, "frames": 1}, **options))
