@@ -22,6 +22,11 @@ frame) ends alone: the others run to their end, each input's ``log.json`` says h
 exits with status 1 naming the inputs that failed. Under ``torchrun --nproc_per_node G -m fvkv stream ...``
 the inputs are dealt round-robin over the G processes (one GPU each, each with its own lanes).
 
+``--checkpoint-every K`` keeps a checkpoint of the stream in ``--out/resume/`` (every K frames and at a Ctrl-C, which
+lets the frame in flight finish first; a second Ctrl-C stops at once); ``--resume DIR``, with the command the run
+was started with, goes on from that checkpoint into DIR, and the completed folder equals an uninterrupted run's.
+It refuses a complete run, and a folder of another input or other options. One INPUT only.
+
 ``--random-weights`` runs a StreamVGGT with random weights instead of a checkpoint (``--model-size tiny``: a
 2-block model whose frames are resized to 70 pixels wide, for a whole run on a CPU in seconds; without INPUT
 it streams a synthetic pan). It exercises the pipeline, not the model's quality.
@@ -47,7 +52,7 @@ from fvkv.view.cli import add_view_arguments
 #: What the stream writes: every output StreamVGGT's heads give.
 _OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 #: What one input's run writes into its folder (``--overwrite`` deletes only these).
-RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "log.json")
+RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "log.json", "resume")
 #: Seconds between two refreshes of a running stream's marker (``log.json``, ``"frames"`` so far): what a killed
 #: process (no chance to write its own end) leaves.
 MARKER_EVERY_S = 1.0
@@ -85,12 +90,26 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="with --random-weights: StreamVGGT's architecture, or a 2-block model with frames resized to 70 "
         "pixels wide (a CPU run in seconds)",
     )
-    p.add_argument("--out", type=Path, default=Path("fvkv-stream"), help="output folder")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: fvkv-stream)")
     p.add_argument(
         "--overwrite", action="store_true", help="replace the earlier run in --out (deleted first) instead of refusing"
     )
     # The camera head's cache follows frame slots: token-level policies do not apply here.
     add_retention_arguments(p, frame_policies_only=True)
+    p.add_argument(
+        "--checkpoint-every",
+        type=int_at_least(1),
+        default=None,
+        metavar="K",
+        help="keep a checkpoint of the stream in --out/resume/ every K frames and at a Ctrl-C (one INPUT)",
+    )
+    p.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="go on with the interrupted run in DIR (give the command it was started with; it writes into DIR)",
+    )
     p.add_argument("--stride", type=int_at_least(1), default=1, help="keep every n-th frame")
     p.add_argument("--max-frames", type=int_at_least(1), default=None, help="stop after this many frames (per input)")
     p.add_argument(
@@ -148,10 +167,10 @@ class SourceWriter:
         write_json(self.out / "log.json", {"input": self.name, **facts}, indent=1, default=str)
 
     def start(self) -> None:
-        """Mark the folder as holding a run that has not finished."""
+        """Mark the folder as holding a run that has not finished (with the frames so far: a resumed run's)."""
         import time
 
-        self._log(complete=False, status="running", frames=0)
+        self._log(complete=False, status="running", frames=len(self.log))
         self._marked = time.monotonic()
 
     def add(self, r: dict, image, ms: float, gpu_allocated_bytes: int | None) -> None:
@@ -243,6 +262,10 @@ class _Synthetic:
     def __str__(self) -> str:
         return f"synthetic pan ({self.frames} frames)"
 
+    def describe(self) -> str:
+        """What makes the pan (for a resumed run's check that its input is the same)."""
+        return f"synthetic pan: {self.frames} frames, {self.size}, seed {self.seed}"
+
     def is_dir(self) -> bool:
         return False
 
@@ -260,13 +283,14 @@ class FrameReadError(OSError):
     input, the frame and, for a folder, the file."""
 
 
-def _frames(path, args: argparse.Namespace, images: list):
-    """The frames of one input; each is appended to ``images`` as it is read (for the point colours)."""
+def _frames(path, args: argparse.Namespace, images: list, start: int = 0):
+    """The frames of one input from frame ``start`` on; each is appended to ``images`` as it is read (for the
+    point colours)."""
     from fvkv.integrations.frames import IMAGE_SUFFIXES, iter_frames
 
     source = path.video() if isinstance(path, _Synthetic) else path
     tiny = args.random_weights and args.model_size == "tiny"
-    frames, index = iter_frames(source, stride=args.stride, max_frames=args.max_frames), 0
+    frames, index = iter_frames(source, stride=args.stride, max_frames=args.max_frames, start=start), start
     while True:
         try:
             frame = next(frames, None)
@@ -422,6 +446,7 @@ def _build_model(args: argparse.Namespace, device, seed: int):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``fvkv stream`` for parsed arguments; returns the exit status."""
+    from fvkv.cli._resume import check_resume_args
     from fvkv.view.cli import StreamView
 
     retention = retention_from_args(args, command="stream")
@@ -430,6 +455,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.input:
         args.input = [_Synthetic(args.max_frames or SYNTHETIC_FRAMES, args.model_size, retention.seed)]
     many = len(args.input) > 1 or args.lanes is not None
+    check_resume_args(args, many)
+    args.out = args.resume or args.out or Path("fvkv-stream")
     if many and args.view:
         raise SystemExit("fvkv stream: --view shows one input; drop --view or pass one INPUT without --lanes")
     StreamView.check_args(args)
@@ -443,14 +470,20 @@ def run(args: argparse.Namespace) -> int:
         _check_checkpoint(args)
     if many:
         return _run_many(args, retention, device)
-    check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_run_output)
+    resumed = None
+    if args.resume is not None:
+        from fvkv.cli._resume import read_checkpoint, run_fingerprint
+
+        resumed = read_checkpoint(args.resume, run_fingerprint(args, args.input[0], retention, device))
+    else:
+        check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_run_output)
     model = _build_model(args, device, retention.seed)
     import fvkv.integrations.streamvggt as adapter
 
     handle = adapter.apply_fvkv_to_streamvggt(model, retention=retention)
     if args.overwrite:
         clear(args.out)
-    return _run_one(args, model, handle, device, retention)
+    return _run_one(args, model, handle, device, retention, resumed)
 
 
 def _gpu_bytes(device) -> int | None:
@@ -465,37 +498,58 @@ def _bar(args: argparse.Namespace, total: int | None, desc: str):
     return tqdm(disable=args.no_progress, total=total, unit="frame", desc=desc)
 
 
-def _run_one(args, model, handle, device, retention) -> int:
-    """One input: the files straight into ``--out``."""
+def _run_one(args, model, handle, device, retention, resumed: dict | None = None) -> int:
+    """One input: the files straight into ``--out`` (from the checkpoint ``resumed`` on, when given)."""
     import time
 
     import torch
 
     import fvkv.integrations.streamvggt as adapter
+    from fvkv.cli._resume import Checkpoints, deferred_interrupt, run_fingerprint
     from fvkv.view.cli import StreamView
 
     path, out = args.input[0], args.out
     # The handle, not handle.cache: the adapter creates its cache at the first frame.
     view = StreamView.from_args(args, cache=handle)
     writer = SourceWriter(out, str(path), args, view=view)
+    checkpoints, first = None, 0
+    if args.checkpoint_every is not None or resumed is not None:
+        # A resumed run keeps checkpointing as the run did, unless told another interval.
+        every = args.checkpoint_every or resumed["every"]
+        checkpoints = Checkpoints(out, run_fingerprint(args, path, retention, device), every)
+    if resumed is not None:
+        checkpoints.restore(writer, resumed)
+        first = resumed["frames"]
     images: list = []
     bar = _bar(args, _length(path, args), "fvkv stream")
-    with view:  # closes the live view if the stream fails
+    bar.update(first)
+    with view, deferred_interrupt(checkpoints is not None) as interrupted:  # view: closed if the stream fails
         writer.start()
         try:
             start = time.perf_counter()
             results = adapter.stream(
-                model, _frames(path, args, images), outputs=_OUTPUTS, cuda_graph=args.cuda_graph, progress=False
-            )
+                model, _frames(path, args, images, first), outputs=_OUTPUTS, cuda_graph=args.cuda_graph,
+                progress=False, resume=None if resumed is None else resumed["handle"], skip_resumed=False,
+            )  # fmt: skip
             for r in results:
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 now = time.perf_counter()
                 writer.add(r, images.pop(0), (now - start) * 1e3, _gpu_bytes(device))
                 bar.update(1)
+                # Between frames, with this frame's files written: where a checkpoint is whole.
+                if checkpoints is not None and (checkpoints.due(len(writer.log)) or interrupted()):
+                    checkpoints.save(writer, handle)
+                if interrupted():
+                    raise KeyboardInterrupt
                 start = time.perf_counter()
             bar.close()  # before the exports' and the view's messages
-            frames = writer.finish(_run_info(retention, handle, device))
+            info = _run_info(retention, handle, device)
+            if checkpoints is not None and checkpoints.resumed_at:
+                info["resumed_at"] = checkpoints.resumed_at  # the frames it went on at (timings before: earlier runs)
+            frames = writer.finish(info)
+            if checkpoints is not None:
+                checkpoints.remove()  # complete: nothing is left to resume
         except BaseException as err:
             bar.close()  # the error is printed on a line of its own, not onto the bar's
             writer.fail(err)
