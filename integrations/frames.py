@@ -277,11 +277,13 @@ def iter_frames(
     if start:  # a video or a camera: decoded, then dropped
         frames = _skipped_lazily(frames, start, source)
     count = skipped
+    if max_frames is not None and count >= max_frames:
+        return
     for frame in frames:
-        if max_frames is not None and count >= max_frames:
-            return
         count += 1
         yield frame
+        if max_frames is not None and count >= max_frames:
+            return  # before reading the next frame: past the cap nothing is read (a bad file there is no error)
     if count == 0 and not empty_ok:
         raise ValueError(f"frames holds no frame: {_describe(source)}")
 

@@ -242,3 +242,43 @@ def _run_graphed(frames, state):
         for r in stream(model, frames, outputs=OUTPUTS, progress=False, resume=state, cuda_graph=True)
     ]
     return results
+
+
+def test_iter_frames_start_skips_without_reading(tmp_path):
+    from fvkv.integrations.frames import iter_frames
+    from tests.streams import write_image_folder
+
+    folder = write_image_folder(tmp_path / "f", 4, size=(28, 42))
+    (folder / "00.png").write_bytes(b"not an image")  # skipped, so never decoded
+    assert len(list(iter_frames(folder, start=1))) == 3
+    assert len(list(iter_frames(folder, start=4))) == 0  # exactly at the end: nothing, no error
+    with pytest.raises(ValueError, match="fewer than the 5 to skip"):
+        list(iter_frames(folder, start=5))
+    frames = _frames(6)
+    got = list(iter_frames(frames, stride=2, start=1))  # frames 2 and 4 of the tensor
+    assert len(got) == 2 and torch.equal(got[0], frames[2]) and torch.equal(got[1], frames[4])
+    paths = [folder / "01.png", folder / "02.png", tmp_path / "missing.png"]
+    assert len(list(iter_frames(paths, start=0, max_frames=2))) == 2
+    assert len(list(iter_frames([tmp_path / "missing.png", *paths[:2]], start=1))) == 2  # the missing one is skipped
+    assert len(list(iter_frames(iter(frames), start=4, max_frames=5))) == 1  # max_frames counts the skipped
+    with pytest.raises(ValueError, match="ended after 6 frames"):
+        list(iter_frames(iter(frames), start=7))
+    with pytest.raises(ValueError, match="start must be an int"):
+        list(iter_frames(frames, start=-1))
+
+
+def test_resume_with_frames_the_caller_skipped():
+    # skip_resumed=False: `frames` starts at the state's frame (as fvkv stream --resume passes them); max_frames
+    # still counts the whole stream.
+    frames = _frames(FRAMES)
+    whole, _, _ = _run(frames, **ANCHORS)
+    _, state, _ = _run(frames, cut=5, **ANCHORS)
+    model = _model()
+    apply_fvkv_to_streamvggt(model, **ANCHORS)
+    rest = list(stream(model, frames[5:], outputs=OUTPUTS, progress=False, resume=state, skip_resumed=False))
+    _assert_same(rest, whole[5:])
+    capped = stream(
+        model, frames[5:], outputs=("pose_enc",), progress=False, resume=state, skip_resumed=False, max_frames=7
+    )
+    assert [r["frame"] for r in capped] == [5, 6]
+    assert list(stream(model, frames[5:], progress=False, resume=state, skip_resumed=False, max_frames=5)) == []
