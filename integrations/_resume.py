@@ -42,9 +42,14 @@ def retention_state(retention: RetentionOptions) -> dict:
     return {k: v for k, v in retention.to_dict().items() if k not in HOST_POLICY_FIELDS}
 
 
-def check_handle_state(state, *, kind: str, version: int, model: torch.nn.Module, retention: RetentionOptions) -> None:
-    """Raise ``TypeError``/``ValueError`` unless ``state`` is a ``kind`` handle state of ``version`` made for a
-    model of ``model``'s architecture with ``retention`` (host-policy fields aside); reads nothing else."""
+def check_handle_state(
+    state, *, kind: str, version: int, keys: set, model: torch.nn.Module, retention: RetentionOptions, frame_open: bool
+) -> None:
+    """Raise ``TypeError``/``ValueError`` unless ``state`` is a ``kind`` handle state of ``version`` with exactly
+    ``keys``, made for a model of ``model``'s architecture with ``retention`` (host-policy fields aside); the
+    entries besides these are the caller's to check. ``RuntimeError`` when the handle has a ``frame_open``."""
+    if frame_open:
+        raise RuntimeError("load_state_dict() inside an open frame: load between frames")
     if not isinstance(state, dict):
         raise TypeError(f"state must be a dict made by a {kind} handle's state_dict(), got {type(state).__name__}")
     if state.get("format") != kind:
@@ -53,6 +58,8 @@ def check_handle_state(state, *, kind: str, version: int, model: torch.nn.Module
         raise ValueError(
             f"state has format version {state.get('version')!r}; this fvkv reads version {version} of {kind} states"
         )
+    if set(state) != set(keys):
+        raise ValueError(f"state has the keys {sorted(map(str, state))}, not those of a {kind} state ({sorted(keys)})")
     mine = model_fingerprint(model)
     if state.get("model") != mine:
         raise ValueError(
@@ -69,21 +76,23 @@ def check_handle_state(state, *, kind: str, version: int, model: torch.nn.Module
 
 
 def cache_for_state(
-    current: FrameKVCache | TokenKVCache | None,
-    cache_state,
-    retention: RetentionOptions,
-    device: torch.device,
-    **shapes,
+    current: FrameKVCache | TokenKVCache | None, cache_state, retention: RetentionOptions, model: torch.nn.Module
 ) -> FrameKVCache | TokenKVCache:
     """The cache ``cache_state`` (a cache's ``state_dict()``) loads into: ``current`` when its configuration is the
-    state's, else a new one on ``device``. Nothing is loaded here.
+    state's, else a new one on the model's device. Nothing is loaded here.
 
-    ``shapes`` are the configuration fields the model fixes (``num_layers``, ``num_heads``, ``head_dim``): the
-    state's must equal them. The others it takes from the state (``tokens_per_frame``, ``batch_size``, ``dtype``:
-    those of the stream's first frame).
+    The configuration fields the model fixes (``num_layers``, ``num_heads``, ``head_dim`` of
+    ``model.aggregator.global_blocks``, as both host models lay them out) must be the state's; the others come from
+    the state (``tokens_per_frame``, ``batch_size``, ``dtype``: those of the stream's first frame). A state taken
+    inside an open frame (some layer updated) is refused: a handle's state is taken between frames.
     """
+    blocks = model.aggregator.global_blocks
+    shapes = dict(num_layers=len(blocks), num_heads=blocks[0].attn.num_heads, head_dim=blocks[0].attn.head_dim)
+    device = next(model.parameters()).device
     if not isinstance(cache_state, dict) or not isinstance(cache_state.get("config"), dict):
         raise ValueError("state['cache'] must be a cache's state_dict() (with its 'config'), or None")
+    if any(cache_state.get("updated") or ()):
+        raise ValueError("state was taken inside an open frame (some layer updated): take it between frames")
     config = cache_state["config"]
     for name, value in shapes.items():
         if config.get(name) != value:

@@ -231,28 +231,9 @@ class LingBotMapHandle:
 
         from fvkv.integrations._resume import cache_for_state, check_handle_state
 
-        if self.frame_open:
-            raise RuntimeError("load_state_dict() inside an open frame: load between frames")
-        check_handle_state(
-            state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, model=self.model, retention=self.retention
-        )
-        keys = {
-            "format",
-            "version",
-            "model",
-            "retention",
-            "options",
-            "stored",
-            "frames",
-            "cache",
-            "tiers",
-            "camera",
-            "host",
-        }
-        if set(state) != keys:
-            raise ValueError(
-                f"state has the keys {sorted(map(str, state))}, not those of LingBotMapHandle.state_dict()"
-            )
+        keys = {"format", "version", "model", "retention", "options", "stored", "frames", "cache", "tiers", "camera"}
+        check_handle_state(state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, keys=keys | {"host"},
+                           model=self.model, retention=self.retention, frame_open=self.frame_open)  # fmt: skip
         if state["options"] != dataclasses.asdict(self.options):
             diff = sorted(k for k, v in dataclasses.asdict(self.options).items() if state["options"].get(k) != v)
             raise ValueError(f"state was made with other LingBot-Map options (differs in {diff})")
@@ -269,19 +250,8 @@ class LingBotMapHandle:
             self.reset()
             _load_host_state(self.model, host)
             return
-        attn = self.model.aggregator.global_blocks[0].attn
-        device = next(self.model.parameters()).device
-        cache = cache_for_state(
-            self.cache,
-            state["cache"],
-            self.retention,
-            device,
-            num_layers=self.num_layers,
-            num_heads=attn.num_heads,
-            head_dim=attn.head_dim,
-        )
-        if any(state["cache"].get("updated") or ()):
-            raise ValueError("state was taken inside an open frame (some layer updated): take it between frames")
+        cache = cache_for_state(self.cache, state["cache"], self.retention, self.model)
+        device = cache.device
         cfg = cache.cfg
         tiers = self.tiers if cache is self.cache and self.tiers is not None else self._new_tiers(cfg, device)
         tiers.check_state_dict(state["tiers"])

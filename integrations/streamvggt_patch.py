@@ -273,35 +273,18 @@ class StreamVGGTHandle:
         """
         from fvkv.integrations._resume import cache_for_state, check_handle_state
 
-        if self.frame_open:
-            raise RuntimeError("load_state_dict() inside an open frame: load between frames")
-        check_handle_state(
-            state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, model=self.model, retention=self.retention
-        )
-        if set(state) != {"format", "version", "model", "retention", "frames", "cache", "camera"}:
-            raise ValueError(
-                f"state has the keys {sorted(map(str, state))}, not those of StreamVGGTHandle.state_dict()"
-            )
+        keys = {"format", "version", "model", "retention", "frames", "cache", "camera"}
+        check_handle_state(state, kind=self.STATE_FORMAT, version=self.STATE_VERSION, keys=keys, model=self.model,
+                           retention=self.retention, frame_open=self.frame_open)  # fmt: skip
         if state["cache"] is None:
             if state["camera"] is not None or state["frames"] != 0:
                 raise ValueError("state has no cache but a camera cache or frames: not made by state_dict()")
             self.reset()
             return
-        attn = self.model.aggregator.global_blocks[0].attn
-        device = next(self.model.parameters()).device
-        cache = cache_for_state(
-            self.cache,
-            state["cache"],
-            self.retention,
-            device,
-            num_layers=self.num_layers,
-            num_heads=attn.num_heads,
-            head_dim=attn.head_dim,
-        )
+        cache = cache_for_state(self.cache, state["cache"], self.retention, self.model)
+        device = cache.device
         if state["frames"] != state["cache"].get("frames_seen"):
             raise ValueError(f"state['frames'] ({state['frames']!r}) is not its cache's frames_seen")
-        if any(state["cache"].get("updated") or ()):
-            raise ValueError("state was taken inside an open frame (some layer updated): take it between frames")
         camera = self._camera_for_state(cache, state["camera"])
         cache.load_state_dict(state["cache"])  # validates the whole cache state first: nothing changed if it raises
         if camera is not None:

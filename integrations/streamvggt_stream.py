@@ -340,22 +340,9 @@ def frame_setup(model, handle, outputs, device, cuda_graph: bool, dtype) -> tupl
 
 
 def _run(
-    model,
-    handle,
-    frames,
-    outputs,
-    device,
-    cuda_graph,
-    progress,
-    dtype,
-    stride,
-    max_frames,
-    compile,
-    heads_dtype,
-    resume,
-    start,
-    skip,
-):
+    model, handle, frames, outputs, device, cuda_graph, progress, dtype, stride, max_frames, compile, heads_dtype,
+    resume, start, skip,
+):  # fmt: skip
     from tqdm import tqdm
 
     device, amp_dtype, heads = frame_setup(model, handle, outputs, device, cuda_graph, dtype)
