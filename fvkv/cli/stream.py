@@ -90,7 +90,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="with --random-weights: StreamVGGT's architecture, or a 2-block model with frames resized to 70 "
         "pixels wide (a CPU run in seconds)",
     )
-    p.add_argument("--out", type=Path, default=None, help="output folder (default: fvkv-stream)")
+    # None until run() resolves it, so that an --out beside --resume is seen; "%(default).0s" prints nothing, in
+    # place of the help formatter's "(default: None)".
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: fvkv-stream)%(default).0s")
     p.add_argument(
         "--overwrite", action="store_true", help="replace the earlier run in --out (deleted first) instead of refusing"
     )
