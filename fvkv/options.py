@@ -112,6 +112,20 @@ class RetentionOptions:
         """Keep every frame of each stream: the capacity becomes the stream's length (:meth:`for_length`)."""
         return cls(is_unbounded=True, **changes)
 
+    @classmethod
+    def for_memory(cls, nbytes, model_or_shapes, *, say=print, **options) -> RetentionOptions:
+        """The largest ``mid_capacity`` (other fields as given) whose weights, activations, K/V pool and camera
+        cache fit ``nbytes`` (``8 * 2**30``, ``"8GiB"``, ``"500MB"``); ``say`` is told what it chose.
+
+        ``model_or_shapes`` is a :class:`fvkv.memory.ModelShapes` or a StreamVGGT (then pass ``image_hw``);
+        ``options`` are :func:`fvkv.memory.plan_memory`'s (``image_hw``, ``dtype``, ``batch_size``,
+        ``retention``, fields such as ``num_anchors``). Raises ``ValueError`` naming ``nbytes`` when the budget
+        cannot fit the model at all.
+        """
+        from fvkv.memory import retention_for_memory
+
+        return retention_for_memory(nbytes, model_or_shapes, say=say, **options)
+
     def for_length(self, frames: int) -> RetentionOptions:
         """The options for a stream of ``frames`` frames: unbounded resolves to ``mid_capacity = frames``."""
         check.positive_int("frames", frames)
