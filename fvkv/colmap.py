@@ -45,6 +45,11 @@ def _num(x) -> str:
     return repr(float(x) + 0.0)  # + 0.0: no "-0.0"
 
 
+def _floats(values: np.ndarray) -> list[float]:
+    """Python floats of ``values`` (``-0.0`` made ``0.0``), for ``{!r}``: the shortest exact text of each."""
+    return (np.asarray(values, np.float64) + 0.0).tolist()
+
+
 def write_colmap(
     folder,
     c2w,
@@ -97,6 +102,8 @@ def write_colmap(
     """
     c2w = array("c2w", c2w, shape=(None, 4, 4), finite=True)
     T = c2w.shape[0]
+    if T < 1:
+        raise ValueError("c2w must hold at least one camera")
     K = array("K", K, shape=(T, 3, 3), finite=True)
     height, width = _image_hw(image_hw)
     names = [str(n) for n in names]
@@ -164,9 +171,11 @@ def _tracks(pts, frames, point_frames, point_pixels, width, height):
         raise ValueError(f"point_pixels must be ints of shape [{n}, 2], got {pix.dtype} {list(pix.shape)}")
     if n and ((pix.min(0) < 0).any() or (pix.max(0) >= (width, height)).any()):
         raise ValueError(f"point_pixels must lie in the {width}x{height} image (column, row)")
-    position = {f: i for i, f in enumerate(frames)}
-    image = np.array([position.get(int(f), -1) for f in owner], dtype=np.int64)
-    return image, pix.astype(np.int64)
+    known = np.asarray(frames, np.int64)
+    order = np.argsort(known)
+    at = np.clip(np.searchsorted(known[order], owner), 0, len(known) - 1)
+    image = np.where(known[order][at] == owner, order[at], -1)  # the image of each point's frame, or none
+    return image.astype(np.int64), pix.astype(np.int64)
 
 
 def _errors(pts, w2c, K, frames, image, pix) -> np.ndarray:
@@ -226,17 +235,18 @@ def _text_model(K, hw, names, w2c, pts, rgb, errors, tracks) -> tuple[str, str, 
         pose = " ".join(_num(v) for v in (*q, *m[:3, 3]))
         imgs.append(f"{i + 1} {pose} {i + 1} {name}")
         members = per_image[i]
-        imgs.append(" ".join(f"{_num(pix[p, 0] + 0.5)} {_num(pix[p, 1] + 0.5)} {p + 1}" for p in members))
+        xy = pix[members] + 0.5
+        imgs.append(" ".join(map("{!r} {!r} {}".format, _floats(xy[:, 0]), _floats(xy[:, 1]), (members + 1).tolist())))
     has_track = image >= 0
     pts_lines = [
         "# 3D point list with one line of data per point:",
         "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
         f"# Number of points: {n}, mean track length: {float(has_track.mean()) if n else 0.0!r}",
     ]
-    for p in range(n):
-        head = f"{p + 1} {_num(pts[p, 0])} {_num(pts[p, 1])} {_num(pts[p, 2])} {rgb[p, 0]} {rgb[p, 1]} {rgb[p, 2]}"
-        track = f" {image[p] + 1} {idx[p]}" if has_track[p] else ""
-        pts_lines.append(f"{head} {_num(errors[p])}{track}")
+    # One str.format per point over columns of Python numbers: the text of a million points in seconds.
+    tracks_text = [f" {i + 1} {j}" if i >= 0 else "" for i, j in zip(image.tolist(), idx.tolist())]
+    columns = (np.arange(1, n + 1).tolist(), *map(_floats, pts.T), *rgb.T.tolist(), _floats(errors), tracks_text)
+    pts_lines.extend(map("{} {!r} {!r} {!r} {} {} {} {!r}{}".format, *columns))
     return tuple("\n".join(lines) + "\n" for lines in (cams, imgs, pts_lines))
 
 
@@ -271,10 +281,12 @@ def _binary_model(K, hw, names, w2c, pts, rgb, errors, tracks) -> tuple[bytes, b
         parts[kind] = (rows, rec.tobytes())
     if has_track.all() or not has_track.any():  # one record length: the array's bytes are the file's
         body = parts[_POINT3D_ONE_OBS][1] + parts[_POINT3D_NO_TRACK][1]
-    else:  # records of two lengths, in point order
-        records = [b""] * n
+    else:  # records of two lengths, in point order: each kind's bytes scattered to its records' offsets
+        sizes = np.where(has_track, _POINT3D_ONE_OBS.itemsize, _POINT3D_NO_TRACK.itemsize)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        buffer = np.empty(int(sizes.sum()), np.uint8)
         for kind, (rows, raw) in parts.items():
-            for j, row in enumerate(rows):
-                records[row] = raw[j * kind.itemsize : (j + 1) * kind.itemsize]
-        body = b"".join(records)
+            at = starts[rows][:, None] + np.arange(kind.itemsize)
+            buffer[at] = np.frombuffer(raw, np.uint8).reshape(len(rows), kind.itemsize)
+        body = buffer.tobytes()
     return b"".join(cams), b"".join(imgs), np.uint64(n).tobytes() + body

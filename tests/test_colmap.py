@@ -72,9 +72,17 @@ def test_a_subset_of_frames_leaves_the_other_frames_points_untracked(tmp_path):
     c2w, K, pts, rgb, frames, pixels = _scene(seed=2)
     keep = [1, 3]
     write_colmap(
-        tmp_path, c2w[keep], K[keep], (40, 100), ["b.png", "d.png"], pts, rgb,
-        frames=keep, point_frames=frames, point_pixels=pixels,
-    )  # fmt: skip
+        tmp_path,
+        c2w[keep],
+        K[keep],
+        (40, 100),
+        ["b.png", "d.png"],
+        pts,
+        rgb,
+        frames=keep,
+        point_frames=frames,
+        point_pixels=pixels,
+    )
     for ext in ("txt", "bin"):
         cameras, images, points = read_model(tmp_path, ext)
         assert [images[i][3] for i in (1, 2)] == ["b.png", "d.png"] and len(cameras) == 2
@@ -118,15 +126,22 @@ def test_an_empty_cloud_writes_a_model_of_cameras_only(tmp_path):
         (dict(colors=np.zeros((59, 3), np.uint8)), "colors must have shape"),
         (dict(formats=("ply",)), "formats must be some of"),
         (dict(c2w="skew"), "c2w must hold rotations"),
+        (dict(c2w=np.zeros((0, 4, 4)), K=np.zeros((0, 3, 3)), names=[]), "c2w must hold at least one camera"),
     ],
 )
 def test_bad_input_names_the_argument_and_writes_nothing(tmp_path, change, match):
     c2w, K, pts, rgb, frames, pixels = _scene()
     kwargs = dict(
-        c2w=c2w, K=K, image_hw=(40, 100), names=list("abcd"), points=pts, colors=rgb, point_frames=frames,
+        c2w=c2w,
+        K=K,
+        image_hw=(40, 100),
+        names=list("abcd"),
+        points=pts,
+        colors=rgb,
+        point_frames=frames,
         point_pixels=pixels,
-    )  # fmt: skip
-    if change.get("c2w") == "skew":
+    )
+    if isinstance(change.get("c2w"), str):  # "skew": a c2w whose rotation is not one
         bad = c2w.copy()
         bad[2, 0, 0] = 2.0
         change = dict(c2w=bad)
@@ -142,9 +157,18 @@ def test_pycolmap_reads_the_model(tmp_path, ext):
     c2w, K, pts, rgb, frames, pixels = _scene(seed=3)
     keep = [0, 2, 3]  # a subset: the other frame's points have empty tracks, which pycolmap must accept too
     write_colmap(
-        tmp_path, c2w[keep], K[keep], (40, 100), ["a.png", "c.png", "d.png"], pts, rgb,
-        frames=keep, point_frames=frames, point_pixels=pixels, formats=(ext,),
-    )  # fmt: skip
+        tmp_path,
+        c2w[keep],
+        K[keep],
+        (40, 100),
+        ["a.png", "c.png", "d.png"],
+        pts,
+        rgb,
+        frames=keep,
+        point_frames=frames,
+        point_pixels=pixels,
+        formats=(ext,),
+    )
     rec = pycolmap.Reconstruction()
     (rec.read_text if ext == "txt" else rec.read_binary)(str(tmp_path))
     assert rec.num_cameras() == 3 and rec.num_images() == 3 and rec.num_points3D() == 60

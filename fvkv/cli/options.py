@@ -36,6 +36,13 @@ RETENTION_FLAGS = {
         "is_unbounded",
         "keep every frame: each stream runs with M = its length (not with --mid-capacity)",
     ),
+    # Not a RetentionOptions field: the command turns it into mid_capacity (fvkv.memory.plan_memory).
+    "memory": (
+        "--memory",
+        None,
+        "a memory budget ('8GiB', '500MB', bytes): M becomes the largest that fits with the model (not with "
+        "--mid-capacity)",
+    ),
 }
 #: The flags a command gets when it does not choose (``--unbounded`` only where a stream's length is known).
 DEFAULT_WHICH = (
@@ -89,6 +96,15 @@ def fraction(text: str) -> float:
     return value
 
 
+def _byte_size(text: str) -> int:
+    from fvkv.memory import parse_bytes
+
+    try:
+        return parse_bytes(text, name="the budget")
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _finite_float(text: str) -> float:
     import math
 
@@ -118,7 +134,8 @@ def add_retention_arguments(
     defaults : RetentionOptions, optional
         Default of each flag; ``RetentionOptions()`` when omitted (M = 16, no anchors, kcenter, ...).
     which : iterable of str
-        Keys of :data:`RETENTION_FLAGS` to add (default :data:`DEFAULT_WHICH`: all but ``unbounded``).
+        Keys of :data:`RETENTION_FLAGS` to add (default :data:`DEFAULT_WHICH`: all but ``unbounded`` and ``memory``;
+        ``memory`` is parsed into ``args.memory``, bytes or None, for the command to plan with).
     frame_policies_only : bool
         Offer only the frame-level policies (:data:`fvkv.policies.FRAME_POLICIES`) for ``--policy``, for
         commands whose host model needs frame slots; otherwise every registered policy.
@@ -144,16 +161,20 @@ def add_retention_arguments(
     if unknown:
         raise ValueError(f"which names unknown retention flags {unknown}; known: {sorted(RETENTION_FLAGS)}")
     helps = dict(helps or {})
-    # --mid-capacity and --unbounded contradict each other: argparse rejects both on one command line.
-    capacity = parser.add_mutually_exclusive_group() if {"mid_capacity", "unbounded"} <= set(which) else parser
+    # --mid-capacity, --unbounded and --memory contradict each other: argparse rejects two on one command line.
+    exclusive = "mid_capacity" in which and {"unbounded", "memory"} & set(which)
+    capacity = parser.add_mutually_exclusive_group() if exclusive else parser
     for key in which:
         flag, field, text = RETENTION_FLAGS[key]
         text = helps.get(key, text)
-        if show_defaults and key != "unbounded":
+        if show_defaults and key not in ("unbounded", "memory"):
             text += " (default: %(default)s)"
+        target = capacity if key in ("mid_capacity", "unbounded", "memory") else parser
+        if key == "memory":
+            target.add_argument(flag, type=_byte_size, default=None, metavar="BYTES", dest="memory", help=text)
+            continue
         default = getattr(defaults, field)
         kwargs: dict = {"dest": f"retention_{field}", "default": default, "help": text}
-        target = capacity if key in ("mid_capacity", "unbounded") else parser
         if key == "unbounded":
             target.add_argument(flag, action="store_true", **kwargs)
             continue

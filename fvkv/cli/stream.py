@@ -35,6 +35,7 @@ from pathlib import Path
 
 from fvkv.cli._out import check_fresh, check_writable, clear
 from fvkv.cli.options import (
+    DEFAULT_WHICH,
     add_device_argument,
     add_retention_arguments,
     fraction,
@@ -47,7 +48,7 @@ from fvkv.view.cli import add_view_arguments
 #: What the stream writes: every output StreamVGGT's heads give.
 _OUTPUTS = ("depth", "depth_conf", "world_points", "world_points_conf", "pose_enc")
 #: What one input's run writes into its folder (``--overwrite`` deletes only these).
-RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "log.json")
+RUN_FILES = ("depth", "conf", "poses_tum.txt", "points.ply", "points.glb", "colmap", "log.json")
 #: Seconds between two refreshes of a running stream's marker (``log.json``, ``"frames"`` so far): what a killed
 #: process (no chance to write its own end) leaves.
 MARKER_EVERY_S = 1.0
@@ -90,7 +91,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="replace the earlier run in --out (deleted first) instead of refusing"
     )
     # The camera head's cache follows frame slots: token-level policies do not apply here.
-    add_retention_arguments(p, frame_policies_only=True)
+    add_retention_arguments(p, frame_policies_only=True, which=(*DEFAULT_WHICH, "memory"))
     p.add_argument("--stride", type=int_at_least(1), default=1, help="keep every n-th frame")
     p.add_argument("--max-frames", type=int_at_least(1), default=None, help="stop after this many frames (per input)")
     p.add_argument(
@@ -111,7 +112,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="keep points whose confidence is above this quantile of their frame",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    add_view_arguments(p)  # --view, --view-host/-port/-points/-linger, --export glb
+    add_view_arguments(p)  # --view, --view-host/-port/-points/-linger, --export glb,colmap, --colmap-frames
     p.set_defaults(func=run)
     return p
 
@@ -136,9 +137,10 @@ class SourceWriter:
     dict recorded in ``log.json`` as ``"view"``, or None), for a live view or extra exports of this stream.
     """
 
-    def __init__(self, out: Path, name: str, args: argparse.Namespace, view=None):
-        self.out, self.name, self.args, self.view = out, name, args, view
+    def __init__(self, out: Path, name: str, args: argparse.Namespace, view=None, colmap=None):
+        self.out, self.name, self.args, self.view, self.colmap = out, name, args, view, colmap
         self.poses, self.log, self.cloud_pts, self.cloud_rgb = [], [], [], []
+        self.cloud_frames, self.cloud_pixels = [], []  # where each kept point came from (COLMAP's tracks)
         self.image_shape = None
         self._marked = 0.0
 
@@ -170,7 +172,12 @@ class SourceWriter:
             keep = (conf > np.quantile(conf, args.cloud_quantile)) & np.isfinite(pts).all(-1)
             self.cloud_pts.append(pts[keep])
             self.cloud_rgb.append((image.permute(1, 2, 0).numpy()[keep] * 255).astype(np.uint8))
+            rows, cols = np.nonzero(keep)
+            self.cloud_pixels.append(np.stack([cols, rows], axis=1).astype(np.int32))
+            self.cloud_frames.append(np.full(len(rows), i, np.int32))
         self.image_shape = tuple(image.shape[1:])
+        if self.colmap is not None:
+            self.colmap.add_image(i, image)
         if self.view is not None:
             self.view.on_result(r, image)
         self.log.append(
@@ -206,6 +213,15 @@ class SourceWriter:
             raise SystemExit(f"fvkv stream: no frames in {self.name}")
         points, colors, c2w, K = self._write_geometry()
         summary = {"complete": True, "status": "complete", "frames": len(self.poses), **info}
+        if self.colmap is not None:
+            import numpy as np
+
+            from fvkv.view.updates import retained_frames
+
+            held = retained_frames(getattr(self.view, "cache", None))
+            origins = np.concatenate(self.cloud_frames), np.concatenate(self.cloud_pixels)
+            retained = None if held is None else set(held)
+            self.colmap.finish(c2w, K, self.image_shape, points, colors, *origins, retained=retained)
         if self.view is not None:
             self.view.finish(self.out, points, colors, c2w, K, self.image_shape)
             stats = self.view.stats()
@@ -382,10 +398,11 @@ def check_input(path, args: argparse.Namespace) -> None:
         raise SystemExit(f"fvkv stream: could not decode {kind} {first_file}: {_one_line(err)}") from None
 
 
-def _check_checkpoint(args: argparse.Namespace) -> None:
+def _check_checkpoint(args: argparse.Namespace):
     """StreamVGGT importable; the checkpoint a torch file holding StreamVGGT's weights (names and shapes).
 
-    Built on the meta device (no weights), so the minute-long build of the real model comes after this.
+    Built on the meta device (no weights), so the minute-long build of the real model comes after this; the
+    skeleton is returned (``--memory`` reads its shapes).
     """
     import fvkv.integrations.streamvggt as adapter
     from fvkv.integrations._checkpoint import check_state_dict, read_state_dict
@@ -396,6 +413,7 @@ def _check_checkpoint(args: argparse.Namespace) -> None:
     except ImportError as err:
         raise SystemExit(f"fvkv stream: {err}") from None
     check_state_dict(skeleton, state, args.checkpoint, strict=True)
+    return skeleton
 
 
 def _check_random_weights() -> None:
@@ -405,6 +423,34 @@ def _check_random_weights() -> None:
         import streamvggt.models.aggregator  # noqa: F401
     except ImportError:
         raise SystemExit(f"fvkv stream: {STREAMVGGT_MISSING}") from None
+
+
+def _colmap_export(args: argparse.Namespace, path, out: Path):
+    """The ``--export colmap`` writer of one input's run in ``out``, or None."""
+    if "colmap" not in (args.export or ()):
+        return None
+    from fvkv.cli._colmap import ColmapExport, frame_names
+
+    return ColmapExport(out, frame_names(path, args.stride), args.colmap_frames)
+
+
+def _plan_memory(args: argparse.Namespace, retention, skeleton, device):
+    """``--memory``: the retention with the capacity it picks (said on stdout, or warned on stderr)."""
+    from fvkv.cli._memory import plan_for_args
+
+    if skeleton is None:  # --random-weights: its architecture on the meta device
+        import fvkv.diagnostics.stand_ins as stand_ins
+
+        skeleton = stand_ins.random_streamvggt(args.model_size, device="meta", seed=retention.seed)
+    sizes = [_frame_size(path, args) for path in args.input]
+    args.memory_plan = plan_for_args(args, retention, skeleton, device, sizes)
+    return args.memory_plan.retention
+
+
+def _memory_facts(args: argparse.Namespace) -> dict:
+    """What ``log.json`` records of ``--memory``: the budget and each part's bytes (an empty dict without it)."""
+    plan = getattr(args, "memory_plan", None)
+    return {} if plan is None else {"memory": {**plan.parts(), "fits": plan.fits}}
 
 
 def _build_model(args: argparse.Namespace, device, seed: int):
@@ -433,14 +479,22 @@ def run(args: argparse.Namespace) -> int:
     if many and args.view:
         raise SystemExit("fvkv stream: --view shows one input; drop --view or pass one INPUT without --lanes")
     StreamView.check_args(args)
+    if many and args.colmap_frames == "retained":
+        raise SystemExit(
+            "fvkv stream: --colmap-frames retained reads the memory of one stream; with several inputs or --lanes "
+            "use --colmap-frames all"
+        )
     # Everything that needs no model, before the model: a full-size build takes a minute on a CPU.
     for path in args.input:
         check_input(path, args)
     check_writable(args.out, command="stream")
+    skeleton = None
     if args.random_weights:
         _check_random_weights()
     else:
-        _check_checkpoint(args)
+        skeleton = _check_checkpoint(args)
+    if args.memory is not None:
+        retention = _plan_memory(args, retention, skeleton, device)
     if many:
         return _run_many(args, retention, device)
     check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_run_output)
@@ -477,7 +531,7 @@ def _run_one(args, model, handle, device, retention) -> int:
     path, out = args.input[0], args.out
     # The handle, not handle.cache: the adapter creates its cache at the first frame.
     view = StreamView.from_args(args, cache=handle)
-    writer = SourceWriter(out, str(path), args, view=view)
+    writer = SourceWriter(out, str(path), args, view=view, colmap=_colmap_export(args, path, out))
     images: list = []
     bar = _bar(args, _length(path, args), "fvkv stream")
     with view:  # closes the live view if the stream fails
@@ -495,12 +549,14 @@ def _run_one(args, model, handle, device, retention) -> int:
                 bar.update(1)
                 start = time.perf_counter()
             bar.close()  # before the exports' and the view's messages
-            frames = writer.finish(_run_info(retention, handle, device))
+            frames = writer.finish(_run_info(retention, handle, device, **_memory_facts(args)))
         except BaseException as err:
             bar.close()  # the error is printed on a line of its own, not onto the bar's
             writer.fail(err)
             raise
-    print(f"wrote {frames} frames to {out} (depth/, conf/, poses_tum.txt, points.ply, log.json)")
+    exports = {"glb": "points.glb", "colmap": "colmap/"}
+    extra = "".join(f", {exports[f]}" for f in dict.fromkeys(args.export or ()) if f in exports)
+    print(f"wrote {frames} frames to {out} (depth/, conf/, poses_tum.txt, points.ply{extra}, log.json)")
     return 0
 
 
@@ -654,7 +710,16 @@ def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, ra
     try:
         for group in groups.values():
             images = [[] for _ in group]
-            writers = [SourceWriter(args.out / names[i], str(args.input[i]), args, view=export) for i in group]
+            writers = [
+                SourceWriter(
+                    args.out / names[i],
+                    str(args.input[i]),
+                    args,
+                    view=export,
+                    colmap=_colmap_export(args, args.input[i], args.out / names[i]),
+                )
+                for i in group
+            ]
             for writer in writers:
                 writer.start()
             sources = [_frames(args.input[i], args, images[k]) for k, i in enumerate(group)]
@@ -687,7 +752,8 @@ def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, ra
                     writer.fail(failed[name])
                     continue
                 try:
-                    done[name] = writer.finish(_run_info(retention, handle, device, lanes=lanes, rank=rank))
+                    info = _run_info(retention, handle, device, lanes=lanes, rank=rank, **_memory_facts(args))
+                    done[name] = writer.finish(info)
                 except (SystemExit, Exception) as err:  # its export, or no frame: this input alone
                     failed[name] = _one_line(err)
                     writer.fail(failed[name])

@@ -2,7 +2,8 @@
 
 ``fvkv stream`` calls :func:`add_view_arguments` on its parser, opens a :class:`StreamView` from the parsed
 arguments, calls :meth:`StreamView.on_result` per frame and :meth:`StreamView.finish` at the end. Without
-``--view`` or ``--export glb`` every hook does nothing and nothing of viser or trimesh is imported.
+``--view`` or ``--export glb`` every hook does nothing and nothing of viser or trimesh is imported. ``--export
+colmap`` is written by ``fvkv stream`` itself (:mod:`fvkv.cli._colmap`): it needs the pixels of the points.
 """
 
 from __future__ import annotations
@@ -11,11 +12,23 @@ import argparse
 import time
 from pathlib import Path
 
-EXPORT_FORMATS = ("ply", "glb")
+EXPORT_FORMATS = ("ply", "glb", "colmap")
+
+
+def export_formats(text: str) -> list[str]:
+    """An argparse ``type``: one format or several separated by commas (``glb,colmap``), each known."""
+    names = [name.strip() for name in text.split(",")]
+    bad = [name for name in names if name not in EXPORT_FORMATS]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {bad[0]!r} (choose from {', '.join(EXPORT_FORMATS)}; several: comma-separated)"
+        )
+    return names
 
 
 def add_view_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--view``, ``--view-host``, ``--view-port``, ``--view-points``, ``--view-linger`` and ``--export``."""
+    """Add ``--view``, ``--view-host``, ``--view-port``, ``--view-points``, ``--view-linger``, ``--export`` and
+    ``--colmap-frames``."""
     g = parser.add_argument_group("live view and export (the view extra: pip install -e '.[view]')")
     g.add_argument("--view", action="store_true", help="show the stream live in the browser (viser)")
     g.add_argument("--view-host", default="127.0.0.1", help="address the view is served on (0.0.0.0: every one)")
@@ -29,10 +42,18 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--export",
-        action="append",
-        choices=EXPORT_FORMATS,
+        action="extend",
+        type=export_formats,
         default=None,
-        help="formats of the fused cloud: glb adds points.glb with the cameras (trimesh); PLY is always written",
+        metavar="FORMATS",
+        help="formats of the result, comma-separated or repeated: glb adds points.glb with the cameras (trimesh), "
+        "colmap a COLMAP scene in colmap/ (images/, sparse/0/ as text and binary); PLY is always written",
+    )
+    g.add_argument(
+        "--colmap-frames",
+        choices=("all", "retained"),
+        default="all",
+        help="the frames --export colmap writes: every frame, or those the bounded memory holds at the end",
     )
 
 
@@ -70,6 +91,8 @@ class StreamView:
             raise SystemExit(f"fvkv {command}: --view-points must be >= 1, got {args.view_points}")
         if args.view_linger is not None and args.view_linger < 0:
             raise SystemExit(f"fvkv {command}: --view-linger must be >= 0 seconds, got {args.view_linger}")
+        if args.colmap_frames != "all" and "colmap" not in (args.export or ()):
+            raise SystemExit(f"fvkv {command}: --colmap-frames applies to --export colmap, which is not asked")
         try:
             if "glb" in (args.export or ()):
                 optional_import("trimesh", "view")
