@@ -278,6 +278,9 @@ class MemoryPlan:
     budget : int
     weights, activations, pool, camera : int
     batch_size : int
+    largest : int
+        The largest capacity the budget fits (may exceed the chosen one, which ``max_capacity`` bounds, or be
+        below 1 when nothing fits).
     fits : bool
         Whether the parts fit the budget; False when even the smallest capacity does not.
     """
@@ -289,6 +292,7 @@ class MemoryPlan:
     pool: int
     camera: int
     batch_size: int = 1
+    largest: int = 0
 
     @property
     def total(self) -> int:
@@ -324,7 +328,8 @@ class MemoryPlan:
                 f"a memory budget of {format_bytes(self.budget)}{lanes} cannot fit the model at all: even M="
                 f"{r.mid_capacity} with {anchors} needs {parts}"
             )
-        return f"memory {format_bytes(self.budget)}{lanes}: picked M={r.mid_capacity} with {anchors}: {parts}"
+        bound = f" (the stream's length; the budget fits M={self.largest})" if self.largest > r.mid_capacity else ""
+        return f"memory {format_bytes(self.budget)}{lanes}: picked M={r.mid_capacity}{bound} with {anchors}: {parts}"
 
 
 def plan_memory(
@@ -335,6 +340,7 @@ def plan_memory(
     dtype: torch.dtype = torch.bfloat16,
     batch_size: int = 1,
     retention: RetentionOptions | None = None,
+    max_capacity: int | None = None,
     **changes,
 ) -> MemoryPlan:
     """The largest ``mid_capacity`` whose weights, activations, K/V pool and camera cache fit ``nbytes``.
@@ -353,6 +359,9 @@ def plan_memory(
         Lanes (streams run together): every part but the weights scales with it.
     retention : RetentionOptions, optional
         Everything but the capacity (anchors, keep_first, recent, policy, ...); default ``RetentionOptions()``.
+    max_capacity : int, optional
+        The stream's length where it is known: a bank larger than the stream keeps nothing more, so the
+        capacity stops there (the budget's own largest is :attr:`MemoryPlan.largest`).
     **changes
         Fields of :class:`RetentionOptions` on top of ``retention`` (``num_anchors=4``); not ``mid_capacity``.
 
@@ -380,8 +389,11 @@ def plan_memory(
     per_slot = shapes.pool_slot_bytes(batch_size) + shapes.camera_slot_bytes(batch_size)
     fixed = shapes.weight_bytes + activation_bytes(shapes, batch_size)
     other_slots = int(base.keep_first) + base.num_anchors + 1  # first, anchors, and the frame being written
+    if max_capacity is not None:
+        check.positive_int("max_capacity", max_capacity)
     smallest = max(1, base.recent)
-    capacity = max((budget - fixed) // per_slot - other_slots, smallest)
+    largest = (budget - fixed) // per_slot - other_slots
+    capacity = max(min(largest, max_capacity or largest), smallest)
     slots = other_slots + capacity
     return MemoryPlan(
         retention=dataclasses.replace(base, mid_capacity=int(capacity)),
@@ -391,6 +403,7 @@ def plan_memory(
         pool=slots * shapes.pool_slot_bytes(batch_size),
         camera=slots * shapes.camera_slot_bytes(batch_size),
         batch_size=batch_size,
+        largest=int(largest),
     )
 
 

@@ -185,3 +185,14 @@ def test_the_activation_estimate_follows_its_formula():
     expected = 4 * (24 * N * 2 * C + N * 8 * C + 3 * 128 * HW + 9 * HW)
     assert activation_bytes(shapes) == expected
     assert activation_bytes(shapes, batch_size=3) == 3 * expected
+
+
+def test_the_capacity_stops_at_the_streams_length():
+    free = plan_memory("1GB", SMALL, num_anchors=1)
+    capped = plan_memory("1GB", SMALL, num_anchors=1, max_capacity=6)
+    assert capped.retention.mid_capacity == 6 and capped.largest == free.retention.mid_capacity > 6
+    assert (capped.pool, capped.camera) == _built_bytes(SMALL, capped.retention)
+    assert f"picked M=6 (the stream's length; the budget fits M={free.largest})" in capped.describe()
+    assert plan_memory("1GB", SMALL, num_anchors=1, max_capacity=10**9).retention == free.retention
+    with pytest.raises(ValueError, match="max_capacity must be >= 1"):
+        plan_memory("1GB", SMALL, max_capacity=0)

@@ -110,10 +110,10 @@ def test_memory_picks_the_capacity_and_says_so(setup, capsys):
     model = FakeStreamVGGT()
     from fvkv.memory import format_bytes, plan_memory
 
-    expected = plan_memory("330MB", model, image_hw=(392, 518), dtype=torch.float32, num_anchors=1)
-    assert expected.fits and expected.retention.mid_capacity > 1
+    expected = plan_memory("328MB", model, image_hw=(392, 518), dtype=torch.float32, num_anchors=1)
+    assert expected.fits and 1 < expected.retention.mid_capacity < 6  # below the 6 frames: the budget decides
     out = tmp_path / "out"
-    assert main([*_argv(ckpt, out, folder), "--memory", "330MB", "--anchors", "1", "--no-progress"]) == 0
+    assert main([*_argv(ckpt, out, folder), "--memory", "328MB", "--anchors", "1", "--no-progress"]) == 0
     printed = capsys.readouterr().out
     said = f"fvkv stream: memory {format_bytes(expected.budget)}: picked M={expected.retention.mid_capacity} with 1 "
     assert said + "anchor(s)" in printed
@@ -123,6 +123,14 @@ def test_memory_picks_the_capacity_and_says_so(setup, capsys):
     assert log["cache"]["mid_capacity"] == expected.retention.mid_capacity
     assert log["memory"] == {**expected.parts(), "fits": True}
     assert log["cache_bytes"] == expected.pool
+
+
+def test_memory_beyond_the_stream_keeps_every_frame_and_no_more(setup, capsys):
+    tmp_path, ckpt, folder = setup
+    out = tmp_path / "out"
+    assert main([*_argv(ckpt, out, folder), "--memory", "8GiB", "--max-frames", "5", "--no-progress"]) == 0
+    assert "picked M=5 (the stream's length; the budget fits M=" in capsys.readouterr().out
+    assert json.loads((out / "log.json").read_text())["retention"]["mid_capacity"] == 5
 
 
 def test_memory_too_small_for_the_model_warns_before_the_stream_and_runs_with_the_smallest(setup, capsys):

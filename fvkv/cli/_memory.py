@@ -20,7 +20,9 @@ def compute_dtype(device):
     return autocast_dtype(None, device) or torch.float32
 
 
-def plan_for_args(args: argparse.Namespace, retention, skeleton, device, frame_sizes, *, command: str = "stream"):
+def plan_for_args(
+    args: argparse.Namespace, retention, skeleton, device, frame_sizes, lengths=(), *, command: str = "stream"
+):
     """The :class:`fvkv.memory.MemoryPlan` of ``--memory`` (None without it); says what it picked.
 
     Parameters
@@ -34,6 +36,8 @@ def plan_for_args(args: argparse.Namespace, retention, skeleton, device, frame_s
     device : torch.device
     frame_sizes : list of (int, int) or None
         The first frame's size of each input; None for a live source (not opened twice).
+    lengths : list of int or None
+        Each input's frame count where known: the capacity stops at the longest (when all are known).
     """
     if getattr(args, "memory", None) is None:
         return None
@@ -55,6 +59,7 @@ def plan_for_args(args: argparse.Namespace, retention, skeleton, device, frame_s
             dtype=compute_dtype(device),
             batch_size=args.lanes or 1,
             retention=retention,
+            max_capacity=max(lengths) if lengths and None not in lengths else None,
         )
     except ValueError as err:
         raise SystemExit(f"fvkv {command}: --memory: {err}") from None

@@ -438,12 +438,15 @@ def _plan_memory(args: argparse.Namespace, retention, skeleton, device):
     """``--memory``: the retention with the capacity it picks (said on stdout, or warned on stderr)."""
     from fvkv.cli._memory import plan_for_args
 
-    if skeleton is None:  # --random-weights: its architecture on the meta device
+    if skeleton is None:  # --random-weights: its architecture, with its weights on the meta device
         import fvkv.diagnostics.stand_ins as stand_ins
+        from fvkv.integrations._checkpoint import meta_weights
 
-        skeleton = stand_ins.random_streamvggt(args.model_size, device="meta", seed=retention.seed)
+        with meta_weights():
+            skeleton = stand_ins.random_streamvggt(args.model_size, seed=retention.seed)
     sizes = [_frame_size(path, args) for path in args.input]
-    args.memory_plan = plan_for_args(args, retention, skeleton, device, sizes)
+    lengths = [_length(path, args) for path in args.input]
+    args.memory_plan = plan_for_args(args, retention, skeleton, device, sizes, lengths)
     return args.memory_plan.retention
 
 
