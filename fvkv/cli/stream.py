@@ -3,7 +3,9 @@
 Writes per-frame depth and confidence (``depth/NNNNNN.npy``, ``conf/NNNNNN.npy``, float32 [H, W]), the
 camera trajectory in TUM format (``poses_tum.txt``: ``t tx ty tz qx qy qz qw``, camera-to-world), a fused
 point cloud (``points.ply``, the most confident points of every ``--cloud-every``-th frame) and a JSON log
-of per-frame latency and memory (``log.json``).
+of per-frame latency and memory (``log.json``); ``--export glb,colmap`` adds ``points.glb`` and a COLMAP scene
+(``colmap/``, see :mod:`fvkv.cli._colmap`). ``--memory 8GiB`` picks ``--mid-capacity`` from a budget before the
+model is built (:mod:`fvkv.cli._memory`).
 
 Every file is written under a temporary name and renamed when whole. ``log.json`` says whether the run
 finished: ``"complete": true`` once every file is written; a run that failed or was interrupted leaves
@@ -135,6 +137,8 @@ class SourceWriter:
     ``view`` (optional) is told of every frame and of the end: an object with ``on_result(result, image)``,
     ``finish(out, points, colors, c2w, K, image_hw)`` (exports beside ``points.ply``) and ``stats()`` (a
     dict recorded in ``log.json`` as ``"view"``, or None), for a live view or extra exports of this stream.
+    ``colmap`` (optional, a :class:`fvkv.cli._colmap.ColmapExport`) gets each frame's image as it comes and the
+    scene at ``finish`` (with the pixel each cloud point came from, kept beside the cloud).
     """
 
     def __init__(self, out: Path, name: str, args: argparse.Namespace, view=None, colmap=None):
