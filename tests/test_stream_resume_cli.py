@@ -160,6 +160,7 @@ def test_resume_refuses_what_it_cannot_go_on_with(setup, tmp_path, monkeypatch, 
     assert_user_error(capsys, _argv(folder, ckpt, "--resume", str(cut), "--overwrite"), "drop --overwrite")
     assert_user_error(capsys, _argv(folder, ckpt, "--resume", str(cut), "--out", str(tmp_path / "x")), "drop --out")
     assert_user_error(capsys, _argv(folder, ckpt, "--resume", str(cut), "--lanes", "2"), "one INPUT")
+    assert_user_error(capsys, _argv(folder, ckpt, "--resume", str(cut), "--export", "colmap"), "--export colmap")
     assert_user_error(
         capsys,
         _argv(folder, ckpt, "--checkpoint-every", "2", "--lanes", "2", "--out", str(tmp_path / "l")),

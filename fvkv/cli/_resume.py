@@ -135,6 +135,9 @@ def check_resume_args(args: argparse.Namespace, many: bool) -> None:
     flag = "--resume" if args.resume is not None else "--checkpoint-every"
     if many:
         _refuse(f"{flag} applies to one INPUT: not with several inputs or --lanes")
+    if "colmap" in (getattr(args, "export", None) or ()):
+        # The COLMAP export's per-point pixels and frames are not in the checkpoint yet.
+        _refuse(f"{flag} does not go with --export colmap yet: export COLMAP from an uninterrupted run")
     if args.resume is None:
         return
     if args.overwrite:
