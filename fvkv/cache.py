@@ -17,6 +17,8 @@ references of :mod:`fvkv.ops` directly (the cache produces their inputs itself).
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from fvkv import reference
@@ -481,6 +483,66 @@ class FrameKVCache(PooledKVCache):
                 f"state_dict['anchor_stats_seen'] ({seen.tolist()}) counts more frames than its lanes saw "
                 f"(state_dict['step'] = {step.tolist()})"
             )
+
+    # ------------------------------------------------------------------ held lanes
+    def _lane_state(self) -> dict[str, tuple[torch.Tensor, int]]:
+        """Every state tensor but the K/V pools, with the dimension that indexes lanes (what a held lane keeps)."""
+        lane_dims = {"step": 0}  # the selection tables are [L, B, ...]; the per-lane counter and anchor tier [B, ...]
+        tensors = {**self._state.tensors(), **self._anchors.tensors()}
+        selection = set(self._state.tensors())
+        return {name: (t, lane_dims.get(name, 1 if name in selection else 0)) for name, t in tensors.items()}
+
+    @contextlib.contextmanager
+    def holding(self, lanes):
+        """Frame steps run inside leave the lanes where ``lanes`` is True exactly as they were.
+
+        For lanes whose stream has no frame ready at a batched step (a served session between two frames): the
+        step still computes their row (on whatever image the caller puts there), and on exit their selection
+        state, frame counter and anchor tier are put back with ``torch.where`` over the small state tensors
+        (device work only, no host sync: it may sit around a CUDA-graph replay). What the held rows wrote into
+        the K/V pool went to their write slot, which holds nothing retained (the write slot is always empty)
+        and is overwritten in every layer by the lane's next real frame before anything attends to it; the
+        camera head's cache writes the same slot. The other lanes step as usual.
+
+        The host's bookkeeping stays conservative: the frame count advances (it counts batched steps), the
+        fill level no longer counts the held steps (a held lane did not fill), and a pool that was not full
+        before is not full after (the next step re-reads it).
+
+        Parameters
+        ----------
+        lanes : BoolTensor[B] or sequence of int
+            As :meth:`reset`'s ``lanes`` (a bool tensor on the cache's device: no host-to-device copy).
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming ``lanes``; nothing changes.
+        RuntimeError
+            Inside an open frame (some layer updated since the last ``end_frame``).
+        """
+        mask = self._lane_mask(lanes)
+        if any(self._updated):
+            raise RuntimeError(
+                "holding() inside an open frame: the held lanes' frame is half written; call it between frames"
+            )
+        if mask is None:
+            yield self
+            return
+        kept = self._lane_state()
+        saved = {name: t.clone() for name, (t, _) in kept.items()}
+        was_full, frames_before = self._full, self._frames_seen
+        try:
+            yield self
+        finally:
+            B = self.cfg.batch_size
+            for name, (t, dim) in kept.items():
+                shape = [1] * t.dim()
+                shape[dim] = B
+                t.copy_(torch.where(mask.view(shape), saved[name], t))
+            # The held lanes did not advance: the host's fill count (a lower bound on every lane's) neither.
+            self._fill_origin += self._frames_seen - frames_before
+            self._full = was_full
+            self._fill_level_changed()
 
     def _clear(self) -> None:
         self._k_pool.zero_()

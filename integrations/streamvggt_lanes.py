@@ -21,6 +21,7 @@ runners); ``stream_many`` itself runs what it is given.
 
 from __future__ import annotations
 
+import contextlib
 import numbers
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -243,16 +244,7 @@ class LaneRunner:
         self.lane_sources: list[int | None] = [None] * lanes
         self.steps = self.frames = self.joins = 0
         self.graphed: GraphedFrameStep | None = None
-        self._masks: dict[tuple[bool, ...], torch.Tensor] = {}
         self.failures: dict[int, SourceError] = {}
-
-    def _lane_mask(self, joining: list[bool], device) -> torch.Tensor:
-        """``joining`` as a BoolTensor[B] on the device, made once per pattern: a host-to-device copy waits for
-        the stream (the steps in flight), and the same few patterns recur."""
-        key = tuple(joining)
-        if key not in self._masks:
-            self._masks[key] = torch.tensor(joining, dtype=torch.bool, device=device)
-        return self._masks[key]
 
     def _fail(self, index: int, frame: int, message: str, cause: BaseException | None = None) -> None:
         """Record that source ``index`` failed at ``frame`` (its lane is freed by the caller)."""
@@ -312,49 +304,33 @@ class LaneRunner:
     def __iter__(self) -> Iterator[tuple[int, int, dict]]:
         from tqdm import tqdm
 
-        model, handle, B = self.model, self.handle, self.lanes
-        device, amp_dtype, heads = frame_setup(model, handle, self.outputs, self.device, self.cuda_graph, self.dtype)
+        B = self.lanes
+        step = LaneStep(
+            self.model, self.handle, lanes=B, outputs=self.outputs, device=self.device, cuda_graph=self.cuda_graph,
+            dtype=self.dtype, compile=self.compile, heads_dtype=self.heads_dtype,
+        )  # fmt: skip
         total = None
         if self.progress:
             lengths = [count_frames(s, stride=self.stride, max_frames=self.max_frames) for s in self.sources]
             total = None if None in lengths else sum(lengths)
         bar = tqdm(disable=not self.progress, total=total, unit="frame", desc=f"fvkv stream x{B} lanes")
         queue, iters, counts = deque(range(len(self.sources))), [None] * B, [0] * B
-        batch = runner = None
         with torch.no_grad():
             while True:
                 images, joining = self._next_frames(iters, queue, counts)
                 if all(frame is None for frame in images):
                     break
-                if batch is None:
+                if step.image_hw is None:
                     first = next(frame for frame in images if frame is not None)
-                    _, H, W = first.shape
-                    self._check_size(images, joining, counts, (H, W), iters)
-                    batch = torch.zeros(B, 3, H, W, device=device)
-                    step = FrameStep(
-                        model, handle, (B, 3, H, W), device, amp_dtype, heads,
-                        compile=compile_enabled(self.compile, device), heads_dtype=self.heads_dtype,
-                    )  # fmt: skip
-                    step.new_stream()  # every lane starts at its first frame
-                    runner = GraphedFrameStep(step, rewarm=True) if self.cuda_graph else step
-                    self.graphed = runner if self.cuda_graph else None
+                    self._check_size(images, joining, counts, tuple(first.shape[1:]), iters)
                 else:
-                    self._check_size(images, joining, counts, tuple(batch.shape[2:]), iters)
-                    if any(joining):
-                        # Every lane has run since the first step (an idle one on zero images), so a joining
-                        # source restarts its lane: between steps, eagerly (never captured), on the device.
-                        handle.cache.reset(lanes=self._lane_mask(joining, device))
-                        self.joins += sum(joining)
-                for lane, frame in enumerate(images):
-                    if frame is None:
-                        batch[lane].zero_()  # an idle lane's row: computed, discarded, never mixed in
-                    else:
-                        batch[lane].copy_(frame)
-                        if joining[lane]:
-                            counts[lane] = 0
-                result = runner(batch)
-                self.steps += 1
-                lane_bytes = handle.cache.nbytes() // B
+                    self._check_size(images, joining, counts, step.image_hw, iters)
+                for lane in range(B):
+                    if joining[lane]:
+                        counts[lane] = 0
+                result = step(images, joining)  # an idle lane's row: computed on zeros, discarded
+                self.graphed, self.steps, self.joins = step.graphed, step.steps, step.joins
+                lane_bytes = self.handle.cache.nbytes() // B
                 for lane, index in enumerate(self.lane_sources):
                     if images[lane] is None:
                         continue
@@ -366,6 +342,121 @@ class LaneRunner:
         bar.close()
         if self.failures:
             raise SourcesFailed(self.failures)
+
+
+class LaneStep:
+    """One batched frame step over ``lanes`` lanes: what :class:`LaneRunner` and ``fvkv.serve`` run per step.
+
+    Set up at the first call from its frames' size (the step, the batch buffer, the CUDA-graph runner). A call
+    takes each lane's frame of this step (or None) and which lanes start a new stream with it; every lane's row
+    is computed (an empty lane on zeros). A lane in ``hold`` does not advance: its row is computed and thrown
+    away and :meth:`fvkv.FrameKVCache.holding` puts its memory back as it was (a served session whose next frame
+    has not arrived yet), while the other lanes step.
+
+    Parameters
+    ----------
+    model : StreamVGGT (patched)
+    handle : StreamVGGTHandle
+    lanes, outputs, device, cuda_graph, dtype, compile, heads_dtype
+        As in :func:`stream_many`.
+
+    Attributes
+    ----------
+    image_hw : (int, int) or None
+        The frame size of every lane (None before the first call).
+    steps, joins : int
+        Batched steps run; lane restarts after the first step.
+    graphed : GraphedFrameStep or None
+    """
+
+    def __init__(
+        self, model, handle, *, lanes: int, outputs=DEFAULT_OUTPUTS, device=None, cuda_graph: bool = False,
+        dtype: torch.dtype | None = None, compile: bool | str = True, heads_dtype: torch.dtype | None = None,
+    ):  # fmt: skip
+        self.model, self.handle, self.lanes, self.outputs = model, handle, lanes, tuple(outputs)
+        self.cuda_graph, self.compile, self.heads_dtype = cuda_graph, compile, heads_dtype
+        self.device, self.amp_dtype, self.heads = frame_setup(model, handle, self.outputs, device, cuda_graph, dtype)
+        self.image_hw: tuple[int, int] | None = None
+        self.steps = self.joins = 0
+        self.graphed: GraphedFrameStep | None = None
+        self._batch = self._runner = None
+        self._masks: dict[tuple[bool, ...], torch.Tensor] = {}
+        # Lanes whose row ran held at the first step (the stream start is not undone): their next frame restarts them.
+        self._stale = [False] * lanes
+
+    def lane_mask(self, flags: Sequence[bool]) -> torch.Tensor:
+        """``flags`` as a BoolTensor[B] on the device, made once per pattern: a host-to-device copy waits for
+        the stream (the steps in flight), and the same few patterns recur."""
+        key = tuple(bool(f) for f in flags)
+        if key not in self._masks:
+            self._masks[key] = torch.tensor(key, dtype=torch.bool, device=self.device)
+        return self._masks[key]
+
+    def _start(self, H: int, W: int) -> None:
+        B = self.lanes
+        self._batch = torch.zeros(B, 3, H, W, device=self.device)
+        step = FrameStep(
+            self.model, self.handle, (B, 3, H, W), self.device, self.amp_dtype, self.heads,
+            compile=compile_enabled(self.compile, self.device), heads_dtype=self.heads_dtype,
+        )  # fmt: skip
+        step.new_stream()  # every lane starts at its first frame
+        self._runner = GraphedFrameStep(step, rewarm=True) if self.cuda_graph else step
+        self.graphed = self._runner if self.cuda_graph else None
+        self.image_hw = (H, W)
+
+    def __call__(
+        self, images: Sequence, joining: Sequence[bool], hold: Sequence[bool] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Run one batched step; return the step's outputs for every lane (``[B, ...]``, rows of held and empty
+        lanes included: the caller keeps the rows it wants, and copies them before the next call).
+
+        Parameters
+        ----------
+        images : list of (Tensor[3, H, W] or None)
+            Each lane's frame (None: an empty or held lane), all of one size (the first call's).
+        joining : list of bool
+            Lanes that start a new stream with this frame (restarted before the step; at the first call every
+            lane starts anyway).
+        hold : list of bool, optional
+            Lanes that must not advance at this step (their frame, if any, is ignored).
+        """
+        B = self.lanes
+        hold = [False] * B if hold is None else [bool(h) for h in hold]
+        if len(images) != B or len(joining) != B or len(hold) != B:
+            raise ValueError(f"images, joining and hold must have one entry per lane ({B})")
+        first = self._runner is None
+        if first:
+            frame = next((f for f, h in zip(images, hold) if f is not None and not h), None)
+            if frame is None:
+                raise ValueError("the first step needs a frame in some lane that is not held")
+            self._start(*frame.shape[1:])
+        for lane, frame in enumerate(images):
+            if frame is not None and not hold[lane] and tuple(frame.shape[1:]) != self.image_hw:
+                raise ValueError(
+                    f"lane {lane}'s frame has shape {list(frame.shape)}, the lanes run {[3, *self.image_hw]}"
+                )
+        restart = [j or (s and not h) for j, s, h in zip(joining, self._stale, hold)]
+        if not first and any(restart):
+            # Every lane has run since the first step, so a joining stream restarts its lane: between steps,
+            # eagerly (never captured), on the device.
+            self.handle.cache.reset(lanes=self.lane_mask(restart))
+            self.joins += sum(restart)
+        for lane, frame in enumerate(images):
+            if frame is None or hold[lane]:
+                self._batch[lane].zero_()  # a row computed and discarded, never mixed into the others
+            else:
+                self._batch[lane].copy_(frame)
+            if restart[lane]:
+                self._stale[lane] = False
+        if first:
+            self._stale = list(hold)
+            held = contextlib.nullcontext()  # no memory yet to keep: the held lanes restart at their first frame
+        else:
+            held = self.handle.cache.holding(self.lane_mask(hold)) if any(hold) else contextlib.nullcontext()
+        with held:
+            result = self._runner(self._batch)
+        self.steps += 1
+        return result
 
 
 def shard_indices(count: int) -> tuple[list[int], int, int, bool]:
