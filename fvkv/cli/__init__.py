@@ -26,6 +26,7 @@ SUBCOMMANDS = (
     "fvkv.cli.diagnose",
     "fvkv.cli.drift",
     "fvkv.cli.stream",
+    "fvkv.cli.serve",
     "fvkv.cli.eval",
 )
 

@@ -1,0 +1,303 @@
+"""Sessions as lanes: a worker thread that owns the model and runs one batched lane step for every session.
+
+A session takes a free lane (or waits in a bounded queue, or is refused), sends frames into its own bounded
+inbox and gets one result per frame it sent that was run. At each step the worker takes the oldest frame of
+every session that has one; a session with none is *held* (its lane does not advance, see
+:meth:`fvkv.FrameKVCache.holding`), so a session's results do not depend on when its frames arrive.
+
+Backpressure: drop-oldest. A session whose inbox is full when a frame arrives loses its oldest waiting frame
+(what a live camera wants: the newest view), counted in ``dropped["queue"]`` and reported in every result; a
+frame over the session's rate limit is dropped on arrival and counted in ``dropped["rate"]``. The worker never
+waits on a client: results go to each session's outbox through the event loop (``deliver``), so a slow client
+slows neither the step nor the other sessions.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+
+class LanesFull(RuntimeError):
+    """Every lane is busy and the waiting queue is full: the new session is refused."""
+
+
+@dataclasses.dataclass
+class PendingFrame:
+    seq: int
+    image: np.ndarray  # float32 [3, H, W]
+    received: float  # time.monotonic() at arrival
+
+
+class Session:
+    """One client's stream: its inbox, counters and the callback results go to.
+
+    ``deliver(kind, payload)`` is called from the worker thread: ``("result", dict)`` per frame, ``("ready", lane)``
+    when the session gets its lane, ``("error", (code, message, seq))`` for a frame the step could not take.
+    """
+
+    def __init__(self, sid: int, deliver: Callable, *, queue_frames: int, max_fps: float | None):
+        self.id = sid
+        self.deliver = deliver
+        self.inbox: collections.deque[PendingFrame] = collections.deque()
+        self.queue_frames = queue_frames
+        self.max_fps = max_fps
+        self.lane: int | None = None
+        self.started = False  # its first frame has run (its lane restarted with it)
+        self.closing = False
+        self.frames = 0
+        self.in_flight = 0  # frames taken into the step whose result is not delivered yet
+        self.dropped = {"queue": 0, "rate": 0}
+        self._allowance = float(max_fps or 0.0)
+        self._last = time.monotonic()
+
+    def rate_allows(self, now: float) -> bool:
+        """A token bucket of ``max_fps`` tokens a second (burst: one second's worth, at least one frame)."""
+        if not self.max_fps:
+            return True
+        burst = max(1.0, self.max_fps)
+        self._allowance = min(burst, self._allowance + (now - self._last) * self.max_fps)
+        self._last = now
+        if self._allowance < 1.0:
+            return False
+        self._allowance -= 1.0
+        return True
+
+
+class LaneSessions:
+    """The session manager: ``lanes`` lanes of one batched step, a waiting queue, and the worker thread.
+
+    Parameters
+    ----------
+    step : callable
+        ``step(images, joining, hold) -> {name: Tensor[B, ...]}`` (a :class:`fvkv.integrations.streamvggt_lanes.
+        LaneStep`); called from the worker thread only, which owns the model.
+    memory : callable
+        ``memory() -> list[list[int]]``: per lane, the frames its memory holds after the step.
+    lanes : int
+    outputs : tuple of str
+        The step outputs each result carries.
+    max_waiting : int
+        Sessions that may wait for a lane (0: refuse at once when every lane is busy).
+    queue_frames : int
+        Frames a session's inbox holds (drop-oldest beyond).
+    max_fps : float or None
+        Frames per second a session may send (None: unlimited).
+    """
+
+    def __init__(self, step, memory, *, lanes: int, outputs, max_waiting: int, queue_frames: int, max_fps):
+        self.step, self.memory, self.lanes = step, memory, lanes
+        self.outputs = tuple(outputs)
+        self.max_waiting, self.queue_frames, self.max_fps = max_waiting, queue_frames, max_fps
+        self.lane_of: list[Session | None] = [None] * lanes
+        self.waiting: collections.deque[Session] = collections.deque()
+        self._cond = threading.Condition()
+        self._next_id = 0
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self.image_hw: tuple[int, int] | None = None
+        # Metrics (read by /metrics; written under the lock or by the worker alone).
+        self.frames_total = self.steps_total = self.errors_total = 0
+        self.dropped_total = {"queue": 0, "rate": 0}
+        self.sessions_total = self.refused_total = 0
+        self._recent: collections.deque[tuple[float, int]] = collections.deque()
+        self.step_seconds = 0.0
+        self.failure: str | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="fvkv-serve-lanes", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join()
+
+    # ------------------------------------------------------------------ called from the event loop
+    def open(self, deliver: Callable) -> tuple[Session, int]:
+        """A new session and its queue position (0: it has a lane now); :class:`LanesFull` if it cannot wait."""
+        with self._cond:
+            free = next((i for i, s in enumerate(self.lane_of) if s is None), None)
+            if free is None and len(self.waiting) >= self.max_waiting:
+                self.refused_total += 1
+                raise LanesFull(
+                    f"all {self.lanes} lanes are busy and {len(self.waiting)} session(s) already wait "
+                    f"(at most {self.max_waiting}): try again later"
+                )
+            session = Session(self._next_id, deliver, queue_frames=self.queue_frames, max_fps=self.max_fps)
+            self._next_id += 1
+            self.sessions_total += 1
+            if free is not None:
+                session.lane = free
+                self.lane_of[free] = session
+                return session, 0
+            self.waiting.append(session)
+            return session, len(self.waiting)
+
+    def submit(self, session: Session, seq: int, image: np.ndarray) -> None:
+        """Queue one decoded frame of ``session`` (drop-oldest when its inbox is full; dropped over the rate)."""
+        now = time.monotonic()
+        with self._cond:
+            if session.closing:
+                return
+            if not session.rate_allows(now):
+                session.dropped["rate"] += 1
+                self.dropped_total["rate"] += 1
+                return
+            if len(session.inbox) >= session.queue_frames:
+                session.inbox.popleft()
+                session.dropped["queue"] += 1
+                self.dropped_total["queue"] += 1
+            session.inbox.append(PendingFrame(seq, image, now))
+            self._cond.notify_all()
+
+    def close(self, session: Session, *, drain: bool) -> None:
+        """End ``session``: with ``drain`` its queued frames still run (a clean close), else they are dropped."""
+        with self._cond:
+            session.closing = True
+            if not drain:
+                session.inbox.clear()
+            if session in self.waiting:
+                self.waiting.remove(session)
+            elif session.lane is not None and not session.inbox and not session.in_flight:
+                self._free_lane(session)
+                session.deliver("drained", None)
+            self._cond.notify_all()
+
+    def idle(self, session: Session) -> bool:
+        """Whether ``session`` has nothing queued (its close has nothing left to run)."""
+        with self._cond:
+            return not session.inbox
+
+    # ------------------------------------------------------------------ worker
+    def _free_lane(self, session: Session) -> None:
+        lane = session.lane
+        self.lane_of[lane] = None
+        session.lane = None
+        if self.waiting:
+            nxt = self.waiting.popleft()
+            nxt.lane = lane
+            self.lane_of[lane] = nxt
+            nxt.deliver("ready", lane)
+            for i, s in enumerate(self.waiting, 1):
+                s.deliver("queued", i)
+
+    def _take(self):
+        """Each lane's frame of the next step (under the lock): ``(sessions, frames, images, joining, hold)``."""
+        B = self.lanes
+        sessions, frames = [None] * B, [None] * B
+        images, joining, hold = [None] * B, [False] * B, [True] * B
+        size = self.image_hw  # before the first step, the first frame taken sets the lanes' size
+        for lane, session in enumerate(self.lane_of):
+            if session is None or not session.inbox:
+                continue
+            pending = session.inbox.popleft()
+            hw = tuple(pending.image.shape[1:])
+            size = size or hw
+            if hw != size:
+                self.errors_total += 1
+                session.deliver(
+                    "error",
+                    ("frame_size", f"frame of {hw[1]}x{hw[0]} pixels, the lanes run {self.image_hw[1]}x"
+                     f"{self.image_hw[0]}: every session's frames must have the server's size", pending.seq),
+                )  # fmt: skip
+                continue
+            sessions[lane], frames[lane] = session, pending
+            images[lane] = pending.image
+            joining[lane], hold[lane] = not session.started, False
+            session.started = True
+            session.in_flight += 1
+        return sessions, frames, images, joining, hold
+
+    def _run(self) -> None:
+        import torch
+
+        while True:
+            with self._cond:
+                while not self._stop and not any(s is not None and s.inbox for s in self.lane_of):
+                    self._cond.wait()
+                if self._stop:
+                    return
+                sessions, frames, images, joining, hold = self._take()
+            if all(h for h in hold):
+                continue
+            tensors = [None if im is None else torch.from_numpy(im) for im in images]
+            began = time.perf_counter()
+            try:
+                with torch.no_grad():
+                    result = self.step(tensors, joining, hold)
+                    rows = {name: result[name].float().cpu() for name in self.outputs}
+                    memory = self.memory()
+            except Exception as err:  # the step itself failed: it belongs to the sessions it ran
+                text = " ".join(str(err).split()) or type(err).__name__
+                self.failure = text
+                with self._cond:
+                    for lane, session in enumerate(sessions):
+                        if session is not None:
+                            session.in_flight -= 1
+                            self.errors_total += 1
+                            session.deliver("fatal", ("step_failed", f"the lane step failed: {text}", frames[lane].seq))
+                continue
+            if self.image_hw is None:
+                self.image_hw = tuple(next(im for im in images if im is not None).shape[1:])
+            seconds = time.perf_counter() - began
+            now = time.monotonic()
+            with self._cond:
+                self.steps_total += 1
+                self.step_seconds += seconds
+                for lane, session in enumerate(sessions):
+                    if session is None:
+                        continue
+                    pending = frames[lane]
+                    out = {name: rows[name][lane].numpy() for name in self.outputs}
+                    session.deliver(
+                        "result",
+                        {
+                            "seq": pending.seq,
+                            "frame": session.frames,
+                            "lane": lane,
+                            "memory": memory[lane],
+                            "dropped": dict(session.dropped),
+                            "server_ms": round((now - pending.received) * 1e3, 3),
+                            "outputs": out,
+                        },
+                    )
+                    session.frames += 1
+                    session.in_flight -= 1
+                    self.frames_total += 1
+                    self._recent.append((now, 1))
+                    if session.closing and not session.inbox and session.lane is not None:
+                        self._free_lane(session)
+                        session.deliver("drained", None)
+
+    # ------------------------------------------------------------------ metrics
+    def snapshot(self) -> dict:
+        """What ``/health`` and ``/metrics`` report (frames/s over the last 10 s)."""
+        now = time.monotonic()
+        with self._cond:
+            while self._recent and now - self._recent[0][0] > 10.0:
+                self._recent.popleft()
+            return {
+                "lanes": self.lanes,
+                "lanes_busy": sum(s is not None for s in self.lane_of),
+                "sessions_waiting": len(self.waiting),
+                "frames_queued": sum(len(s.inbox) for s in self.lane_of if s is not None),
+                "frames_total": self.frames_total,
+                "steps_total": self.steps_total,
+                "frames_per_s_10s": round(len(self._recent) / 10.0, 3),
+                "mean_step_ms": round(1e3 * self.step_seconds / self.steps_total, 3) if self.steps_total else None,
+                "dropped_queue_total": self.dropped_total["queue"],
+                "dropped_rate_total": self.dropped_total["rate"],
+                "errors_total": self.errors_total,
+                "sessions_total": self.sessions_total,
+                "sessions_refused_total": self.refused_total,
+                "image_hw": list(self.image_hw) if self.image_hw else None,
+            }
