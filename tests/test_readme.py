@@ -26,7 +26,8 @@ COMMANDS = (
     'pip install torch==2.13.0 && pip install -e ".[eval,dev,view]" && python -m pytest -q',
 )
 #: What a marked snippet may need; anything else in a ``# needs:`` line is a typo, and fails.
-KNOWN_NEEDS = ("streamvggt checkpoint", "lingbot-map checkpoint", "cuda")
+# "a running fvkv serve": tests/test_serve_streamvggt.py runs that snippet against a tiny StreamVGGT server.
+KNOWN_NEEDS = ("streamvggt checkpoint", "lingbot-map checkpoint", "cuda", "a running fvkv serve")
 
 _FENCE = re.compile(r"^```([\w+-]*)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 _MARKER = re.compile(r"#\s*needs:\s*(.*?)\s*$")

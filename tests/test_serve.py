@@ -271,3 +271,23 @@ def test_a_host_other_than_loopback_needs_a_token_and_the_cli_says_so_in_one_lin
     assert main(["serve", "--random-weights", "--host", "0.0.0.0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "token is required" in err
+
+
+def test_fvkv_stream_to_a_server_writes_depth_conf_poses_and_a_log(tmp_path, capsys):
+    from fvkv.cli import main
+    from tests.streams import write_image_folder
+
+    folder = write_image_folder(tmp_path / "frames", 3, size=(28, 42))
+    out = tmp_path / "out"
+    with _server(lanes=1) as server:
+        assert main(["stream", str(folder), "--server", server.url, "--out", str(out), "--token", "wrong"]) == 2
+        assert "unauthorized" in capsys.readouterr().err
+        assert not (out / "log.json").exists() or json.loads((out / "log.json").read_text())["complete"] is False
+        code = main(["stream", str(folder), "--server", server.url, "--out", str(out), "--token", TOKEN, "--overwrite"])
+    assert code == 0, capsys.readouterr().err
+    log = json.loads((out / "log.json").read_text())
+    assert log["complete"] and log["frames"] == 3 and [f["memory"] for f in log["per_frame"]][-1] == [0, 1, 2]
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.npy", "000001.npy", "000002.npy"]
+    assert len((out / "poses_tum.txt").read_text().splitlines()) >= 3
+    assert main(["stream", str(folder), "--server", "http://x", "--out", str(tmp_path / "o2")]) == 2
+    assert "--server must be ws://" in capsys.readouterr().err

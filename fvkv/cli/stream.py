@@ -111,6 +111,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="keep points whose confidence is above this quantile of their frame",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument(
+        "--server", default=None, metavar="URL",
+        help="stream INPUT to a running fvkv serve (ws://HOST:PORT) instead of a local model (fvkv.cli.stream_server)",
+    )  # fmt: skip
+    p.add_argument("--token", default=None, help="with --server: the server's token (default: $FVKV_SERVE_TOKEN)")
     add_view_arguments(p)  # --view, --view-host/-port/-points/-linger, --export glb
     p.set_defaults(func=run)
     return p
@@ -424,6 +429,10 @@ def run(args: argparse.Namespace) -> int:
     """Run ``fvkv stream`` for parsed arguments; returns the exit status."""
     from fvkv.view.cli import StreamView
 
+    if args.server is not None:
+        from fvkv.cli.stream_server import run_server
+
+        return run_server(args)
     retention = retention_from_args(args, command="stream")
     _check_model_args(args)
     device = resolve_device(args.device, command="stream")
