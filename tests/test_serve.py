@@ -291,3 +291,19 @@ def test_fvkv_stream_to_a_server_writes_depth_conf_poses_and_a_log(tmp_path, cap
     assert len((out / "poses_tum.txt").read_text().splitlines()) >= 3
     assert main(["stream", str(folder), "--server", "http://x", "--out", str(tmp_path / "o2")]) == 2
     assert "--server must be ws://" in capsys.readouterr().err
+
+
+def test_a_session_that_closes_while_it_waits_for_a_lane_ends_cleanly():
+    with _server(lanes=1) as server:
+        client = Client(server.url, token=TOKEN, timeout=30)
+        first = client.session()
+        from websockets.sync.client import connect
+
+        ws = connect(server.url + "/v1/stream", additional_headers={"Authorization": f"Bearer {TOKEN}"})
+        ws.send(json.dumps({"type": "open"}))
+        assert json.loads(ws.recv(timeout=30)) == {"type": "queued", "position": 1}
+        ws.send(json.dumps({"type": "close"}))
+        assert json.loads(ws.recv(timeout=30)) == {"type": "closed", "frames": 0, "dropped": {"queue": 0, "rate": 0}}
+        ws.close()
+        assert server.sessions.snapshot()["sessions_waiting"] == 0
+        first.close()

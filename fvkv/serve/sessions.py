@@ -165,8 +165,9 @@ class LaneSessions:
             session.closing = True
             if not drain:
                 session.inbox.clear()
-            if session in self.waiting:
+            if session in self.waiting:  # it never had a lane: nothing of it ran or will
                 self.waiting.remove(session)
+                session.deliver("drained", None)
             elif session.lane is not None and not session.inbox and not session.in_flight:
                 self._free_lane(session)
                 session.deliver("drained", None)
