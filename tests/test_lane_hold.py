@@ -53,13 +53,11 @@ def _solo(model, frames, **options):
     return runs
 
 
-@pytest.mark.parametrize("num_anchors", [0, 2])
-def test_a_session_with_gaps_equals_its_solo_run(num_anchors):
-    model = _model()
-    options = dict(mid_capacity=3, num_anchors=num_anchors)
+def _gappy_run(model, options, *, cuda_graph=False):
+    """Three sessions through three lanes, each frame late at random (its lane held), one joining later."""
     gappy, steady, late = _source(9, 0), _source(14, 1), _source(6, 2)
     handle = apply_fvkv_to_streamvggt(model, **options)
-    step = LaneStep(model, handle, lanes=3, outputs=OUTPUTS)
+    step = LaneStep(model, handle, lanes=3, outputs=OUTPUTS, cuda_graph=cuda_graph)
     rng = random.Random(3)
     got = {0: [], 1: [], 2: []}
     pos = [0, 0, 0]
@@ -93,6 +91,10 @@ def test_a_session_with_gaps_equals_its_solo_run(num_anchors):
                     pos[lane] += 1
     revert_fvkv(model)
     assert held_steps > 5
+    return sources, got, step
+
+
+def _assert_equal_to_solo(model, sources, got, options):
     for lane, source in enumerate(sources):
         solo = _solo(model, source, **options)
         assert len(got[lane]) == len(solo) == len(source)
@@ -100,6 +102,32 @@ def test_a_session_with_gaps_equals_its_solo_run(num_anchors):
             assert torch.equal(ids_a[ids_a >= 0], ids_b), f"lane {lane} frame {t}: retained frames differ"
             for key in OUTPUTS:
                 torch.testing.assert_close(b[key], a[key], **TOL, msg=f"{key}: lane {lane} frame {t}")
+
+
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_a_session_with_gaps_equals_its_solo_run(num_anchors):
+    model = _model()
+    options = dict(mid_capacity=3, num_anchors=num_anchors)
+    sources, got, _ = _gappy_run(model, options)
+    _assert_equal_to_solo(model, sources, got, options)
+
+
+@pytest.mark.parametrize("num_anchors", [0, 2])
+def test_held_lanes_in_the_replayed_step_equal_their_solo_runs(num_anchors, monkeypatch):
+    # The CUDA-graph step on the CPU (tests._graph_emulation): holding() sits around each replay, device work only.
+    from fvkv.integrations import streamvggt_lanes
+    from tests._graph_emulation import emulated_cuda_graphs
+
+    setup = streamvggt_lanes.frame_setup  # refuses cuda_graph off CUDA: ask it for the eager set-up
+    monkeypatch.setattr(
+        streamvggt_lanes, "frame_setup", lambda m, h, o, d, graph, dtype: setup(m, h, o, d, False, dtype)
+    )
+    model = _model()
+    options = dict(mid_capacity=3, num_anchors=num_anchors)
+    with emulated_cuda_graphs():
+        sources, got, step = _gappy_run(model, options, cuda_graph=True)
+    assert step.graphed.eager_steps == 1 and sum(step.graphed.replays.values()) == step.steps - 1
+    _assert_equal_to_solo(model, sources, got, options)
 
 
 @pytest.mark.parametrize("num_anchors", [0, 2])
