@@ -10,6 +10,10 @@ batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.
 run up to the difference between a batched and an unbatched computation of the same math (and a lane that
 is full running under a mask of all-True while another lane warms up).
 
+The step itself is :class:`LaneStep`, which also takes lanes to *hold*: a lane whose stream has no frame at a
+step (``fvkv serve``'s sessions between two frames) keeps its memory exactly while the others step
+(:meth:`fvkv.FrameKVCache.holding`).
+
 A source that fails (its iterator raises, a frame is refused: 0-255 values, NaN, another size) ends its own lane
 only: the lane goes to the next queued source and the other lanes run on. ``stream_many`` raises
 :class:`SourcesFailed` once every other source has run to its end, with one :class:`SourceError` per failed
