@@ -183,6 +183,8 @@ def deploy(model_factory: Callable, *, replicas: int, lanes: int, num_gpus: floa
         ray_actor_options={"num_gpus": num_gpus, "num_cpus": 1},
     )
     app = deployment.bind(model_factory, lanes, host, token, server_options or {}, build_options or {})
+    # No Ray HTTP proxy: clients talk to the replicas' own servers (a session's WebSocket stays on its replica).
+    serve.start(proxy_location="Disabled")
     serve.run(app, name="fvkv-serve", route_prefix=None)
     router = LaneRouter(registry, token=token, timeout=timeout)
     import time
