@@ -4,6 +4,7 @@
 #   lingbot  LingBot-Map's bf16 and replay GPU tests, then its fastest own path (FlashInfer + its compile) and
 #            fvkv's default (compiled replay, the pool kernel on the pool tier) over $LINGBOT_FRAMES frames;
 #   readme   the README example through stream() (read-ahead on), fvkv without anchors, StreamVGGT's own loop;
+#   serve    fvkv serve with the full model (random weights), 8 sessions, beside stream_many in the same run;
 #   sweep    the pool kernel's wide tile sweep.
 # STEPS picks them (default "kernels lingbot readme"); each step runs under its own cap of what BUDGET_S leaves.
 # Everything is written under $WORK and packed into $OUT/results.tgz after every step (the device returns at
@@ -37,6 +38,13 @@ if want lingbot && (( $(left) > 120 )); then
 fi
 if want readme && (( $(left) > 90 )); then
   pending readme readme 230; tail -14 "$WORK/readme.log"
+fi
+if want serve && (( $(left) > 90 )); then
+  mkdir -p "$WORK/serve"
+  timeout --signal=INT -k 10 "$(cap 200)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
+    python3 benchmarks/bench_serve.py --sessions 8 --frames 40 --cuda-graph --timeout 170 \
+    --out "$WORK/serve/serve.json" >"$WORK/serve.log" 2>&1
+  pack; tail -8 "$WORK/serve.log"
 fi
 if want sweep && (( $(left) > 90 )); then
   pending sweep sweep_wide 330; tail -8 "$WORK/sweep.log"
