@@ -41,6 +41,9 @@ if want readme && (( $(left) > 90 )); then
 fi
 if want serve && (( $(left) > 90 )); then
   mkdir -p "$WORK/serve"
+  # the serve extra, from wheels carried in .whl/serve (the device machine reaches no package index)
+  python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip install -q --no-index \
+    --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
   timeout --signal=INT -k 10 "$(cap 200)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
     python3 benchmarks/bench_serve.py --sessions 8 --frames 40 --cuda-graph --timeout 170 \
     --out "$WORK/serve/serve.json" >"$WORK/serve.log" 2>&1
