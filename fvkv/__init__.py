@@ -1,6 +1,7 @@
 """fvkv: bounded frame-level KV memory (FrameVGGT) for streaming 3D vision transformers.
 
-``from fvkv import FrameKVCache, FrameKVConfig, FrameStats``. The names are resolved on first use, so
+``from fvkv import FrameKVCache, FrameKVConfig, FrameStats``; ``fvkv.make_cache(cfg, device)`` builds the cache
+class ``cfg.policy`` needs (frame- or token-level storage). The names are resolved on first use, so
 ``import fvkv`` is cheap and imports neither triton nor touches CUDA.
 """
 
@@ -16,6 +17,7 @@ _EXPORTS = {
     "FrameStats": "fvkv.config",
     "RetentionOptions": "fvkv.options",
     "TokenKVCache": "fvkv.token_cache",
+    "make_cache": "fvkv.factory",
 }
 
 __all__ = [*_EXPORTS, "__version__"]

@@ -26,7 +26,8 @@ from fvkv._selection import SelectionRule, SelectionState
 from fvkv._spec import Tier, end_frame_slots_unsupported, head_dim_unsupported
 from fvkv.anchors import AnchorTier
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.policies import FRAME_POLICIES, Candidates, MidPolicy, make_policy, policy_class
+from fvkv.factory import cache_class
+from fvkv.policies import FRAME, Candidates, MidPolicy, make_policy, policy_class, storage_kind
 from fvkv.reference import masked_argbest
 
 # Tier codes as plain ints (tensor fills and comparisons take Python scalars).
@@ -180,8 +181,11 @@ class FrameKVCache(PooledKVCache):
     """
 
     def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
-        if isinstance(cfg, FrameKVConfig) and cfg.policy not in FRAME_POLICIES:
-            raise ValueError(f"policy={cfg.policy!r} is token-level storage: use fvkv.token_cache.TokenKVCache")
+        if isinstance(cfg, FrameKVConfig) and storage_kind(cfg.policy) != FRAME:
+            raise ValueError(
+                f"policy={cfg.policy!r} is {storage_kind(cfg.policy)}-level storage, which FrameKVCache does not "
+                f"hold: fvkv.make_cache(cfg, device) builds the {cache_class(cfg.policy).__name__} it needs"
+            )
         super().__init__(cfg, device)
         L, B, H, P = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.num_slots
         N, D = cfg.tokens_per_frame, cfg.head_dim
@@ -207,7 +211,7 @@ class FrameKVCache(PooledKVCache):
         # it holds a group's slots x slots distances in registers, so it has a slot limit; and it runs the
         # policy in one of its branches, so the policy needs one.
         reason = head_dim_unsupported(cfg.head_dim) or end_frame_slots_unsupported(cfg.num_slots)
-        if reason is None and cfg.policy in FRAME_POLICIES and kernel_code_of(cfg.policy) is None:
+        if reason is None and storage_kind(cfg.policy) == FRAME and kernel_code_of(cfg.policy) is None:
             reason = f"policy {cfg.policy!r} has no branch in the fused Triton end_frame (its kernel_code is None)"
         return reason
 

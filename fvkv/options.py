@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from fvkv import _validate as check
 from fvkv.backend import BACKENDS
-from fvkv.policies import POLICIES
+from fvkv.policies import TOKEN, storage_kind
 
 CHECK_FINITE = ("auto", "always", "never")
 NONFINITE_STATS = ("raise", "skip")
@@ -89,8 +89,7 @@ class RetentionOptions:
         for name in ("keep_first", "token_per_head", "is_unbounded"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {type(getattr(self, name)).__name__}")
-        if self.policy not in POLICIES:
-            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        storage = storage_kind(self.policy)  # ValueError naming the registered policies for any other name
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.check_finite not in CHECK_FINITE:
@@ -101,10 +100,9 @@ class RetentionOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
-        if self.policy == "token_diversity" and (self.num_anchors or self.recent):
+        if storage == TOKEN and (self.num_anchors or self.recent):
             raise ValueError(
-                "num_anchors and recent must be 0 with policy='token_diversity' (token-level "
-                "storage has no frame tiers)"
+                f"num_anchors and recent must be 0 with policy={self.policy!r} (token-level storage has no frame tiers)"
             )
 
     @classmethod

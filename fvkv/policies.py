@@ -1,10 +1,20 @@
-"""Mid-term bank policies: which candidate frame leaves the bank when it holds M + 1, and their registry.
+"""Retention policies and their registry: which storage each policy needs, and which frame leaves the bank.
 
-Each policy is a small dataclass with one method, ``evict(candidates) -> slot``, batched over
-G = layers x streams groups and free of host synchronisation, registered under its ``name`` with the
-``kernel_code`` of its branch in the fused Triton ``end_frame`` (:class:`fvkv._spec.PolicyCode`). The
+The registry maps every name ``policy=`` accepts to its class, and the class says the policy's storage kind
+(:data:`FRAME` or :data:`TOKEN`), which is all :func:`fvkv.make_cache` needs to build the right cache; nothing
+else in fvkv tests a policy's name for its kind.
+
+A frame-level policy (:class:`MidPolicy`) is a small dataclass with one method, ``evict(candidates) -> slot``,
+batched over G = layers x streams groups and free of host synchronisation, registered under its ``name`` with
+the ``kernel_code`` of its branch in the fused Triton ``end_frame`` (:class:`fvkv._spec.PolicyCode`). The
 candidates of a group are the frames of its mid-term bank plus the frame just written; the newest frame
-and the ``recent`` newest candidates are never evicted by any policy. ``docs/adding-a-policy.md`` says how to add one.
+and the ``recent`` newest candidates are never evicted by any policy. A token-level policy
+(:class:`TokenPolicy`) names a rule that :class:`fvkv.token_cache.TokenKVCache` runs. ``docs/adding-a-policy.md``
+says how to add one.
+
+:data:`POLICIES`, :data:`FRAME_POLICIES` and :data:`TOKEN_POLICIES` are read from the registry when accessed
+(``fvkv.policies.POLICIES``), so a policy registered later is offered too; :func:`policy_names` is the same as
+a function.
 """
 
 from __future__ import annotations
@@ -18,15 +28,79 @@ from fvkv import reference
 from fvkv._spec import HASH_GOLDEN, HASH_MASK32, HASH_MUL, PolicyCode
 from fvkv.reference import masked_argbest
 
+#: Storage kinds: whole frames per slot (:class:`fvkv.FrameKVCache`) or single tokens
+#: (:class:`fvkv.token_cache.TokenKVCache`).
+FRAME = "frame"
+TOKEN = "token"
+STORAGE_KINDS = (FRAME, TOKEN)
+
 _REGISTRY: dict[str, type] = {}
 
 
 def register(cls):
-    """Class decorator: make a :class:`MidPolicy` subclass available as ``policy=cls.name``."""
-    if not cls.name or cls.name in _REGISTRY:
-        raise ValueError(f"policy name {cls.name!r} is empty or registered twice")
-    _REGISTRY[cls.name] = cls
+    """Class decorator: make a :class:`MidPolicy` or :class:`TokenPolicy` subclass available as ``policy=cls.name``.
+
+    Raises ``ValueError`` when the name is empty or taken, or the class is neither kind (the registry is left as
+    it was).
+    """
+    if not isinstance(cls, type) or not issubclass(cls, (MidPolicy, TokenPolicy)):
+        raise ValueError(f"register needs a MidPolicy or TokenPolicy subclass, got {cls!r}")
+    name = cls.name
+    if not isinstance(name, str) or not name or name in _REGISTRY:
+        raise ValueError(f"policy name {name!r} is empty or registered twice")
+    _REGISTRY[name] = cls
     return cls
+
+
+def unregister(name: str) -> type:
+    """Remove the policy registered as ``name`` and return its class (for tests and plug-ins that add one)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"policy must be one of {policy_names()}, got {name!r}")
+    return _REGISTRY.pop(name)
+
+
+def policy_names(storage: str | None = None) -> tuple[str, ...]:
+    """Registered policy names in registration order: all of them, or those of one storage kind.
+
+    Parameters
+    ----------
+    storage : {"frame", "token"}, optional
+
+    Returns
+    -------
+    tuple of str
+    """
+    if storage is not None and storage not in STORAGE_KINDS:
+        raise ValueError(f"storage must be one of {STORAGE_KINDS}, got {storage!r}")
+    return tuple(name for name, cls in _REGISTRY.items() if storage is None or cls.storage == storage)
+
+
+def check_policy_names(policies) -> list[str]:
+    """Check ``policies``, a command's list of policies to compare: registered names, at least one, each once.
+
+    Returns them as a list; raises ``ValueError`` naming the argument ``policies`` otherwise.
+    """
+    if isinstance(policies, str):
+        raise ValueError(f"policies must be a list of policy names, got the string {policies!r}")
+    policies = list(policies)
+    if not policies:
+        raise ValueError("policies must name at least one policy")
+    unknown = [p for p in policies if p not in _REGISTRY]
+    if unknown:
+        raise ValueError(f"policies {unknown} are not among {policy_names()}")
+    if len(set(policies)) != len(policies):
+        raise ValueError(f"policies lists a policy twice: {policies}")
+    return policies
+
+
+def storage_kind(policy: str) -> str:
+    """The storage kind (:data:`FRAME` or :data:`TOKEN`) the policy registered as ``policy`` needs.
+
+    Raises ``ValueError`` naming the registered policies when ``policy`` is not one of them.
+    """
+    if not isinstance(policy, str) or policy not in _REGISTRY:
+        raise ValueError(f"policy must be one of {policy_names()}, got {policy!r}")
+    return _REGISTRY[policy].storage
 
 
 @dataclass
@@ -73,6 +147,8 @@ class MidPolicy(ABC):
 
     #: The name users pass as ``policy=``.
     name: str = ""
+    #: Frame-level policies keep whole frames: :class:`fvkv.FrameKVCache`.
+    storage = FRAME
     #: Branch of the fused Triton ``end_frame`` that runs the same rule; None (the default): the policy has
     #: none, so it runs on the torch path only (``backend="auto"`` picks torch, ``"triton"`` raises).
     kernel_code: PolicyCode | None = None
@@ -85,6 +161,17 @@ class MidPolicy(ABC):
     @abstractmethod
     def evict(self, c: Candidates) -> torch.Tensor:
         """Slot to evict per group, LongTensor[G] (meaningful where ``valid`` counts M + 1)."""
+
+
+class TokenPolicy:
+    """A token-level rule: retention by single tokens, run by :class:`fvkv.token_cache.TokenKVCache`."""
+
+    #: The name users pass as ``policy=``.
+    name: str = ""
+    #: Token-level policies keep single tokens: :class:`fvkv.token_cache.TokenKVCache`.
+    storage = TOKEN
+    #: Token-level storage runs on the torch path only.
+    kernel_code = None
 
 
 @register
@@ -193,23 +280,31 @@ class TemporalPolicy(MidPolicy):
         return masked_argbest(span_by_slot.double(), c.evictable, c.frame, largest=False)
 
 
+@register
+class TokenDiversityPolicy(TokenPolicy):
+    """InfiniteVGGT's key-diversity rule: keep the ``M * N`` candidate tokens least similar to their mean key."""
+
+    name = "token_diversity"
+
+
 def make_policy(name: str, seed: int = 0) -> MidPolicy:
     """The frame-level policy registered as ``name`` (one of :data:`FRAME_POLICIES`)."""
-    if name not in _REGISTRY:
-        raise ValueError(f"policy must be one of {FRAME_POLICIES}, got {name!r}")
-    return _REGISTRY[name].from_options(seed)
+    return policy_class(name).from_options(seed)
 
 
 def policy_class(name: str) -> type[MidPolicy]:
-    """The registered class of the frame-level policy ``name``."""
-    if name not in _REGISTRY:
-        raise ValueError(f"policy must be one of {FRAME_POLICIES}, got {name!r}")
+    """The registered class of the frame-level policy ``name`` (``ValueError`` for any other name)."""
+    if storage_kind(name) != FRAME:
+        raise ValueError(f"policy must be one of the frame-level policies {policy_names(FRAME)}, got {name!r}")
     return _REGISTRY[name]
 
 
-#: Frame-level policies (FrameKVCache), in registration order.
-FRAME_POLICIES = tuple(_REGISTRY)
-#: Token-level policies (fvkv.token_cache.TokenKVCache): InfiniteVGGT's key-diversity rule.
-TOKEN_POLICIES = ("token_diversity",)
-#: Every name ``policy=`` accepts.
-POLICIES = (*FRAME_POLICIES, *TOKEN_POLICIES)
+#: Read from the registry at each access (module ``__getattr__``): ``FRAME_POLICIES`` (FrameKVCache),
+#: ``TOKEN_POLICIES`` (TokenKVCache) and ``POLICIES`` (every name ``policy=`` accepts), in registration order.
+_DERIVED = {"FRAME_POLICIES": FRAME, "TOKEN_POLICIES": TOKEN, "POLICIES": None}
+
+
+def __getattr__(name: str):
+    if name in _DERIVED:
+        return policy_names(_DERIVED[name])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from fvkv import reference
 from fvkv._pooled import PooledKVCache
 from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.policies import TOKEN, policy_names, storage_kind
 
 #: State-dict key -> attribute of each state tensor.
 _STATE_KEYS = {
@@ -41,8 +42,11 @@ class TokenKVCache(PooledKVCache):
 
     def __init__(self, cfg: FrameKVConfig, device: torch.device | str = "cpu"):
         super().__init__(cfg, device)
-        if cfg.policy != "token_diversity":
-            raise ValueError(f"TokenKVCache needs policy='token_diversity', got {cfg.policy!r}")
+        if storage_kind(cfg.policy) != TOKEN:
+            raise ValueError(
+                f"TokenKVCache needs a token-level policy (one of {policy_names(TOKEN)}), got policy={cfg.policy!r}: "
+                "fvkv.make_cache(cfg, device) builds the cache it needs"
+            )
         L, B, H, N, D = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.tokens_per_frame, cfg.head_dim
         T = cfg.num_slots * N
         S = H if cfg.token_per_head else 1  # selections per layer and stream

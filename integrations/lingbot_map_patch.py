@@ -36,6 +36,7 @@ from fvkv.integrations.lingbot_map_compile import GlobalParts
 from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map_tiers import SideTiers
 from fvkv.options import RetentionOptions
+from fvkv.policies import FRAME, storage_kind
 
 _MARK = "_fvkv_lingbot_handle"
 
@@ -410,8 +411,8 @@ def apply_fvkv_to_lingbot_map(model, retention: RetentionOptions | None = None, 
             "retention is unbounded, but the pool is allocated at the first frame, before the stream's length "
             "is known: pass retention.for_length(n), or call stream(model, frames, retention=...)"
         )
-    if options.policy == "token_diversity":
-        raise ValueError("policy='token_diversity' is token-level; the LingBot-Map adapter keeps whole frames")
+    if storage_kind(options.policy) != FRAME:
+        raise ValueError(f"policy={options.policy!r} is token-level; the LingBot-Map adapter keeps whole frames")
     head = getattr(model, "camera_head", None)
     if lingbot.camera == "bounded" and head is not None:
         _check_camera_layout(head)

@@ -35,6 +35,7 @@ from torch.utils.hooks import RemovableHandle
 from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.factory import make_cache
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
 from fvkv.integrations.camera_cache import CameraFollowerCache
 from fvkv.options import RetentionOptions, resolve_retention
@@ -290,8 +291,7 @@ class StreamVGGTHandle:
             self.reset()
         else:
             # token_diversity keeps tokens, not frames: the same static [B, H, P*N, D] attention input.
-            kind = TokenKVCache if cfg.policy == "token_diversity" else FrameKVCache
-            self.cache = kind(cfg, device=device)
+            self.cache = make_cache(cfg, device)
             self.camera = None
         self._all_slots = torch.ones(B, cfg.num_slots, dtype=torch.bool, device=device)
         self.frame_open = False

@@ -20,6 +20,7 @@ from fvkv.integrations.streamvggt_patch import (
 )
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.options import RetentionOptions
+from fvkv.policies import FRAME, storage_kind
 
 #: Why StreamVGGT's classes do not import, and what to do.
 STREAMVGGT_MISSING = (
@@ -254,9 +255,9 @@ def check_outputs(outputs) -> None:
 def check_frame_level(policy: str, caller: str) -> None:
     """Raise ``ValueError`` naming ``policy`` when it keeps tokens: ``caller`` runs the camera head, whose cache
     follows the global layers' frame slots."""
-    if policy == "token_diversity":
+    if storage_kind(policy) != FRAME:
         raise ValueError(
-            f"{caller} needs a frame-level policy: policy='token_diversity' bounds the aggregator only and the "
+            f"{caller} needs a frame-level policy: policy={policy!r} bounds the aggregator only and the "
             "camera head's cache follows frame slots (compare it through TokenKVCache, fvkv diagnose or fvkv drift)"
         )
 

@@ -43,11 +43,12 @@ import torch.nn.functional as F
 
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.diagnostics.probe import finite_mean, query_index
+from fvkv.factory import make_cache
 from fvkv.options import RetentionOptions, resolve_retention
-from fvkv.policies import POLICIES
+from fvkv.policies import TOKEN, check_policy_names, policy_names, storage_kind
 
-#: The policies a drift run compares by default: every registered one.
-DRIFT_POLICIES = ("kcenter", "fifo", "random", "temporal", "token_diversity")
+#: The policies a drift run compares by default: every one fvkv registers.
+DRIFT_POLICIES = policy_names()
 ANCHORS_SUFFIX = "+anchors"
 ATTENTION_FIELDS = ("frame", "variant", "policy", "anchors", "layer", "teacher_forced", "free_running")
 OUTPUT_FIELDS = ("frame", "variant", "depth_rel", "points_rel", "ate", "rpe_trans", "rpe_rot")
@@ -86,14 +87,7 @@ def drift_variants(
             "retention must be bounded: the drift is measured against the unbounded model, under "
             "a budget of mid_capacity frames"
         )
-    policies = list(policies)
-    if not policies:
-        raise ValueError("policies must name at least one policy")
-    unknown = [p for p in policies if p not in POLICIES]
-    if unknown:
-        raise ValueError(f"policies {unknown} are not among {POLICIES}")
-    if len(set(policies)) != len(policies):
-        raise ValueError(f"policies lists a policy twice: {policies}")
+    policies = check_policy_names(policies)
     if isinstance(anchors, bool) or not isinstance(anchors, int) or anchors < 0:
         raise ValueError(f"anchors must be an int >= 0, got {anchors!r}")
     M = retention.mid_capacity
@@ -106,7 +100,7 @@ def drift_variants(
         raise ValueError(f"recent ({retention.recent}) must be <= mid_capacity - anchors ({M - anchors})")
     out: dict[str, RetentionOptions] = {}
     for policy in policies:
-        if policy == "token_diversity":
+        if storage_kind(policy) == TOKEN:
             # No Triton path and no frame tiers: torch, no anchors, no recent reserve.
             out[policy] = retention.replace(policy=policy, num_anchors=0, recent=0, backend="torch")
             continue
@@ -116,16 +110,6 @@ def drift_variants(
                 policy=policy, num_anchors=anchors, mid_capacity=M - anchors
             )
     return out
-
-
-def _make_cache(cfg: FrameKVConfig, device):
-    if cfg.policy == "token_diversity":
-        from fvkv.token_cache import TokenKVCache
-
-        return TokenKVCache(cfg, device=device)
-    from fvkv.cache import FrameKVCache
-
-    return FrameKVCache(cfg, device=device)
 
 
 # ---------------------------------------------------------------------------------------------- attention
@@ -202,7 +186,7 @@ class TeacherForcedDrift:
                     batch_size=B,
                     dtype=k_new.dtype,
                 )
-                self.caches[name] = _make_cache(cfg, self.device)
+                self.caches[name] = make_cache(cfg, self.device)
         errors = {}
         for name, cache in self.caches.items():
             k_all, v_all = cache.update(k_new, v_new, layer)

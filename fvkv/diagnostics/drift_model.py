@@ -27,6 +27,7 @@ from fvkv.diagnostics.drift import (
 )
 from fvkv.diagnostics.probe import query_index
 from fvkv.options import RetentionOptions, resolve_retention
+from fvkv.policies import FRAME, storage_kind
 
 
 def depth_relative_error(pred: torch.Tensor, ref: torch.Tensor) -> float:
@@ -210,13 +211,12 @@ def drift_streamvggt(
     notes = []
     output_rows: list[dict] = []
     if free_running:
-        if "token_diversity" in variants:
-            notes.append(
-                "token_diversity: teacher-forced only; no free run, since the StreamVGGT adapter bounds "
-                "only its aggregator and stream() runs the camera head, whose cache follows frame slots"
-            )
         for name, options in variants.items():
-            if options.policy == "token_diversity":
+            if storage_kind(options.policy) != FRAME:
+                notes.append(
+                    f"{name}: teacher-forced only; no free run, since the StreamVGGT adapter bounds "
+                    "only its aggregator and stream() runs the camera head, whose cache follows frame slots"
+                )
                 continue
             output_rows += _free_run(
                 model,

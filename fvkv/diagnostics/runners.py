@@ -23,35 +23,21 @@ from fvkv._files import open_atomic, write_json, write_text
 from fvkv._validate import device_for
 from fvkv.config import FrameKVConfig
 from fvkv.diagnostics.probe import CSV_FIELDS, DiagnoseResult, PolicyProbe, finite_mean, query_index
+from fvkv.factory import make_cache
 from fvkv.options import RetentionOptions, resolve_retention
-from fvkv.policies import POLICIES
+from fvkv.policies import TOKEN, check_policy_names, storage_kind
 
 DEFAULT_POLICIES = ("kcenter", "fifo", "token_diversity")
 
 
 def _for_policy(retention: RetentionOptions, policy: str) -> RetentionOptions:
-    """The shared budget under ``policy`` (token_diversity runs on torch: it has no Triton path)."""
-    return retention.replace(policy=policy, backend="torch" if policy == "token_diversity" else retention.backend)
-
-
-def _make_cache(cfg: FrameKVConfig, device):
-    if cfg.policy == "token_diversity":
-        from fvkv.token_cache import TokenKVCache
-
-        return TokenKVCache(cfg, device=device)
-    from fvkv.cache import FrameKVCache
-
-    return FrameKVCache(cfg, device=device)
+    """The shared budget under ``policy`` (token-level storage runs on torch: it has no Triton path)."""
+    backend = "torch" if storage_kind(policy) == TOKEN else retention.backend
+    return retention.replace(policy=policy, backend=backend)
 
 
 def _check_common(policies, window, queries, num_layers, probe_layers, heatmap_layer) -> list[int]:
-    if not policies:
-        raise ValueError("policies must name at least one policy")
-    unknown = [p for p in policies if p not in POLICIES]
-    if unknown:
-        raise ValueError(f"policies {unknown} are not among {POLICIES}")
-    if len(set(policies)) != len(policies):
-        raise ValueError(f"policies lists a policy twice: {list(policies)}")
+    check_policy_names(policies)
     for name, value in (("window", window), ("queries", queries)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an int >= 1, got {value!r}")
@@ -128,7 +114,7 @@ def diagnose_simulated(
         dtype=dtype,
     )
     caches = {
-        p: _make_cache(FrameKVConfig.from_retention(_for_policy(retention, p), **shapes), device) for p in policies
+        p: make_cache(FrameKVConfig.from_retention(_for_policy(retention, p), **shapes), device) for p in policies
     }
     probes = {p: PolicyProbe(p, window, layers, heatmap_layer, cache=caches[p]) for p in policies}
     frame_bytes = 2 * spec.num_layers * spec.num_heads * spec.tokens_per_frame * spec.head_dim * dtype.itemsize
