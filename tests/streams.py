@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from fvkv import FrameKVConfig, FrameStats
+from fvkv._spec import protected_newest
 
 
 def frame_keys(
@@ -67,3 +68,68 @@ def small_config(**opts) -> FrameKVConfig:
         dtype=torch.float32, backend="torch",
     )  # fmt: skip
     return FrameKVConfig(**{**base, **opts})
+
+
+def _frames_in(values: torch.Tensor, mask: torch.Tensor | None, layer: int, stream: int) -> dict[int, int]:
+    """frame -> number of attended tokens of head 0, read from the returned values."""
+    vals = values[stream, 0, :, 0]
+    if mask is not None:
+        vals = vals[mask[stream, 0, 0]]
+    frames, counts = np.unique([decode_frame(v, layer, stream) for v in vals.tolist()], return_counts=True)
+    return dict(zip(frames.tolist(), counts.tolist()))
+
+
+def check_retention_invariants(cache, frames: int = 80, seed: int = 0) -> None:
+    """Stream ``frames`` random frames through a FrameKVCache and check, at every frame, what every policy keeps.
+
+    Each retained frame is attended exactly once (all N tokens), plus the new frame, through a static zero-copy
+    view of one pool; after ``end_frame`` the tiers stay within their capacities, the first frame (when kept) and
+    the ``max(recent, 1)`` newest mid-term candidates (the new frame among them) stay; no frame is held twice, and the
+    pool neither grows nor moves.
+    """
+    cfg = cache.cfg
+    L, B, H, N, D, P = cfg.num_layers, cfg.batch_size, cfg.num_heads, cfg.tokens_per_frame, cfg.head_dim, cfg.num_slots
+    rng = np.random.default_rng(seed)
+    nbytes = cache.nbytes()
+    pointers = {id(t): t.data_ptr() for t in cache._state_tensors().values()}
+    views = None
+    previous = [[[] for _ in range(B)] for _ in range(L)]
+    mids = [[[] for _ in range(B)] for _ in range(L)]  # last frame's mid-term bank
+    for t in range(frames):
+        keys = frame_keys(rng, L, B, H, N, D)
+        values = frame_values(t, L, B, H, N, D)
+        returned = []
+        for l in range(L):
+            k_all, v_all = cache.update(keys[l], values[l], l)
+            assert k_all.shape == v_all.shape == (B, H, P * N, D)  # static from the first frame
+            returned.append((k_all, v_all))
+            mask = cache.attn_mask()
+            for b in range(B):
+                seen = _frames_in(v_all, mask, l, b)
+                assert seen == {f: N for f in previous[l][b] + [t]}, f"frame {t} layer {l} stream {b}"
+        if views is None:
+            views = [(k.data_ptr(), v.data_ptr()) for k, v in returned]
+        assert [(k.data_ptr(), v.data_ptr()) for k, v in returned] == views  # zero-copy views of one pool
+        cache.end_frame(random_stats(rng, B))
+        for l in range(L):
+            ids = cache.frame_ids(l)
+            tiers = cache.tiers(l)
+            for b in range(B):
+                kept = [f for f in ids[b].tolist() if f >= 0]
+                anchors = tiers["anchors"][b].tolist()
+                mid = tiers["mid"][b].tolist()
+                assert len(kept) <= cfg.budget_frames
+                assert len(mid) <= cfg.mid_capacity
+                assert len(anchors) <= cfg.num_anchors
+                if cfg.keep_first:
+                    assert tiers["first"][b].tolist() == [0]
+                assert len(set(kept)) == len(kept)
+                assert t in kept, f"frame {t} (the newest) was evicted at layer {l} stream {b}"
+                if t not in anchors and not (cfg.keep_first and t == 0):  # t was a mid-term candidate
+                    candidates = sorted(set(mids[l][b]) | {t})  # the recent reserve stays with the new frame
+                    reserve = candidates[-protected_newest(cfg.recent) :]
+                    assert set(reserve) <= set(mid), f"frame {t} layer {l} stream {b}: {reserve} not all in {mid}"
+                previous[l][b] = kept
+                mids[l][b] = mid
+        assert cache.nbytes() == nbytes
+        assert {id(t): t.data_ptr() for t in cache._state_tensors().values()} == pointers

@@ -8,7 +8,8 @@ import torch
 
 from fvkv import FrameKVCache, FrameKVConfig
 from fvkv._spec import Tier
-from tests.streams import decode_frame, frame_keys, frame_values, random_stats
+from fvkv.policies import FRAME, policy_names
+from tests.streams import check_retention_invariants, decode_frame, frame_keys, frame_values, random_stats
 
 L, H, N, D = 3, 2, 4, 8
 
@@ -29,15 +30,6 @@ def _cache(**opts) -> FrameKVCache:
     return FrameKVCache(FrameKVConfig(**base))
 
 
-def _frames_in(values: torch.Tensor, mask: torch.Tensor | None, layer: int, stream: int) -> dict[int, int]:
-    """frame -> number of attended tokens of head 0, read from the returned values."""
-    vals = values[stream, 0, :, 0]
-    if mask is not None:
-        vals = vals[mask[stream, 0, 0]]
-    frames, counts = np.unique([decode_frame(v, layer, stream) for v in vals.tolist()], return_counts=True)
-    return dict(zip(frames.tolist(), counts.tolist()))
-
-
 @pytest.mark.parametrize(
     "opts",
     [
@@ -47,44 +39,13 @@ def _frames_in(values: torch.Tensor, mask: torch.Tensor | None, layer: int, stre
     ],
 )
 def test_every_retained_frame_attended_exactly_once(opts):
-    cache = _cache(**opts)
-    cfg = cache.cfg
-    B, P = cfg.batch_size, cfg.num_slots
-    rng = np.random.default_rng(0)
-    nbytes = cache.nbytes()
-    pointers = {id(t): t.data_ptr() for t in cache._state_tensors().values()}
-    views = None
-    previous = [[[] for _ in range(B)] for _ in range(L)]
-    for t in range(80):
-        keys = frame_keys(rng, L, B, H, N, D)
-        values = frame_values(t, L, B, H, N, D)
-        returned = []
-        for l in range(L):
-            k_all, v_all = cache.update(keys[l], values[l], l)
-            assert k_all.shape == v_all.shape == (B, H, P * N, D)  # static from the first frame
-            returned.append((k_all, v_all))
-            mask = cache.attn_mask()
-            for b in range(B):
-                seen = _frames_in(v_all, mask, l, b)
-                assert seen == {f: N for f in previous[l][b] + [t]}, f"frame {t} layer {l} stream {b}"
-        if views is None:
-            views = [(k.data_ptr(), v.data_ptr()) for k, v in returned]
-        assert [(k.data_ptr(), v.data_ptr()) for k, v in returned] == views  # zero-copy views of one pool
-        cache.end_frame(random_stats(rng, B))
-        for l in range(L):
-            ids = cache.frame_ids(l)
-            tiers = cache.tiers(l)
-            for b in range(B):
-                kept = [f for f in ids[b].tolist() if f >= 0]
-                previous[l][b] = kept
-                assert len(kept) <= cfg.budget_frames
-                assert len(tiers["mid"][b]) <= cfg.mid_capacity
-                assert len(tiers["anchors"][b]) <= cfg.num_anchors
-                if cfg.keep_first:
-                    assert tiers["first"][b].tolist() == [0]
-                assert len(set(kept)) == len(kept)
-        assert cache.nbytes() == nbytes
-        assert {id(t): t.data_ptr() for t in cache._state_tensors().values()} == pointers
+    check_retention_invariants(_cache(**opts))
+
+
+@pytest.mark.parametrize("policy", policy_names(FRAME))
+def test_every_registered_policy_keeps_its_budget_the_first_newest_and_recent_frames(policy):
+    """Each frame-level policy of the registry, with anchors and a recent reserve: what every policy must keep."""
+    check_retention_invariants(_cache(policy=policy, mid_capacity=3, num_anchors=1, recent=1, batch_size=2))
 
 
 def test_pool_is_full_after_first_and_mid_bank_and_mask_goes_away():

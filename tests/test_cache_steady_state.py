@@ -15,6 +15,7 @@ from torch.utils._pytree import tree_flatten
 
 from fvkv import FrameKVCache, FrameKVConfig
 from fvkv.cache import FrameSelector
+from fvkv.policies import FRAME, policy_names
 from tests.streams import frame_keys, random_stats
 
 L, H, N, D = 3, 2, 5, 8
@@ -40,17 +41,20 @@ def _step(cache, keys, stats):
     cache.end_frame(stats)
 
 
-@pytest.mark.parametrize(
-    "opts",
-    [
-        dict(policy="kcenter", recent=1),
-        dict(policy="random"),
-        dict(policy="fifo"),
-        dict(policy="temporal"),
-        dict(policy="kcenter", num_anchors=2),
-    ],
-)
+#: Every registered frame-level policy, and the tiers that change the selection step.
+STEADY_CASES = [dict(policy=p) for p in policy_names(FRAME)] + [
+    dict(policy="kcenter", recent=1),
+    dict(policy="kcenter", num_anchors=2),
+]
+
+
+@pytest.mark.parametrize("opts", STEADY_CASES, ids=lambda o: "-".join(f"{k}={v}" for k, v in o.items()))
 def test_steady_frames_run_the_same_ops_and_read_nothing_back(opts):
+    check_steady_frames_read_nothing_back(**opts)
+
+
+def check_steady_frames_read_nothing_back(**opts) -> None:
+    """Fill a cache with ``opts``, then check three steady frames: no read-back, the same ops each time."""
     cfg = FrameKVConfig(
         num_layers=L,
         num_heads=H,
