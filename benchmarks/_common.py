@@ -1,7 +1,10 @@
 """Helpers shared by the benchmark scripts: the machine's tags (GPU, versions, date) and CSV output.
 
 Every results row carries ``gpu``, ``torch``, ``triton``, ``cuda`` and ``date`` so that numbers from
-different cards or versions are never mixed up. Importing this module touches neither CUDA nor triton.
+different cards or versions are never mixed up. Every results file is named ``<what>_<card>_<date><suffix>``
+(:func:`results_path`), the card being :func:`card_slug` of ``torch.cuda.get_device_name()``:
+``nvidia-h200``, ``nvidia-h100-80gb-hbm3``, ``cpu``. The shell scripts get the same name from
+``python3 benchmarks/_common.py tag`` (``<card>_<date>``). Importing this module touches neither CUDA nor triton.
 """
 
 from __future__ import annotations
@@ -53,10 +56,25 @@ def slug(text: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "unknown"
 
 
+def card_slug(gpu: str) -> str:
+    """The card's part of a results file name: its ``torch.cuda.get_device_name`` name, slugified.
+
+    ``"NVIDIA H200"`` -> ``"nvidia-h200"``, ``"NVIDIA H100 80GB HBM3"`` -> ``"nvidia-h100-80gb-hbm3"``; ``"cpu"``
+    (what :func:`gpu_name` says without CUDA) stays ``"cpu"``. The full name, not a short one (``h100``): two
+    cards of one family (80 GB HBM3, 94 GB NVL) must not share a name.
+    """
+    return slug(gpu)
+
+
+def results_tag(env: Mapping[str, str]) -> str:
+    """``<card>_<date>``: what every results file name carries after its prefix (see :func:`results_path`)."""
+    return f"{card_slug(env['gpu'])}_{env['date']}"
+
+
 def results_path(prefix: str, env: Mapping[str, str], suffix: str = ".csv", directory: Path | None = None) -> Path:
-    """``<directory>/<prefix>_<gpu>_<date><suffix>``, e.g. ``results/kernels_nvidia-h100_2026-01-31.csv``."""
+    """``<directory>/<prefix>_<card>_<date><suffix>``, e.g. ``results/kernels_nvidia-h100-80gb-hbm3_2026-01-31.csv``."""
     directory = RESULTS_DIR if directory is None else Path(directory)
-    return directory / f"{prefix}_{slug(env['gpu'])}_{env['date']}{suffix}"
+    return directory / f"{prefix}_{results_tag(env)}{suffix}"
 
 
 def write_csv(path: Path, rows: Iterable[Mapping[str, object]]) -> Path:
@@ -125,3 +143,9 @@ def apply_pool_kernel_flag(args) -> dict:
     if args.auto_pool_kernel:
         streamvggt_patch.AUTO_USES_POOL_KERNEL = True
     return {"auto_pool_kernel": streamvggt_patch.AUTO_USES_POOL_KERNEL}
+
+
+if __name__ == "__main__":  # ``python3 benchmarks/_common.py tag``: the shell scripts' part of a results name
+    if sys.argv[1:] != ["tag"]:
+        sys.exit("usage: python3 benchmarks/_common.py tag")
+    print(results_tag(environment()))

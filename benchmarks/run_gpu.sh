@@ -29,6 +29,8 @@ export STREAMVGGT_SRC="${STREAMVGGT_SRC:-$PWD/.third_party/src}"
 export PYTHONPATH="$STREAMVGGT_SRC:${PYTHONPATH:-}"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv,noheader
 python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name())"
+# Logs are named as the benchmarks name their results: <what>_<card>_<date> (docs/benchmarks.md).
+tag="$(python3 benchmarks/_common.py tag)"
 run() {
 case "$1" in
     tests)
@@ -38,18 +40,18 @@ case "$1" in
         FVKV_STREAMVGGT_FULL=1 timeout --signal=INT --kill-after=30 "${TESTS_TIMEOUT:-360}" \
             python3 -m pytest -v -rfEs --tb=short -k "not test_interpreter" \
             ${TEST_FILES:-tests/test_kernels_*.py tests/test_cache_gpu.py tests/test_streamvggt_real.py} 2>&1 \
-            | tee "$out/gpu_tests.log"
+            | tee "$out/gpu_tests_$tag.log"
         ;;
     kernels)
         # shellcheck disable=SC2086
         timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_kernels.py --out "$out" ${KERNEL_ARGS:-} 2>&1 \
-            | tee "$out/bench_kernels.log"
+            | tee "$out/bench_kernels_$tag.log"
         ;;
     stream)
         # shellcheck disable=SC2086
         timeout "${BENCH_TIMEOUT:-560}" python3 benchmarks/bench_stream.py --all --frames "${FRAMES:-1000}" \
             --modes "${MODES:-unbounded,fifo,nocache,fvkv-torch,fvkv-triton,fvkv-graph,sdpa,soak}" \
-            --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream.log"
+            --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream_$tag.log"
         # A run cut by the limit leaves its finished modes as part files: merge them into the CSV/JSON/PNG.
         if compgen -G "$out/stream_*.part.json" >/dev/null; then
             python3 benchmarks/bench_stream.py --all --combine --plot --out-dir "$out"
@@ -59,7 +61,7 @@ case "$1" in
         # shellcheck disable=SC2086
         timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_dense.py --all --out-dir "$out" \
             --variants "${DENSE_VARIANTS:-eager,default,max-autotune,eager-bf16w,default-bf16w,default-stack}" \
-            ${DENSE_ARGS:-} 2>&1 | tee "$out/bench_dense.log"
+            ${DENSE_ARGS:-} 2>&1 | tee "$out/bench_dense_$tag.log"
         # A run cut by the limit leaves its finished variants as part files: merge them.
         if compgen -G "$out/dense_*.part.json" >/dev/null; then
             python3 benchmarks/bench_dense.py --combine --out-dir "$out"
@@ -72,7 +74,7 @@ case "$1" in
         export INFINITEVGGT_SRC="${INFINITEVGGT_SRC:-$PWD/.third_party/infinite/src}"
         for mode in ${BASELINE_MODES:-fifo infinite}; do
             timeout "${BASELINE_TIMEOUT:-120}" python3 "$tool" --mode "$mode" --frames "${BASELINE_FRAMES:-110}" \
-                --M 24 --profile_at 60 2>"$out/baseline_$mode.err" | tee "$out/baseline_$mode.jsonl"
+                --M 24 --profile_at 60 2>"$out/baseline_${mode}_$tag.err" | tee "$out/baseline_${mode}_$tag.jsonl"
         done
         ;;
     *) echo "usage: $0 tests|kernels|stream|dense|baseline|all|quick|user"; exit 2 ;;
