@@ -14,7 +14,6 @@ the cache may read is exposed through read-only accessors (the pools as :attr:`P
 from __future__ import annotations
 
 import contextlib
-import numbers
 
 import torch
 
@@ -94,10 +93,7 @@ class PooledKVCache:
         Raises ``TypeError``/``ValueError`` unless ``frames`` is an int >= 0, and ``RuntimeError`` inside an open
         frame (a replay runs whole frames: called now, it would drop the frame being written).
         """
-        if isinstance(frames, bool) or not isinstance(frames, int):
-            raise TypeError(f"frames must be an int >= 0 (replays since the last call), got {frames!r}")
-        if frames < 0:
-            raise ValueError(f"frames must be >= 0, got {frames}")
+        frames = check.integer("frames", frames, minimum=0)  # replays since the last call
         if any(self._updated):
             raise RuntimeError(
                 "replayed() inside an open frame: some layer was updated since the last end_frame; "
@@ -249,10 +245,7 @@ class PooledKVCache:
             )
 
     def _check_layer(self, layer_idx) -> None:
-        if isinstance(layer_idx, bool) or not isinstance(layer_idx, int):
-            raise TypeError(f"layer_idx must be an int, got {type(layer_idx).__name__}")
-        if not 0 <= layer_idx < self.cfg.num_layers:
-            raise ValueError(f"layer_idx must be in [0, {self.cfg.num_layers}), got {layer_idx}")
+        check.integer("layer_idx", layer_idx, below=self.cfg.num_layers)
 
     def _check_finite_now(self) -> bool:
         if _capturing(self.device):
@@ -357,10 +350,7 @@ class PooledKVCache:
             )
         indices = list(lanes)
         for i in indices:
-            if isinstance(i, bool) or not isinstance(i, numbers.Integral):
-                raise TypeError(f"lanes must hold lane indices (ints), got {type(i).__name__}")
-            if not 0 <= i < B:
-                raise ValueError(f"lanes must hold lane indices in [0, {B}), got {i}")
+            check.integer("each lane index in lanes", i, below=B)
         if not indices:
             return None
         mask = torch.zeros(B, dtype=torch.bool)
@@ -458,10 +448,7 @@ class PooledKVCache:
             raise ValueError(f"state_dict was made with another configuration (differs in {diff})")
 
         frames_seen = state_dict["frames_seen"]
-        if isinstance(frames_seen, bool) or not isinstance(frames_seen, numbers.Integral):
-            raise TypeError(f"state_dict['frames_seen'] must be an int, got {type(frames_seen).__name__}")
-        if frames_seen < 0:
-            raise ValueError(f"state_dict['frames_seen'] must be >= 0, got {frames_seen}")
+        check.integer("state_dict['frames_seen']", frames_seen, minimum=0)
         full = state_dict["full"]
         if not isinstance(full, bool):
             raise TypeError(f"state_dict['full'] must be a bool, got {type(full).__name__}")

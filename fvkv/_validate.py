@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -53,13 +54,60 @@ def same_device(**named: torch.Tensor) -> None:
         raise ValueError(f"tensors must be on one device: {listed}")
 
 
-def positive_int(name: str, value, *, minimum: int = 1) -> int:
-    """Check that ``value`` is an int >= ``minimum``; return it."""
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{name} must be an int >= {minimum}, got {value!r} ({type(value).__name__})")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+def integer(
+    name: str,
+    value,
+    *,
+    minimum: int | None = None,
+    below: int | None = None,
+    allow_none: bool = False,
+    minimum_is: str | None = None,
+) -> int | None:
+    """Check that ``value`` is an integer in range; return it as a Python ``int`` (None where ``allow_none``).
+
+    The one integer check of fvkv: any ``numbers.Integral`` (numpy integers included) but never a ``bool``.
+
+    Parameters
+    ----------
+    name : str
+        The argument, as the messages name it.
+    minimum : int, optional
+        Smallest value allowed.
+    below : int, optional
+        Values must be smaller: the half-open range ``[minimum, below)``, ``minimum`` 0 when not given.
+    allow_none : bool
+        Accept None (returned as is).
+    minimum_is : str, optional
+        What ``minimum`` stands for, for the messages (``"groups.max() + 1"``).
+
+    Raises
+    ------
+    TypeError
+        ``value`` is not an integer (a bool, a float, a string, ...).
+    ValueError
+        ``value`` is out of range.
+    """
+    if value is None and allow_none:
+        return None
+    low = 0 if minimum is None and below is not None else minimum
+    if below is not None:
+        wanted = f"in [{low}, {below})"
+    elif low is not None:
+        wanted = f">= {minimum_is} = {low}" if minimum_is else f">= {low}"
+    else:
+        wanted = ""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        what = " ".join(filter(None, ("an int", wanted, "or None" if allow_none else "")))
+        raise TypeError(f"{name} must be {what}, got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if (low is not None and value < low) or (below is not None and value >= below):
+        raise ValueError(f"{name} must be {wanted}, got {value}")
     return value
+
+
+def positive_int(name: str, value, *, minimum: int = 1) -> int:
+    """Check that ``value`` is an integer >= ``minimum`` (not a bool); return it as an ``int`` (see :func:`integer`)."""
+    return integer(name, value, minimum=minimum)
 
 
 def device(name: str, value) -> torch.device:

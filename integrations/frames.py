@@ -11,8 +11,6 @@ opens files and URLs, not camera indices): a video is never held in memory whole
 from __future__ import annotations
 
 import math
-import numbers
-import operator
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -20,7 +18,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from fvkv._validate import positive_int
+from fvkv._validate import integer
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -272,11 +270,8 @@ def iter_frames(
 def _check_read_options(stride, max_frames) -> None:
     """``stride`` an int >= 1 and ``max_frames`` None or an int >= 1 (numpy integers too), else an error naming
     the argument."""
-    for name, value in (("stride", stride), ("max_frames", max_frames)):
-        if value is None and name == "max_frames":
-            continue
-        integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
-        positive_int(name, operator.index(value) if integral else value)
+    integer("stride", stride, minimum=1)
+    integer("max_frames", max_frames, minimum=1, allow_none=True)
 
 
 def _describe(source) -> str:

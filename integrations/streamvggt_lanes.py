@@ -21,12 +21,12 @@ runners); ``stream_many`` itself runs what it is given.
 
 from __future__ import annotations
 
-import numbers
 from collections import deque
 from collections.abc import Iterator, Sequence
 
 import torch
 
+from fvkv._validate import integer
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
@@ -144,10 +144,7 @@ def stream_many(
         :class:`SourceError` per failed source (``"frame 3 of sources[1]: ..."``). An error of the batched step
         itself (the model) still ends the whole run at once: it belongs to no one source.
     """
-    if isinstance(lanes, bool) or not isinstance(lanes, numbers.Integral):
-        raise TypeError(f"lanes must be an int (streams per batched step), got {type(lanes).__name__}")
-    if lanes < 1:
-        raise ValueError(f"lanes must be >= 1, got {lanes}")
+    lanes = integer("lanes", lanes, minimum=1)  # streams per batched step
     if not isinstance(sources, (list, tuple)):
         raise TypeError(
             f"sources must be a list or tuple of frame sources (one per stream), got {type(sources).__name__}"

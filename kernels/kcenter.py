@@ -15,6 +15,7 @@ import triton
 import triton.language as tl
 
 from fvkv._spec import KCENTER_MAX_CANDIDATES as _MAX_C
+from fvkv._validate import integer
 from fvkv.kernels._launch import (
     check_same_device,
     check_tensor,
@@ -204,9 +205,7 @@ def greedy_kcenter(
     G, C, C2 = dist.shape
     require(C == C2, f"dist must be square in its last two dimensions, got {list(dist.shape)}")
     require(1 <= C <= _MAX_C, f"dist: the number of candidates must be in [1, {_MAX_C}], got {C}")
-    if isinstance(k, bool) or not isinstance(k, int):
-        raise TypeError(f"k must be an int, got {type(k).__name__}")
-    require(k >= 1, f"k must be >= 1, got {k}")
+    k = integer("k", k, minimum=1)
     check_tensor("start", start, ndim=1)
     require(tuple(start.shape) == (G,), f"start must have shape [{G}], got {list(start.shape)}")
     for name, value, dtypes in (

@@ -36,6 +36,7 @@ import torch
 import triton
 import triton.language as tl
 
+from fvkv._validate import integer
 from fvkv.backend import triton_interpreting
 from fvkv.kernels._launch import (
     FLOAT_DTYPES,
@@ -516,8 +517,7 @@ def pool_attention(
             f"{name} must have shape [{B}, {H}, P*N, {D}], got {list(t.shape)}",
         )
     require(v.shape == k.shape, f"v must have the shape of k {list(k.shape)}, got {list(v.shape)}")
-    if isinstance(tokens_per_slot, bool) or not isinstance(tokens_per_slot, int) or tokens_per_slot < 1:
-        raise ValueError(f"tokens_per_slot must be a positive int, got {tokens_per_slot!r}")
+    tokens_per_slot = integer("tokens_per_slot", tokens_per_slot, minimum=1)
     require(
         k.shape[2] % tokens_per_slot == 0 and k.shape[2] > 0,
         f"k: the key length {k.shape[2]} must be a positive multiple of tokens_per_slot={tokens_per_slot}",

@@ -174,7 +174,7 @@ def check_rejects(device):
         (lambda: pool_attention(q, k, k[:, :, :8], sv, 4), "v must have the shape of k"),
         (lambda: pool_attention(q, k[:, :2], k[:, :2], sv, 4), "k must have shape"),
         (lambda: pool_attention(q, k, k, sv, 5), "tokens_per_slot=5"),
-        (lambda: pool_attention(q, k, k, sv, 0), "tokens_per_slot must be a positive int"),
+        (lambda: pool_attention(q, k, k, sv, 0), "tokens_per_slot must be >= 1, got 0"),
         (lambda: pool_attention(q, k, k, sv.int(), 4), "slot_valid must have dtype"),
         (lambda: pool_attention(q, k, k, sv[:, :2], 4), "slot_valid must have shape"),
         (

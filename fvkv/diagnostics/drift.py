@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
+from fvkv._validate import integer
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.diagnostics.probe import finite_mean, query_index
 from fvkv.factory import make_cache
@@ -88,8 +89,7 @@ def drift_variants(
             "a budget of mid_capacity frames"
         )
     policies = check_policy_names(policies)
-    if isinstance(anchors, bool) or not isinstance(anchors, int) or anchors < 0:
-        raise ValueError(f"anchors must be an int >= 0, got {anchors!r}")
+    anchors = integer("anchors", anchors, minimum=0)
     M = retention.mid_capacity
     if anchors and anchors >= M:
         raise ValueError(
@@ -491,5 +491,4 @@ def attention_row(t, name, options, layer, teacher_forced, free_running=math.nan
 
 
 def check_queries(queries) -> None:
-    if queries is not None and (isinstance(queries, bool) or not isinstance(queries, int) or queries < 1):
-        raise ValueError(f"queries must be an int >= 1 or None (all tokens), got {queries!r}")
+    integer("queries", queries, minimum=1, allow_none=True)  # None: all tokens

@@ -134,10 +134,8 @@ def local_mask(frames: torch.Tensor, query_frame: int, window: int) -> torch.Ten
         True for keys in R, False for keys in N.
     """
     check.tensor("frames", frames, ndim=1, dtypes=(torch.long,))
-    if isinstance(query_frame, bool) or not isinstance(query_frame, int) or query_frame < 0:
-        raise ValueError(f"query_frame must be an int >= 0, got {query_frame!r}")
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ValueError(f"window must be an int >= 1, got {window!r}")
+    query_frame = check.integer("query_frame", query_frame, minimum=0)
+    window = check.integer("window", window, minimum=1)
     if frames.numel() and (bool((frames < 0).any()) or bool((frames > query_frame).any())):
         raise ValueError(
             f"frames must lie in [0, query_frame={query_frame}] (a key cannot come from a later "
@@ -364,8 +362,7 @@ def dispersion(keys: torch.Tensor, groups: torch.Tensor, num_groups: int | None 
     largest = int(groups.max()) + 1 if groups.numel() else 0
     if num_groups is None:
         num_groups = largest
-    elif isinstance(num_groups, bool) or not isinstance(num_groups, int) or num_groups < largest:
-        raise ValueError(f"num_groups must be an int >= groups.max() + 1 = {largest}, got {num_groups!r}")
+    num_groups = check.integer("num_groups", num_groups, minimum=largest, minimum_is="groups.max() + 1")
     return group_dispersion(keys, groups, num_groups=num_groups)
 
 
@@ -443,8 +440,7 @@ def retention_timeline(retained: Sequence[Sequence[int]], num_frames: int | None
     largest = max((max(r) for r in rows if r), default=-1) + 1
     if num_frames is None:
         num_frames = max(largest, len(rows))
-    elif isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < largest:
-        raise ValueError(f"num_frames must be an int >= the largest retained index + 1 = {largest}, got {num_frames!r}")
+    num_frames = check.integer("num_frames", num_frames, minimum=largest, minimum_is="the largest retained index + 1")
     out = torch.zeros(len(rows), num_frames, dtype=torch.bool)
     for s, r in enumerate(rows):
         out[s, r] = True

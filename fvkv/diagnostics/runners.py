@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from fvkv._files import open_atomic, write_json, write_text
-from fvkv._validate import device_for
+from fvkv._validate import device_for, integer
 from fvkv.config import FrameKVConfig
 from fvkv.diagnostics.probe import CSV_FIELDS, DiagnoseResult, PolicyProbe, finite_mean, query_index
 from fvkv.factory import make_cache
@@ -38,9 +38,8 @@ def _for_policy(retention: RetentionOptions, policy: str) -> RetentionOptions:
 
 def _check_common(policies, window, queries, num_layers, probe_layers, heatmap_layer) -> list[int]:
     check_policy_names(policies)
-    for name, value in (("window", window), ("queries", queries)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    integer("window", window, minimum=1)
+    integer("queries", queries, minimum=1)
     layers = list(range(num_layers)) if probe_layers is None else sorted(set(probe_layers))
     bad = [l for l in layers if not 0 <= l < num_layers]
     if bad or not layers:

@@ -11,6 +11,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from fvkv._validate import integer
+
 
 def random_streamvggt(size: str = "full", *, device: torch.device | str = "cpu", seed: int = 0):
     """A StreamVGGT with random weights, built from the installed ``streamvggt`` package's own classes.
@@ -78,8 +80,7 @@ def synthetic_video(frames: int, height: int = 392, width: int = 518, *, seed: i
     frames revisit the first ones' place: the structure a frame memory has to cover. For runs with random
     weights, where no video is given.
     """
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
-        raise ValueError(f"frames must be an int >= 1, got {frames!r}")
+    frames = integer("frames", frames, minimum=1)
     gen = torch.Generator().manual_seed(seed)
     canvas_w = 2 * width
     # Noise at three scales, upsampled: smooth structure with some detail, as a scene has.

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from fvkv._files import atomic_path, open_atomic
+from fvkv._validate import integer
 from fvkv.eval._util import OptionalDependencyError, array, choice, points, require_open3d, to_numpy
 
 METRIC_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
@@ -75,8 +76,7 @@ def center_crop(x, size: int = 224) -> np.ndarray:
     if arr.ndim < 3:
         raise ValueError(f"x must have shape [T, H, W, ...], got {list(arr.shape)}")
     height, width = arr.shape[1:3]
-    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"size must be a positive int, got {size!r}")
+    size = integer("size", size, minimum=1)
     if size > height or size > width:
         raise ValueError(f"size {size} is larger than the frames ({height}x{width})")
     top, left = (height - size) // 2, (width - size) // 2

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fvkv._validate import integer
+
 
 @dataclass(eq=False)
 class Sequence:
@@ -106,11 +108,9 @@ def report_missing(
 
 def select_frames(n: int, *, start: int = 0, stride: int = 1, max_frames: int | None = None) -> list[int]:
     """Indices ``range(n)[start::stride][:max_frames]`` (stride first, then the cap)."""
-    for name, value, low in (("start", start, 0), ("stride", stride, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
-        raise ValueError(f"max_frames must be an int >= 1 or None, got {max_frames!r}")
+    start = integer("start", start, minimum=0)
+    stride = integer("stride", stride, minimum=1)
+    max_frames = integer("max_frames", max_frames, minimum=1, allow_none=True)
     return list(range(n))[start::stride][:max_frames]
 
 

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fvkv._validate import integer
 from fvkv.eval._util import choice
 from fvkv.eval.sequence import Sequence
 
@@ -93,10 +94,8 @@ class EvalOptions:
         choice("pairing", self.pairing, ("index", "timestamp"))
         if self.height_rounding is not None:
             choice("height_rounding", self.height_rounding, ("round", "floor"))
-        if isinstance(self.crop, bool) or not isinstance(self.crop, int) or self.crop < 1:
-            raise ValueError(f"crop must be a positive int, got {self.crop!r}")
-        if isinstance(self.long3d_every, bool) or not isinstance(self.long3d_every, int) or self.long3d_every < 1:
-            raise ValueError(f"long3d_every must be a positive int, got {self.long3d_every!r}")
+        integer("crop", self.crop, minimum=1)
+        integer("long3d_every", self.long3d_every, minimum=1)
 
     @property
     def rounding(self) -> str:

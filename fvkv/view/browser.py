@@ -24,6 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from fvkv._files import write_bytes
+from fvkv._validate import integer
 
 #: Names Chromium goes by on Debian/Ubuntu and elsewhere; ``FVKV_CHROMIUM`` overrides.
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
@@ -191,8 +192,10 @@ def capture(
         raise ValueError(f"timeout must be > 0 seconds, got {timeout}")
     if not poll_s > 0:
         raise ValueError(f"poll_s must be > 0 seconds, got {poll_s}")
-    if len(size) != 2 or not all(isinstance(n, int) and n > 0 for n in size):
+    if len(size) != 2:
         raise ValueError(f"size must be two positive ints (width, height), got {size}")
+    for label, n in zip(("width", "height"), size):
+        integer(f"size's {label}", n, minimum=1)
     exe = find_chromium()
     if exe is None:
         raise FileNotFoundError(f"no Chromium found ({', '.join(CHROMIUM_NAMES)}; or set FVKV_CHROMIUM)")
