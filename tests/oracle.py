@@ -67,6 +67,9 @@ def laplacian_variance(image: np.ndarray) -> float:
 class Oracle:
     """Simulates one stream set; ``retained[l][b]`` is the sorted list of kept frames after each frame."""
 
+    #: The policies :meth:`_evict` has a rule for (written from docs/design.md, not from fvkv's code).
+    RULES = ("kcenter", "fifo", "random", "temporal")
+
     def __init__(
         self,
         *,

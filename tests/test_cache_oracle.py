@@ -10,6 +10,7 @@ import torch
 
 from fvkv import FrameKVCache, FrameKVConfig
 from fvkv._spec import Tier
+from fvkv.policies import FRAME, policy_names
 from tests.oracle import Oracle
 from tests.streams import frame_keys, random_stats
 
@@ -94,7 +95,11 @@ def test_kcenter_matches_oracle(M, recent, anchors, batch):
     _run("kcenter", M, recent, anchors, batch)
 
 
-@pytest.mark.parametrize("policy", ["fifo", "random", "temporal"])
+#: The registered frame policies the oracle has a rule for, k-center aside (its own test above covers more cases).
+BASELINES = [p for p in policy_names(FRAME) if p in Oracle.RULES and p != "kcenter"]
+
+
+@pytest.mark.parametrize("policy", BASELINES)
 @pytest.mark.parametrize("recent,anchors,batch", [(0, 0, 1), (2, 3, 3)])
 def test_baseline_policies_match_oracle(policy, recent, anchors, batch):
     _run(policy, 4, recent, anchors, batch, seed=7)

@@ -36,6 +36,7 @@ except ImportError:  # run as a script (the interpreter worker): python tests/te
 import pytest
 
 from fvkv import FrameKVCache, FrameKVConfig, FrameStats
+from fvkv.policies import FRAME, policy_names
 from fvkv.token_cache import TokenKVCache
 from tests.streams import frame_keys, random_stats
 from tests.test_reliability import FRAME_BAD, TOKEN_BAD, SkippingOracle, full_state, same_state
@@ -108,7 +109,7 @@ def _random_config(rng: np.random.Generator, kind: str, backend: str) -> FrameKV
         mid_capacity=M,
         recent=int(rng.integers(M + 1)),
         num_anchors=pick(0, 1, 2, 3),
-        policy=pick("kcenter", "kcenter", "fifo", "random", "temporal"),
+        policy=pick("kcenter", *policy_names(FRAME)),  # k-center, the default, twice as often
         anchor_gap=pick(1, 2, 4),
         tau_conf=pick(0.0, 0.1, 0.3),
         tau_novel=pick(0.0, 0.02),

@@ -17,6 +17,7 @@ from fvkv.cli import build_parser, main
 from fvkv.config import FrameKVConfig
 from fvkv.diagnostics import (
     CSV_FIELDS,
+    DEFAULT_POLICIES,
     PolicyProbe,
     attended_frames,
     diagnose_simulated,
@@ -29,7 +30,7 @@ from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 
 PNG = b"\x89PNG\r\n\x1a\n"
-POLICIES = ("kcenter", "fifo", "token_diversity")
+POLICIES = DEFAULT_POLICIES  # what fvkv diagnose compares by default
 FRAMES, M, N, LAYERS = 24, 4, 8, 2
 SMALL = [
     "--frames",

@@ -24,6 +24,7 @@ from fvkv.diagnostics import (
     synthetic_video,
     trajectory_errors,
 )
+from fvkv.policies import FRAME, TOKEN, policy_names
 from fvkv.synthetic import SyntheticStream, SyntheticStreamSpec
 from tests.fake_streamvggt import FakeStreamVGGT
 
@@ -46,22 +47,13 @@ def _spec(frames, **kw):
 # ---------------------------------------------------------------------------------------------- variants
 def test_variants_share_one_pool_and_name_the_anchor_variants():
     variants = drift_variants(RetentionOptions(mid_capacity=6), anchors=2)
-    assert list(variants) == [
-        "kcenter",
-        "kcenter+anchors",
-        "fifo",
-        "fifo+anchors",
-        "random",
-        "random+anchors",
-        "temporal",
-        "temporal+anchors",
-        "token_diversity",
-    ]
+    frame, token = policy_names(FRAME), policy_names(TOKEN)
+    assert list(variants) == [v for p in frame for v in (p, p + "+anchors")] + list(token)
     for name, options in variants.items():
         assert int(options.keep_first) + options.num_anchors + options.mid_capacity == 7, name  # one budget
         assert options.num_anchors == (2 if name.endswith("+anchors") else 0)
         assert options.policy == name.split("+")[0]
-    assert variants["token_diversity"].backend == "torch"
+    assert all(variants[p].backend == "torch" for p in token)  # token-level storage has no Triton path
     assert list(drift_variants(RetentionOptions(), ["fifo"])) == ["fifo"]  # anchors=0: no anchor variant
 
 
@@ -192,7 +184,7 @@ def test_kcenter_keeps_what_a_revisit_reads_and_fifo_does_not():
     assert final[2]["fifo"] > 0.5
     # M = 1: the bank holds only the newest candidate (it is never evicted), so every frame-level policy keeps
     # the same frames: the smallest bank where policies can differ is M = 2.
-    frame_level = [final[1][p] for p in ("kcenter", "fifo", "random", "temporal")]
+    frame_level = [final[1][p] for p in policy_names(FRAME)]
     assert max(frame_level) - min(frame_level) <= FP32
 
 

@@ -15,6 +15,7 @@ import fvkv.integrations.streamvggt as adapter
 from fvkv.cli import build_parser, main
 from fvkv.diagnostics import DRIFT_POLICIES
 from fvkv.diagnostics.drift import ATTENTION_FIELDS, OUTPUT_FIELDS
+from fvkv.policies import FRAME, TOKEN, policy_names
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import write_image_folder
 
@@ -153,17 +154,7 @@ def test_drift_on_the_streamvggt_layout_writes_every_file(tmp_path, monkeypatch)
         )
         == 0
     )
-    variants = [
-        "kcenter",
-        "kcenter+anchors",
-        "fifo",
-        "fifo+anchors",
-        "random",
-        "random+anchors",
-        "temporal",
-        "temporal+anchors",
-        "token_diversity",
-    ]
+    variants = [v for p in policy_names(FRAME) for v in (p, p + "+anchors")] + list(policy_names(TOKEN))
     _check_streamvggt_outputs(out, variants, 7, len(model.aggregator.global_blocks))
     assert adapter.patched_handle(model) is None
 

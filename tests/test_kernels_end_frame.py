@@ -17,6 +17,8 @@ except ImportError:  # run as a script: python tests/test_kernels_end_frame.py
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
     from tests.test_kernels_harness import CaseSet
 
+from fvkv.policies import FRAME, policy_class, policy_names  # noqa: E402 (after the path set-up)
+
 CASES = CaseSet(__file__)
 
 
@@ -164,12 +166,11 @@ def check_launcher_rejects(device):
     assert int(state.step.max()) == 0 and int(state.slot_frame.max()) == -1  # nothing ran
 
 
+#: Every registered frame policy with a branch of the fused kernel (k-center first: its case runs longest), then
+#: the tiers that change k-center's step.
 POLICIES = [
-    dict(policy="kcenter"),
+    *(dict(policy=p, seed=5) for p in policy_names(FRAME) if policy_class(p).kernel_code is not None),
     dict(policy="kcenter", recent=2),
-    dict(policy="fifo"),
-    dict(policy="random", seed=5),
-    dict(policy="temporal"),
     dict(policy="kcenter", keep_first=False),
     dict(policy="kcenter", num_anchors=2, anchor_gap=3, tau_conf=0.1, tau_novel=0.01),
 ]

@@ -4,7 +4,9 @@ nothing but its class and registration to reach the cache, the options, the comm
 from __future__ import annotations
 
 import argparse
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 import torch
@@ -139,3 +141,15 @@ def test_unregistered_policy_is_gone_everywhere():
         RetentionOptions(policy=NewestButOnePolicy.name)
     with pytest.raises(ValueError, match="policy must be one of"):
         FrameKVConfig(num_layers=1, num_heads=1, head_dim=2, tokens_per_frame=1, policy=NewestButOnePolicy.name)
+
+
+def test_adding_a_policy_names_tests_and_files_that_exist():
+    """docs/adding-a-policy.md counts the steps by the files and tests it names: each must exist."""
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "docs" / "adding-a-policy.md").read_text()
+    named = re.findall(r"`((?:fvkv|tests|kernels|docs)/[\w/.-]+?\.(?:py|md))(?:::(\w+))?`", text)
+    assert len(named) >= 10, named
+    for path, test in named:
+        assert (root / path).is_file(), path
+        if test:
+            assert re.search(rf"^def {test}\(", (root / path).read_text(), re.M), f"{path}::{test}"

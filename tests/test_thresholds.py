@@ -17,6 +17,7 @@ import torch
 
 from fvkv import FrameKVCache, FrameKVConfig, FrameStats
 from fvkv.anchors import AnchorTier
+from fvkv.policies import FRAME, policy_names
 
 SHAPES = dict(num_layers=2, num_heads=1, head_dim=4, tokens_per_frame=2, dtype=torch.float32)
 
@@ -236,7 +237,7 @@ def _retained(directions, **opts) -> list[list[int]]:
 E = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
 
 
-@pytest.mark.parametrize("policy", ["kcenter", "fifo", "random", "temporal"])
+@pytest.mark.parametrize("policy", policy_names(FRAME))
 @pytest.mark.parametrize("keep_first", [True, False])
 def test_the_bank_evicts_only_above_mid_capacity(policy, keep_first):
     M = 3
