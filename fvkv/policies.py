@@ -40,11 +40,11 @@ _REGISTRY: dict[str, type] = {}
 def register(cls):
     """Class decorator: make a :class:`MidPolicy` or :class:`TokenPolicy` subclass available as ``policy=cls.name``.
 
-    Raises ``ValueError`` when the name is empty or taken, or the class is neither kind (the registry is left as
-    it was).
+    Raises ``TypeError`` when ``cls`` is neither kind and ``ValueError`` when its name is empty or taken (the
+    registry is left as it was).
     """
     if not isinstance(cls, type) or not issubclass(cls, (MidPolicy, TokenPolicy)):
-        raise ValueError(f"register needs a MidPolicy or TokenPolicy subclass, got {cls!r}")
+        raise TypeError(f"register needs a MidPolicy or TokenPolicy subclass, got {cls!r}")
     name = cls.name
     if not isinstance(name, str) or not name or name in _REGISTRY:
         raise ValueError(f"policy name {name!r} is empty or registered twice")
@@ -78,10 +78,11 @@ def policy_names(storage: str | None = None) -> tuple[str, ...]:
 def check_policy_names(policies) -> list[str]:
     """Check ``policies``, a command's list of policies to compare: registered names, at least one, each once.
 
-    Returns them as a list; raises ``ValueError`` naming the argument ``policies`` otherwise.
+    Returns them as a list; raises ``TypeError`` for a lone string (it would be read letter by letter) and
+    ``ValueError`` naming the argument ``policies`` otherwise.
     """
     if isinstance(policies, str):
-        raise ValueError(f"policies must be a list of policy names, got the string {policies!r}")
+        raise TypeError(f"policies must be a list of policy names, got the string {policies!r}")
     policies = list(policies)
     if not policies:
         raise ValueError("policies must name at least one policy")

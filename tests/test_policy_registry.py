@@ -14,7 +14,17 @@ import torch
 import fvkv
 from fvkv import FrameKVCache, FrameKVConfig, RetentionOptions
 from fvkv import policies as registry
-from fvkv.policies import FRAME, TOKEN, Candidates, MidPolicy, policy_names, register, storage_kind, unregister
+from fvkv.policies import (
+    FRAME,
+    TOKEN,
+    Candidates,
+    MidPolicy,
+    check_policy_names,
+    policy_names,
+    register,
+    storage_kind,
+    unregister,
+)
 from fvkv.reference import masked_argbest
 from fvkv.token_cache import TokenKVCache
 from tests.streams import check_retention_invariants, small_config
@@ -64,8 +74,14 @@ def test_register_refuses_a_taken_name_or_a_class_of_no_kind_and_leaves_the_regi
 
     with pytest.raises(ValueError, match="registered twice"):
         register(Again)
-    with pytest.raises(ValueError, match="MidPolicy or TokenPolicy subclass"):
+    with pytest.raises(TypeError, match="MidPolicy or TokenPolicy subclass"):
         register(int)
+    with pytest.raises(TypeError, match="policies must be a list of policy names, got the string 'fifo'"):
+        check_policy_names("fifo")
+    with pytest.raises(ValueError, match=r"policies \['nope'\] are not among"):
+        check_policy_names(["kcenter", "nope"])
+    with pytest.raises(ValueError, match="twice"):
+        check_policy_names(["fifo", "fifo"])
     with pytest.raises(ValueError, match="got 'nope'"):
         unregister("nope")
     assert policy_names() == before
