@@ -15,6 +15,7 @@ import torch
 
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig
+from fvkv.factory import make_cache
 from fvkv.options import RetentionOptions
 from fvkv.token_cache import TokenKVCache
 
@@ -112,5 +113,4 @@ def cache_for_state(
         raise ValueError(f"state['cache']['config'] is not a valid configuration: {err}") from None
     if current is not None and current.cfg == cfg and current.device == torch.device(device):
         return current
-    kind = TokenKVCache if cfg.policy == "token_diversity" else FrameKVCache
-    return kind(cfg, device=device)
+    return make_cache(cfg, device)

@@ -11,8 +11,6 @@ opens files and URLs, not camera indices): a video is never held in memory whole
 from __future__ import annotations
 
 import math
-import numbers
-import operator
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -20,7 +18,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from fvkv._validate import positive_int
+from fvkv._validate import integer
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -234,8 +232,7 @@ def iter_frames(
         ``ValueError``; one that ends exactly there yields nothing.
     """
     _check_read_options(stride, max_frames)
-    if isinstance(start, bool) or not isinstance(start, numbers.Integral) or start < 0:
-        raise ValueError(f"start must be an int >= 0 (frames to skip), got {start!r}")
+    start = integer("start (frames to skip)", start, minimum=0)
     if max_frames is not None and start > max_frames:
         raise ValueError(f"start ({start}) is past max_frames ({max_frames}): there is no frame {start} to go on at")
     skipped = start
@@ -309,11 +306,8 @@ _END = object()
 def _check_read_options(stride, max_frames) -> None:
     """``stride`` an int >= 1 and ``max_frames`` None or an int >= 1 (numpy integers too), else an error naming
     the argument."""
-    for name, value in (("stride", stride), ("max_frames", max_frames)):
-        if value is None and name == "max_frames":
-            continue
-        integral = isinstance(value, numbers.Integral) and not isinstance(value, bool)
-        positive_int(name, operator.index(value) if integral else value)
+    integer("stride", stride, minimum=1)
+    integer("max_frames", max_frames, minimum=1, allow_none=True)
 
 
 def _describe(source) -> str:

@@ -28,6 +28,7 @@ import sys
 import torch
 import torch.nn.functional as F
 
+from fvkv._validate import integer
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
@@ -36,6 +37,7 @@ from fvkv.integrations.lingbot_map_compile import GlobalParts
 from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map_tiers import SideTiers
 from fvkv.options import RetentionOptions
+from fvkv.policies import FRAME, storage_kind
 
 _MARK = "_fvkv_lingbot_handle"
 
@@ -239,8 +241,7 @@ class LingBotMapHandle:
             raise ValueError(f"state was made with other LingBot-Map options (differs in {diff})")
         stored, frames = state["stored"], state["frames"]
         for name, value in (("stored", stored), ("frames", frames)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"state[{name!r}] must be an int >= 0, got {value!r}")
+            integer(f"state[{name!r}]", value, minimum=0)
         if frames < stored:
             raise ValueError(f"state['frames'] ({frames}) counts fewer frames than state['stored'] ({stored})")
         host = _checked_host_state(self.model, state["host"], self.options.camera == "host")
@@ -435,8 +436,7 @@ def _checked_host_state(model, host, host_camera: bool) -> dict:
             raise ValueError(
                 f"state['host'][{name!r}] is {value!r}, but this model {'has' if has else 'has no'} {owner}.{name}"
             )
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-            raise ValueError(f"state['host'][{name!r}] must be an int >= 0, got {value!r}")
+        integer(f"state['host'][{name!r}]", value, minimum=0, allow_none=True)
     cache = host["camera_kv_cache"]
     if cache is not None and (
         not host_camera or not isinstance(cache, list) or not all(isinstance(d, dict) for d in cache)
@@ -618,8 +618,8 @@ def apply_fvkv_to_lingbot_map(model, retention: RetentionOptions | None = None, 
             "retention is unbounded, but the pool is allocated at the first frame, before the stream's length "
             "is known: pass retention.for_length(n), or call stream(model, frames, retention=...)"
         )
-    if options.policy == "token_diversity":
-        raise ValueError("policy='token_diversity' is token-level; the LingBot-Map adapter keeps whole frames")
+    if storage_kind(options.policy) != FRAME:
+        raise ValueError(f"policy={options.policy!r} is token-level; the LingBot-Map adapter keeps whole frames")
     head = getattr(model, "camera_head", None)
     if lingbot.camera == "bounded" and head is not None:
         _check_camera_layout(head)

@@ -33,8 +33,10 @@ import torch.nn.functional as F
 from torch.utils.hooks import RemovableHandle
 
 from fvkv import reference
+from fvkv._validate import integer
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
+from fvkv.factory import make_cache
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
 from fvkv.integrations.camera_cache import CameraFollowerCache
 from fvkv.options import RetentionOptions, resolve_retention
@@ -306,8 +308,7 @@ class StreamVGGTHandle:
         if not isinstance(camera_state, dict) or not isinstance(camera_state.get("k_pool"), torch.Tensor):
             raise ValueError("state['camera'] must be a CameraFollowerCache.state_dict(), or None")
         iterations, dtype = camera_state.get("iterations"), camera_state["k_pool"].dtype
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-            raise ValueError(f"state['camera']['iterations'] must be an int >= 1, got {iterations!r}")
+        integer("state['camera']['iterations']", iterations, minimum=1)
         if not dtype.is_floating_point:
             raise ValueError(f"state['camera']['k_pool'] must be a float tensor, got {dtype}")
         camera = self.camera
@@ -398,8 +399,7 @@ class StreamVGGTHandle:
             self.reset()
         else:
             # token_diversity keeps tokens, not frames: the same static [B, H, P*N, D] attention input.
-            kind = TokenKVCache if cfg.policy == "token_diversity" else FrameKVCache
-            self.cache = kind(cfg, device=device)
+            self.cache = make_cache(cfg, device)
             self.camera = None
         self._all_slots = torch.ones(B, cfg.num_slots, dtype=torch.bool, device=device)
         self.frame_open = False

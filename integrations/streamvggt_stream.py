@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from fvkv._validate import device_for
+from fvkv._validate import device_for, integer
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
@@ -21,6 +21,7 @@ from fvkv.integrations.streamvggt_patch import (
 )
 from fvkv.integrations.streamvggt_step import FrameStep
 from fvkv.options import RetentionOptions
+from fvkv.policies import FRAME, storage_kind
 
 #: Why StreamVGGT's classes do not import, and what to do.
 STREAMVGGT_MISSING = (
@@ -279,9 +280,7 @@ def _resume_start(resume) -> int:
     if not isinstance(resume, dict):
         raise TypeError(f"resume must be a handle.state_dict() (a dict), got {type(resume).__name__}")
     frames = resume.get("frames")
-    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
-        raise ValueError(f"resume['frames'] must be an int >= 0 (the frames the stream ran), got {frames!r}")
-    return frames
+    return integer("resume['frames'] (the frames the stream ran)", frames, minimum=0)
 
 
 def check_outputs(outputs) -> None:
@@ -297,9 +296,9 @@ def check_outputs(outputs) -> None:
 def check_frame_level(policy: str, caller: str) -> None:
     """Raise ``ValueError`` naming ``policy`` when it keeps tokens: ``caller`` runs the camera head, whose cache
     follows the global layers' frame slots."""
-    if policy == "token_diversity":
+    if storage_kind(policy) != FRAME:
         raise ValueError(
-            f"{caller} needs a frame-level policy: policy='token_diversity' bounds the aggregator only and the "
+            f"{caller} needs a frame-level policy: policy={policy!r} bounds the aggregator only and the "
             "camera head's cache follows frame slots (compare it through TokenKVCache, fvkv diagnose or fvkv drift)"
         )
 

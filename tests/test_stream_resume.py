@@ -263,7 +263,7 @@ def test_iter_frames_start_skips_without_reading(tmp_path):
     assert len(list(iter_frames(iter(frames), start=4, max_frames=5))) == 1  # max_frames counts the skipped
     with pytest.raises(ValueError, match="ended after 6 frames"):
         list(iter_frames(iter(frames), start=7))
-    with pytest.raises(ValueError, match="start must be an int"):
+    with pytest.raises(ValueError, match=r"start \(frames to skip\) must be >= 0"):
         list(iter_frames(frames, start=-1))
 
 

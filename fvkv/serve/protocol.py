@@ -15,6 +15,8 @@ import zlib
 
 import numpy as np
 
+from fvkv._validate import integer
+
 MAGIC = b"FVKV"
 _HEAD = struct.Struct("<4sI")
 #: Largest JSON header accepted in a binary message (bytes).
@@ -95,9 +97,10 @@ def encode_frame(frame, seq: int) -> bytes:
 
 def _int(header: dict, key: str) -> int:
     value = header.get(key)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ProtocolError("bad_header", f"header field {key!r} must be an int >= 0, got {value!r}")
-    return value
+    try:
+        return integer(f"header field {key!r}", value, minimum=0)
+    except (TypeError, ValueError) as err:
+        raise ProtocolError("bad_header", str(err)) from None
 
 
 def decode_frame(header: dict, payload: memoryview, max_pixels: int) -> np.ndarray:

@@ -29,6 +29,8 @@ import json
 import urllib.request
 from collections.abc import Callable
 
+from fvkv._validate import integer
+
 #: The name of the registry actor the replicas report to (in Ray's ``fvkv`` namespace).
 REGISTRY = "fvkv-serve-registry"
 
@@ -170,8 +172,7 @@ def deploy(model_factory: Callable, *, replicas: int, lanes: int, num_gpus: floa
         :class:`fvkv.serve.ServeOptions` fields and :func:`fvkv.serve.build_server` arguments.
     """
     ray, serve = _ray()
-    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
-        raise ValueError(f"replicas must be an int >= 1, got {replicas!r}")
+    replicas = integer("replicas", replicas, minimum=1)
     try:
         registry = ray.get_actor(REGISTRY, namespace="fvkv")
     except ValueError:

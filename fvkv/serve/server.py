@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from fvkv._validate import integer
 from fvkv.serve import protocol
 from fvkv.serve.protocol import ProtocolError
 from fvkv.serve.sessions import LaneSessions, LanesFull
@@ -72,8 +73,7 @@ class ServeOptions:
         for name in ("max_waiting", "queue_frames", "max_frame_bytes", "max_pixels"):
             value = getattr(self, name)
             low = 0 if name == "max_waiting" else 1
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+            integer(name, value, minimum=low)
         if self.max_fps is not None and not self.max_fps > 0:
             raise ValueError(f"max_fps must be > 0 or None, got {self.max_fps!r}")
         for name in ("session_timeout_s", "wait_timeout_s"):
@@ -275,8 +275,10 @@ class Server:
                 )
             header, payload = protocol.unpack(data)
             seq = header.get("seq")
-            if isinstance(seq, bool) or not isinstance(seq, int):
-                raise ProtocolError("bad_header", f'header field "seq" must be an int, got {seq!r}')
+            try:
+                seq = integer('header field "seq"', seq)
+            except TypeError as err:
+                raise ProtocolError("bad_header", str(err)) from None
             loop = asyncio.get_running_loop()
             image = await loop.run_in_executor(None, self._decode, header, payload)
         except ProtocolError as err:
