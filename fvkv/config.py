@@ -1,8 +1,8 @@
 """Configuration of a :class:`fvkv.FrameKVCache` and the per-frame statistics that feed its anchor tier.
 
-A :class:`FrameKVConfig` is the model's shapes plus the user's :class:`fvkv.options.RetentionOptions`; its
-flat keyword arguments are the public contract, and the retention fields are validated by the options
-class (one validation for both).
+A :class:`FrameKVConfig` is the model's shapes plus the user's :class:`fvkv.options.RetentionOptions`
+(``cfg.retention``); its flat keyword arguments are the public contract, a thin layer that builds the
+retention object, so each retention knob is declared, defaulted and validated in one place.
 """
 
 from __future__ import annotations
@@ -13,96 +13,93 @@ from dataclasses import dataclass
 import torch
 
 from fvkv import _validate as check
-from fvkv.options import RetentionOptions, retention_fields
+from fvkv.options import RetentionOptions, resolve_retention, retention_fields
 from fvkv.policies import FRAME_POLICIES, POLICIES  # noqa: F401 (re-exported: the names the CLIs offer)
 
 _SHAPE_FIELDS = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_size")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class FrameKVConfig:
-    """Shapes, budget and policy of a bounded frame-level KV cache.
+    """Shapes of a bounded frame-level KV cache, plus the user's retention (budget and policy).
 
     The pool holds ``P = keep_first + num_anchors + mid_capacity + 1`` frame slots per layer and
     stream (the ``+ 1`` is the slot the incoming frame is written to), allocated once.
 
-    Attributes
+    The retention knobs are declared once, on :class:`fvkv.RetentionOptions` (their defaults, bounds and
+    meaning are documented there). The flat keyword constructor is a thin layer over it:
+    ``FrameKVConfig(num_layers=..., mid_capacity=16, policy="fifo")`` equals
+    ``FrameKVConfig(num_layers=..., retention=RetentionOptions(mid_capacity=16, policy="fifo"))``, and every
+    retention field reads as an attribute (``cfg.mid_capacity`` is ``cfg.retention.mid_capacity``).
+
+    Parameters
     ----------
     num_layers, num_heads, head_dim, tokens_per_frame : int
         Shape of one frame segment per layer: ``[batch_size, num_heads, tokens_per_frame, head_dim]``.
-    mid_capacity : int
-        M, frames kept by the mid-term bank of each layer.
-    num_anchors : int
-        B_A, historical anchors per stream (shared by all layers); 0 disables the anchor tier.
-    keep_first : bool
-        Keep frame 0 for the whole stream in its own slot (never a candidate).
-    recent : int
-        K newest mid-term candidates that are always kept (they seed k-center); 0 <= K <= M.
-    policy : str
-        ``"kcenter"`` (default), ``"fifo"``, ``"random"``, ``"temporal"`` for the mid-term bank, or
-        ``"token_diversity"`` (token-level retention, InfiniteVGGT's rule, for comparisons).
-    anchor_gap : int
-        G, minimum frame distance between two promoted anchors.
-    tau_conf : float
-        Reliability threshold on ``phi = q * s`` (each min-max normalised over the window).
-    tau_novel : float
-        Novelty threshold on the pose-signature cosine distance to every current anchor.
-    anchor_window : int
-        W, frames in the sliding window over which confidence and sharpness are min-max normalised.
     batch_size : int
         Independent streams processed together; each makes its own selections.
     dtype : torch.dtype
         Storage and input dtype of keys and values (inputs must already have it).
-    seed : int
-        Seed of the ``random`` policy (counter-based, so a resumed stream draws the same).
-    backend : str
-        ``"auto"``, ``"triton"`` or ``"torch"`` (see :mod:`fvkv.backend`).
-    check_finite : str
-        ``"auto"`` checks new keys and values, and ``FrameStats`` (see ``nonfinite_stats``), for NaN/inf while
-        the check costs no steady-state host sync (on the CPU, or on CUDA until the pool is full); ``"always"``
-        checks every frame (a host sync); ``"never"`` skips the check. Nothing is checked while a CUDA graph
-        is being captured (a graph cannot read a flag back), so graph replays are unchecked.
-    token_per_head : bool
-        ``token_diversity`` only: select tokens per head instead of one selection shared by heads.
-    nonfinite_stats : str
-        What NaN/inf in a frame's :class:`FrameStats` does. ``"raise"`` (default): ``end_frame`` raises a
-        ``ValueError`` naming the field, before anything changes, wherever ``check_finite`` checks keys (the
-        check reads a flag back, so under ``"auto"`` a CUDA cache checks only until the pool is full).
-        ``"skip"``: no host check. Wherever the host does not look (``"skip"``, ``check_finite="never"``, a
-        full CUDA pool under ``"auto"``, a CUDA graph), the anchor tier drops on the device, per stream, the
-        statistics of a stream that holds NaN/inf (or whose confidence mean or sharpness overflow fp32): that
-        stream's frame is treated as one without statistics (not eligible, windows unchanged), so one bad
-        value never poisons the tier's windows or the first frame's pose. With ``num_anchors=0`` statistics
-        are not read at all, so the steady state reads nothing back either way.
+    retention : RetentionOptions, optional
+        Budget and policy (default ``RetentionOptions()``); must be bounded (resolve an unbounded one with
+        :meth:`RetentionOptions.for_length` first).
+    **retention_fields
+        Fields of :class:`RetentionOptions` (``mid_capacity``, ``num_anchors``, ``keep_first``, ``recent``,
+        ``policy``, ``anchor_gap``, ``tau_conf``, ``tau_novel``, ``anchor_window``, ``seed``, ``backend``,
+        ``check_finite``, ``token_per_head``, ``nonfinite_stats``), applied on top of ``retention``.
+
+    Raises
+    ------
+    TypeError
+        For an unknown keyword, naming it, or a ``retention`` that is not a :class:`RetentionOptions`.
+    ValueError
+        For a shape, dtype or retention field out of range, naming it (nothing is built).
     """
 
     num_layers: int
     num_heads: int
     head_dim: int
     tokens_per_frame: int
-    mid_capacity: int = 16
-    num_anchors: int = 0
-    keep_first: bool = True
-    recent: int = 0
-    policy: str = "kcenter"
-    anchor_gap: int = 20
-    tau_conf: float = 0.25
-    tau_novel: float = 0.05
-    anchor_window: int = 32
     batch_size: int = 1
     dtype: torch.dtype = torch.bfloat16
-    seed: int = 0
-    backend: str = "auto"
-    check_finite: str = "auto"
-    token_per_head: bool = False
-    nonfinite_stats: str = "raise"
+    retention: RetentionOptions = RetentionOptions()
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self,
+        num_layers: int,
+        num_heads: int,
+        head_dim: int,
+        tokens_per_frame: int,
+        *,
+        batch_size: int = 1,
+        dtype: torch.dtype = torch.bfloat16,
+        retention: RetentionOptions | None = None,
+        **retention_fields,
+    ) -> None:
+        shapes = dict(
+            num_layers=num_layers,
+            num_heads=num_heads,
+            head_dim=head_dim,
+            tokens_per_frame=tokens_per_frame,
+            batch_size=batch_size,
+        )
         for name in _SHAPE_FIELDS:
-            check.positive_int(name, getattr(self, name))
-        if self.dtype not in check.FLOAT_DTYPES:
-            raise ValueError(f"dtype must be one of {check.FLOAT_DTYPES}, got {self.dtype}")
-        RetentionOptions(**{name: getattr(self, name) for name in retention_fields()})  # validates them all
+            check.positive_int(name, shapes[name])
+        if dtype not in check.FLOAT_DTYPES:
+            raise ValueError(f"dtype must be one of {check.FLOAT_DTYPES}, got {dtype}")
+        unknown = sorted(set(retention_fields) - set(_RETENTION_FIELDS))
+        if unknown:
+            raise TypeError(
+                f"FrameKVConfig got unknown options {unknown}; shapes: {list(_SHAPE_FIELDS)} and dtype, "
+                f"retention fields: {list(_RETENTION_FIELDS)}"
+            )
+        retention = resolve_retention(retention, **retention_fields)
+        if retention.is_unbounded:
+            raise ValueError(
+                "retention must be bounded: a cache needs a capacity (call retention.for_length(frames) first)"
+            )
+        for name, value in (*shapes.items(), ("dtype", dtype), ("retention", retention)):
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_retention(
@@ -126,13 +123,8 @@ class FrameKVConfig:
             tokens_per_frame=tokens_per_frame,
             batch_size=batch_size,
             dtype=dtype,
-            **retention.cache_fields(),
+            retention=retention,
         )
-
-    @property
-    def retention(self) -> RetentionOptions:
-        """The retention part of this configuration (a new, validated object)."""
-        return RetentionOptions(**{name: getattr(self, name) for name in retention_fields()})
 
     @property
     def num_slots(self) -> int:
@@ -145,14 +137,39 @@ class FrameKVConfig:
         return self.num_slots - 1
 
     def replace(self, **changes) -> FrameKVConfig:
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed, shapes or retention fields alike (validated again)."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        """Plain-Python fields (the dtype as its name), e.g. for a state dict."""
-        out = dataclasses.asdict(self)
+        """Plain-Python fields, flat (shapes, the dtype as its name, every retention field), e.g. for a state dict."""
+        out = {name: getattr(self, name) for name in _SHAPE_FIELDS}
         out["dtype"] = str(self.dtype).replace("torch.", "")
+        out.update(self.retention.cache_fields())
         return out
+
+    def __setstate__(self, state: dict) -> None:
+        # A config pickled before the retention moved into its own object holds every field flat.
+        if "retention" not in state:
+            state = dict(state)
+            flat = {name: state.pop(name) for name in _RETENTION_FIELDS if name in state}
+            state["retention"] = RetentionOptions(**flat)
+        for name, value in state.items():
+            object.__setattr__(self, name, value)
+
+
+_RETENTION_FIELDS = retention_fields()
+
+
+def _read_retention(name: str) -> property:
+    def read(self: FrameKVConfig):
+        return getattr(self.retention, name)
+
+    return property(read, doc=f"``retention.{name}`` (see :class:`fvkv.RetentionOptions`).")
+
+
+for _name in _RETENTION_FIELDS:
+    setattr(FrameKVConfig, _name, _read_retention(_name))
+del _name
 
 
 @dataclass

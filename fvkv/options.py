@@ -5,6 +5,11 @@ it keeps and how it chooses (capacity, anchors, recent reserve, policy and its t
 finite check). :class:`fvkv.FrameKVConfig` is the two together; the adapters, the runners and every CLI take
 a ``RetentionOptions``. "Unbounded" is an explicit choice (:meth:`RetentionOptions.unbounded`), resolved to
 a concrete capacity once the stream length is known (:meth:`RetentionOptions.for_length`).
+
+Each field is declared once, with its bounds, command-line flag, metavar and one-line help as field metadata
+(:func:`retention_knobs`): the validation here and every command line's flags are built from it. A flag has
+one meaning everywhere: ``--mid-capacity M`` is the mid-term bank of each layer, ``--anchors B`` adds B anchor
+slots to the pool (it never takes them out of M).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 from fvkv import _validate as check
+from fvkv._knobs import Knob, knob, knobs_of
 from fvkv.backend import BACKENDS
 from fvkv.policies import POLICIES
 
@@ -28,9 +34,12 @@ class RetentionOptions:
     Attributes
     ----------
     mid_capacity : int
-        M, frames kept by the mid-term bank of each layer (>= 1).
+        M, frames kept by the mid-term bank of each layer (>= 1). Under ``token_diversity`` the bank holds
+        ``M * tokens_per_frame`` tokens instead: the same number of keys, chosen token by token. Always a
+        number: "keep every frame" is :meth:`unbounded`, never ``None``.
     num_anchors : int
-        B_A, historical anchors per stream (shared by all layers); 0 disables the anchor tier.
+        B_A, historical anchors per stream (shared by all layers), in slots of their own added to the pool
+        (``P = keep_first + B_A + M + 1``); 0 disables the anchor tier.
     keep_first : bool
         Keep frame 0 for the whole stream in its own slot (never a candidate).
     recent : int
@@ -60,47 +69,66 @@ class RetentionOptions:
         Set by :meth:`unbounded`: keep every frame (M = the stream's length, known only per stream).
     """
 
-    mid_capacity: int = 16
-    num_anchors: int = 0
-    keep_first: bool = True
-    recent: int = 0
-    policy: str = "kcenter"
-    anchor_gap: int = 20
-    tau_conf: float = 0.25
-    tau_novel: float = 0.05
-    anchor_window: int = 32
-    seed: int = 0
-    backend: str = "auto"
-    check_finite: str = "auto"
-    token_per_head: bool = False
-    nonfinite_stats: str = "raise"
-    is_unbounded: bool = False
+    mid_capacity: int = knob(
+        16, "M, frames in each layer's mid-term bank", flag="--mid-capacity", metavar="M", minimum=1
+    )
+    num_anchors: int = knob(
+        0,
+        "B_A, anchor slots per stream, added to the pool (0: no anchor tier)",
+        flag="--anchors",
+        metavar="B",
+        minimum=0,
+    )
+    keep_first: bool = knob(True, "keep frame 0 for the whole stream in its own slot")
+    recent: int = knob(
+        0, "K newest frames always kept (they seed k-center; K <= M)", flag="--recent", metavar="K", minimum=0
+    )
+    policy: str = knob("kcenter", "mid-term policy", flag="--policy", choices=POLICIES)
+    anchor_gap: int = knob(
+        20, "G, minimum frames between two promoted anchors", flag="--anchor-gap", metavar="G", minimum=1
+    )
+    tau_conf: float = knob(
+        0.25, "anchor reliability threshold on confidence x sharpness", flag="--tau-conf", metavar="X"
+    )
+    tau_novel: float = knob(
+        0.05, "anchor novelty threshold on the pose-signature distance", flag="--tau-novel", metavar="X"
+    )
+    anchor_window: int = knob(
+        32,
+        "W, frames over which confidence and sharpness are min-max normalised",
+        flag="--anchor-window",
+        metavar="W",
+        minimum=1,
+    )
+    seed: int = knob(0, "seed of the random policy", flag="--seed", metavar="N", minimum=0)
+    backend: str = knob("auto", "op backend of the caches", flag="--backend", choices=BACKENDS)
+    check_finite: str = knob(
+        "auto", "when new keys, values and statistics are checked for NaN/inf", choices=CHECK_FINITE
+    )
+    token_per_head: bool = knob(False, "token_diversity only: select tokens per head")
+    nonfinite_stats: str = knob("raise", "what NaN/inf in a frame's statistics does", choices=NONFINITE_STATS)
+    is_unbounded: bool = knob(
+        False, "keep every frame: each stream runs with M = its length (not with --mid-capacity)", flag="--unbounded"
+    )
 
     def __post_init__(self) -> None:
-        for name in ("mid_capacity", "anchor_gap", "anchor_window"):
-            check.positive_int(name, getattr(self, name))
-        check.positive_int("num_anchors", self.num_anchors, minimum=0)
-        check.positive_int("recent", self.recent, minimum=0)
-        check.positive_int("seed", self.seed, minimum=0)
+        # Each field's own bounds come from its knob; what relates two fields is checked after.
+        for spec in _KNOBS:
+            value = getattr(self, spec.name)
+            if spec.minimum is not None:
+                check.positive_int(spec.name, value, minimum=spec.minimum)
+            elif spec.choices is not None:
+                if value not in spec.choices:
+                    raise ValueError(f"{spec.name} must be one of {spec.choices}, got {value!r}")
+            elif isinstance(_DEFAULTS[spec.name], bool):
+                if not isinstance(value, bool):
+                    raise TypeError(f"{spec.name} must be a bool, got {type(value).__name__}")
+            elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{spec.name} must be a finite number, got {value!r}")
         if self.seed >= 2**32:
             raise ValueError(f"seed must be < 2**32 (the random policy hashes 32 bits), got {self.seed}")
         if self.recent > self.mid_capacity:
             raise ValueError(f"recent must be <= mid_capacity ({self.mid_capacity}), got {self.recent}")
-        for name in ("keep_first", "token_per_head", "is_unbounded"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name} must be a bool, got {type(getattr(self, name)).__name__}")
-        if self.policy not in POLICIES:
-            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.check_finite not in CHECK_FINITE:
-            raise ValueError(f"check_finite must be one of {CHECK_FINITE}, got {self.check_finite!r}")
-        if self.nonfinite_stats not in NONFINITE_STATS:
-            raise ValueError(f"nonfinite_stats must be one of {NONFINITE_STATS}, got {self.nonfinite_stats!r}")
-        for name in ("tau_conf", "tau_novel"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
         if self.policy == "token_diversity" and (self.num_anchors or self.recent):
             raise ValueError(
                 "num_anchors and recent must be 0 with policy='token_diversity' (token-level "
@@ -140,6 +168,19 @@ class RetentionOptions:
         fields = self.to_dict()
         del fields["is_unbounded"]
         return fields
+
+
+_KNOBS = knobs_of(RetentionOptions)
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(RetentionOptions)}
+
+
+def retention_knobs() -> tuple[Knob, ...]:
+    """The :class:`~fvkv._knobs.Knob` of every :class:`RetentionOptions` field: help, flag, metavar, bounds.
+
+    The one declaration of each retention knob: the options validate against it, and every command line
+    (:func:`fvkv.cli.options.add_retention_arguments`, the benchmarks) builds its flags from it.
+    """
+    return _KNOBS
 
 
 def retention_fields() -> tuple[str, ...]:

@@ -2,8 +2,10 @@
 
 :func:`add_retention_arguments` adds the flags of :class:`fvkv.RetentionOptions` to a parser (each command
 picks the ones that make sense for it with ``which``), and :func:`retention_from_args` builds the options
-back from the parsed arguments. The defaults are ``RetentionOptions()``'s, so one knob has one default in
-every command. :func:`add_device_argument` and :func:`resolve_device` are the one ``--device`` convention.
+back from the parsed arguments. Each flag's spelling, metavar, bounds and help come from its field's
+metadata (:func:`fvkv.options.retention_knobs`), its default from ``RetentionOptions()`` unless the command
+passes its own ``defaults`` (a benchmark measuring one configuration): one spelling and one meaning per knob
+in every command. :func:`add_device_argument` and :func:`resolve_device` are the one ``--device`` convention.
 
 This module imports neither torch nor fvkv's library at import time: the policy and backend registries
 are read when a parser is built, torch when a device is resolved.
@@ -15,29 +17,9 @@ import argparse
 import os
 import re
 
-#: Every retention flag: name (as in ``which``) -> (option string, RetentionOptions field, help).
-RETENTION_FLAGS = {
-    "mid_capacity": ("--mid-capacity", "mid_capacity", "M, frames in each layer's mid-term bank"),
-    "anchors": ("--anchors", "num_anchors", "B_A, historical anchors per stream (0: no anchor tier)"),
-    "recent": ("--recent", "recent", "K newest frames always kept (they seed k-center; K <= M)"),
-    "policy": ("--policy", "policy", "mid-term policy"),
-    "anchor_gap": ("--anchor-gap", "anchor_gap", "G, minimum frames between two promoted anchors"),
-    "tau_conf": ("--tau-conf", "tau_conf", "anchor reliability threshold on confidence x sharpness"),
-    "tau_novel": ("--tau-novel", "tau_novel", "anchor novelty threshold on the pose-signature distance"),
-    "anchor_window": (
-        "--anchor-window",
-        "anchor_window",
-        "W, frames over which confidence and sharpness are min-max normalised",
-    ),
-    "seed": ("--seed", "seed", "seed of the random policy"),
-    "backend": ("--backend", "backend", "op backend of the caches"),
-    "unbounded": (
-        "--unbounded",
-        "is_unbounded",
-        "keep every frame: each stream runs with M = its length (not with --mid-capacity)",
-    ),
-}
 #: The flags a command gets when it does not choose (``--unbounded`` only where a stream's length is known).
+#: Keys are the flags without dashes (``"anchors"`` is ``--anchors``); each flag is declared once, on its
+#: :class:`fvkv.RetentionOptions` field (:func:`fvkv.options.retention_knobs`).
 DEFAULT_WHICH = (
     "mid_capacity",
     "anchors",
@@ -51,17 +33,6 @@ DEFAULT_WHICH = (
     "backend",
 )
 
-_INT_FLAGS = {"mid_capacity": 1, "anchors": 0, "recent": 0, "anchor_gap": 1, "anchor_window": 1, "seed": 0}
-_METAVARS = {
-    "mid_capacity": "M",
-    "anchors": "B",
-    "recent": "K",
-    "anchor_gap": "G",
-    "anchor_window": "W",
-    "seed": "N",
-    "tau_conf": "X",
-    "tau_novel": "X",
-}
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
 
@@ -101,6 +72,13 @@ def _finite_float(text: str) -> float:
     return value
 
 
+def retention_knobs_by_key() -> dict:
+    """Every retention knob that has a flag, by the flag without dashes (``"anchors"`` -> ``num_anchors``'s knob)."""
+    from fvkv.options import retention_knobs
+
+    return {spec.key: spec for spec in retention_knobs() if spec.flag is not None}
+
+
 def add_retention_arguments(
     parser,
     *,
@@ -118,7 +96,8 @@ def add_retention_arguments(
     defaults : RetentionOptions, optional
         Default of each flag; ``RetentionOptions()`` when omitted (M = 16, no anchors, kcenter, ...).
     which : iterable of str
-        Keys of :data:`RETENTION_FLAGS` to add (default :data:`DEFAULT_WHICH`: all but ``unbounded``).
+        Flags to add, without their dashes (``"mid_capacity"``, ``"anchors"``, ``"unbounded"``: the keys of
+        :func:`retention_knobs_by_key`; default :data:`DEFAULT_WHICH`: all but ``unbounded``).
     frame_policies_only : bool
         Offer only the frame-level policies (:data:`fvkv.policies.FRAME_POLICIES`) for ``--policy``, for
         commands whose host model needs frame slots; otherwise every registered policy.
@@ -132,40 +111,44 @@ def add_retention_arguments(
     -------
     The parser (or group), for chaining.
     """
-    from fvkv.backend import BACKENDS
     from fvkv.options import RetentionOptions
-    from fvkv.policies import FRAME_POLICIES, POLICIES
+    from fvkv.policies import FRAME_POLICIES
 
     defaults = RetentionOptions() if defaults is None else defaults
     if not isinstance(defaults, RetentionOptions):
         raise TypeError(f"defaults must be a RetentionOptions, got {type(defaults).__name__}")
+    knobs = retention_knobs_by_key()
     which = tuple(which)
-    unknown = sorted(set(which) - set(RETENTION_FLAGS))
+    unknown = sorted(set(which) - set(knobs))
     if unknown:
-        raise ValueError(f"which names unknown retention flags {unknown}; known: {sorted(RETENTION_FLAGS)}")
+        raise ValueError(f"which names unknown retention flags {unknown}; known: {sorted(knobs)}")
     helps = dict(helps or {})
+    unknown = sorted(set(helps) - set(which))
+    if unknown:
+        raise ValueError(f"helps names flags {unknown} that which does not add")
     # --mid-capacity and --unbounded contradict each other: argparse rejects both on one command line.
     capacity = parser.add_mutually_exclusive_group() if {"mid_capacity", "unbounded"} <= set(which) else parser
     for key in which:
-        flag, field, text = RETENTION_FLAGS[key]
-        text = helps.get(key, text)
-        if show_defaults and key != "unbounded":
+        spec = knobs[key]
+        default = getattr(defaults, spec.name)
+        text = helps.get(key, spec.help)
+        if show_defaults and not isinstance(default, bool):
             text += " (default: %(default)s)"
-        default = getattr(defaults, field)
-        kwargs: dict = {"dest": f"retention_{field}", "default": default, "help": text}
+        kwargs: dict = {"dest": f"retention_{spec.name}", "default": default, "help": text}
         target = capacity if key in ("mid_capacity", "unbounded") else parser
-        if key == "unbounded":
-            target.add_argument(flag, action="store_true", **kwargs)
+        if isinstance(default, bool):
+            # A switch turns on what is off by default (only such knobs have a flag).
+            target.add_argument(spec.flag, action="store_true", **kwargs)
             continue
-        if key in _INT_FLAGS:
-            kwargs.update(type=int_at_least(_INT_FLAGS[key]), metavar=_METAVARS[key])
-        elif key in ("tau_conf", "tau_novel"):
-            kwargs.update(type=_finite_float, metavar=_METAVARS[key])
-        elif key == "policy":
-            kwargs["choices"] = FRAME_POLICIES if frame_policies_only else POLICIES
-        elif key == "backend":
-            kwargs["choices"] = BACKENDS
-        target.add_argument(flag, **kwargs)
+        if spec.minimum is not None:
+            kwargs["type"] = int_at_least(spec.minimum)
+        elif spec.choices is not None:
+            kwargs["choices"] = FRAME_POLICIES if spec.name == "policy" and frame_policies_only else spec.choices
+        else:
+            kwargs["type"] = _finite_float
+        if spec.metavar is not None:
+            kwargs["metavar"] = spec.metavar
+        target.add_argument(spec.flag, **kwargs)
     # Fields the command does not expose keep the defaults it was given (an argument group shares its
     # parser's defaults).
     parser.set_defaults(_retention_defaults=defaults)
@@ -192,6 +175,39 @@ def retention_from_args(args: argparse.Namespace, *, command: str | None = None)
     except (TypeError, ValueError) as err:
         prog = f"fvkv {command or getattr(args, 'command', None) or ''}".strip()
         raise SystemExit(f"{prog}: retention options: {err}") from None
+
+
+def retention_argv(options, which=DEFAULT_WHICH) -> list[str]:
+    """The command line that gives ``options`` back through :func:`add_retention_arguments` (same ``which``).
+
+    For a parent that starts child commands with its own retention (a benchmark's per-mode subprocesses).
+
+    Raises
+    ------
+    ValueError
+        When ``options`` differ from the defaults in a field that ``which`` has no flag for (the child would
+        silently run with another retention).
+    """
+    from fvkv.options import RetentionOptions
+
+    if not isinstance(options, RetentionOptions):
+        raise TypeError(f"options must be a RetentionOptions, got {type(options).__name__}")
+    knobs = retention_knobs_by_key()
+    offered = {knobs[key].name: knobs[key] for key in which}
+    default = RetentionOptions()
+    argv: list[str] = []
+    for name, value in options.to_dict().items():
+        spec = offered.get(name)
+        if name == "mid_capacity" and options.is_unbounded:
+            continue  # --unbounded stands for it (the two flags exclude each other)
+        if spec is None:
+            if value != getattr(default, name):
+                raise ValueError(f"options.{name}={value!r} has no flag among {list(which)}")
+        elif isinstance(value, bool):
+            argv += [spec.flag] if value else []
+        else:
+            argv += [spec.flag, str(value)]
+    return argv
 
 
 def retention_label(options) -> str:
