@@ -45,7 +45,7 @@ def _spec(frames, **kw):
 
 # ---------------------------------------------------------------------------------------------- variants
 def test_variants_share_one_pool_and_name_the_anchor_variants():
-    variants = drift_variants(RetentionOptions(mid_capacity=6), anchors=2)
+    variants = drift_variants(RetentionOptions(mid_capacity=6), anchors_from_mid=2)
     assert list(variants) == [
         "kcenter",
         "kcenter+anchors",
@@ -68,12 +68,15 @@ def test_variants_share_one_pool_and_name_the_anchor_variants():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"retention": RetentionOptions(mid_capacity=4), "anchors": 4}, "anchors must be < mid_capacity"),
+        (
+            {"retention": RetentionOptions(mid_capacity=4), "anchors_from_mid": 4},
+            "anchors_from_mid must be < mid_capacity",
+        ),
         ({"retention": RetentionOptions.unbounded()}, "bounded"),
         ({"policies": ["fifo", "fifo"]}, "twice"),
         ({"policies": ["lru"]}, "not among"),
         ({"policies": []}, "at least one"),
-        ({"anchors": -1}, "anchors"),
+        ({"anchors_from_mid": -1}, "anchors_from_mid"),
     ],
 )
 def test_variants_reject_bad_budgets(kwargs, match):
@@ -223,7 +226,7 @@ def _fake_model():
 def test_streamvggt_pass_is_zero_when_the_capacity_covers_the_stream():
     model = _fake_model()
     frames = torch.rand(8, 3, 28, 42)
-    result = drift_streamvggt(model, frames, mid_capacity=8, anchors=2, queries=None, device="cpu")
+    result = drift_streamvggt(model, frames, mid_capacity=8, anchors_from_mid=2, queries=None, device="cpu")
     assert result.frames == 8 and result.num_layers == len(model.aggregator.global_blocks)
     for r in result.attention_rows:
         assert r["teacher_forced"] <= FP32, r
@@ -240,7 +243,7 @@ def test_streamvggt_pass_is_zero_when_the_capacity_covers_the_stream():
 def test_streamvggt_pass_measures_every_variant_under_a_small_budget():
     model = _fake_model()
     frames = torch.rand(9, 3, 28, 42)
-    result = drift_streamvggt(model, frames, mid_capacity=3, anchors=1, queries=5, device="cpu")
+    result = drift_streamvggt(model, frames, mid_capacity=3, anchors_from_mid=1, queries=5, device="cpu")
     layers, names = result.num_layers, list(result.variants)
     assert len(result.attention_rows) == 9 * len(names) * layers
     assert len(result.output_rows) == 9 * (len(names) - 1)
@@ -271,11 +274,11 @@ def test_streamvggt_tiny_random_weights_drift_on_cpu():
 
     model = random_streamvggt("tiny", device="cpu", seed=0)
     frames = synthetic_video(8, 56, 70, seed=0)
-    covered = drift_streamvggt(model, frames, mid_capacity=8, anchors=2, queries=None, device="cpu")
+    covered = drift_streamvggt(model, frames, mid_capacity=8, anchors_from_mid=2, queries=None, device="cpu")
     assert max(r["teacher_forced"] for r in covered.attention_rows) <= FP32
     assert max(r["free_running"] for r in covered.attention_rows if r["policy"] != "token_diversity") <= FP32
     assert max(r["depth_rel"] for r in covered.output_rows) <= FP32
-    bounded = drift_streamvggt(model, frames, mid_capacity=2, anchors=1, queries=None, device="cpu")
+    bounded = drift_streamvggt(model, frames, mid_capacity=2, anchors_from_mid=1, queries=None, device="cpu")
     late = [r["teacher_forced"] for r in bounded.attention_rows if r["frame"] >= 5]
     assert late and max(late) > 1e-3 and all(math.isfinite(v) for v in late)
     assert all(math.isfinite(r["depth_rel"]) for r in bounded.output_rows)

@@ -142,7 +142,7 @@ def test_drift_on_the_streamvggt_layout_writes_every_file(tmp_path, monkeypatch)
                 str(out),
                 "--mid-capacity",
                 "3",
-                "--anchors",
+                "--anchors-from-mid",
                 "1",
                 "--queries",
                 "16",
@@ -186,7 +186,7 @@ def test_drift_random_weights_tiny_streamvggt_on_cpu(tmp_path):
                 "8",
                 "--mid-capacity",
                 "2",
-                "--anchors",
+                "--anchors-from-mid",
                 "1",
                 "--policies",
                 "kcenter",
@@ -218,7 +218,12 @@ def test_drift_help_documents_every_option():
     [
         (["--frames", "0"], "--frames must be >= 1"),
         (["--queries", "0"], "--queries must be >= 1"),
-        (["--anchors", "-1"], "--anchors must be >= 0"),
+        (["--anchors-from-mid", "-1"], "--anchors-from-mid must be >= 0"),
+        # --anchors adds B slots in every other command; drift's variants take B out of M under their own flag.
+        (
+            ["--anchors", "2"],
+            "--anchors is not a drift flag: the '+anchors' variants take B anchors out of M, --anchors-from-mid 2",
+        ),
         (["--policies", "fifo", "fifo"], "twice"),
         (["--input", "x"], "--input needs --checkpoint or --random-weights"),
         (["--no-free-running"], "--no-free-running needs"),
@@ -229,7 +234,7 @@ def test_drift_help_documents_every_option():
         (["--bogus", "1"], "unrecognized arguments: --bogus 1"),
         (["--checkpoint", "missing.pt", "--random-weights"], "not allowed with"),
         (["--checkpoint", "missing.pt"], "--checkpoint needs --input"),
-        (["--random-weights", "--anchors", "3"], "anchors must be < mid_capacity"),
+        (["--random-weights", "--anchors-from-mid", "3"], "anchors_from_mid must be < mid_capacity"),
         (["--device", "cuda:7"], "--device"),
     ],
 )
@@ -296,7 +301,7 @@ def test_read_drift_outputs_round_trips_a_free_run(tmp_path, monkeypatch):
     ckpt.write_bytes(b"stand-in")
     out = tmp_path / "fr"
     argv = ["--checkpoint", str(ckpt), "--input", str(write_image_folder(tmp_path / "frames", 6))]
-    argv += ["--mid-capacity", "2", "--anchors", "1", "--policies", "kcenter", "fifo", "--queries", "16"]
+    argv += ["--mid-capacity", "2", "--anchors-from-mid", "1", "--policies", "kcenter", "fifo", "--queries", "16"]
     argv += ["--device", "cpu", "--no-progress", "--no-plot", "--out", str(out)]
     assert main(["drift", *argv]) == 0
     result = read_drift_outputs(out)

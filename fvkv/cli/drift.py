@@ -1,8 +1,9 @@
 """``fvkv drift``: how far each bounded policy drifts from the unbounded model, with no ground truth.
 
 Runs the same frames through the unbounded model (every frame kept) and through one cache per policy variant
-under one budget (first frame + M frames + the current frame per layer; with ``--anchors B`` each
-frame-level policy also as ``<policy>+anchors``, B anchors + M - B mid-term frames, the same pool), and
+under one budget (first frame + M frames + the current frame per layer; with ``--anchors-from-mid B`` each
+frame-level policy also as ``<policy>+anchors``, B anchors taken out of M: B anchors + M - B mid-term frames,
+the same pool), and
 reports, per variant, global layer and frame:
 
 - the relative error ``||o - o_full|| / ||o_full||`` of the new frame's attention output against
@@ -77,13 +78,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="policies to compare under the same budget",
     )
     p.add_argument(
-        "--anchors",
+        "--anchors-from-mid",
         type=int,
         default=4,
-        help="B: StreamVGGT also runs each frame-level policy as '<policy>+anchors' (B anchors + M - B "
-        "mid-term frames, fed by the depth confidence, image and pose); 0: no anchor variants. The "
-        "simulated stream has no such statistics and runs none",
+        metavar="B",
+        help="StreamVGGT also runs each frame-level policy as '<policy>+anchors': B anchors taken out of M "
+        "(B anchors + M - B mid-term frames, the same pool; fed by the depth confidence, image and pose); 0: no "
+        "anchor variants. The simulated stream has no such statistics and runs none",
     )
+    # Elsewhere --anchors B adds B slots to the pool; here the variants take them out of M. The old spelling
+    # is refused by name rather than read with either meaning (argparse would take it as an abbreviation).
+    p.add_argument("--anchors", dest="anchors_old_spelling", default=None, help=argparse.SUPPRESS)
     p.add_argument(
         "--queries",
         type=int,
@@ -147,10 +152,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    for option, minimum in (("frames", 1), ("queries", 1), ("stride", 1), ("anchors", 0)):
+    if args.anchors_old_spelling is not None:
+        usage_error(
+            "drift",
+            "--anchors is not a drift flag: the '+anchors' variants take B anchors out of M, "
+            f"--anchors-from-mid {args.anchors_old_spelling}",
+        )
+    for option, minimum in (("frames", 1), ("queries", 1), ("stride", 1), ("anchors_from_mid", 0)):
         value = getattr(args, option)
         if value is not None and value < minimum:
-            usage_error("drift", f"--{option} must be >= {minimum}, got {value}")
+            usage_error("drift", f"--{option.replace('_', '-')} must be >= {minimum}, got {value}")
     check_simulation_arguments(args, "drift")
     if len(set(args.policies)) != len(args.policies):
         usage_error("drift", f"--policies lists a policy twice: {args.policies}")
@@ -237,7 +248,7 @@ def _run_streamvggt(args, retention, device, common):
 
     frames_cap = args.frames or STREAMVGGT_FRAMES
     # The budget is checked before a model is built (a full-size one takes a while).
-    drift_variants(retention, args.policies, anchors=args.anchors)
+    drift_variants(retention, args.policies, anchors_from_mid=args.anchors_from_mid)
     try:
         if args.random_weights:
             model = random_streamvggt(args.model_size, device=device, seed=retention.seed)
@@ -255,7 +266,7 @@ def _run_streamvggt(args, retention, device, common):
     return drift_streamvggt(
         model,
         frames,
-        anchors=args.anchors,
+        anchors_from_mid=args.anchors_from_mid,
         free_running=not args.no_free_running,
         device=device,
         stride=args.stride,

@@ -58,7 +58,10 @@ PLOT_FLOOR = 1e-6
 
 # ---------------------------------------------------------------------------------------------- variants
 def drift_variants(
-    retention: RetentionOptions | None = None, policies: Sequence[str] = DRIFT_POLICIES, *, anchors: int = 0
+    retention: RetentionOptions | None = None,
+    policies: Sequence[str] = DRIFT_POLICIES,
+    *,
+    anchors_from_mid: int = 0,
 ) -> dict[str, RetentionOptions]:
     """The bounded memories a drift run compares, all holding the same number of frames per layer.
 
@@ -69,10 +72,10 @@ def drift_variants(
         bounded. Its ``policy`` and ``num_anchors`` are replaced per variant.
     policies : sequence of str
         Policies of :data:`fvkv.policies.POLICIES`, each once.
-    anchors : int
-        B_A >= 0. With B_A > 0, every frame-level policy also runs as ``"<policy>+anchors"``: B_A anchors and
-        M - B_A mid-term frames, the same pool as M mid-term frames (so B_A < M). ``token_diversity`` has
-        no anchor tier.
+    anchors_from_mid : int
+        B >= 0. With B > 0, every frame-level policy also runs as ``"<policy>+anchors"``: B anchors taken out
+        of the budget, M - B mid-term frames, the same pool as M mid-term frames (so B < M). Not
+        ``num_anchors``, which adds B slots to the pool. ``token_diversity`` has no anchor tier.
 
     Returns
     -------
@@ -94,16 +97,17 @@ def drift_variants(
         raise ValueError(f"policies {unknown} are not among {POLICIES}")
     if len(set(policies)) != len(policies):
         raise ValueError(f"policies lists a policy twice: {policies}")
-    if isinstance(anchors, bool) or not isinstance(anchors, int) or anchors < 0:
-        raise ValueError(f"anchors must be an int >= 0, got {anchors!r}")
+    B = anchors_from_mid
+    if isinstance(B, bool) or not isinstance(B, int) or B < 0:
+        raise ValueError(f"anchors_from_mid must be an int >= 0, got {B!r}")
     M = retention.mid_capacity
-    if anchors and anchors >= M:
+    if B and B >= M:
         raise ValueError(
-            f"anchors must be < mid_capacity ({M}): the anchor variants keep B_A anchors and M - B_A "
-            f"mid-term frames, the same pool as M mid-term frames; got anchors={anchors}"
+            f"anchors_from_mid must be < mid_capacity ({M}): the anchor variants keep B anchors and M - B "
+            f"mid-term frames, the same pool as M mid-term frames; got anchors_from_mid={B}"
         )
-    if anchors and retention.recent > M - anchors:
-        raise ValueError(f"recent ({retention.recent}) must be <= mid_capacity - anchors ({M - anchors})")
+    if B and retention.recent > M - B:
+        raise ValueError(f"recent ({retention.recent}) must be <= mid_capacity - anchors_from_mid ({M - B})")
     out: dict[str, RetentionOptions] = {}
     for policy in policies:
         if policy == "token_diversity":
@@ -111,10 +115,8 @@ def drift_variants(
             out[policy] = retention.replace(policy=policy, num_anchors=0, recent=0, backend="torch")
             continue
         out[policy] = retention.replace(policy=policy, num_anchors=0)
-        if anchors:
-            out[policy + ANCHORS_SUFFIX] = retention.replace(
-                policy=policy, num_anchors=anchors, mid_capacity=M - anchors
-            )
+        if B:
+            out[policy + ANCHORS_SUFFIX] = retention.replace(policy=policy, num_anchors=B, mid_capacity=M - B)
     return out
 
 
@@ -447,7 +449,7 @@ def drift_simulated(
         raise ValueError(f"values must be 'keys' or 'stream', got {values!r}")
     check_queries(queries)
     retention = resolve_retention(retention, **overrides)
-    variants = drift_variants(retention, policies, anchors=0)
+    variants = drift_variants(retention, policies)
     seed = retention.seed if seed is None else seed
     device = torch.device(device)
     L, H, N, D, T = spec.num_layers, spec.num_heads, spec.tokens_per_frame, spec.head_dim, spec.frames

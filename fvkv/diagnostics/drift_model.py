@@ -86,7 +86,7 @@ def drift_streamvggt(
     *,
     policies: Sequence[str] = DRIFT_POLICIES,
     retention: RetentionOptions | None = None,
-    anchors: int = 4,
+    anchors_from_mid: int = 4,
     queries: int | None = 256,
     free_running: bool = True,
     device: torch.device | str | None = None,
@@ -111,9 +111,10 @@ def drift_streamvggt(
         Patched per pass and reverted afterwards.
     frames : Tensor[T, 3, H, W] in [0, 1], or a folder, video or image paths (read once per pass)
         Its length must be known (a video needs ``max_frames``): the unbounded pool is allocated for it.
-    policies, retention, anchors, **overrides
-        As for :func:`drift_variants` (``anchors`` > 0: the ``+anchors`` variants; their tier is fed by each
-        run's own depth confidence, image and pose, the reference's in the teacher-forced pass).
+    policies, retention, anchors_from_mid, **overrides
+        As for :func:`drift_variants` (``anchors_from_mid`` > 0: the ``+anchors`` variants, B anchors out of M;
+        their tier is fed by each run's own depth confidence, image and pose, the reference's in the
+        teacher-forced pass).
     queries : int or None
         Query tokens sampled per frame for the attention errors (None: all).
     free_running : bool
@@ -143,7 +144,7 @@ def drift_streamvggt(
         )
     check_queries(queries)
     retention = resolve_retention(retention, **overrides)
-    variants = drift_variants(retention, policies, anchors=anchors)
+    variants = drift_variants(retention, policies, anchors_from_mid=anchors_from_mid)
     seed = retention.seed if seed is None else seed
     n = count_frames(frames, stride=stride, max_frames=max_frames)
     if n is None:
