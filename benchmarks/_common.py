@@ -18,7 +18,26 @@ from pathlib import Path
 
 import torch
 
+from fvkv.cli.options import add_retention_arguments, retention_from_args
+from fvkv.options import RetentionOptions
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+#: The README's retention (``mid_capacity=16, num_anchors=4``): what the user-facing benchmarks run by default.
+README_RETENTION = RetentionOptions(num_anchors=4)
+
+
+def add_retention_flags(parser, which, defaults: RetentionOptions = README_RETENTION, **kwargs):
+    """The retention flags ``which`` (keys as in :func:`fvkv.cli.options.add_retention_arguments`) on ``parser``.
+
+    Their spelling, bounds and help are fvkv's own (one flag per knob, one meaning in every command); their
+    defaults are the configuration the benchmark measures (``defaults``), shown in ``--help``.
+    """
+    return add_retention_arguments(parser, which=which, defaults=defaults, show_defaults=True, **kwargs)
+
+
+def retention_of(args) -> RetentionOptions:
+    """The retention that flags added by :func:`add_retention_flags` name (a one-line error if they contradict)."""
+    return retention_from_args(args, command=Path(sys.argv[0]).stem)
 
 
 def gpu_name(device: int | None = None) -> str:

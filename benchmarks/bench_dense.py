@@ -362,7 +362,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--streams", default="1,8", help="stream counts (batched frames), comma-separated")
     p.add_argument("--tiny", action="store_true", help="4 blocks of width 64 on 25 tokens (runs on a CPU)")
     p.add_argument("--device", choices=("cuda", "cpu"), default=None, help="default: cuda if present")
-    p.add_argument("--backend", default="inductor", help="torch.compile backend (aot_eager: trace only)")
+    # Not --backend: that is the caches' op backend in every fvkv command (as bench_kernels names it too).
+    p.add_argument("--compile-backend", default="inductor", help="torch.compile backend (aot_eager: trace only)")
     p.add_argument("--variant-timeout", type=float, default=None, help="with --all: seconds per variant")
     p.add_argument("--out", type=Path, default=None, help="JSON of one variant (with --variant)")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR)
@@ -391,14 +392,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not args.all:
         size = "tiny" if args.tiny else "full"
-        run_variant(args.variant, size, streams, args.backend, args.out_dir, args.out, args.device)
+        run_variant(args.variant, size, streams, args.compile_backend, args.out_dir, args.out, args.device)
         return 0
     parts = []
     for variant in variants:
         part = args.out_dir / f"dense_{variant}.part.json"
         part.unlink(missing_ok=True)
         cmd = [sys.executable, __file__, "--variant", variant, "--out", str(part), "--out-dir", str(args.out_dir)]
-        cmd += ["--streams", args.streams, "--backend", args.backend] + (["--tiny"] if args.tiny else [])
+        cmd += ["--streams", args.streams, "--compile-backend", args.compile_backend]
+        cmd += ["--tiny"] if args.tiny else []
         cmd += ["--device", args.device] if args.device else []
         with tempfile.TemporaryDirectory(prefix="fvkv-inductor-") as cache:
             env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": cache, "TRITON_CACHE_DIR": os.path.join(cache, "triton")}

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 import torch
-from _common import environment, results_path, streamvggt_on_path, write_csv
+from _common import add_retention_flags, environment, results_path, retention_of, streamvggt_on_path, write_csv
 
 PARTS = (
     "embed",
@@ -189,9 +189,7 @@ def section_parts(args, device) -> dict:
     model, video = _model_and_video(args, device, frames)
     # check_finite="never": an eager update checks new keys until the pool is full (a host sync per layer), and with
     # anchors it may never fill; the timed frames must not wait on the host (replays never check).
-    handle = apply_fvkv_to_streamvggt(
-        model, mid_capacity=args.mid_capacity, num_anchors=args.anchors, check_finite="never"
-    )
+    handle = apply_fvkv_to_streamvggt(model, retention=retention_of(args).replace(check_finite="never"))
     outputs = OUTPUTS
     cuda = device.type == "cuda"
     _, amp, heads = frame_setup(model, handle, outputs, device, cuda, None)
@@ -248,7 +246,11 @@ def section_parts(args, device) -> dict:
         )
     replay = statistics.median(replay_ms) if replay_ms else None
     return {
-        "options": {"mid_capacity": args.mid_capacity, "num_anchors": args.anchors, "heads_dtype": args.heads_dtype},
+        "options": {
+            "mid_capacity": retention_of(args).mid_capacity,
+            "num_anchors": retention_of(args).num_anchors,
+            "heads_dtype": args.heads_dtype,
+        },
         "compile": compile_enabled(args.compile, device),
         "attention": handle.attention,
         "valid_slots_per_layer": valid,
@@ -294,13 +296,14 @@ def section_replay(args, device) -> dict:
 
     frames = args.warm + 30
     model, video = _model_and_video(args, device, frames)
-    gen = stream(model, video, outputs=OUTPUTS, cuda_graph=True, progress=False, mid_capacity=args.mid_capacity)
-    result = {"num_anchors": 0, "mid_capacity": args.mid_capacity}
+    M = retention_of(args).mid_capacity
+    gen = stream(model, video, outputs=OUTPUTS, cuda_graph=True, progress=False, mid_capacity=M)
+    result = {"num_anchors": 0, "mid_capacity": M}
     traces = Path(tempfile.mkdtemp(prefix="fvkv-trace-"))
     with torch.no_grad():
         next(gen)
         for t in range(1, frames):
-            phase = "steady" if t > args.mid_capacity + 2 else "warmup"
+            phase = "steady" if t > M + 2 else "warmup"
             profiled = t in (5, frames - 5)
             _sync(device)
             host = time.perf_counter()
@@ -435,8 +438,7 @@ def main(argv=None) -> int:
     p.add_argument("--sections", default="parts,numerics,compile")
     p.add_argument("--size", choices=("full", "tiny"), default="full")
     p.add_argument("--device", default=None)
-    p.add_argument("--mid-capacity", type=int, default=16)
-    p.add_argument("--anchors", type=int, default=4)
+    add_retention_flags(p, ("mid_capacity", "anchors"))
     p.add_argument("--warm", type=int, default=24, help="frames before the timed ones (the pool fills)")
     p.add_argument("--timed", type=int, default=5)
     p.add_argument("--replays", type=int, default=10)

@@ -30,7 +30,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import environment, results_path, write_csv  # noqa: E402
+from _common import add_retention_flags, environment, results_path, retention_of, write_csv  # noqa: E402
+
+from fvkv.options import RetentionOptions  # noqa: E402
 
 PROVIDERS = ("torch", "torch.compile", "triton", "torch-graph", "triton-graph")
 COLUMNS = (
@@ -462,7 +464,7 @@ def _matches(out, ref) -> bool:
 
 
 def run(args) -> list[dict]:
-    shapes = Shapes(batch=args.batch, mid=args.mid)
+    shapes = Shapes(batch=args.batch, mid=retention_of(args).mid_capacity)
     if args.small:
         shapes = dataclasses.replace(shapes, layers=2, heads=2, tokens=37, mid=4)
     env = environment()
@@ -568,7 +570,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ops", default=",".join(BENCHES), help=f"comma list from {','.join(BENCHES)}")
     parser.add_argument("--providers", default=",".join(PROVIDERS), help="comma list of providers")
     parser.add_argument("--batch", type=int, default=1, help="streams (G = 24 layers x batch)")
-    parser.add_argument("--mid", type=int, default=24, help="mid-term bank capacity M")
+    # M = 24: the peers' figures (their baseline tool's --M 24).
+    add_retention_flags(parser, ("mid_capacity",), defaults=RetentionOptions(mid_capacity=24))
     parser.add_argument("--plot", action="store_true", help="also write a PNG next to the CSV")
     parser.add_argument("--out", type=Path, default=None, help="results directory (default benchmarks/results)")
     parser.add_argument(

@@ -36,7 +36,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
-from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import RESULTS_DIR, add_retention_flags, environment, results_path, retention_of, write_csv  # noqa: E402
 from _common import gib as _gib
 from _common import streamvggt_on_path as _src_on_path
 from _common import sync as _sync
@@ -76,7 +76,8 @@ def memory_flat(samples: list[dict]) -> bool | None:
 
 
 def _options(args) -> dict:
-    return {"mid_capacity": args.mid_capacity, "num_anchors": args.num_anchors}
+    retention = retention_of(args)
+    return {"mid_capacity": retention.mid_capacity, "num_anchors": retention.num_anchors}
 
 
 def time_lanes(model, video, lanes: int, args, device) -> dict:
@@ -241,8 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=200, help="frames per lane (steps of each run)")
     p.add_argument("--skip-steps", type=int, default=40, help="first steps left out of the median (warm-up, capture)")
     p.add_argument("--model-size", choices=("full", "tiny"), default="full")
-    p.add_argument("--mid-capacity", type=int, default=16)
-    p.add_argument("--num-anchors", type=int, default=4)
+    add_retention_flags(p, ("mid_capacity", "anchors"))
     p.add_argument("--no-cuda-graph", action="store_true", help="eager steps (the CPU always runs eagerly)")
     p.add_argument("--no-stream-baseline", action="store_true", help="skip the one-stream stream() row")
     p.add_argument("--churn-steps", type=int, default=0, help="steps of the join-and-leave run (0: none)")
@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         length = max(length, int(args.churn_lengths.split(",")[1]))
     video = synthetic_video(length, *VIDEO_SIZES[args.model_size], seed=0).to(device)
     env = environment()
-    head = {"model_size": args.model_size, "mid_capacity": args.mid_capacity, "num_anchors": args.num_anchors}
+    head = {"model_size": args.model_size, **_options(args)}
     head.update(_common.apply_pool_kernel_flag(args))
     rows = []
     with torch.no_grad():

@@ -54,7 +54,18 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, environment, package_version, results_path, write_csv  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS_DIR,
+    add_retention_flags,
+    environment,
+    package_version,
+    results_path,
+    retention_of,
+    write_csv,
+)
+
+from fvkv.cli.options import retention_argv  # noqa: E402
+from fvkv.options import RetentionOptions  # noqa: E402
 
 MODES = (
     "sdpa", "flashinfer", "fvkv", "fvkv-fifo", "fvkv-graph", "fvkv-graph-compiled", "sdpa-compiled",
@@ -110,7 +121,7 @@ def build_model(mode: str, args, device: torch.device):
     if mode.startswith("fvkv"):
         from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map
 
-        policy = "fifo" if mode == "fvkv-fifo" else args.policy
+        policy = "fifo" if mode == "fvkv-fifo" else retention_of(args).policy
         apply_fvkv_to_lingbot_map(
             model, mid_capacity=args.window - 1, keep_first=False, policy=policy,
             special_capacity=args.special_capacity, camera=args.fvkv_camera,
@@ -343,12 +354,21 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, from {MODES}")
     p.add_argument("--frames", type=int, default=None, help="frames per stream (default 1000; --tiny: 12)")
-    p.add_argument("--window", type=int, default=None, help="LingBot-Map's window (default 64; --tiny: 3)")
+    p.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="LingBot-Map's kv_cache_sliding_window, frames including the current one (default 64; --tiny: 3); "
+        "the fvkv modes keep the same budget: M = window - 1, no first-frame slot",
+    )
     p.add_argument("--scale-frames", type=int, default=None, help="scale frames (default 8; --tiny: 2)")
     p.add_argument("--camera-iterations", type=int, default=4)
     p.add_argument("--special-capacity", type=int, default=256, help="fvkv: evicted frames whose specials are kept")
     p.add_argument("--fvkv-camera", default="bounded", choices=("bounded", "host"), help="fvkv modes' camera head")
-    p.add_argument("--policy", default="kcenter", help="fvkv mode's policy (fvkv-fifo is always fifo)")
+    add_retention_flags(
+        p, ("policy",), defaults=RetentionOptions(), frame_policies_only=True,
+        helps={"policy": "fvkv mode's policy (fvkv-fifo is always fifo)"},
+    )  # fmt: skip
     p.add_argument("--warmup", type=int, default=10, help="streamed frames left out of the steady median")
     p.add_argument("--height", type=int, default=378, help="frame height, a multiple of 14 (full size)")
     p.add_argument("--width", type=int, default=518, help="frame width, a multiple of 14 (gct_profile.py: 504)")
@@ -428,16 +448,22 @@ def _child_argv(args) -> list[str]:
     """The options a mode's own process needs (everything but --modes and --out-dir)."""
     argv = ["--frames", str(args.frames), "--window", str(args.window), "--scale-frames", str(args.scale_frames)]
     argv += ["--camera-iterations", str(args.camera_iterations), "--special-capacity", str(args.special_capacity)]
-    argv += ["--policy", args.policy, "--warmup", str(args.warmup), "--fvkv-camera", args.fvkv_camera]
+    argv += [
+        *retention_argv(retention_of(args), ("policy",)),
+        "--warmup",
+        str(args.warmup),
+        "--fvkv-camera",
+        args.fvkv_camera,
+    ]
     argv += ["--height", str(args.height), "--width", str(args.width), "--time-budget-s", str(args.time_budget_s)]
     argv += ["--point-head" if args.point_head else "--no-point-head"]
     return argv + (["--tiny"] if args.tiny else [])
 
 
 def _config(args) -> dict:
-    keys = ("frames", "window", "scale_frames", "camera_iterations", "special_capacity", "policy", "fvkv_camera")
+    keys = ("frames", "window", "scale_frames", "camera_iterations", "special_capacity", "fvkv_camera")
     keys += ("height", "width", "point_head", "time_budget_s", "total_budget_s", "warmup", "tiny")
-    return {k: getattr(args, k) for k in keys}
+    return {**{k: getattr(args, k) for k in keys}, "policy": retention_of(args).policy}
 
 
 def _lingbot_version() -> str:

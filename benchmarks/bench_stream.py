@@ -19,7 +19,7 @@ pan over a texture of ``fvkv drift``); every mode sees the same frames:
   full-fvkv          the same with num_anchors=0
   full-fvkv-uncompiled full-fvkv with stream(..., compile=False): the blocks uncompiled, in the same run
   full-unbounded     StreamVGGT's own inference loop: its past_key_values grow by one frame per step
-  full-fifo          the same loop, its cache sliced to the last --user-M frames after every step
+  full-fifo          the same loop, its cache sliced to the last --mid-capacity frames after every step
 ``--model-size tiny`` runs these five on a 2-block StreamVGGT (70x56 frames), on the CPU when there is no GPU:
 the smoke test of the benchmark itself, not a timing.
 
@@ -44,9 +44,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
     RESULTS_DIR,
     add_pool_kernel_flag,
+    add_retention_flags,
     apply_pool_kernel_flag,
     environment,
     results_path,
+    retention_of,
     write_csv,
 )
 from bench_stream_full import (  # noqa: E402
@@ -59,6 +61,10 @@ from bench_stream_full import (  # noqa: E402
     run_full_streamvggt,
 )
 
+from fvkv.cli.options import retention_argv  # noqa: E402
+
+#: The retention flags this benchmark takes (the other fields are RetentionOptions()'s).
+RETENTION_FLAGS = ("mid_capacity", "anchors", "anchor_gap", "tau_conf", "tau_novel")
 ALL_MODES = (
     "unbounded",
     "fifo",
@@ -289,24 +295,25 @@ def run_mode(args) -> dict:
         torch.backends.cudnn.allow_tf32 = True
         if args.mode.startswith("full-fvkv"):
             attention = apply_pool_kernel_flag(args)
-            anchors = 0 if args.mode in ("full-fvkv", "full-fvkv-uncompiled") else args.anchors
+            anchors = 0 if args.mode in ("full-fvkv", "full-fvkv-uncompiled") else retention_of(args).num_anchors
             out = {**attention, **run_full_fvkv(args, anchors=anchors, compile=args.mode != "full-fvkv-uncompiled")}
         else:
             out = run_full_streamvggt(args, fifo=args.mode == "full-fifo")
         return {"mode": args.mode, **environment(), **out}
+    M = retention_of(args).mid_capacity
     if args.mode in ("unbounded", "fifo", "nocache"):
         frames = min(args.frames, args.unbounded_cap) if args.mode == "unbounded" else args.frames
         frames = min(frames, args.fifo_cap) if args.mode in ("fifo", "nocache") else frames
-        out = run_streamvggt(args.mode, frames, args.M, args.heads, args.profile_at)
+        out = run_streamvggt(args.mode, frames, M, args.heads, args.profile_at)
     elif args.mode.startswith("fvkv"):
         caps = {"fvkv-torch": args.torch_cap, "fvkv-triton": args.triton_cap, "fvkv-graph-torch": args.graph_torch_cap}
         frames = min(args.frames, caps.get(args.mode, args.frames))
-        out = run_fvkv(args.mode, frames, args.M, args.heads, args.profile_at)
+        out = run_fvkv(args.mode, frames, M, args.heads, args.profile_at)
     elif args.mode == "sdpa":
-        out = run_sdpa(args.M)
+        out = run_sdpa(M)
     else:
-        out = run_soak(args.soak_frames, args.M)
-    return {"mode": args.mode, "M": args.M, "heads": args.heads, **environment(), **out}
+        out = run_soak(args.soak_frames, M)
+    return {"mode": args.mode, "M": M, "heads": args.heads, **environment(), **out}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -329,10 +336,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="full-* modes: StreamVGGT's architecture at 518x392, or a 2-block model at 70x56 (runs on a CPU)",
     )
     p.add_argument("--device", choices=("cuda", "cpu"), default=None, help="full-* modes (default: cuda if present)")
-    p.add_argument("--user-M", type=int, default=16, help="full-* modes: mid_capacity, and the FIFO's frames")
-    p.add_argument("--anchors", type=int, default=4, help="num_anchors of the full-fvkv-anchors mode")
-    for name, kind in (("anchor-gap", int), ("tau-conf", float), ("tau-novel", float)):
-        p.add_argument(f"--{name}", type=kind, default=None, help="full-fvkv-anchors: this RetentionOptions field")
+    add_retention_flags(
+        p,
+        RETENTION_FLAGS,
+        helps={
+            "mid_capacity": "M of every mode (the fifo modes keep M frames; run_gpu.sh's stream part passes 24, "
+            "the peers' M)",
+            "anchors": "B_A, anchor slots of the full-fvkv-anchors mode (the other modes run none)",
+        },
+    )
     add_pool_kernel_flag(p)
     p.add_argument("--full-cap", type=int, default=None, help="frames of the full-fvkv* modes at most")
     p.add_argument("--steady-from", type=int, default=50, help="first frame (1-based) of the steady-state median")
@@ -348,7 +360,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="with --all: seconds one mode may run (its frames so far are kept)",
     )
-    p.add_argument("--M", type=int, default=24)
     p.add_argument("--heads", action="store_true", help="also run the depth head")
     p.add_argument("--profile-at", type=int, default=60, help="frame whose GPU time the profiler reads")
     p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
@@ -375,10 +386,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--modes: unknown mode(s) {unknown}; choose from {list(ALL_MODES)}")
     if args.model_size == "tiny" and not args.combine and not set(modes) <= set(FULL_MODES):
         p.error(f"--model-size tiny runs the full-* modes only ({', '.join(FULL_MODES)}), got {modes}")
-    for name in ("frames", "user_M", "steady_from"):
+    for name in ("frames", "steady_from"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("anchors", "check_frames"):
+    retention_of(args)  # contradicting retention flags stop here, not in a child
+    for name in ("check_frames",):
         if getattr(args, name) < 0:
             p.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.device == "cpu" and args.model_size != "tiny" and not args.combine:
@@ -428,11 +440,11 @@ def _child_command(args, mode: str, out: Path) -> list[str]:
     own = {"all", "modes", "out_dir", "plot", "combine", "plot_from", "mode", "out", "mode_timeout"}
     cmd = [sys.executable, __file__, "--mode", mode, "--out", str(out)]
     for key, value in vars(args).items():
-        if key in own or value is None or value is False:
+        if key in own or key.startswith(("retention_", "_retention")) or value is None or value is False:
             continue
         flag = "--" + key.replace("_", "-")
         cmd += [flag] if value is True else [flag, str(value)]
-    return cmd
+    return cmd + retention_argv(retention_of(args), RETENTION_FLAGS)
 
 
 def _write_results(results: list[dict], out_dir: Path, plot: bool) -> None:

@@ -24,7 +24,7 @@ import statistics
 import time
 
 import torch
-from _common import dynamo_stats
+from _common import dynamo_stats, retention_of
 from _common import gib as _gib
 from _common import streamvggt_on_path as _src_on_path
 from _common import sync as _sync
@@ -167,8 +167,7 @@ def run_full_fvkv(args, anchors: int, compile: bool = True) -> dict:
     model, video = _full_inputs(args, device)
     frames = min(args.frames, args.full_cap or args.frames)
     # Patched here (not by stream()) so that the handle, and so the cache's tiers, can be read afterwards.
-    tuning = {k: getattr(args, k) for k in ("anchor_gap", "tau_conf", "tau_novel") if getattr(args, k) is not None}
-    handle = apply_fvkv_to_streamvggt(model, mid_capacity=args.user_M, num_anchors=anchors, **tuning)
+    handle = apply_fvkv_to_streamvggt(model, retention=retention_of(args).replace(num_anchors=anchors))
     compiled_before = dynamo_stats()
     graph = device.type == "cuda"  # cuda_graph=True needs CUDA; the tiny CPU run is the eager path
     results = stream(model, video[:frames], outputs=FULL_OUTPUTS, cuda_graph=graph, progress=False, compile=compile)
@@ -219,7 +218,7 @@ def run_full_fvkv(args, anchors: int, compile: bool = True) -> dict:
 def _full_header(args, anchors: int, graph: bool, handle) -> dict:
     return {
         "model_size": args.model_size,
-        "mid_capacity": args.user_M,
+        "mid_capacity": handle.retention.mid_capacity,
         "num_anchors": anchors,
         "cuda_graph": graph,
         "anchor_options": {k: getattr(handle.retention, k) for k in ("anchor_gap", "tau_conf", "tau_novel")},
@@ -231,7 +230,7 @@ def _full_header(args, anchors: int, graph: bool, handle) -> dict:
 def run_full_streamvggt(args, fifo: bool) -> dict:
     """StreamVGGT's own inference loop (``StreamVGGT.inference``'s calls, one frame at a time), every head.
 
-    Unbounded: its ``past_key_values`` grow by one frame per step; ``fifo``: sliced to the last ``--user-M``
+    Unbounded: its ``past_key_values`` grow by one frame per step; ``fifo``: sliced to the last ``--mid-capacity``
     frames after each step. The aggregator runs under bf16 autocast and the heads in fp32, as StreamVGGT's
     evaluation scripts call ``inference``; the predictions are dropped after each frame (a user moves them out).
     """
@@ -239,7 +238,7 @@ def run_full_streamvggt(args, fifo: bool) -> dict:
     model, video = _full_inputs(args, device)
     cap = args.fifo_cap if fifo else args.unbounded_cap
     frames = min(args.frames, cap)
-    agg, cam, M = model.aggregator, model.camera_head, args.user_M
+    agg, cam, M = model.aggregator, model.camera_head, retention_of(args).mid_capacity
     past, past_cam = [None] * agg.depth, [None] * cam.trunk_depth
     cuda = device.type == "cuda"
 

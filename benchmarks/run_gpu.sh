@@ -47,9 +47,10 @@ case "$1" in
         ;;
     stream)
         # shellcheck disable=SC2086
+        # M = 24 as the peers' figures (the baseline tool's --M 24); the user part's STREAM_ARGS give the README's 16.
         timeout "${BENCH_TIMEOUT:-560}" python3 benchmarks/bench_stream.py --all --frames "${FRAMES:-1000}" \
             --modes "${MODES:-unbounded,fifo,nocache,fvkv-torch,fvkv-triton,fvkv-graph,sdpa,soak}" \
-            --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream.log"
+            --mid-capacity 24 --out-dir "$out" ${STREAM_ARGS:-} 2>&1 | tee "$out/bench_stream.log"
         # A run cut by the limit leaves its finished modes as part files: merge them into the CSV/JSON/PNG.
         if compgen -G "$out/stream_*.part.json" >/dev/null; then
             python3 benchmarks/bench_stream.py --all --combine --plot --out-dir "$out"
@@ -109,7 +110,7 @@ tests/test_kernels_cosine_distance.py tests/test_streamvggt_real.py tests/test_k
         # mode stops at its own limit and keeps the frames it ran. 255 + 250 s: with the set-up within 540 s.
         : "${STREAM_TIMEOUT:=255}" "${FRAMES:=300}" \
             "${MODES:=full-fvkv-anchors,full-unbounded,full-fvkv,fvkv-graph,full-fvkv-uncompiled,full-fifo}" \
-            "${STREAM_ARGS:=--plot --unbounded-cap 105 --fifo-cap 100 --mode-timeout 70}"
+            "${STREAM_ARGS:=--plot --unbounded-cap 105 --fifo-cap 100 --mode-timeout 70 --mid-capacity 16}"
         : "${DENSE_TIMEOUT:=250}" "${DENSE_ARGS:=--variant-timeout 90}"
         BENCH_TIMEOUT="$STREAM_TIMEOUT" run stream
         BENCH_TIMEOUT="$DENSE_TIMEOUT" run dense

@@ -29,7 +29,14 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, environment, results_path, write_csv  # noqa: E402
+from _common import RESULTS_DIR, add_retention_flags, environment, results_path, retention_of, write_csv  # noqa: E402
+
+from fvkv.options import RetentionOptions  # noqa: E402
+
+#: A small pool that fills and evicts within a short CPU run, with anchors promoted often.
+SOAK_RETENTION = RetentionOptions(
+    mid_capacity=4, num_anchors=2, anchor_gap=5, tau_conf=0.1, tau_novel=0.01, anchor_window=16, backend="torch"
+)
 
 TARGET_GROWTH = 0.05
 
@@ -96,7 +103,7 @@ def run(args) -> dict:
     from fvkv import FrameKVCache, FrameKVConfig
 
     torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(retention_of(args).seed)
     L, B, H, N, D = args.layers, args.batch, args.heads, args.tokens, args.head_dim
     cfg = FrameKVConfig(
         num_layers=L,
@@ -104,14 +111,8 @@ def run(args) -> dict:
         head_dim=D,
         tokens_per_frame=N,
         batch_size=B,
-        mid_capacity=args.mid,
-        num_anchors=args.anchors,
-        anchor_gap=args.anchor_gap,
-        tau_conf=0.1,
-        tau_novel=0.01,
-        anchor_window=16,
         dtype=torch.float32,
-        backend="torch",
+        retention=retention_of(args),
     )
     cache = FrameKVCache(cfg)
     model = TinyModel(L, H, D, image=16)
@@ -181,11 +182,13 @@ def parse_args(argv=None):
     p.add_argument("--heads", type=int, default=2)
     p.add_argument("--tokens", type=int, default=8)
     p.add_argument("--head-dim", type=int, default=16)
-    p.add_argument("--mid", type=int, default=4)
-    p.add_argument("--anchors", type=int, default=2)
-    p.add_argument("--anchor-gap", type=int, default=5)
+    add_retention_flags(
+        p,
+        ("mid_capacity", "anchors", "anchor_gap", "seed"),
+        defaults=SOAK_RETENTION,
+        helps={"seed": "seed of the synthetic keys and values (and of the random policy)"},
+    )
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=RESULTS_DIR, help="directory of the result files")
     p.add_argument("--tag", default="", help="inserted in the file names (soak_grad<_tag>_cpu_<date>)")
     p.add_argument("--strict", action="store_true", help="exit 1 when the growth is over the target")
@@ -200,14 +203,10 @@ def parse_args(argv=None):
         "heads",
         "tokens",
         "head_dim",
-        "mid",
-        "anchor_gap",
         "threads",
     ):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
-    if args.anchors < 0:
-        p.error("--anchors must be >= 0")
     if args.baseline_frame > args.frames:
         p.error(f"--baseline-frame ({args.baseline_frame}) must be <= --frames ({args.frames})")
     return args

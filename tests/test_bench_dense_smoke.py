@@ -78,7 +78,7 @@ def test_every_variant_runs_tiny_and_equals_the_eager_blocks(variant, streams, t
 
 @needs_streamvggt
 def test_all_writes_the_table_and_merges_parts(tmp_path):
-    argv = ["--all", "--tiny", "--device", "cpu", "--backend", "aot_eager", "--variants", "eager,default"]
+    argv = ["--all", "--tiny", "--device", "cpu", "--compile-backend", "aot_eager", "--variants", "eager,default"]
     argv += ["--streams", "1"]
     assert bench_dense.main([*argv, "--out-dir", str(tmp_path)]) == 0  # each variant in its own subprocess
     [table] = tmp_path.glob("dense_*_dense.md")

@@ -33,7 +33,7 @@ TINY = [
     "cpu",
     "--frames",
     "10",
-    "--user-M",
+    "--mid-capacity",
     "3",
     "--steady-from",
     "3",
@@ -97,7 +97,11 @@ def test_tiny_model_only_runs_the_full_modes_and_bad_options_are_named(tmp_path,
     for argv, message in (
         (["--all", "--modes", "full-fvkv,fvkv-graph", "--model-size", "tiny"], "runs the full-* modes only"),
         (["--all", "--modes", "full-fvkv,warp", "--model-size", "tiny"], "unknown mode(s) ['warp']"),
-        (["--mode", "full-fvkv", "--model-size", "tiny", "--user-M", "0"], "--user-M must be >= 1"),
+        (["--mode", "full-fvkv", "--model-size", "tiny", "--mid-capacity", "0"], "--mid-capacity: must be >= 1"),
+        # One spelling per knob: the old ones are gone, not read with another meaning.
+        (["--mode", "full-fvkv", "--model-size", "tiny", "--user-M", "3"], "unrecognized arguments: --user-M"),
+        (["--mode", "soak", "--M", "24"], "unrecognized arguments: --M"),
+        (["--mode", "full-fvkv", "--model-size", "tiny", "--recent", "1"], "unrecognized arguments: --recent"),
         (["--mode", "full-fvkv", "--model-size", "tiny", "--check-frames", "-1"], "--check-frames must be >= 0"),
     ):
         with pytest.raises(SystemExit) as exit_:

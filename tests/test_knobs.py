@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pickle
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +15,7 @@ from fvkv import FrameKVConfig, RetentionOptions
 from fvkv.cli.options import add_retention_arguments, retention_argv, retention_from_args, retention_knobs_by_key
 from fvkv.options import retention_fields, retention_knobs
 
+ROOT = Path(__file__).resolve().parents[1]
 SHAPES = dict(num_layers=2, num_heads=2, head_dim=4, tokens_per_frame=3)
 #: The flat fields a config's to_dict (and so every state dict's fingerprint) has always held.
 FLAT_KEYS = {
@@ -149,3 +152,24 @@ def test_retention_argv_gives_the_options_back():
 def test_helps_for_a_flag_not_added_is_refused():
     with pytest.raises(ValueError, match=r"helps names flags \['anchors'\]"):
         _parser(which=("mid_capacity",), helps={"anchors": "x"})
+
+
+def _declared_flags(path: Path) -> set[str]:
+    return set(re.findall(r"add_argument\(\s*\"(--[\w-]+)\"", path.read_text()))
+
+
+def test_no_command_or_benchmark_declares_a_retention_flag_of_its_own():
+    """Every retention flag comes from the knobs; the old spellings are gone."""
+    knob_flags = {spec.flag for spec in retention_knobs_by_key().values()}
+    old = {"--mid", "--M", "--user-M", "--num-anchors"}
+    files = [*sorted((ROOT / "benchmarks").glob("*.py")), *sorted((ROOT / "fvkv" / "cli").glob("*.py"))]
+    assert files
+    for path in files:
+        declared = _declared_flags(path)
+        if path.name == "drift.py":
+            declared.discard("--anchors")  # declared only to refuse it, pointing at --anchors-from-mid
+        assert not declared & (knob_flags | old), (path.name, declared & (knob_flags | old))
+    for script in sorted((ROOT / "benchmarks").glob("*.sh")):
+        text = script.read_text()
+        for flag in ("--user-M", "--mid "):
+            assert flag not in text, (script.name, flag)
