@@ -29,6 +29,7 @@ require("cv2", what="opencv (cv2)")
 from fvkv.eval.datasets import load_dataset  # noqa: E402
 from fvkv.eval.runner import evaluate_sequence, run_evaluation  # noqa: E402
 from fvkv.eval.tasks import EvalOptions, load_inputs  # noqa: E402
+from fvkv.options import RetentionOptions  # noqa: E402
 from tests.test_eval_readers import write_bonn, write_nrgbd, write_tum  # noqa: E402
 
 
@@ -135,7 +136,9 @@ def test_recon_runner_with_ground_truth_predictor_scores_zero(recon_data, tmp_pa
             assert tuple(frames[0].shape) == (3, 392, 518)
             for frame, pts in zip(frames, gt["points"], strict=True):
                 oracle.add(frame, world_points=pts)
-    result = run_evaluation(options, datasets, oracle, tmp_path, label="oracle", mid_capacity=16, progress=False)
+    result = run_evaluation(
+        options, datasets, oracle, tmp_path, label="oracle", retention=RetentionOptions(mid_capacity=16), progress=False
+    )
     for name in ("7scenes", "nrgbd"):
         summary = result["datasets"][name]
         assert summary["acc"] < 1e-6 and summary["comp"] < 1e-6, name
@@ -235,7 +238,9 @@ def test_recon_runner_with_known_noise_matches_an_independent_computation(recon_
             window = (slice(None), slice(top, top + 24), slice(left, left + 24))
             v = valid[window]
             expected[seq.name] = brute_force_recon(p[window][v], g[window][v])
-    result = run_evaluation(options, datasets, oracle, tmp_path, label="noisy", mid_capacity=12, progress=False)
+    result = run_evaluation(
+        options, datasets, oracle, tmp_path, label="noisy", retention=RetentionOptions(mid_capacity=12), progress=False
+    )
     for row in result["sequences"]:
         for key, value in expected[row["sequence"]].items():
             assert row[key] == pytest.approx(value, rel=1e-6, abs=1e-9), (row["sequence"], key)
@@ -287,7 +292,9 @@ def test_depth_runner_with_known_noise_matches_an_independent_computation(tmp_pa
                 valid.sum(),
             )
         )
-    result = run_evaluation(options, datasets, oracle, tmp_path / "out", mid_capacity=24, progress=False)
+    result = run_evaluation(
+        options, datasets, oracle, tmp_path / "out", retention=RetentionOptions(mid_capacity=24), progress=False
+    )
     for row, (abs_rel, delta, s, n) in zip(result["sequences"], expected, strict=True):
         assert row["abs_rel"] == pytest.approx(abs_rel, rel=1e-7)
         assert row["delta_1_25"] == pytest.approx(delta, abs=1e-12)
@@ -336,7 +343,12 @@ def test_pose_runner_ground_truth_and_known_noise(tum_data, tmp_path):
 
     oracle, expected = pose_oracle(truth, datasets, noise=0.05)
     noisy = run_evaluation(
-        EvalOptions(task="pose"), datasets, oracle, tmp_path / "noisy", mid_capacity=16, progress=False
+        EvalOptions(task="pose"),
+        datasets,
+        oracle,
+        tmp_path / "noisy",
+        retention=RetentionOptions(mid_capacity=16),
+        progress=False,
     )
     for row in noisy["sequences"]:
         assert row["ate"] == pytest.approx(expected[row["sequence"]], rel=1e-5)
@@ -345,11 +357,38 @@ def test_pose_runner_ground_truth_and_known_noise(tum_data, tmp_path):
     assert "TUM-dynamics ATE↓" in md and "0.0386" in md and "518x392" in md
 
 
+def test_an_unbounded_run_has_no_capacity_in_the_tables(tum_data, tmp_path):
+    """An unbounded run is RetentionOptions.unbounded(), never mid_capacity=None: its tables carry no M."""
+    _, truth, datasets = tum_data
+    oracle, _ = pose_oracle(truth, datasets, noise=0.0)
+    run_evaluation(
+        EvalOptions(task="pose"), datasets, oracle, tmp_path, retention=RetentionOptions.unbounded(), progress=False
+    )
+    md = (tmp_path / "summary.md").read_text()
+    assert "reports no numbers for an unbounded run" in md and "FrameVGGT paper (M=" not in md
+    assert {row["mid_capacity"] for row in read_csv(tmp_path / "summary.csv")} == {""}
+    assert json.loads((tmp_path / "config.json").read_text())["mid_capacity"] is None
+    for bad in (16, {"mid_capacity": 16}):
+        with pytest.raises(TypeError, match="retention must be a RetentionOptions or None"):
+            run_evaluation(EvalOptions(task="pose"), datasets, oracle, tmp_path / "bad", retention=bad, progress=False)
+    with pytest.raises(TypeError, match="mid_capacity"):
+        run_evaluation(EvalOptions(task="pose"), datasets, oracle, tmp_path / "bad", mid_capacity=16, progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
 def _shard_worker(rank: int, world: int, port: int, datasets, oracle, out_dir) -> None:
     os.environ.update(
         MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank)
     )
-    run_evaluation(EvalOptions(task="pose"), datasets, oracle, out_dir, label="oracle", mid_capacity=16, progress=False)
+    run_evaluation(
+        EvalOptions(task="pose"),
+        datasets,
+        oracle,
+        out_dir,
+        label="oracle",
+        retention=RetentionOptions(mid_capacity=16),
+        progress=False,
+    )
 
 
 def test_sharded_runner_on_two_gloo_ranks_writes_the_one_rank_tables(tum_data, tmp_path):
@@ -358,7 +397,13 @@ def test_sharded_runner_on_two_gloo_ranks_writes_the_one_rank_tables(tum_data, t
     _, truth, datasets = tum_data
     oracle, _ = pose_oracle(truth, datasets, noise=0.03)
     run_evaluation(
-        EvalOptions(task="pose"), datasets, oracle, tmp_path / "one", label="oracle", mid_capacity=16, progress=False
+        EvalOptions(task="pose"),
+        datasets,
+        oracle,
+        tmp_path / "one",
+        label="oracle",
+        retention=RetentionOptions(mid_capacity=16),
+        progress=False,
     )
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

@@ -243,14 +243,13 @@ def run_cli(args) -> int:
         )
         default_label = "StreamVGGT (unbounded)" if retention.is_unbounded else f"fvkv {retention_label(retention)}"
         label = args.label or default_label
-    mid = None if retention.is_unbounded else retention.mid_capacity
     run_evaluation(
         options,
         datasets,
         predictor,
         args.out or f"fvkv_eval/{task}",
         label=label,
-        mid_capacity=mid,
+        retention=retention,
         progress=not args.no_progress,
         run_info={
             "data": str(args.data),

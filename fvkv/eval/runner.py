@@ -27,6 +27,7 @@ from fvkv.eval import tables
 from fvkv.eval.sequence import Sequence
 from fvkv.eval.tables import TITLES
 from fvkv.eval.tasks import EvalOptions, collect, load_inputs, score
+from fvkv.options import RetentionOptions
 
 LOG_FIELDS = (
     "dataset",
@@ -147,7 +148,7 @@ def run_evaluation(
     out_dir,
     *,
     label: str = "fvkv",
-    mid_capacity=None,
+    retention=None,
     progress: bool = True,
     run_info: dict | None = None,
     missing: list | None = None,
@@ -167,8 +168,11 @@ def run_evaluation(
         ``config.json`` (rank 0 only).
     label : str
         Name of this run's row in the tables.
-    mid_capacity : int or None
-        M of the run, to print the paper's numbers for the same M.
+    retention : fvkv.RetentionOptions or None
+        The run's retention, to print the paper's numbers for the same M. None: not an fvkv run (another
+        predictor). The tables' and ``config.json``'s ``mid_capacity`` is M for a bounded run and empty (null)
+        for an unbounded one or another predictor: there it is a label, never a capacity (``config.json``'s
+        ``retention`` says which; an unbounded run is ``RetentionOptions.unbounded()``, not ``mid_capacity=None``).
     run_info : dict, optional
         Extra facts recorded in ``config.json`` (checkpoint, cache options, ...).
     missing : list of :class:`~fvkv.eval.sequence.Missing`, optional
@@ -181,6 +185,9 @@ def run_evaluation(
     dict or None
         On rank 0: ``{"datasets": {name: summary}, "sequences": [rows], "log": [rows]}``; None elsewhere.
     """
+    if retention is not None and not isinstance(retention, RetentionOptions):
+        raise TypeError(f"retention must be a RetentionOptions or None, got {type(retention).__name__}")
+    mid_capacity = None if retention is None or retention.is_unbounded else retention.mid_capacity
     rank, world, created = init_distributed()
     try:
         jobs = [(name, seq) for name, seqs in datasets.items() for seq in seqs]
