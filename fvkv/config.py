@@ -76,15 +76,9 @@ class FrameKVConfig:
         retention: RetentionOptions | None = None,
         **retention_fields,
     ) -> None:
-        shapes = dict(
-            num_layers=num_layers,
-            num_heads=num_heads,
-            head_dim=head_dim,
-            tokens_per_frame=tokens_per_frame,
-            batch_size=batch_size,
-        )
-        for name in _SHAPE_FIELDS:
-            check.positive_int(name, shapes[name])
+        shapes = tuple(zip(_SHAPE_FIELDS, (num_layers, num_heads, head_dim, tokens_per_frame, batch_size)))
+        for name, value in shapes:
+            check.positive_int(name, value)
         if dtype not in check.FLOAT_DTYPES:
             raise ValueError(f"dtype must be one of {check.FLOAT_DTYPES}, got {dtype}")
         unknown = sorted(set(retention_fields) - set(_RETENTION_FIELDS))
@@ -98,33 +92,22 @@ class FrameKVConfig:
             raise ValueError(
                 "retention must be bounded: a cache needs a capacity (call retention.for_length(frames) first)"
             )
-        for name, value in (*shapes.items(), ("dtype", dtype), ("retention", retention)):
+        for name, value in (*shapes, ("dtype", dtype), ("retention", retention)):
             object.__setattr__(self, name, value)
 
     @classmethod
-    def from_retention(
-        cls,
-        retention: RetentionOptions,
-        *,
-        num_layers: int,
-        num_heads: int,
-        head_dim: int,
-        tokens_per_frame: int,
-        batch_size: int = 1,
-        dtype: torch.dtype = torch.bfloat16,
-    ) -> FrameKVConfig:
-        """The model's shapes with a user's retention options (resolved: not unbounded)."""
+    def from_retention(cls, retention: RetentionOptions, **shapes) -> FrameKVConfig:
+        """The model's shapes (``num_layers``, ..., ``batch_size``, ``dtype``) with a user's retention options.
+
+        ``retention`` must be resolved (not unbounded); the shapes are the constructor's keywords, and
+        retention fields among them are refused (they belong in ``retention``).
+        """
         if not isinstance(retention, RetentionOptions):
             raise TypeError(f"retention must be a RetentionOptions, got {type(retention).__name__}")
-        return cls(
-            num_layers=num_layers,
-            num_heads=num_heads,
-            head_dim=head_dim,
-            tokens_per_frame=tokens_per_frame,
-            batch_size=batch_size,
-            dtype=dtype,
-            retention=retention,
-        )
+        misplaced = sorted(set(shapes) & set(_RETENTION_FIELDS))
+        if misplaced:
+            raise TypeError(f"from_retention takes shapes only; {misplaced} belong in retention")
+        return cls(**shapes, retention=retention)
 
     @property
     def num_slots(self) -> int:

@@ -113,6 +113,16 @@ def test_config_errors_name_the_argument(kwargs, error, match):
         FrameKVConfig(**{**SHAPES, **kwargs})
 
 
+def test_from_retention_takes_shapes_only():
+    retention = RetentionOptions(mid_capacity=3, policy="fifo")
+    cfg = FrameKVConfig.from_retention(retention, **SHAPES, dtype=torch.float32)
+    assert cfg == FrameKVConfig(**SHAPES, dtype=torch.float32, mid_capacity=3, policy="fifo")
+    with pytest.raises(TypeError, match=r"\['mid_capacity'\] belong in retention"):
+        FrameKVConfig.from_retention(retention, **SHAPES, mid_capacity=4)
+    with pytest.raises(ValueError, match="must be bounded"):
+        FrameKVConfig.from_retention(RetentionOptions.unbounded(), **SHAPES)
+
+
 def _parser(**kwargs) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="t", exit_on_error=False)
     add_retention_arguments(p, **kwargs)
