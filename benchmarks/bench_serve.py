@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import environment, results_path  # noqa: E402
+from _common import add_retention_flags, environment, results_path, retention_of  # noqa: E402
 from _common import streamvggt_on_path as _src_on_path  # noqa: E402
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf")
@@ -152,12 +152,12 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=64, help="frames per session")
     p.add_argument("--warm", type=int, default=4, help="first frames of each session left out of frames/s")
     p.add_argument("--cuda-graph", action="store_true")
-    p.add_argument("--mid-capacity", type=int, default=16)
-    p.add_argument("--anchors", type=int, default=4)
+    add_retention_flags(p, ("mid_capacity", "anchors"))  # the README's M = 16 with 4 anchors
     p.add_argument("--timeout", type=float, default=600.0, help="seconds the served run may take")
     p.add_argument("--device", default=None)
     p.add_argument("--out", type=Path, default=None, help="results JSON (default benchmarks/results/serve_...json)")
     args = p.parse_args(argv)
+    retention = retention_of(args)
     _src_on_path()
     from fvkv._files import write_json
     from fvkv.diagnostics.stand_ins import VIDEO_SIZES, random_streamvggt, synthetic_video
@@ -176,14 +176,15 @@ def main(argv=None) -> int:
 
     results = bench(
         net, sources, device=device, cuda_graph=args.cuda_graph, warm=args.warm, timeout=args.timeout,
-        prepare=frame_preparer(size if size == "tiny" else None), mid_capacity=args.mid_capacity,
-        num_anchors=args.anchors,
+        prepare=frame_preparer(size if size == "tiny" else None), mid_capacity=retention.mid_capacity,
+        num_anchors=retention.num_anchors,
     )  # fmt: skip
     env = environment(device.index if device.type == "cuda" else None)
     record = {
         **env, "model": "checkpoint" if args.checkpoint else f"random-{size}", "device": str(device),
         "sessions": args.sessions, "frames_per_session": args.frames, "warm": args.warm,
-        "cuda_graph": args.cuda_graph, "mid_capacity": args.mid_capacity, "anchors": args.anchors, **results,
+        "cuda_graph": args.cuda_graph, "mid_capacity": retention.mid_capacity, "anchors": retention.num_anchors,
+        **results,
     }  # fmt: skip
     path = args.out or results_path("serve", env, ".json")
     write_json(path, record, indent=1)
