@@ -120,7 +120,7 @@ def add_pool_kernel_flag(parser) -> None:
 
 def apply_pool_kernel_flag(args) -> dict:
     """Set the adapter's auto rule from ``args.auto_pool_kernel``; returns the results' ``auto_pool_kernel`` tag."""
-    from fvkv.integrations import streamvggt_patch
+    from fvkv.integrations.streamvggt import patch as streamvggt_patch
 
     if args.auto_pool_kernel:
         streamvggt_patch.AUTO_USES_POOL_KERNEL = True

@@ -82,7 +82,7 @@ def _options(args) -> dict:
 def time_lanes(model, video, lanes: int, args, device) -> dict:
     """``stream_many`` over ``lanes`` streams of ``args.frames`` frames: per-step wall ms and memory."""
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv
-    from fvkv.integrations.streamvggt_lanes import LaneRunner
+    from fvkv.integrations.streamvggt.lanes import LaneRunner
 
     _fresh(device)
     handle = apply_fvkv_to_streamvggt(model, **_options(args))
@@ -159,7 +159,7 @@ def time_stream(model, video, args, device) -> dict:
 def churn(model, video, args, device) -> dict:
     """Sources of random lengths through a few lanes: memory over the run, sampled outputs vs solo runs."""
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-    from fvkv.integrations.streamvggt_lanes import LaneRunner
+    from fvkv.integrations.streamvggt.lanes import LaneRunner
 
     _fresh(device)
     rng = random.Random(19)

@@ -183,12 +183,12 @@ def _frame_runner(model, mode: str, scale: int, device: torch.device, tiny: bool
 
     if not mode.startswith("fvkv-graph"):
         return forward, None, None
-    from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
+    from fvkv.integrations.lingbot_map.graph import GraphedLingBotStep
 
     handle = model._fvkv_lingbot_handle
     compiled = None
     if mode == "fvkv-graph-compiled":
-        from fvkv.integrations.lingbot_map_compile import start
+        from fvkv.integrations.lingbot_map.compile import start
 
         # What stream() does on CUDA by default; on the CPU (--tiny) aot_eager traces the same segments.
         amp_dtype = None if tiny else torch.bfloat16

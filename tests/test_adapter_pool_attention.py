@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_patch import ATTENTION_CHOICES, AUTO_USES_POOL_KERNEL, auto_prefers_pool_kernel
+from fvkv.integrations.streamvggt.patch import ATTENTION_CHOICES, AUTO_USES_POOL_KERNEL, auto_prefers_pool_kernel
 from tests.test_streamvggt_adapter import _frames, _inference, _model
 
 OUTPUTS = ("pose_enc", "depth", "depth_conf")

@@ -93,7 +93,7 @@ def test_auto_pool_kernel_flag_sets_the_adapters_rule_and_tags_the_results(monke
 
     from _common import add_pool_kernel_flag, apply_pool_kernel_flag
 
-    from fvkv.integrations import streamvggt_patch
+    from fvkv.integrations.streamvggt import patch as streamvggt_patch
 
     monkeypatch.setattr(streamvggt_patch, "AUTO_USES_POOL_KERNEL", False)
     p = argparse.ArgumentParser()

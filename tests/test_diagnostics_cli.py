@@ -278,7 +278,7 @@ def test_streamvggt_queries_are_the_patched_attentions_queries(monkeypatch):
     entropy of softmax(q k^T / sqrt(d)) recomputed from the q and K handed to SDPA."""
     import types
 
-    import fvkv.integrations.streamvggt_patch as patch
+    import fvkv.integrations.streamvggt.patch as patch
 
     seen = []
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv
-from fvkv.integrations.streamvggt_step import FrameStep
-from fvkv.integrations.streamvggt_stream import GraphedFrameStep
+from fvkv.integrations.streamvggt.step import FrameStep
+from fvkv.integrations.streamvggt.streaming import GraphedFrameStep
 from tests._graph_emulation import emulated_cuda_graphs
 from tests.test_streamvggt_adapter import H_IMG, W_IMG, _frames, _inference, _model
 
@@ -72,8 +72,8 @@ def test_a_replayed_stream_with_nothing_evicted_equals_the_unpatched_model():
 @pytest.mark.parametrize("num_anchors", [0, 2])
 def test_lanes_replay_every_step_after_the_first_and_equal_eager_lanes(num_anchors, monkeypatch):
     # CPU sibling of tests/test_stream_many.py::test_cuda_graph_lanes_equal_eager_lanes_and_every_later_step_is_a_replay
-    from fvkv.integrations import streamvggt_lanes
-    from fvkv.integrations.streamvggt_lanes import LaneRunner
+    from fvkv.integrations.streamvggt import lanes as streamvggt_lanes
+    from fvkv.integrations.streamvggt.lanes import LaneRunner
     from tests.test_stream_many import OUTPUTS, _lanes, _model, _selection, _source, assert_lanes_equal
 
     model = _model()

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
-from fvkv.integrations.lingbot_map_tiers import SideTiers
+from fvkv.integrations.lingbot_map.tiers import SideTiers
 
 C, HEADS, REG, PATCHES, LAYERS = 32, 4, 1, 5, 3
 SPECIAL = REG + 2  # camera, registers, scale token
@@ -294,7 +294,7 @@ def test_side_tiers_masks_and_ring_wrap():
 
 
 def test_stream_resolves_unbounded_retention_and_keeps_lingbot_options():
-    from fvkv.integrations.lingbot_map_stream import _patch_for_stream
+    from fvkv.integrations.lingbot_map.streaming import _patch_for_stream
     from fvkv.options import RetentionOptions
 
     model = _Model().eval()
@@ -311,7 +311,7 @@ def test_stream_resolves_unbounded_retention_and_keeps_lingbot_options():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_split_attention_equals_one_sdpa_over_the_concatenation(dtype):
-    from fvkv.integrations.lingbot_map_tiers import split_attention
+    from fvkv.integrations.lingbot_map.tiers import split_attention
 
     torch.manual_seed(3)
     q = torch.randn(2, 3, 7, 8)

@@ -13,9 +13,9 @@ import warnings
 import pytest
 import torch
 
-from fvkv.integrations import lingbot_map_compile
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv
-from fvkv.integrations.lingbot_map_compile import CompiledBlocks, resolve_compile, start
+from fvkv.integrations.lingbot_map import compile as lingbot_map_compile
+from fvkv.integrations.lingbot_map.compile import CompiledBlocks, resolve_compile, start
 from tests.test_lingbot_map_adapter import PATCHES, C, _Model
 
 
@@ -173,7 +173,7 @@ def test_compile_true_on_the_cpu_compiles_nothing(lingbot, monkeypatch):
 def test_compiled_blocks_inside_the_replayed_step_equal_the_eager_stream(lingbot):
     """The CPU sibling of the GPU test: compiled segments (aot_eager) recorded into emulated CUDA graphs, every
     program replayed, against the eager uncompiled stream (3-D RoPE: the live positions stay outside)."""
-    from fvkv.integrations import lingbot_map_stream
+    from fvkv.integrations.lingbot_map import streaming as lingbot_map_stream
     from tests._graph_emulation import EmulatedGraphs
     from tests.test_lingbot_map_graph import FRAMES, KEYS, _graph_model
 

@@ -91,8 +91,8 @@ def test_full_size_equals_flashinfer_path(images):
 
 @pytest.mark.parametrize("anchors", [0, 2], ids=["no_anchors", "anchors"])
 def test_full_size_cuda_graphs_equal_the_eager_stream(anchors):
-    from fvkv.integrations import lingbot_map_stream
-    from fvkv.integrations.lingbot_map_graph import CudaGraphs
+    from fvkv.integrations.lingbot_map import streaming as lingbot_map_stream
+    from fvkv.integrations.lingbot_map.graph import CudaGraphs
 
     torch.manual_seed(2)
     frames = torch.rand(24, 3, 378, 518, device="cuda")

@@ -12,9 +12,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fvkv.integrations import lingbot_map_stream
 from fvkv.integrations.lingbot_map import apply_fvkv_to_lingbot_map, revert_fvkv, stream
-from fvkv.integrations.lingbot_map_graph import GraphedLingBotStep
+from fvkv.integrations.lingbot_map import streaming as lingbot_map_stream
+from fvkv.integrations.lingbot_map.graph import GraphedLingBotStep
 from tests._graph_emulation import EmulatedGraphs
 from tests.test_lingbot_map import SCALE, WanRotaryPosEmbed, _model
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, patched_handle, revert_fvkv, stream, stream_many
-from fvkv.integrations.streamvggt_lanes import LaneRunner, SourcesFailed
+from fvkv.integrations.streamvggt.lanes import LaneRunner, SourcesFailed
 from tests.fake_streamvggt import FakeStreamVGGT
 
 H_IMG, W_IMG = 28, 42
@@ -295,7 +295,7 @@ def test_every_step_after_the_first_runs_one_program_per_phase_whatever_the_lane
     ops with the same shapes as any other step of their phase, and none reads a value back to the host, so one
     captured graph per phase replays them all.
     """
-    from fvkv.integrations import streamvggt_lanes
+    from fvkv.integrations.streamvggt import lanes as streamvggt_lanes
 
     model = _model()
     sources = [_source(n, seed) for seed, n in enumerate([7, 2, 4, 1, 6, 3])]

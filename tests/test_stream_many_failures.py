@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import patched_handle, stream, stream_many
-from fvkv.integrations.streamvggt_lanes import SourceError, SourcesFailed
+from fvkv.integrations.streamvggt.lanes import SourceError, SourcesFailed
 from tests.fake_streamvggt import FakeStreamVGGT
 
 H_IMG, W_IMG = 28, 42

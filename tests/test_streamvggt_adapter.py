@@ -384,7 +384,7 @@ def test_frame_step_reads_the_normalisation_constants_once():
 def _run_step(model, handle, frames, rehearse_after=()):
     """FrameStep outputs and the last layer's retained ids per frame; after frames in ``rehearse_after``
     both phases' steps run inside rehearsals (what the CUDA-graph runner does after the first frame)."""
-    from fvkv.integrations.streamvggt_step import FrameStep
+    from fvkv.integrations.streamvggt.step import FrameStep
 
     step = FrameStep(model, handle, (1, *frames.shape[1:]), torch.device("cpu"), None, {"depth"})
     step.new_stream()
@@ -416,7 +416,7 @@ def test_rehearsed_steps_leave_the_stream_unchanged(num_anchors):
 
 
 def test_rehearsal_needs_a_started_stream_and_a_closed_frame():
-    from fvkv.integrations.streamvggt_step import FrameStep
+    from fvkv.integrations.streamvggt.step import FrameStep
 
     model = _model()
     handle = apply_fvkv_to_streamvggt(model, mid_capacity=2)
@@ -524,7 +524,7 @@ def test_count_frames_matches_iter_frames(tmp_path):
 def test_attention_hook_sees_what_sdpa_gets_once_per_global_layer_per_frame(monkeypatch):
     import types
 
-    import fvkv.integrations.streamvggt_patch as patch
+    import fvkv.integrations.streamvggt.patch as patch
 
     sdpa_calls = []
 

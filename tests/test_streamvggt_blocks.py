@@ -10,11 +10,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fvkv.integrations import streamvggt_blocks
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_blocks import CastWeights, apply_rope, needed_depths, rope_tables
-from fvkv.integrations.streamvggt_step import FrameStep
+from fvkv.integrations.streamvggt import blocks as streamvggt_blocks
+from fvkv.integrations.streamvggt.blocks import CastWeights, apply_rope, needed_depths, rope_tables
+from fvkv.integrations.streamvggt.step import FrameStep
 from tests.fake_streamvggt import FakeStreamVGGT
 
 H_IMG, W_IMG = 28, 42

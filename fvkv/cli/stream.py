@@ -399,7 +399,7 @@ def _check_checkpoint(args: argparse.Namespace) -> None:
 
 
 def _check_random_weights() -> None:
-    from fvkv.integrations.streamvggt_stream import STREAMVGGT_MISSING
+    from fvkv.integrations.streamvggt.streaming import STREAMVGGT_MISSING
 
     try:
         import streamvggt.models.aggregator  # noqa: F401
@@ -521,7 +521,7 @@ def _run_many(args, retention, device) -> int:
     import traceback
 
     from fvkv._files import write_json
-    from fvkv.integrations.streamvggt_lanes import shard_indices
+    from fvkv.integrations.streamvggt.lanes import shard_indices
 
     lanes = args.lanes or 1
     names = folder_names(list(args.input))
@@ -641,7 +641,7 @@ def _stream_lanes(args, model, handle, device, retention, mine, names, lanes, ra
     import torch
 
     import fvkv.integrations.streamvggt as adapter
-    from fvkv.integrations.streamvggt_lanes import SourcesFailed
+    from fvkv.integrations.streamvggt.lanes import SourcesFailed
     from fvkv.view.cli import StreamView
 
     export = StreamView.from_args(args)  # --export glb for each input (checked now); no live view with lanes

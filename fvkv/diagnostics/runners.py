@@ -267,7 +267,7 @@ def _streamvggt_pass(
 
     from fvkv.integrations.frames import iter_frames
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv
-    from fvkv.integrations.streamvggt_step import FrameStep
+    from fvkv.integrations.streamvggt.step import FrameStep
 
     handle = apply_fvkv_to_streamvggt(model, retention=retention)
     probe = PolicyProbe(retention.policy, window, layers, heatmap_layer)

@@ -34,7 +34,7 @@ def random_streamvggt(size: str = "full", *, device: torch.device | str = "cpu",
     """
     if size not in ("full", "tiny"):
         raise ValueError(f"size must be 'full' or 'tiny', got {size!r}")
-    from fvkv.integrations.streamvggt_stream import STREAMVGGT_MISSING
+    from fvkv.integrations.streamvggt.streaming import STREAMVGGT_MISSING
 
     try:
         from streamvggt.heads.camera_head import CameraHead

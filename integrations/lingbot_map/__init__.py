@@ -20,14 +20,14 @@ from pathlib import Path
 import torch
 
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
-from fvkv.integrations.lingbot_map_options import LingBotOptions
-from fvkv.integrations.lingbot_map_patch import (
+from fvkv.integrations.lingbot_map.options import LingBotOptions
+from fvkv.integrations.lingbot_map.patch import (
     LingBotMapHandle,
     apply_fvkv_to_lingbot_map,
     patched_handle,
     revert_fvkv,
 )
-from fvkv.integrations.lingbot_map_stream import DEFAULT_OUTPUTS, stream
+from fvkv.integrations.lingbot_map.streaming import DEFAULT_OUTPUTS, stream
 
 
 def load_lingbot_map(checkpoint: str | Path | None = None, device: str | torch.device = "cuda", **model_kwargs):

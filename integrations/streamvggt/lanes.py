@@ -30,9 +30,9 @@ import torch
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
-from fvkv.integrations.streamvggt_step import FrameStep
-from fvkv.integrations.streamvggt_stream import (
+from fvkv.integrations.streamvggt.patch import resolve_adapter_retention, revert_fvkv
+from fvkv.integrations.streamvggt.step import FrameStep
+from fvkv.integrations.streamvggt.streaming import (
     DEFAULT_OUTPUTS,
     GraphedFrameStep,
     check_frame_level,

@@ -36,7 +36,7 @@ from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
-from fvkv.integrations.camera_cache import CameraFollowerCache
+from fvkv.integrations.streamvggt.camera_cache import CameraFollowerCache
 from fvkv.options import RetentionOptions, resolve_retention
 from fvkv.token_cache import TokenKVCache
 

@@ -17,8 +17,8 @@ import warnings
 import torch
 
 from fvkv.config import FrameStats
-from fvkv.integrations.streamvggt_blocks import CastWeights, StepBlocks, embed_tokens, needed_depths
-from fvkv.integrations.streamvggt_patch import StreamVGGTHandle
+from fvkv.integrations.streamvggt.blocks import CastWeights, StepBlocks, embed_tokens, needed_depths
+from fvkv.integrations.streamvggt.patch import StreamVGGTHandle
 
 
 class FrameStep:

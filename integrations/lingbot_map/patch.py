@@ -31,10 +31,10 @@ import torch.nn.functional as F
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
 from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
-from fvkv.integrations.lingbot_map_camera import CameraPool, camera_forward, camera_mask, write_and_attend
-from fvkv.integrations.lingbot_map_compile import GlobalParts
-from fvkv.integrations.lingbot_map_options import LingBotOptions, split_options
-from fvkv.integrations.lingbot_map_tiers import SideTiers
+from fvkv.integrations.lingbot_map.camera import CameraPool, camera_forward, camera_mask, write_and_attend
+from fvkv.integrations.lingbot_map.compile import GlobalParts
+from fvkv.integrations.lingbot_map.options import LingBotOptions, split_options
+from fvkv.integrations.lingbot_map.tiers import SideTiers
 from fvkv.options import RetentionOptions
 
 _MARK = "_fvkv_lingbot_handle"

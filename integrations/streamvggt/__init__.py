@@ -15,8 +15,8 @@ describes the host model's cache protocol the adapter patches. StreamVGGT itself
 part of fvkv; it is imported inside functions only.
 """
 
-from fvkv.integrations.streamvggt_lanes import stream_many
-from fvkv.integrations.streamvggt_patch import (
+from fvkv.integrations.streamvggt.lanes import stream_many
+from fvkv.integrations.streamvggt.patch import (
     StreamVGGTHandle,
     apply_fvkv_to_streamvggt,
     fvkv_streamvggt,
@@ -24,7 +24,7 @@ from fvkv.integrations.streamvggt_patch import (
     patched_handle,
     revert_fvkv,
 )
-from fvkv.integrations.streamvggt_stream import DEFAULT_OUTPUTS, load_streamvggt, stream
+from fvkv.integrations.streamvggt.streaming import DEFAULT_OUTPUTS, load_streamvggt, stream
 
 __all__ = [
     "StreamVGGTHandle",

@@ -33,7 +33,7 @@ import warnings
 import torch
 import torch.nn.functional as F
 
-from fvkv.integrations.streamvggt_patch import finish_attention, new_frame_qkv
+from fvkv.integrations.streamvggt.patch import finish_attention, new_frame_qkv
 
 
 class CastWeights:

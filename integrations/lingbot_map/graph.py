@@ -33,7 +33,7 @@ from collections.abc import Callable
 
 import torch
 
-from fvkv.integrations.lingbot_map_patch import check_rope_table
+from fvkv.integrations.lingbot_map.patch import check_rope_table
 
 
 class LivePositions:

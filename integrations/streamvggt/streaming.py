@@ -12,13 +12,13 @@ from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt_patch import (
+from fvkv.integrations.streamvggt.patch import (
     apply_fvkv_to_streamvggt,
     patched_handle,
     resolve_adapter_retention,
     revert_fvkv,
 )
-from fvkv.integrations.streamvggt_step import FrameStep
+from fvkv.integrations.streamvggt.step import FrameStep
 from fvkv.options import RetentionOptions
 
 #: Why StreamVGGT's classes do not import, and what to do.
