@@ -2,7 +2,8 @@
 
 Public names (imported as ``fvkv.integrations.lingbot_map``):
 
-- :func:`apply_fvkv_to_lingbot_map`, :func:`revert_fvkv`, :func:`patched_handle`, :class:`LingBotMapHandle`
+- :func:`apply_fvkv_to_lingbot_map`, :func:`revert_fvkv`, :func:`fvkv_lingbot_map` (context manager),
+  :func:`patched_handle`, :class:`LingBotMapHandle`
   — see :mod:`fvkv.integrations.lingbot_map_patch`; :class:`LingBotOptions` — see
   :mod:`fvkv.integrations.lingbot_map_options`;
 - :func:`stream` and :data:`DEFAULT_OUTPUTS` — see :mod:`fvkv.integrations.lingbot_map_stream`;
@@ -24,6 +25,7 @@ from fvkv.integrations.lingbot_map.options import LingBotOptions
 from fvkv.integrations.lingbot_map.patch import (
     LingBotMapHandle,
     apply_fvkv_to_lingbot_map,
+    fvkv_lingbot_map,
     patched_handle,
     revert_fvkv,
 )
@@ -66,6 +68,7 @@ __all__ = [
     "LingBotMapHandle",
     "LingBotOptions",
     "apply_fvkv_to_lingbot_map",
+    "fvkv_lingbot_map",
     "revert_fvkv",
     "patched_handle",
     "stream",

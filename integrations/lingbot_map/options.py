@@ -11,7 +11,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from fvkv import _validate as check
-from fvkv.integrations.streamvggt.patch import resolve_adapter_retention
+from fvkv.integrations._adapter import resolve_adapter_retention
 from fvkv.options import RetentionOptions
 
 SPECIAL_TOKENS = ("all", "camera", "none")

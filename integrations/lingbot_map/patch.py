@@ -23,6 +23,7 @@ of its code (it is imported nowhere: the patched functions reach it through the 
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
 import torch
@@ -30,14 +31,12 @@ import torch.nn.functional as F
 
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
+from fvkv.integrations._adapter import AdapterHandle, patching, revert_adapter
 from fvkv.integrations.lingbot_map.camera import CameraPool, camera_forward, camera_mask, write_and_attend
 from fvkv.integrations.lingbot_map.compile import GlobalParts
 from fvkv.integrations.lingbot_map.options import LingBotOptions, split_options
 from fvkv.integrations.lingbot_map.tiers import SideTiers
 from fvkv.options import RetentionOptions
-
-_MARK = "_fvkv_lingbot_handle"
 
 
 def _check_layout(model) -> None:
@@ -79,7 +78,7 @@ def _check_camera_layout(head) -> None:
                 )
 
 
-class LingBotMapHandle:
+class LingBotMapHandle(AdapterHandle):
     """What :func:`apply_fvkv_to_lingbot_map` returns: the memory and frame protocol of a patched model.
 
     Attributes
@@ -102,10 +101,12 @@ class LingBotMapHandle:
         compiled ones during a ``stream(..., compile=...)`` (:mod:`fvkv.integrations.lingbot_map_compile`).
     """
 
+    MARK = "_fvkv_lingbot_handle"
+
     def __init__(self, model, retention: RetentionOptions, options: LingBotOptions):
         if retention.is_unbounded:
             raise ValueError("retention must be bounded here: call retention.for_length(frames) first")
-        self.model = model
+        super().__init__(model)
         self.retention = retention
         self.options = options
         self.cache: FrameKVCache | None = None
@@ -120,7 +121,6 @@ class LingBotMapHandle:
         self._pending_frames = 0
         self.camera: CameraPool | None = None
         self._shapes: tuple | None = None
-        self._patches = InstancePatches()
         self.parts = GlobalParts()  # the global blocks' segments around the memory; compiled ones while streamed
 
     # -- frame protocol
@@ -160,18 +160,8 @@ class LingBotMapHandle:
         parts = (self.cache, self.tiers, self.camera)
         return sum(p.nbytes() for p in parts if p is not None)
 
-    # -- patching
-    def patch_method(self, module, name: str, function) -> None:
-        """Bind ``function`` as ``module.<name>`` on this instance only; :func:`revert_fvkv` undoes it."""
-        self._patches.patch(module, name, function)
-
-    def unpatch_method(self, module, name: str) -> None:
-        """Undo one :meth:`patch_method` (no-op if ``module.<name>`` is not patched)."""
-        self._patches.unpatch(module, name)
-
-    def _restore_originals(self) -> None:
-        """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
-        self._patches.restore()
+    def applied_with(self) -> tuple:
+        return (self.retention, self.options)
 
     # -- called by the patched forwards
     def _open(self, layer: int, frames: int, x: torch.Tensor, v: torch.Tensor, attn) -> None:
@@ -415,13 +405,8 @@ def apply_fvkv_to_lingbot_map(model, retention: RetentionOptions | None = None, 
     head = getattr(model, "camera_head", None)
     if lingbot.camera == "bounded" and head is not None:
         _check_camera_layout(head)
-    check_not_patched_by_another(model, _MARK)
-    existing = getattr(model, _MARK, None)
+    existing = LingBotMapHandle.reusable(model, (options, lingbot))
     if existing is not None:
-        if (existing.retention, existing.options) != (options, lingbot):
-            raise ValueError(
-                f"model is already patched with {existing.retention}, {existing.options}; call revert_fvkv(model) first"
-            )
         return existing
     handle = LingBotMapHandle(model, options, lingbot)
     agg = model.aggregator
@@ -434,19 +419,26 @@ def apply_fvkv_to_lingbot_map(model, retention: RetentionOptions | None = None, 
     if lingbot.camera == "bounded" and head is not None:
         for block, trunk_block in enumerate(head.trunk):
             handle.patch_method(trunk_block.attn, "forward", camera_forward(handle, block))
-    setattr(model, _MARK, handle)
+    handle.attach()
     return handle
 
 
 def revert_fvkv(model) -> None:
     """Undo :func:`apply_fvkv_to_lingbot_map`: the model's modules are exactly as before (no-op if unpatched)."""
-    handle = getattr(model, _MARK, None)
-    if handle is None:
-        return
-    handle._restore_originals()
-    delattr(model, _MARK)
+    revert_adapter(model, LingBotMapHandle)
+
+
+def fvkv_lingbot_map(
+    model, retention: RetentionOptions | None = None, **overrides
+) -> contextlib.AbstractContextManager[LingBotMapHandle]:
+    """``with fvkv_lingbot_map(model, mid_capacity=16) as handle: ...`` patches for the block, then reverts.
+
+    ``retention`` and ``overrides`` as in :func:`apply_fvkv_to_lingbot_map`. A model already patched with equal
+    options is used as it is and stays patched after the block (the block reverts only what it patched).
+    """
+    return patching(LingBotMapHandle, apply_fvkv_to_lingbot_map, model, retention, **overrides)
 
 
 def patched_handle(model) -> LingBotMapHandle | None:
     """The handle of a patched model, or None."""
-    return getattr(model, _MARK, None)
+    return LingBotMapHandle.of(model)

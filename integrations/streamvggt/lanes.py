@@ -27,10 +27,11 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
+from fvkv.integrations._adapter import resolve_adapter_retention
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt.patch import resolve_adapter_retention, revert_fvkv
+from fvkv.integrations.streamvggt.patch import revert_fvkv
 from fvkv.integrations.streamvggt.step import FrameStep
 from fvkv.integrations.streamvggt.streaming import (
     DEFAULT_OUTPUTS,

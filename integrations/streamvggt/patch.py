@@ -35,14 +35,10 @@ from torch.utils.hooks import RemovableHandle
 from fvkv import reference
 from fvkv.cache import FrameKVCache
 from fvkv.config import FrameKVConfig, FrameStats
-from fvkv.integrations._patching import InstancePatches, check_not_patched_by_another
+from fvkv.integrations._adapter import AdapterHandle, patching, resolve_adapter_retention, revert_adapter
 from fvkv.integrations.streamvggt.camera_cache import CameraFollowerCache
-from fvkv.options import RetentionOptions, resolve_retention
+from fvkv.options import RetentionOptions
 from fvkv.token_cache import TokenKVCache
-
-_MARK = "_fvkv_handle"
-# FrameKVConfig fields inferred from the model and the first frame, never passed as options.
-_INFERRED = ("num_layers", "num_heads", "head_dim", "tokens_per_frame", "batch_size", "dtype")
 
 AttentionHook = Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor, "torch.Tensor | None"], None]
 #: What the patched global attention runs: see :attr:`StreamVGGTHandle.attention`.
@@ -97,26 +93,7 @@ def _check_layout(model) -> None:
                 raise ValueError(f"not a StreamVGGT layout: {where} block attention has no '{attr}'")
 
 
-def resolve_adapter_retention(retention: RetentionOptions | None, overrides: dict) -> RetentionOptions:
-    """``retention`` with keyword ``overrides`` applied, as the StreamVGGT adapter takes them.
-
-    Package-internal (``apply_fvkv_to_streamvggt`` and ``stream`` share it): the shapes inferred from the
-    model (``num_heads``, ``dtype``, ...) raise ``ValueError`` naming them, ``mid_capacity=None`` raises with a
-    pointer to :meth:`RetentionOptions.unbounded`, unknown names raise ``TypeError``. The result may be
-    unbounded.
-    """
-    bad = sorted(set(overrides) & set(_INFERRED))
-    if bad:
-        raise ValueError(f"options {bad} are inferred from the model and the first frame; do not pass them")
-    if "mid_capacity" in overrides and overrides["mid_capacity"] is None:
-        raise ValueError(
-            "mid_capacity=None is not a capacity: for 'keep every frame' pass "
-            "retention=RetentionOptions.unbounded() (stream() resolves it to the stream's length)"
-        )
-    return resolve_retention(retention, **overrides)
-
-
-class StreamVGGTHandle:
+class StreamVGGTHandle(AdapterHandle):
     """What :func:`apply_fvkv_to_streamvggt` returns: the caches and the frame protocol of a patched model.
 
     Attributes
@@ -142,10 +119,12 @@ class StreamVGGTHandle:
         :data:`AUTO_USES_POOL_KERNEL`; ``"sdpa"`` off the Triton backend, off CUDA and for the token-level cache).
     """
 
+    MARK = "_fvkv_handle"
+
     def __init__(self, model, retention: RetentionOptions):
         if retention.is_unbounded:
             raise ValueError("retention must be bounded here: call retention.for_length(frames) first")
-        self.model = model
+        super().__init__(model)
         self.retention = retention
         self.cache: FrameKVCache | TokenKVCache | None = None
         self.camera: CameraFollowerCache | None = None
@@ -155,9 +134,11 @@ class StreamVGGTHandle:
         self._all_slots: torch.Tensor | None = None  # slot_valid of a full pool, made at allocation
         self._camera_iterations = 0
         self._camera_pending = False
-        self._patches = InstancePatches()
         # An OrderedDict because RemovableHandle keeps a weak reference to it (a plain dict has none).
         self._attention_hooks: collections.OrderedDict[int, AttentionHook] = collections.OrderedDict()
+
+    def applied_with(self) -> tuple:
+        return (self.retention,)
 
     @property
     def attention(self) -> str:
@@ -247,20 +228,6 @@ class StreamVGGTHandle:
     def has_attention_hooks(self) -> bool:
         """Whether an attention hook is registered (:meth:`register_attention_hook`)."""
         return bool(self._attention_hooks)
-
-    def patch_method(self, module, name: str, function) -> None:
-        """Bind ``function`` as ``module.<name>`` on this instance only; :func:`revert_fvkv` undoes it.
-
-        For package code that patches more of the model than the adapter does (the frame step's RoPE):
-        the first patch of ``(module, name)`` records what the instance had (usually nothing, the method
-        then comes from the class), and revert puts exactly that back. Patching the same pair again
-        replaces the function and keeps the first record.
-        """
-        self._patches.patch(module, name, function)
-
-    def _restore_originals(self) -> None:
-        """Undo every :meth:`patch_method`, newest first (called by :func:`revert_fvkv`)."""
-        self._patches.restore()
 
     # -- called by the patched forwards of this module
     def _begin_layer(self, layer: int, v: torch.Tensor, new_stream: bool) -> FrameKVCache | TokenKVCache:
@@ -510,14 +477,8 @@ def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, *
             "the stream's length is known: pass retention.for_length(n) for a stream of n frames, "
             "or call stream(model, frames, retention=...) with frames whose length is known"
         )
-    check_not_patched_by_another(model, _MARK)
-    existing = getattr(model, _MARK, None)
+    existing = StreamVGGTHandle.reusable(model, (options,))
     if existing is not None:
-        if existing.retention != options:
-            raise ValueError(
-                f"model is already patched with {existing.retention}; call revert_fvkv(model) "
-                f"before patching it with {options}"
-            )
         return existing
     _check_layout(model)
     handle = StreamVGGTHandle(model, options)
@@ -526,32 +487,26 @@ def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, *
     for idx, block in enumerate(model.camera_head.trunk):
         handle.patch_method(block.attn, "forward", _camera_forward(handle, idx))
     handle.patch_method(model.camera_head, "trunk_fn", _trunk_fn(handle, model.camera_head))
-    setattr(model, _MARK, handle)
+    handle.attach()
     return handle
 
 
 def revert_fvkv(model) -> None:
     """Undo :func:`apply_fvkv_to_streamvggt`: the model's modules are exactly as before (no-op if unpatched)."""
-    handle = getattr(model, _MARK, None)
-    if handle is None:
-        return
-    handle._restore_originals()
-    delattr(model, _MARK)
+    revert_adapter(model, StreamVGGTHandle)
 
 
-@contextlib.contextmanager
-def fvkv_streamvggt(model, retention: RetentionOptions | None = None, **overrides) -> Iterator[StreamVGGTHandle]:
+def fvkv_streamvggt(
+    model, retention: RetentionOptions | None = None, **overrides
+) -> contextlib.AbstractContextManager[StreamVGGTHandle]:
     """``with fvkv_streamvggt(model, mid_capacity=16) as handle: ...`` patches for the block, then reverts.
 
-    ``retention`` and ``overrides`` as in :func:`apply_fvkv_to_streamvggt`.
+    ``retention`` and ``overrides`` as in :func:`apply_fvkv_to_streamvggt`. A model already patched with equal
+    options is used as it is and stays patched after the block (the block reverts only what it patched).
     """
-    handle = apply_fvkv_to_streamvggt(model, retention, **overrides)
-    try:
-        yield handle
-    finally:
-        revert_fvkv(model)
+    return patching(StreamVGGTHandle, apply_fvkv_to_streamvggt, model, retention, **overrides)
 
 
 def patched_handle(model) -> StreamVGGTHandle | None:
     """The handle of a patched model, or None."""
-    return getattr(model, _MARK, None)
+    return StreamVGGTHandle.of(model)

@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from fvkv._validate import device_for
+from fvkv.integrations._adapter import resolve_adapter_retention
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._precision import autocast_dtype, check_dtype, check_heads_dtype
@@ -15,7 +16,6 @@ from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.streamvggt.patch import (
     apply_fvkv_to_streamvggt,
     patched_handle,
-    resolve_adapter_retention,
     revert_fvkv,
 )
 from fvkv.integrations.streamvggt.step import FrameStep
