@@ -182,8 +182,9 @@ def section_parts(args, device) -> dict:
     from fvkv._spec import Tier
     from fvkv.integrations._compile import compile_enabled
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt
+    from fvkv.integrations.streamvggt.graph import GraphedFrameStep
     from fvkv.integrations.streamvggt.step import FrameStep
-    from fvkv.integrations.streamvggt.streaming import GraphedFrameStep, frame_setup
+    from fvkv.integrations.streamvggt.stream_setup import frame_setup
 
     frames = args.warm + args.timed + args.replays
     model, video = _model_and_video(args, device, frames)

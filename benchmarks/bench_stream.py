@@ -165,8 +165,8 @@ def run_streamvggt(mode: str, frames: int, M: int, heads: bool, profile_at: int)
 
 def run_fvkv(mode: str, frames: int, M: int, heads: bool, profile_at: int) -> dict:
     from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt
+    from fvkv.integrations.streamvggt.graph import GraphedFrameStep
     from fvkv.integrations.streamvggt.step import FrameStep
-    from fvkv.integrations.streamvggt.streaming import GraphedFrameStep
 
     model = build_model(heads)
     backend = "torch" if mode in ("fvkv-torch", "fvkv-graph-torch") else "triton"

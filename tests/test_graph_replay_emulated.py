@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv
+from fvkv.integrations.streamvggt.graph import GraphedFrameStep
 from fvkv.integrations.streamvggt.step import FrameStep
-from fvkv.integrations.streamvggt.streaming import GraphedFrameStep
 from tests._graph_emulation import emulated_cuda_graphs
 from tests.test_streamvggt_adapter import H_IMG, W_IMG, _frames, _inference, _model
 

@@ -15,6 +15,7 @@ import torch
 from fvkv import _validate as check
 from fvkv._validate import device_for
 from fvkv.config import FrameStats
+from fvkv.integrations._outputs import check_outputs
 from fvkv.integrations._precision import autocast_dtype, check_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
 from fvkv.integrations.lingbot_map.compile import resolve_compile
@@ -22,7 +23,6 @@ from fvkv.integrations.lingbot_map.compile import start as start_compile
 from fvkv.integrations.lingbot_map.graph import GraphedLingBotStep
 from fvkv.integrations.lingbot_map.options import LINGBOT_FIELDS, split_options
 from fvkv.integrations.lingbot_map.patch import apply_fvkv_to_lingbot_map, patched_handle, revert_fvkv
-from fvkv.integrations.streamvggt.streaming import check_outputs
 from fvkv.options import RetentionOptions
 
 DEFAULT_OUTPUTS = ("depth", "depth_conf", "pose_enc")

@@ -27,20 +27,13 @@ from collections.abc import Iterator, Sequence
 
 import torch
 
-from fvkv.integrations._adapter import resolve_adapter_retention
 from fvkv.integrations._compile import compile_enabled
+from fvkv.integrations._outputs import check_outputs
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt.patch import revert_fvkv
+from fvkv.integrations.streamvggt.graph import GraphedFrameStep
 from fvkv.integrations.streamvggt.step import FrameStep
-from fvkv.integrations.streamvggt.streaming import (
-    DEFAULT_OUTPUTS,
-    GraphedFrameStep,
-    check_frame_level,
-    check_outputs,
-    frame_setup,
-    patch_for_stream,
-)
+from fvkv.integrations.streamvggt.stream_setup import DEFAULT_OUTPUTS, frame_setup, patched_for_run, run_options
 from fvkv.options import RetentionOptions
 
 
@@ -160,17 +153,15 @@ def stream_many(
     check_dtype(dtype)
     check_heads_dtype(heads_dtype)
     compile_enabled(compile, "cpu")  # a bad flag raises here
-    if retention is not None or cache_options:
-        options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
-        check_frame_level(options.policy, "stream_many")
+    options = run_options(retention, cache_options, "stream_many")  # bad options raise here, not mid-run
     run = dict(
         lanes=int(lanes), outputs=tuple(outputs), device=device, cuda_graph=cuda_graph, dtype=dtype, stride=stride,
         max_frames=max_frames, progress=progress, compile=compile, heads_dtype=heads_dtype,
     )  # fmt: skip
-    return _stream_many(model, list(sources), retention, cache_options, run)
+    return _stream_many(model, list(sources), options, run)
 
 
-def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
+def _stream_many(model, sources: list, options: RetentionOptions | None, run: dict):
     """The generator behind :func:`stream_many` (the model is patched at its first step, not at the call)."""
 
     def longest():
@@ -183,12 +174,8 @@ def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
             )
         return max(counts, default=1)
 
-    handle, patched_here = patch_for_stream(model, retention, overrides, longest, caller="stream_many")
-    try:
+    with patched_for_run(model, options, longest, "stream_many") as handle:
         yield from LaneRunner(model, handle, sources, **run)
-    finally:
-        if patched_here:
-            revert_fvkv(model)
 
 
 class LaneRunner:

@@ -470,7 +470,11 @@ def apply_fvkv_to_streamvggt(model, retention: RetentionOptions | None = None, *
         options (compared as ``RetentionOptions``) returns the same handle; other options raise ``ValueError``
         (revert first).
     """
-    options = resolve_adapter_retention(retention, overrides)
+    return apply_resolved(model, resolve_adapter_retention(retention, overrides))
+
+
+def apply_resolved(model, options: RetentionOptions) -> StreamVGGTHandle:
+    """:func:`apply_fvkv_to_streamvggt` with options already resolved (package-internal: a run resolves once)."""
     if options.is_unbounded:
         raise ValueError(
             "retention is unbounded, but the adapter allocates its pool at the first frame, before "
