@@ -521,21 +521,19 @@ def _run_many(args, retention, device) -> int:
     import traceback
 
     from fvkv._files import write_json
-    from fvkv.integrations.streamvggt.lanes import shard_indices
+    from fvkv.distributed import barrier, end_distributed, gather_objects, init_distributed, shard
 
     lanes = args.lanes or 1
     names = folder_names(list(args.input))
-    mine, rank, world, created = shard_indices(len(args.input))
+    rank, world, created = init_distributed()
+    mine = shard(len(args.input), rank, world)
     try:
         error, frames, wall, done, failed = None, 0, 0.0, {}, {}
         try:
             check_fresh(args.out, overwrite=args.overwrite, command="stream", is_output=_is_lanes_output)
             if args.overwrite and rank == 0:
                 clear(args.out)
-            if world > 1:
-                import torch.distributed as dist
-
-                dist.barrier()  # rank 0 has cleared --out before any rank writes there
+            barrier(world)  # rank 0 has cleared --out before any rank writes there
             if mine:
                 if device.type == "cuda":
                     import torch
@@ -556,13 +554,7 @@ def _run_many(args, retention, device) -> int:
             if world == 1:
                 raise
             error = f"rank {rank}: {err!r}\n{traceback.format_exc()}"
-        parts = [(frames, wall, done, failed, error)]
-        if world > 1:
-            import torch.distributed as dist
-
-            parts = [None] * world
-            # all_gather (not gather): every rank learns of a failure elsewhere and stops too.
-            dist.all_gather_object(parts, (frames, wall, done, failed, error))
+        parts = gather_objects((frames, wall, done, failed, error), world)  # every rank learns of a failure
         failures = [e for *_, e in parts if e is not None]
         if failures:
             raise RuntimeError("fvkv stream failed on " + "\n".join(failures))
@@ -601,10 +593,7 @@ def _run_many(args, retention, device) -> int:
             return 1
         return 0
     finally:
-        if created:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
+        end_distributed(created)
 
 
 def _frame_size(path, args: argparse.Namespace):

@@ -14,7 +14,6 @@ one-rank run's. Timings and memory go to ``log.csv``, never into the tables.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 import traceback
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fvkv._files import write_text
+from fvkv.distributed import end_distributed, gather_objects, init_distributed, shard
 from fvkv.eval import tables
 from fvkv.eval.sequence import Sequence
 from fvkv.eval.tables import TITLES
@@ -40,21 +40,6 @@ LOG_FIELDS = (
     "peak_gpu_mib",
     "peak_rss_mib",
 )
-
-
-def init_distributed() -> tuple[int, int, bool]:
-    """``(rank, world_size, created)``; joins the torchrun process group (gloo) when WORLD_SIZE > 1."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, False
-    import torch.distributed as dist
-
-    created = False
-    if not dist.is_initialized():
-        # gloo: the gathered objects are small CPU results, and gloo also runs on CPU-only hosts.
-        dist.init_process_group(backend="gloo", init_method="env://")
-        created = True
-    return dist.get_rank(), dist.get_world_size(), created
 
 
 def _peak_memory() -> tuple[float | None, float | None]:
@@ -129,17 +114,6 @@ def dataset_summary(task: str, rows: list[dict]) -> dict:
     return {**average(rows), "sequences": len(rows)}
 
 
-def _gather(results, error, world: int):
-    if world == 1:
-        return [(results, error)]
-    import torch.distributed as dist
-
-    gathered = [None] * world
-    # all_gather (not gather): every rank must learn about a failure elsewhere and stop too.
-    dist.all_gather_object(gathered, (results, error))
-    return gathered
-
-
 def run_evaluation(
     options: EvalOptions,
     datasets: dict[str, list[Sequence]],
@@ -206,9 +180,8 @@ def run_evaluation(
                 f"[fvkv eval {options.task}] {len(jobs)} sequences over {world} rank(s); predictor: {label}", flush=True
             )
         results, error = [], None
-        for index, (name, seq) in enumerate(jobs):
-            if index % world != rank:
-                continue
+        for index in shard(len(jobs), rank, world):
+            name, seq = jobs[index]
             try:
                 row, log = evaluate_sequence(seq, predictor, options, progress=progress, rank=rank)
             except Exception as err:
@@ -223,7 +196,7 @@ def run_evaluation(
                 flush=True,
             )
             results.append((index, row, log))
-        gathered = _gather(results, error, world)
+        gathered = gather_objects((results, error), world)
         errors = [err for _, err in gathered if err is not None]
         if errors:
             raise RuntimeError("evaluation failed on " + "\n".join(errors))
@@ -253,10 +226,7 @@ def run_evaluation(
         write_outputs(Path(out_dir), options.task, list(summaries), rows, logs, summaries, info)
         return {"datasets": summaries, "sequences": rows, "log": logs}
     finally:
-        if created:
-            import torch.distributed as dist
-
-            dist.destroy_process_group()
+        end_distributed(created)
 
 
 def write_outputs(

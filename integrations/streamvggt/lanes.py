@@ -15,8 +15,8 @@ only: the lane goes to the next queued source and the other lanes run on. ``stre
 :class:`SourcesFailed` once every other source has run to its end, with one :class:`SourceError` per failed
 source, naming it and the frame (see :func:`stream_many`).
 
-Under ``torchrun`` the CLI deals sources over ranks with :func:`shard_indices` (round-robin, like the eval
-runners); ``stream_many`` itself runs what it is given.
+Under ``torchrun`` the CLI deals sources over ranks with :func:`fvkv.distributed.shard` (round-robin, as the eval
+runner deals sequences); ``stream_many`` itself runs what it is given.
 """
 
 from __future__ import annotations
@@ -354,16 +354,3 @@ class LaneRunner:
         bar.close()
         if self.failures:
             raise SourcesFailed(self.failures)
-
-
-def shard_indices(count: int) -> tuple[list[int], int, int, bool]:
-    """The source indices this process runs under ``torchrun``: ``(indices, rank, world_size, created)``.
-
-    Round-robin over ranks (``index % world_size == rank``), as the eval runners deal sequences; outside
-    ``torchrun`` (``WORLD_SIZE`` unset or 1) every index. ``created`` says whether the process group was
-    joined here (gloo; the caller then destroys it).
-    """
-    from fvkv.eval.runner import init_distributed
-
-    rank, world, created = init_distributed()
-    return [i for i in range(count) if i % world == rank], rank, world, created
