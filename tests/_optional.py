@@ -3,7 +3,7 @@
 ``pytest.importorskip`` skips only when the module is not installed (under pytest 9, only on
 ``ModuleNotFoundError``): an installed open3d whose binary cannot load ``libusb-1.0.so.0`` raises ``OSError``
 or ``ImportError`` at collection and ends the session with errors and no test run. :func:`require` goes
-through :func:`fvkv.eval._util.optional_import` instead and turns any failure into a skip whose reason is the
+through :func:`fvkv._optional.optional_import` instead and turns any failure into a skip whose reason is the
 message a user would see (what failed, the extra, the missing system library and its package).
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from fvkv.eval._util import OptionalDependencyError, optional_import
+from fvkv._optional import OptionalDependencyError, optional_import
 
 
 def require(name: str, extra: str = "eval", *, what: str | None = None):

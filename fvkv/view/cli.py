@@ -62,7 +62,7 @@ class StreamView:
     @staticmethod
     def check_args(args: argparse.Namespace, command: str = "stream") -> None:
         """Raise SystemExit (one line) on a bad view or export option, or a missing extra; opens nothing."""
-        from fvkv.eval._util import OptionalDependencyError, optional_import
+        from fvkv._optional import OptionalDependencyError, optional_import
 
         if not 0 < args.view_port < 65536:
             raise SystemExit(f"fvkv {command}: --view-port must be in 1..65535, got {args.view_port}")
@@ -79,7 +79,7 @@ class StreamView:
     @classmethod
     def from_args(cls, args: argparse.Namespace, cache=None, command: str = "stream") -> StreamView:
         """Open the viewer if ``--view`` was given (prints its address); raise SystemExit on a bad option."""
-        from fvkv.eval._util import OptionalDependencyError
+        from fvkv._optional import OptionalDependencyError
 
         export = tuple(dict.fromkeys(args.export or ()))
         cls.check_args(args, command)

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from fvkv._arrays import array
+from fvkv._arrays import points as checked_points
 from fvkv._files import write_bytes
-from fvkv.eval._util import array, optional_import
-from fvkv.eval._util import points as checked_points
+from fvkv._optional import optional_import
 
 
 def frustum_segments(c2w, K, image_hw, scale: float) -> np.ndarray:

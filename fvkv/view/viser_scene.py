@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fvkv.eval._util import optional_import
+from fvkv._optional import optional_import
 from fvkv.view.state import TIER_COLORS, ViewState, colorize
 
 #: Most segments of the trajectory polyline (it is thinned evenly past that).
