@@ -113,7 +113,7 @@ def add_pool_kernel_flag(parser) -> None:
     parser.add_argument(
         "--auto-pool-kernel",
         action="store_true",
-        help="run attention='auto' as if fvkv.integrations.streamvggt_patch.AUTO_USES_POOL_KERNEL were True "
+        help="run attention='auto' as if fvkv.integrations.streamvggt.patch.AUTO_USES_POOL_KERNEL were True "
         "(the pool kernel where auto_prefers_pool_kernel says, cuDNN's SDPA elsewhere)",
     )
 

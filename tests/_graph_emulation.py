@@ -149,7 +149,7 @@ def emulated_cuda_graphs():
 
 
 class EmulatedGraphs:
-    """``capture(fn, host)`` as :class:`fvkv.integrations.lingbot_map_graph.CudaGraphs`, emulated on the CPU.
+    """``capture(fn, host)`` as :class:`fvkv.integrations.lingbot_map.graph.CudaGraphs`, emulated on the CPU.
 
     Attributes
     ----------

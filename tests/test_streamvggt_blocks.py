@@ -1,4 +1,4 @@
-"""The segmented frame step (fvkv.integrations.streamvggt_blocks) against the model's own blocks, on the CPU.
+"""The segmented frame step (fvkv.integrations.streamvggt.blocks) against the model's own blocks, on the CPU.
 
 The protocol test model (tests/fake_streamvggt.py) has StreamVGGT's block layout (norm1, attn with q/k norms and
 2-D RoPE, layer scales, norm2, mlp), so every check here runs without StreamVGGT's source; its GPU run (inductor,

@@ -4,9 +4,9 @@ Public names (imported as ``fvkv.integrations.lingbot_map``):
 
 - :func:`apply_fvkv_to_lingbot_map`, :func:`revert_fvkv`, :func:`fvkv_lingbot_map` (context manager),
   :func:`patched_handle`, :class:`LingBotMapHandle`
-  — see :mod:`fvkv.integrations.lingbot_map_patch`; :class:`LingBotOptions` — see
-  :mod:`fvkv.integrations.lingbot_map_options`;
-- :func:`stream` and :data:`DEFAULT_OUTPUTS` — see :mod:`fvkv.integrations.lingbot_map_stream`;
+  — see :mod:`fvkv.integrations.lingbot_map.patch`; :class:`LingBotOptions` — see
+  :mod:`fvkv.integrations.lingbot_map.options`;
+- :func:`stream` and :data:`DEFAULT_OUTPUTS` — see :mod:`fvkv.integrations.lingbot_map.streaming`;
 - :func:`load_lingbot_map`: build a ``GCTStream`` from the installed ``lingbot_map`` package.
 
 LingBot-Map's scale frames become fvkv's fixed tier, its FIFO window of patch tokens fvkv's frame selection

@@ -1,7 +1,7 @@
 """``torch.compile`` of a patched LingBot-Map's per-frame blocks, for the length of a stream (``stream(compile=)``).
 
 What is compiled, by inductor in its ``"default"`` mode (no CUDA graphs of its own: fvkv's
-:class:`~fvkv.integrations.lingbot_map_graph.GraphedLingBotStep` captures the whole frame, and inductor's kernels
+:class:`~fvkv.integrations.lingbot_map.graph.GraphedLingBotStep` captures the whole frame, and inductor's kernels
 are recorded into that graph like any other):
 
 - every frame block (``aggregator.frame_blocks``) and every block of a ViT patch embedding

@@ -36,7 +36,7 @@ class LingBotOptions:
         R evictions the memory equals LingBot-Map's ever-growing one.
     camera : str
         ``"bounded"``: the camera head remembers the scale frames and the frames the last global layer retains
-        (:mod:`fvkv.integrations.lingbot_map_camera`); ``"host"``: its own cache, which grows with the stream.
+        (:mod:`fvkv.integrations.lingbot_map.camera`); ``"host"``: its own cache, which grows with the stream.
     """
 
     scale_frames: int | None = None

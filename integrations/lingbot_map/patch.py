@@ -6,14 +6,14 @@
   RoPE (2-D, or LingBot-Map's 3-D video RoPE when the aggregator passes it) applied once, keys stored in the
   compute dtype; the first ``F`` frames of a stream go to the fixed tier, later ones to a
   :class:`fvkv.FrameKVCache`, the special tokens of what that cache evicts to a bounded ring
-  (:mod:`fvkv.integrations.lingbot_map_tiers`);
+  (:mod:`fvkv.integrations.lingbot_map.tiers`);
 - ``aggregator._prepare_special_tokens``: the same camera/register/scale token choice as LingBot-Map, from the
   number of frames stored in fvkv's memory rather than the shape of LingBot-Map's own cache;
 - ``aggregator.clean_kv_cache``: also starts a new fvkv stream;
 - ``aggregator._get_flashinfer_manager``: returns None, so a FlashInfer-built model allocates no paged cache.
 
 - with ``camera="bounded"`` (default), ``forward`` of each camera trunk block's attention: its cache follows the
-  frames the last global layer retains (:mod:`fvkv.integrations.lingbot_map_camera`).
+  frames the last global layer retains (:mod:`fvkv.integrations.lingbot_map.camera`).
 
 LingBot-Map's own ``inference_streaming``, ``forward`` and keyframe switch (``_set_skip_append``) keep working.
 ``revert_fvkv(model)`` puts back exactly what each instance had.
@@ -98,7 +98,7 @@ class LingBotMapHandle(AdapterHandle):
         True between a frame's first global layer and its :meth:`end_frame`.
     parts : GlobalParts
         What each patched global block runs before the cache and after the attention: eager functions, or
-        compiled ones during a ``stream(..., compile=...)`` (:mod:`fvkv.integrations.lingbot_map_compile`).
+        compiled ones during a ``stream(..., compile=...)`` (:mod:`fvkv.integrations.lingbot_map.compile`).
     """
 
     MARK = "_fvkv_lingbot_handle"

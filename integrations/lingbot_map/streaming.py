@@ -93,13 +93,13 @@ def stream(
     cuda_graph : bool
         Replay the single-frame steps after the scale phase as CUDA graphs, one per program (pool filling,
         special ring filling, both full; keyframe or not), each captured the second time it comes up
-        (:class:`fvkv.integrations.lingbot_map_graph.GraphedLingBotStep`). Needs a CUDA device and
+        (:class:`fvkv.integrations.lingbot_map.graph.GraphedLingBotStep`). Needs a CUDA device and
         ``camera="bounded"``. With anchors the warm-up replays too, and learns that the pool filled from an
         asynchronous read-back up to two frames late.
     compile : bool or str
         ``torch.compile`` the per-frame blocks (frame blocks, patch-embedding blocks, the global blocks around
         fvkv's memory) for the stream, their ``nn.Linear`` weights cast to the autocast dtype once; the model is
-        given back as it was (:mod:`fvkv.integrations.lingbot_map_compile`). ``True`` (default): on CUDA, with
+        given back as it was (:mod:`fvkv.integrations.lingbot_map.compile`). ``True`` (default): on CUDA, with
         inductor's ``"default"`` mode (replays, if ``cuda_graph``, record its kernels); on the CPU accepted and
         nothing compiled. ``False``: eager. ``"always"``: inductor on any device; a backend name
         (``"aot_eager"``, ``"eager"``, ``"inductor"``): that backend on any device (the CPU tests). Without

@@ -6,7 +6,7 @@ the first free lane (queue order), runs there until it is exhausted, and the nex
 that lane with a device-side restart of that lane alone (``FrameKVCache.reset(lanes=...)``); the other lanes
 go on untouched. A lane with no source is fed a zero image: its row is computed and thrown away (the compute
 is wasted, never mixed into the other rows: every op of the step is per row). Results are the rows of the
-batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.streamvggt_stream.stream`
+batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.streamvggt.stream`
 run up to the difference between a batched and an unbatched computation of the same math (and a lane that
 is full running under a mask of all-True while another lane warms up).
 
@@ -84,7 +84,7 @@ def stream_many(
     ----------
     model : StreamVGGT
         Patched here if it is not yet (and reverted when the generator finishes or is closed), as in
-        :func:`~fvkv.integrations.streamvggt_stream.stream`.
+        :func:`~fvkv.integrations.streamvggt.stream`.
     sources : list
         Each anything ``stream()`` takes as ``frames`` (a ``Tensor[T, 3, H, W]``, an iterable of frames or
         image paths, a folder, a video). Every frame of every source must have the same size (the lanes are

@@ -16,7 +16,7 @@ called with ``use_cache=True``) keeps working and is bounded:
 - ``past_key_values[i] is None`` (the first frame of a stream) resets the cache;
 - a frame is closed (``end_frame``) by ``handle.end_frame(stats)`` or, lazily, when the next frame starts;
 - the camera head's cache keeps one entry per refinement iteration of the frames the last global layer
-  retains (:mod:`fvkv.integrations.camera_cache`).
+  retains (:mod:`fvkv.integrations.streamvggt.camera_cache`).
 
 ``docs/streamvggt.md`` describes the host model's cache protocol this relies on. StreamVGGT is licensed
 CC BY-NC-SA: fvkv contains none of it and imports it only inside functions.

@@ -35,7 +35,7 @@ class FrameStep:
     heads : set of str
         Which heads to run: ``"depth"``, ``"points"``.
     compile : bool
-        Run the aggregator's blocks as ``torch.compile``'d segments (:mod:`fvkv.integrations.streamvggt_blocks`).
+        Run the aggregator's blocks as ``torch.compile``'d segments (:mod:`fvkv.integrations.streamvggt.blocks`).
     heads_dtype : torch.dtype or None
         Autocast dtype of the depth and point heads (None: fp32, as StreamVGGT runs them); the camera head always
         runs in fp32.

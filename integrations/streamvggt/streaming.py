@@ -106,7 +106,7 @@ def stream(
         and images; for a video or an unsized iterable ``max_frames`` is used as the bound) and raises
         ``ValueError`` when that number is unknown.
     compile : bool or "always"
-        Run the aggregator's blocks ``torch.compile``'d (:mod:`fvkv.integrations.streamvggt_blocks`): True
+        Run the aggregator's blocks ``torch.compile``'d (:mod:`fvkv.integrations.streamvggt.blocks`): True
         (default) on CUDA, where the first frame compiles them (inductor's cache makes a later stream's first
         frame shorter) and every replay runs inductor's fused kernels; on the CPU True compiles nothing, and
         ``"always"`` compiles there too. A compiler that fails says so in one warning and the blocks run
