@@ -18,7 +18,8 @@
 LingBot-Map's own ``inference_streaming``, ``forward`` and keyframe switch (``_set_skip_append``) keep working.
 ``revert_fvkv(model)`` puts back exactly what each instance had.
 ``docs/lingbot-map.md`` describes the host's cache protocol; LingBot-Map is Apache-2.0 and fvkv contains none
-of its code (it is imported nowhere: the patched functions reach it through the model instance).
+of its code. This module never imports it (the patched functions reach the host's helpers through the model
+instance); only :func:`fvkv.integrations.lingbot_map.load_lingbot_map` does, inside the function.
 """
 
 from __future__ import annotations
