@@ -9,7 +9,7 @@ A stream's device memory is four parts, each counted per :class:`MemoryPlan`:
   never hold the ``N x P*N`` scores.
 - ``pool``: the global layers' K/V pool, ``2 L B H P N D`` elements of the compute dtype, exactly as
   :class:`fvkv.FrameKVCache` (and the token-level cache, which keeps as many tokens) allocates it.
-- ``camera``: the camera head's cache (:class:`fvkv.integrations.camera_cache.CameraFollowerCache`),
+- ``camera``: the camera head's cache (:class:`fvkv.integrations.streamvggt.camera_cache.CameraFollowerCache`),
   ``2 blocks B H_c P I D_c`` elements, exactly as it allocates them.
 
 Pool and camera grow by one frame slot per unit of ``mid_capacity`` (M); the slot count is

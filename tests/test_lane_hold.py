@@ -14,7 +14,7 @@ import torch
 
 from fvkv import FrameKVCache
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_lanes import LaneStep
+from fvkv.integrations.streamvggt.lanes import LaneStep
 from tests.fake_streamvggt import FakeStreamVGGT
 from tests.streams import frame_keys, frame_values, small_config
 
@@ -115,7 +115,7 @@ def test_a_session_with_gaps_equals_its_solo_run(num_anchors):
 @pytest.mark.parametrize("num_anchors", [0, 2])
 def test_held_lanes_in_the_replayed_step_equal_their_solo_runs(num_anchors, monkeypatch):
     # The CUDA-graph step on the CPU (tests._graph_emulation): holding() sits around each replay, device work only.
-    from fvkv.integrations import streamvggt_lanes
+    from fvkv.integrations.streamvggt import lanes as streamvggt_lanes
     from tests._graph_emulation import emulated_cuda_graphs
 
     setup = streamvggt_lanes.frame_setup  # refuses cuda_graph off CUDA: ask it for the eager set-up

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from fvkv import FrameKVCache, FrameKVConfig, RetentionOptions
-from fvkv.integrations.camera_cache import CameraFollowerCache
+from fvkv.integrations.streamvggt.camera_cache import CameraFollowerCache
 from fvkv.memory import (
     ModelShapes,
     activation_bytes,

@@ -210,8 +210,8 @@ def test_state_dict_is_refused_inside_an_open_frame():
 def test_a_replayed_stream_resumes_by_capturing_again(cut, monkeypatch):
     # CPU sibling of the CUDA-graph path: the resumed runner's first frame is eager and captures both phases
     # against the loaded buffers; every later frame replays and equals the eager uninterrupted stream.
-    from fvkv.integrations import streamvggt_stream
-    from fvkv.integrations.streamvggt_stream import GraphedFrameStep
+    from fvkv.integrations.streamvggt import streaming as streamvggt_stream
+    from fvkv.integrations.streamvggt.graph import GraphedFrameStep
 
     frames = _frames(FRAMES)
     whole, _, _ = _run(frames, **ANCHORS)

@@ -1,4 +1,4 @@
-"""The segmented frame step (fvkv.integrations.streamvggt_blocks) against the model's own blocks, on the CPU.
+"""The segmented frame step (fvkv.integrations.streamvggt.blocks) against the model's own blocks, on the CPU.
 
 The protocol test model (tests/fake_streamvggt.py) has StreamVGGT's block layout (norm1, attn with q/k norms and
 2-D RoPE, layer scales, norm2, mlp), so every check here runs without StreamVGGT's source; its GPU run (inductor,
@@ -10,11 +10,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from fvkv.integrations import streamvggt_blocks
 from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations.streamvggt import apply_fvkv_to_streamvggt, revert_fvkv, stream
-from fvkv.integrations.streamvggt_blocks import CastWeights, apply_rope, needed_depths, rope_tables
-from fvkv.integrations.streamvggt_step import FrameStep
+from fvkv.integrations.streamvggt import blocks as streamvggt_blocks
+from fvkv.integrations.streamvggt.blocks import CastWeights, apply_rope, needed_depths, rope_tables
+from fvkv.integrations.streamvggt.step import FrameStep
 from tests.fake_streamvggt import FakeStreamVGGT
 
 H_IMG, W_IMG = 28, 42

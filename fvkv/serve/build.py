@@ -14,13 +14,13 @@ SERVE_OUTPUTS = ("pose_enc", "depth", "depth_conf")
 def lane_runtime(model, *, lanes: int, outputs=SERVE_OUTPUTS, device=None, cuda_graph=False, retention=None,
                  compile=True, dtype=None, **cache_options):  # fmt: skip
     """``(step, memory, memory_bytes)`` for :class:`LaneSessions`: the model patched (if it is not yet) and one
-    :class:`~fvkv.integrations.streamvggt_lanes.LaneStep` of ``lanes`` lanes.
+    :class:`~fvkv.integrations.streamvggt.lanes.LaneStep` of ``lanes`` lanes.
 
     ``memory()`` gives per lane the frames the last global layer retains (what the camera head follows too);
     ``memory_bytes()`` the K/V pool and, on CUDA, the allocated GPU memory.
     """
-    from fvkv.integrations.streamvggt_lanes import LaneStep
-    from fvkv.integrations.streamvggt_patch import apply_fvkv_to_streamvggt, patched_handle
+    from fvkv.integrations.streamvggt.lanes import LaneStep
+    from fvkv.integrations.streamvggt.patch import apply_fvkv_to_streamvggt, patched_handle
 
     handle = patched_handle(model)
     if handle is None:

@@ -75,7 +75,7 @@ class LaneSessions:
     Parameters
     ----------
     step : callable
-        ``step(images, joining, hold) -> {name: Tensor[B, ...]}`` (a :class:`fvkv.integrations.streamvggt_lanes.
+        ``step(images, joining, hold) -> {name: Tensor[B, ...]}`` (a :class:`fvkv.integrations.streamvggt.lanes.
         LaneStep`); called from the worker thread only, which owns the model.
     memory : callable
         ``memory() -> list[list[int]]``: per lane, the frames its memory holds after the step.

@@ -6,7 +6,7 @@ the first free lane (queue order), runs there until it is exhausted, and the nex
 that lane with a device-side restart of that lane alone (``FrameKVCache.reset(lanes=...)``); the other lanes
 go on untouched. A lane with no source is fed a zero image: its row is computed and thrown away (the compute
 is wasted, never mixed into the other rows: every op of the step is per row). Results are the rows of the
-batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.streamvggt_stream.stream`
+batched step, so each source's outputs equal its solo :func:`~fvkv.integrations.streamvggt.stream`
 run up to the difference between a batched and an unbatched computation of the same math (and a lane that
 is full running under a mask of all-True while another lane warms up).
 
@@ -19,8 +19,8 @@ only: the lane goes to the next queued source and the other lanes run on. ``stre
 :class:`SourcesFailed` once every other source has run to its end, with one :class:`SourceError` per failed
 source, naming it and the frame (see :func:`stream_many`).
 
-Under ``torchrun`` the CLI deals sources over ranks with :func:`shard_indices` (round-robin, like the eval
-runners); ``stream_many`` itself runs what it is given.
+Under ``torchrun`` the CLI deals sources over ranks with :func:`fvkv.distributed.shard` (round-robin, as the eval
+runner deals sequences); ``stream_many`` itself runs what it is given.
 """
 
 from __future__ import annotations
@@ -33,18 +33,12 @@ import torch
 
 from fvkv._validate import integer
 from fvkv.integrations._compile import compile_enabled
+from fvkv.integrations._outputs import check_outputs
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
-from fvkv.integrations.streamvggt_patch import resolve_adapter_retention, revert_fvkv
-from fvkv.integrations.streamvggt_step import FrameStep
-from fvkv.integrations.streamvggt_stream import (
-    DEFAULT_OUTPUTS,
-    GraphedFrameStep,
-    check_frame_level,
-    check_outputs,
-    frame_setup,
-    patch_for_stream,
-)
+from fvkv.integrations.streamvggt.graph import GraphedFrameStep
+from fvkv.integrations.streamvggt.step import FrameStep
+from fvkv.integrations.streamvggt.stream_setup import DEFAULT_OUTPUTS, frame_setup, patched_for_run, run_options
 from fvkv.options import RetentionOptions
 
 
@@ -95,7 +89,7 @@ def stream_many(
     ----------
     model : StreamVGGT
         Patched here if it is not yet (and reverted when the generator finishes or is closed), as in
-        :func:`~fvkv.integrations.streamvggt_stream.stream`.
+        :func:`~fvkv.integrations.streamvggt.stream`.
     sources : list
         Each anything ``stream()`` takes as ``frames`` (a ``Tensor[T, 3, H, W]``, an iterable of frames or
         image paths, a folder, a video). Every frame of every source must have the same size (the lanes are
@@ -161,17 +155,15 @@ def stream_many(
     check_dtype(dtype)
     check_heads_dtype(heads_dtype)
     compile_enabled(compile, "cpu")  # a bad flag raises here
-    if retention is not None or cache_options:
-        options = resolve_adapter_retention(retention, cache_options)  # bad options raise here, not mid-run
-        check_frame_level(options.policy, "stream_many")
+    options = run_options(retention, cache_options, "stream_many")  # bad options raise here, not mid-run
     run = dict(
         lanes=int(lanes), outputs=tuple(outputs), device=device, cuda_graph=cuda_graph, dtype=dtype, stride=stride,
         max_frames=max_frames, progress=progress, compile=compile, heads_dtype=heads_dtype,
     )  # fmt: skip
-    return _stream_many(model, list(sources), retention, cache_options, run)
+    return _stream_many(model, list(sources), options, run)
 
 
-def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
+def _stream_many(model, sources: list, options: RetentionOptions | None, run: dict):
     """The generator behind :func:`stream_many` (the model is patched at its first step, not at the call)."""
 
     def longest():
@@ -184,12 +176,8 @@ def _stream_many(model, sources: list, retention, overrides: dict, run: dict):
             )
         return max(counts, default=1)
 
-    handle, patched_here = patch_for_stream(model, retention, overrides, longest, caller="stream_many")
-    try:
+    with patched_for_run(model, options, longest, "stream_many") as handle:
         yield from LaneRunner(model, handle, sources, **run)
-    finally:
-        if patched_here:
-            revert_fvkv(model)
 
 
 class LaneRunner:
@@ -458,16 +446,3 @@ class LaneStep:
             result = self._runner(self._batch)
         self.steps += 1
         return result
-
-
-def shard_indices(count: int) -> tuple[list[int], int, int, bool]:
-    """The source indices this process runs under ``torchrun``: ``(indices, rank, world_size, created)``.
-
-    Round-robin over ranks (``index % world_size == rank``), as the eval runners deal sequences; outside
-    ``torchrun`` (``WORLD_SIZE`` unset or 1) every index. ``created`` says whether the process group was
-    joined here (gloo; the caller then destroys it).
-    """
-    from fvkv.eval.runner import init_distributed
-
-    rank, world, created = init_distributed()
-    return [i for i in range(count) if i % world == rank], rank, world, created

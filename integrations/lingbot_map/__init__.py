@@ -2,10 +2,11 @@
 
 Public names (imported as ``fvkv.integrations.lingbot_map``):
 
-- :func:`apply_fvkv_to_lingbot_map`, :func:`revert_fvkv`, :func:`patched_handle`, :class:`LingBotMapHandle`
-  — see :mod:`fvkv.integrations.lingbot_map_patch`; :class:`LingBotOptions` — see
-  :mod:`fvkv.integrations.lingbot_map_options`;
-- :func:`stream` and :data:`DEFAULT_OUTPUTS` — see :mod:`fvkv.integrations.lingbot_map_stream`;
+- :func:`apply_fvkv_to_lingbot_map`, :func:`revert_fvkv`, :func:`fvkv_lingbot_map` (context manager),
+  :func:`patched_handle`, :class:`LingBotMapHandle`
+  — see :mod:`fvkv.integrations.lingbot_map.patch`; :class:`LingBotOptions` — see
+  :mod:`fvkv.integrations.lingbot_map.options`;
+- :func:`stream` and :data:`DEFAULT_OUTPUTS` — see :mod:`fvkv.integrations.lingbot_map.streaming`;
 - :func:`load_lingbot_map`: build a ``GCTStream`` from the installed ``lingbot_map`` package.
 
 LingBot-Map's scale frames become fvkv's fixed tier, its FIFO window of patch tokens fvkv's frame selection
@@ -20,14 +21,15 @@ from pathlib import Path
 import torch
 
 from fvkv.integrations._checkpoint import load_weights, read_state_dict
-from fvkv.integrations.lingbot_map_options import LingBotOptions
-from fvkv.integrations.lingbot_map_patch import (
+from fvkv.integrations.lingbot_map.options import LingBotOptions
+from fvkv.integrations.lingbot_map.patch import (
     LingBotMapHandle,
     apply_fvkv_to_lingbot_map,
+    fvkv_lingbot_map,
     patched_handle,
     revert_fvkv,
 )
-from fvkv.integrations.lingbot_map_stream import DEFAULT_OUTPUTS, stream
+from fvkv.integrations.lingbot_map.streaming import DEFAULT_OUTPUTS, stream
 
 
 def load_lingbot_map(checkpoint: str | Path | None = None, device: str | torch.device = "cuda", **model_kwargs):
@@ -66,6 +68,7 @@ __all__ = [
     "LingBotMapHandle",
     "LingBotOptions",
     "apply_fvkv_to_lingbot_map",
+    "fvkv_lingbot_map",
     "revert_fvkv",
     "patched_handle",
     "stream",
