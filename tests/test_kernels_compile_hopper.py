@@ -66,9 +66,10 @@ def test_end_frame_compiles_for_hopper(policy, has_anchors):
     assert compiled.asm.get("ptx")
 
 
+@pytest.mark.parametrize("write_lse", [False, True], ids=["out", "out+lse"])
 @pytest.mark.parametrize("tail_in_loop", [False, True])
 @pytest.mark.parametrize("splits", [1, 7])
-def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tail_in_loop):
+def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tail_in_loop, write_lse):
     import torch
 
     from fvkv.kernels.pool_attention import _merge_splits_kernel, _pool_attention_kernel, tile_config
@@ -76,7 +77,15 @@ def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tai
     cfg = tile_config(64, torch.bfloat16, False)
     pointers = {name: "*bf16" for name in ("q", "k", "v", "out")}
     pointers.update(
-        {"valid": "*u8", "part_o": "*fp32", "part_lse": "*fp32", "H": "i32", "Nq": "i32", "qk_scale": "fp32"}
+        {
+            "valid": "*u8",
+            "part_o": "*fp32",
+            "part_lse": "*fp32",
+            "lse_out": "*fp32",
+            "H": "i32",
+            "Nq": "i32",
+            "qk_scale": "fp32",
+        }
     )
     strides = [
         "s_qb",
@@ -111,6 +120,7 @@ def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tai
         IEEE=False,
         NEGATE_Q=False,
         TAIL_IN_LOOP=tail_in_loop,
+        WRITE_LSE=write_lse,
     )
     compiled = _compile(
         _pool_attention_kernel, pointers, consts, num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]
@@ -121,6 +131,7 @@ def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tai
             "part_o": "*fp32",
             "part_lse": "*fp32",
             "out": "*bf16",
+            "lse_out": "*fp32",
             "H": "i32",
             "Nq": "i32",
             "s_ob": "i64",
@@ -129,6 +140,9 @@ def test_pool_attention_compiles_for_hopper_with_warp_group_products(splits, tai
             "s_od": "i64",
         }
         merged = _compile(
-            _merge_splits_kernel, merge_types, dict(SPLITS=splits, D=64, BLOCK_M=64, BLOCK_D=64), num_warps=4
+            _merge_splits_kernel,
+            merge_types,
+            dict(SPLITS=splits, D=64, BLOCK_M=64, BLOCK_D=64, WRITE_LSE=write_lse),
+            num_warps=4,
         )
         assert merged.asm.get("ptx")
