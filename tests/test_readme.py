@@ -23,7 +23,7 @@ README = ROOT / "README.md"
 
 COMMANDS = (
     "pip install torch==2.13.0 && pip install -e . && fvkv demo",
-    'pip install torch==2.13.0 && pip install -e ".[eval,dev,view]" && python -m pytest -q',
+    'pip install torch==2.13.0 && pip install -e ".[eval,dev,view,serve]" && python -m pytest -q',
 )
 #: What a marked snippet may need; anything else in a ``# needs:`` line is a typo, and fails.
 # "a running fvkv serve": tests/test_serve_streamvggt.py runs that snippet against a tiny StreamVGGT server.

@@ -512,7 +512,8 @@ def run(args: argparse.Namespace) -> int:
     if args.server is not None:
         from fvkv.cli.stream_server import run_server
 
-        return run_server(args)
+        # The input checks and reader are this module's: handed over, so that stream_server imports nothing of it.
+        return run_server(args, read_frames=_frames, is_run_output=_is_run_output, check_input=check_input)
     retention = retention_from_args(args, command="stream")
     _check_model_args(args)
     device = resolve_device(args.device, command="stream")

@@ -28,13 +28,16 @@ def check_server_args(args: argparse.Namespace) -> None:
         raise SystemExit("fvkv stream: --export glb needs the point cloud, which --server does not receive")
 
 
-def run_server(args: argparse.Namespace) -> int:
-    """Stream ``args.input[0]`` to ``args.server``; returns the exit status."""
+def run_server(args: argparse.Namespace, *, read_frames, is_run_output, check_input) -> int:
+    """Stream ``args.input[0]`` to ``args.server``; returns the exit status.
+
+    ``read_frames(path, args, images)``, ``is_run_output(path)`` and ``check_input(path, args)`` are
+    ``fvkv stream``'s own input reader and checks (:mod:`fvkv.cli.stream` passes them).
+    """
     import numpy as np
 
     from fvkv._files import save_npy, write_json
     from fvkv.cli._out import check_fresh, check_writable, clear
-    from fvkv.cli.stream import _frames, _is_run_output, check_input
     from fvkv.serve.client import Client
     from fvkv.view.cli import StreamView
 
@@ -43,7 +46,7 @@ def run_server(args: argparse.Namespace) -> int:
     path, out = args.input[0], args.out
     check_input(path, args)
     check_writable(args.out, command="stream")
-    check_fresh(out, overwrite=args.overwrite, command="stream", is_output=_is_run_output)
+    check_fresh(out, overwrite=args.overwrite, command="stream", is_output=is_run_output)
     if args.overwrite:
         clear(out)
     client = Client(args.server, token=args.token or os.environ.get(TOKEN_ENV) or None)
@@ -58,7 +61,7 @@ def run_server(args: argparse.Namespace) -> int:
         images: dict[int, object] = {}
         try:
             with client.session(depth="f32") as session:
-                sent = iter(_numbered(_frames(path, args, []), images))
+                sent = iter(_numbered(read_frames(path, args, []), images))
                 for result in session.stream(sent):
                     for seq in [s for s in images if s < result.seq]:
                         images.pop(seq)  # dropped by the server
