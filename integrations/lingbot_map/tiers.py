@@ -90,7 +90,8 @@ class SideTiers:
         self._slots_before = torch.zeros(L, B, pool_slots, **i64)  # slot_frame before end_frame
         self._write_before = torch.zeros(L, B, **i64)  # write_slot before end_frame
         self.split_attention = split_attention and _lse_attention_op(device) is not None
-        self._pool_valid: torch.Tensor | None = None  # every slot, once the pool is full (made at first use)
+        # Every slot valid: what the pool kernel reads once the pool is full (the split path's only case).
+        self._pool_valid = torch.ones(B, pool_slots, dtype=torch.bool, device=device)
         self.T = T_ring + T_fixed + T_pool
         self._segments = (T_ring, T_fixed, T_pool)
         self._buf_k = torch.zeros(B, H, self.T, D, **zeros)  # the attention input, reused by every layer
@@ -280,8 +281,6 @@ class SideTiers:
         if not T_ring and not T_fixed:
             return F.scaled_dot_product_attention(q, pool_k, pool_v, attn_mask=pool_mask)
         if mask is None and self.split_attention:
-            if self._pool_valid is None or self._pool_valid.shape[0] != pool_k.shape[0]:
-                self._pool_valid = torch.ones(pool_k.shape[0], T_pool // self.N, dtype=torch.bool, device=q.device)
             return split_attention(
                 q, (self.side_k[layer], self.side_v[layer]), (pool_k, pool_v), pool=(self.N, self._pool_valid)
             )
@@ -343,8 +342,10 @@ def _pool_lse_attention(q, k, v, tokens_per_slot: int, slot_valid) -> tuple[torc
     graph-safe), the torch reference elsewhere."""
     from fvkv import reference
     from fvkv.backend import resolve_backend
+    from fvkv.ops import POOL_ATTENTION_MAX_HEAD_DIM
 
-    unsupported = None if q.shape[-1] <= 256 else "head dim > 256"
+    D = q.shape[-1]
+    unsupported = None if D <= POOL_ATTENTION_MAX_HEAD_DIM else f"head dim {D} > {POOL_ATTENTION_MAX_HEAD_DIM}"
     if q.device.type == "cuda" and resolve_backend("auto", q.device, unsupported) == "triton":
         from fvkv.kernels.pool_attention import pool_attention
 
