@@ -77,9 +77,10 @@ class PinnedUpload:
     """Copies CPU frames to ``device`` (CUDA) through two pinned buffers on a side stream, without host waits.
 
     ``upload(image)`` returns a device tensor the current stream may use at once (it waits on the copy's stream,
-    on the device). The two device buffers alternate: frame i + 2 reuses frame i's buffer only after the current
-    stream has passed frame i's step (an event :meth:`consumed` records). Frames already on a device are moved
-    with ``.to`` (no copy when ``device`` holds them).
+    on the device); ``stage(shape)`` and ``send()`` do the same for a buffer the caller fills in place (a batch
+    assembled row by row, with no intermediate tensor). The two device buffers alternate: frame i + 2 reuses
+    frame i's buffer only after the current stream has passed frame i's step (an event :meth:`consumed`
+    records). Frames already on a device are moved with ``.to`` (no copy when ``device`` holds them).
     """
 
     def __init__(self, device: torch.device):
@@ -88,21 +89,26 @@ class PinnedUpload:
         self._slots: list[tuple | None] = [None, None]
         self._turn = 0
 
-    def _slot(self, image: torch.Tensor) -> tuple:
+    def _slot(self, shape, dtype) -> tuple:
         slot = self._slots[self._turn]
-        if slot is None or slot[0].shape != image.shape or slot[0].dtype != image.dtype:
-            host = torch.empty(image.shape, dtype=image.dtype, pin_memory=True)
-            dev = torch.empty(image.shape, dtype=image.dtype, device=self.device)
+        if slot is None or tuple(slot[0].shape) != tuple(shape) or slot[0].dtype != dtype:
+            host = torch.empty(shape, dtype=dtype, pin_memory=True)
+            dev = torch.empty(shape, dtype=dtype, device=self.device)
             slot = (host, dev, torch.cuda.Event(), torch.cuda.Event())
             self._slots[self._turn] = slot
         return slot
 
-    def __call__(self, image: torch.Tensor) -> torch.Tensor:
-        if image.device.type != "cpu":
-            return image.to(self.device)
-        host, dev, copied, used = self._slot(image)
-        copied.synchronize()  # this pinned buffer's last copy (two frames ago) has left it
-        host.copy_(image)
+    def stage(self, shape, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The pinned host buffer of the next upload, of ``shape`` and ``dtype``, free to be written (its last
+        copy, two uploads ago, has left it); :meth:`send` then copies it to the device."""
+        host, _, copied, _ = self._slot(shape, dtype)
+        copied.synchronize()
+        return host
+
+    def send(self) -> torch.Tensor:
+        """Copy the buffer :meth:`stage` returned to the device on the side stream; the device tensor, which the
+        current stream may use at once (it waits on the copy on the device, not on the host)."""
+        host, dev, copied, used = self._slots[self._turn]
         self.copies.wait_event(used)  # the step that read this device buffer has run
         with torch.cuda.stream(self.copies):
             dev.copy_(host, non_blocking=True)
@@ -110,6 +116,12 @@ class PinnedUpload:
         torch.cuda.current_stream(self.device).wait_event(copied)
         self._turn ^= 1
         return dev
+
+    def __call__(self, image: torch.Tensor) -> torch.Tensor:
+        if image.device.type != "cpu":
+            return image.to(self.device)
+        self.stage(image.shape, image.dtype).copy_(image)
+        return self.send()
 
     def consumed(self, image: torch.Tensor) -> None:
         """Mark ``image`` (a buffer :meth:`__call__` returned) as read by the work queued so far on the current

@@ -94,3 +94,24 @@ def test_stream_from_cpu_frames_read_ahead_equals_stream_read_lazily(cuda_graph)
         for out in stream(model, bad, **options):
             got.append(out["frame"])
     assert got == [0, 1, 2, 3]  # frame 3 still came out, though frame 4 was read (and refused) during it
+
+
+@pytest.mark.gpu
+def test_a_staged_batch_filled_row_by_row_reaches_the_device_whole():
+    """``stage``/``send``, as LaneStep fills its lanes' frames into one pinned batch (CPU sibling: the lanes'
+    eager tests, which fill the batch on the CPU)."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    upload = PinnedUpload(torch.device("cuda"))
+    batches = [torch.rand(3, 3, 14, 28) for _ in range(4)]
+    copies = []
+    for batch in batches:
+        host = upload.stage(batch.shape, batch.dtype)
+        for row in range(batch.shape[0]):
+            host[row].copy_(batch[row])
+        dev = upload.send()
+        copies.append(dev.clone())
+        upload.consumed(dev)
+    torch.cuda.synchronize()
+    for batch, copy in zip(batches, copies):
+        assert torch.equal(copy.cpu(), batch)

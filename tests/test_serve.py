@@ -307,3 +307,109 @@ def test_a_session_that_closes_while_it_waits_for_a_lane_ends_cleanly():
         ws.close()
         assert server.sessions.snapshot()["sessions_waiting"] == 0
         first.close()
+
+
+def test_the_worker_queues_the_next_step_before_reading_back_the_last_and_each_result_is_its_own_steps():
+    """One step behind: with frames queued, step i + 1 is called before step i's results are delivered; each
+    result carries its own step's row and memory even though the step writes one reused output buffer (as a
+    replayed graph does); the last step is delivered without waiting for another frame."""
+    events, delivered = [], threading.Event()
+    out = torch.zeros(1, 2)  # the one output buffer every step overwrites
+    memory = torch.full((1, 3), -1, dtype=torch.long)
+
+    def step(tensors, joining, hold):
+        value = float(tensors[0][0, 0, 0])
+        events.append(("step", value))
+        out.fill_(value)
+        memory[0, 0] = int(value)
+        return {"depth": out}
+
+    sessions = LaneSessions(step, lambda: memory, lanes=1, outputs=("depth",), max_waiting=0, queue_frames=8,
+                            max_fps=None)  # fmt: skip
+    results = []
+
+    def deliver(kind, payload):
+        if kind == "result":
+            events.append(("result", payload["seq"]))
+            results.append(payload)
+            if len(results) == 4:
+                delivered.set()
+
+    session, _ = sessions.open(deliver)
+    for seq in range(4):  # queued before the worker starts: every step has a next frame waiting but the last
+        sessions.submit(session, seq, np.full((3, 2, 2), 10.0 + seq, np.float32))
+    sessions.start()
+    try:
+        assert delivered.wait(30), "the last step's results never came (the worker waited for another frame)"
+    finally:
+        sessions.stop()
+    assert events == [("step", 10.0), ("step", 11.0), ("result", 0), ("step", 12.0), ("result", 1),
+                      ("step", 13.0), ("result", 2), ("result", 3)]  # fmt: skip
+    assert [float(r["outputs"]["depth"][0]) for r in results] == [10.0, 11.0, 12.0, 13.0]
+    assert [r["memory"] for r in results] == [[10], [11], [12], [13]]
+    assert [r["frame"] for r in results] == [0, 1, 2, 3]
+
+
+def test_a_step_that_fails_tells_its_sessions_and_the_worker_goes_on():
+    calls = []
+
+    def step(tensors, joining, hold):
+        if float(tensors[0][0, 0, 0]) == 1.0:
+            raise RuntimeError("device fell over")
+        return {"depth": torch.zeros(1, 2)}
+
+    sessions = LaneSessions(step, lambda: [[0]], lanes=1, outputs=("depth",), max_waiting=0, queue_frames=8,
+                            max_fps=None)  # fmt: skip
+    done = threading.Event()
+
+    def deliver(kind, payload):
+        calls.append((kind, payload if kind != "result" else payload["seq"]))
+        if kind == "result" and payload["seq"] == 2:
+            done.set()
+
+    session, _ = sessions.open(deliver)
+    for seq in range(3):
+        sessions.submit(session, seq, np.full((3, 2, 2), float(seq), np.float32))
+    sessions.start()
+    try:
+        assert done.wait(30)
+    finally:
+        sessions.stop()
+    assert calls == [("result", 0), ("fatal", ("step_failed", "the lane step failed: device fell over", 1)),
+                     ("result", 2)]  # fmt: skip
+    assert session.in_flight == 0 and sessions.errors_total == 1 and sessions.steps_total == 2
+
+
+@pytest.mark.gpu
+def test_streamed_sessions_on_cuda_graphs_equal_their_solo_runs_on_the_gpu():
+    """The GPU path of the worker: pinned one-step-behind copies of a replayed graph's outputs, the lanes'
+    frames through the pinned upload, several frames in flight per session (CPU sibling: the worker test above
+    and test_three_clients_with_joins_and_leaves_each_equal_their_solo_run)."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+    sources = [_source(9, 3), _source(6, 4)]
+    options = ServeOptions(port=0, token=TOKEN, session_timeout_s=60.0)
+    server = build_server(_model().cuda(), lanes=2, options=options, device="cuda", cuda_graph=True, **OPTIONS)
+    out = {}
+
+    def client(i):
+        with Client(server.url, token=TOKEN, timeout=120).session(depth="f32") as session:
+            out[i] = list(session.stream(sources[i]))
+
+    with server:
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=300)
+    assert sorted(out) == [0, 1]
+    for i, frames in enumerate(sources):
+        model = _model().cuda()
+        handle = apply_fvkv_to_streamvggt(model, **OPTIONS)
+        solo = []
+        for got, want in zip(out[i], stream(model, frames, outputs=("depth",), device="cuda", cuda_graph=True,
+                                            progress=False), strict=True):  # fmt: skip
+            ids = handle.cache.frame_ids(handle.num_layers - 1)[0]
+            solo.append(ids[ids >= 0].tolist())
+            torch.testing.assert_close(torch.from_numpy(got.depth), want["depth"][0].cpu(), rtol=1e-4, atol=1e-4)
+        assert [r.memory for r in out[i]] == solo

@@ -16,7 +16,8 @@ def lane_runtime(model, *, lanes: int, outputs=SERVE_OUTPUTS, device=None, cuda_
     """``(step, memory, memory_bytes)`` for :class:`LaneSessions`: the model patched (if it is not yet) and one
     :class:`~fvkv.integrations.streamvggt.lanes.LaneStep` of ``lanes`` lanes.
 
-    ``memory()`` gives per lane the frames the last global layer retains (what the camera head follows too);
+    ``memory()`` gives per lane the frames the last global layer retains (what the camera head follows too), as
+    its ``[B, slots]`` slot frames on the device (:class:`LaneSessions` reads them back with the step's results);
     ``memory_bytes()`` the K/V pool and, on CUDA, the allocated GPU memory.
     """
     from fvkv.integrations.streamvggt.lanes import LaneStep
@@ -31,9 +32,8 @@ def lane_runtime(model, *, lanes: int, outputs=SERVE_OUTPUTS, device=None, cuda_
         model, handle, lanes=lanes, outputs=outputs, device=device, cuda_graph=cuda_graph, compile=compile, dtype=dtype
     )
 
-    def memory() -> list[list[int]]:
-        frames = handle.cache.slot_frames(handle.num_layers - 1).cpu()
-        return [sorted(int(f) for f in row if f >= 0) for row in frames]
+    def memory():
+        return handle.cache.slot_frames(handle.num_layers - 1)  # a live view, copied in stream order
 
     def memory_bytes() -> dict:
         import resource

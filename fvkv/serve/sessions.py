@@ -78,7 +78,8 @@ class LaneSessions:
         ``step(images, joining, hold) -> {name: Tensor[B, ...]}`` (a :class:`fvkv.integrations.streamvggt.lanes.
         LaneStep`); called from the worker thread only, which owns the model.
     memory : callable
-        ``memory() -> list[list[int]]``: per lane, the frames its memory holds after the step.
+        ``memory() -> list[list[int]]`` or ``LongTensor[B, slots]`` (a slot's frame, -1 empty): per lane, the
+        frames its memory holds after the step. A tensor is read back with the step's results, one step behind.
     lanes : int
     outputs : tuple of str
         The step outputs each result carries.
@@ -218,66 +219,95 @@ class LaneSessions:
             session.in_flight += 1
         return sessions, frames, images, joining, hold
 
-    def _run(self) -> None:
-        import torch
+    def _has_frames(self) -> bool:
+        return any(s is not None and s.inbox for s in self.lane_of)
 
+    def _run(self) -> None:
+        # One step behind: step i + 1 is queued on the GPU before step i's results are read back, so the host's
+        # copies, encoding and delivery of step i overlap the GPU running step i + 1. With nothing queued the
+        # last step's results are read at once (no frame waits for a later one).
+        behind = None
         while True:
             with self._cond:
-                while not self._stop and not any(s is not None and s.inbox for s in self.lane_of):
+                while not self._stop and behind is None and not self._has_frames():
                     self._cond.wait()
                 if self._stop:
                     return
-                sessions, frames, images, joining, hold = self._take()
-            if all(h for h in hold):
-                continue
-            tensors = [None if im is None else torch.from_numpy(im) for im in images]
-            began = time.perf_counter()
-            try:
-                with torch.no_grad():
-                    result = self.step(tensors, joining, hold)
-                    rows = {name: result[name].float().cpu() for name in self.outputs}
-                    memory = self.memory()
-            except Exception as err:  # the step itself failed: it belongs to the sessions it ran
-                text = " ".join(str(err).split()) or type(err).__name__
-                self.failure = text
-                with self._cond:
-                    for lane, session in enumerate(sessions):
-                        if session is not None:
-                            session.in_flight -= 1
-                            self.errors_total += 1
-                            session.deliver("fatal", ("step_failed", f"the lane step failed: {text}", frames[lane].seq))
-                continue
-            if self.image_hw is None:
-                self.image_hw = tuple(next(im for im in images if im is not None).shape[1:])
-            seconds = time.perf_counter() - began
-            now = time.monotonic()
-            with self._cond:
-                self.steps_total += 1
-                self.step_seconds += seconds
-                for lane, session in enumerate(sessions):
-                    if session is None:
-                        continue
-                    pending = frames[lane]
-                    out = {name: rows[name][lane].numpy() for name in self.outputs}
-                    session.deliver(
-                        "result",
-                        {
-                            "seq": pending.seq,
-                            "frame": session.frames,
-                            "lane": lane,
-                            "memory": memory[lane],
-                            "dropped": dict(session.dropped),
-                            "server_ms": round((now - pending.received) * 1e3, 3),
-                            "outputs": out,
-                        },
-                    )
-                    session.frames += 1
+                taken = self._take() if self._has_frames() else None
+            launched = failed = None
+            if taken is not None and not all(taken[4]):
+                try:
+                    launched = self._launch(*taken)
+                except Exception as err:  # the step itself failed: it belongs to the sessions it ran
+                    failed = (taken[0], taken[1], err)
+            if behind is not None:
+                self._deliver(*behind)  # results reach each session in the order of its frames
+            if failed is not None:
+                self._step_failed(*failed)
+            behind = launched
+
+    def _launch(self, sessions, frames, images, joining, hold):
+        """Queue one step and the copies of its results to the host: ``(sessions, frames, copies, began)``."""
+        import torch
+
+        tensors = [None if im is None else torch.from_numpy(im) for im in images]
+        began = time.perf_counter()
+        with torch.no_grad():
+            result = self.step(tensors, joining, hold)
+            rows = {name: result[name].float() for name in self.outputs}
+            memory = self.memory()
+        copies = _HostCopies({**rows, _MEMORY: memory})
+        if self.image_hw is None:
+            self.image_hw = tuple(next(im for im in images if im is not None).shape[1:])
+        return sessions, frames, copies, began
+
+    def _step_failed(self, sessions, frames, err: BaseException) -> None:
+        text = " ".join(str(err).split()) or type(err).__name__
+        self.failure = text
+        with self._cond:
+            for lane, session in enumerate(sessions):
+                if session is not None:
                     session.in_flight -= 1
-                    self.frames_total += 1
-                    self._recent.append((now, 1))
-                    if session.closing and not session.inbox and session.lane is not None:
-                        self._free_lane(session)
-                        session.deliver("drained", None)
+                    self.errors_total += 1
+                    session.deliver("fatal", ("step_failed", f"the lane step failed: {text}", frames[lane].seq))
+
+    def _deliver(self, sessions, frames, copies, began) -> None:
+        """Wait for one step's results on the host and hand each of its sessions its row."""
+        try:
+            host = copies.wait()
+        except Exception as err:  # an asynchronous device error of that step
+            self._step_failed(sessions, frames, err)
+            return
+        memory = _memory_lists(host.pop(_MEMORY))
+        seconds = time.perf_counter() - began
+        now = time.monotonic()
+        with self._cond:
+            self.steps_total += 1
+            self.step_seconds += seconds
+            for lane, session in enumerate(sessions):
+                if session is None:
+                    continue
+                pending = frames[lane]
+                out = {name: host[name][lane].numpy() for name in self.outputs}
+                session.deliver(
+                    "result",
+                    {
+                        "seq": pending.seq,
+                        "frame": session.frames,
+                        "lane": lane,
+                        "memory": memory[lane],
+                        "dropped": dict(session.dropped),
+                        "server_ms": round((now - pending.received) * 1e3, 3),
+                        "outputs": out,
+                    },
+                )
+                session.frames += 1
+                session.in_flight -= 1
+                self.frames_total += 1
+                self._recent.append((now, 1))
+                if session.closing and not session.inbox and session.lane is not None:
+                    self._free_lane(session)
+                    session.deliver("drained", None)
 
     # ------------------------------------------------------------------ metrics
     def snapshot(self) -> dict:
@@ -302,3 +332,41 @@ class LaneSessions:
                 "sessions_refused_total": self.refused_total,
                 "image_hw": list(self.image_hw) if self.image_hw else None,
             }
+
+
+_MEMORY = "__memory__"
+
+
+class _HostCopies:
+    """One step's result tensors copied to the host without a host wait: CUDA tensors into pinned buffers by
+    non-blocking copies on the current stream (ordered after the step, before the next one overwrites a replayed
+    graph's outputs), an event after them; CPU tensors cloned (the next step may reuse their storage)."""
+
+    def __init__(self, tensors: dict):
+        import torch
+
+        self.host, self.event = {}, None
+        for name, value in tensors.items():
+            if not isinstance(value, torch.Tensor):
+                self.host[name] = value
+            elif value.device.type == "cuda":
+                self.host[name] = torch.empty(value.shape, dtype=value.dtype, pin_memory=True)
+                self.host[name].copy_(value, non_blocking=True)
+                self.event = self.event or torch.cuda.Event()
+            else:
+                self.host[name] = value.clone()
+        if self.event is not None:
+            self.event.record()
+
+    def wait(self) -> dict:
+        if self.event is not None:
+            self.event.synchronize()
+        return self.host
+
+
+def _memory_lists(memory) -> list[list[int]]:
+    """Per lane, the frames a lane's memory holds: ``memory()``'s lists as they are, or its ``[B, slots]`` slot
+    frames (-1 for an empty slot) as sorted lists."""
+    if isinstance(memory, list):
+        return memory
+    return [sorted(int(f) for f in row if f >= 0) for row in memory.tolist()]

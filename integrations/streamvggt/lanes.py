@@ -36,6 +36,7 @@ from fvkv.integrations._compile import compile_enabled
 from fvkv.integrations._outputs import check_outputs
 from fvkv.integrations._precision import check_dtype, check_heads_dtype
 from fvkv.integrations.frames import count_frames, iter_frames
+from fvkv.integrations.read_ahead import PinnedUpload
 from fvkv.integrations.streamvggt.graph import GraphedFrameStep
 from fvkv.integrations.streamvggt.step import FrameStep
 from fvkv.integrations.streamvggt.stream_setup import DEFAULT_OUTPUTS, frame_setup, patched_for_run, run_options
@@ -369,6 +370,7 @@ class LaneStep:
         self.steps = self.joins = 0
         self.graphed: GraphedFrameStep | None = None
         self._batch = self._runner = None
+        self._upload: PinnedUpload | None = None
         self._masks: dict[tuple[bool, ...], torch.Tensor] = {}
         # Lanes whose row ran held at the first step (the stream start is not undone): their next frame restarts them.
         self._stale = [False] * lanes
@@ -384,6 +386,9 @@ class LaneStep:
     def _start(self, H: int, W: int) -> None:
         B = self.lanes
         self._batch = torch.zeros(B, 3, H, W, device=self.device)
+        # A pageable host-to-device copy waits on the host for the steps in flight; the lanes' frames go through
+        # pinned buffers on a side stream instead, so the host queues step i + 1 while the GPU runs step i.
+        self._upload = PinnedUpload(self.device) if self.device.type == "cuda" else None
         step = FrameStep(
             self.model, self.handle, (B, 3, H, W), self.device, self.amp_dtype, self.heads,
             compile=compile_enabled(self.compile, self.device), heads_dtype=self.heads_dtype,
@@ -430,11 +435,8 @@ class LaneStep:
             # eagerly (never captured), on the device.
             self.handle.cache.reset(lanes=self.lane_mask(restart))
             self.joins += sum(restart)
-        for lane, frame in enumerate(images):
-            if frame is None or hold[lane]:
-                self._batch[lane].zero_()  # a row computed and discarded, never mixed into the others
-            else:
-                self._batch[lane].copy_(frame)
+        self._fill_batch(images, hold)
+        for lane in range(B):
             if restart[lane]:
                 self._stale[lane] = False
         if first:
@@ -446,3 +448,24 @@ class LaneStep:
             result = self._runner(self._batch)
         self.steps += 1
         return result
+
+    def _fill_batch(self, images: Sequence, hold: Sequence[bool]) -> None:
+        """Each lane's frame into the batch buffer; an empty or held lane's row is zeros (computed and
+        discarded, never mixed into the others). CPU frames go through one pinned upload of the whole batch."""
+        rows = [None if frame is None or held else frame for frame, held in zip(images, hold)]
+        if self._upload is None or any(r is not None and r.device.type != "cpu" for r in rows):
+            for lane, frame in enumerate(rows):
+                if frame is None:
+                    self._batch[lane].zero_()
+                else:
+                    self._batch[lane].copy_(frame)
+            return
+        host = self._upload.stage(self._batch.shape, self._batch.dtype)
+        for lane, frame in enumerate(rows):
+            if frame is None:
+                host[lane].zero_()
+            else:
+                host[lane].copy_(frame)
+        staged = self._upload.send()
+        self._batch.copy_(staged)
+        self._upload.consumed(staged)
