@@ -71,7 +71,7 @@ part sweep_wide 330 sweep_wide.log python3 benchmarks/bench_attention.py --batch
 # kernels_gpu: the fused kernels' GPU cases (segment_mean, end_frame, fresh state, pool attention).
 part kernels_gpu 120 kernels_gpu.log python3 -m pytest -q -rfEs --tb=short -m gpu tests/test_kernels_segment_mean.py \
   tests/test_kernels_end_frame.py tests/test_kernels_fresh_state.py tests/test_kernels_pool_attention.py \
-  tests/test_read_ahead.py
+  tests/test_read_ahead.py tests/test_serve.py
 part attention 70 attn.log python3 benchmarks/bench_attention.py --batch 1,2,4,8 --rep-ms 40 --out $OUT
 part user 125 user.log env OUT=$OUT STREAM_TIMEOUT=120 FRAMES=130 MODES=full-fvkv-anchors,full-unbounded,full-fvkv \
   STREAM_ARGS="--unbounded-cap 102 --mode-timeout 50" bash benchmarks/run_gpu.sh stream

@@ -5,6 +5,8 @@
 #            fvkv's default (compiled replay, the pool kernel on the pool tier) over $LINGBOT_FRAMES frames;
 #   readme   the README example through stream() (read-ahead on), fvkv without anchors, StreamVGGT's own loop;
 #   serve    fvkv serve with the full model (random weights), 8 sessions, beside stream_many in the same run;
+#   lanes    stream_many at 1 / 4 / 8 lanes (the lanes' frames through the pinned batch upload);
+#   frame_b8 the replayed frame by part at 8 lanes (what the lanes target's budget goes to);
 #   sweep    the pool kernel's wide tile sweep.
 # STEPS picks them (default "kernels lingbot readme"); each step runs under its own cap of what BUDGET_S leaves.
 # Everything is written under $WORK and packed into $OUT/results.tgz after every step (the device returns at
@@ -27,6 +29,10 @@ pending() {
   rm -rf "$scratch"; pack
 }
 
+# the serve extra, from wheels carried in .whl/serve (the device machine reaches no package index)
+python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip install -q --no-index \
+  --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
+
 if want kernels && (( $(left) > 60 )); then
   pending kernels kernels_gpu 110; tail -6 "$WORK/kernels.log"
 fi
@@ -41,13 +47,16 @@ if want readme && (( $(left) > 90 )); then
 fi
 if want serve && (( $(left) > 90 )); then
   mkdir -p "$WORK/serve"
-  # the serve extra, from wheels carried in .whl/serve (the device machine reaches no package index)
-  python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip install -q --no-index \
-    --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
   timeout --signal=INT -k 10 "$(cap 200)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
     python3 benchmarks/bench_serve.py --sessions 8 --frames 40 --cuda-graph --timeout 170 \
     --out "$WORK/serve/serve.json" >"$WORK/serve.log" 2>&1
   pack; tail -8 "$WORK/serve.log"
+fi
+if want lanes && (( $(left) > 90 )); then
+  pending lanes lanes 150; tail -10 "$WORK/lanes.log"
+fi
+if want frame_b8 && (( $(left) > 90 )); then
+  pending frame_b8 frame_b8 150; tail -16 "$WORK/frame_b8.log"
 fi
 if want sweep && (( $(left) > 90 )); then
   pending sweep sweep_wide 330; tail -8 "$WORK/sweep.log"
