@@ -475,19 +475,24 @@ def main(argv=None) -> int:
     p.add_argument("--sleep-cycles", type=float, default=4e8)
     p.add_argument("--compile", default="true", choices=("true", "false", "always"))
     p.add_argument("--heads-dtype", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--compile-heads", action="store_true", help="compile the DPT heads too (step.COMPILE_HEADS)")
     p.add_argument("--check-frames", type=int, default=8)
     p.add_argument("--compile-timeout", type=int, default=240)
     p.add_argument("--first-frame", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out-dir", type=Path, default=None)
     args = p.parse_args(argv)
     args.compile = {"true": True, "false": False}.get(args.compile, args.compile)
+    if args.compile_heads:
+        from fvkv.integrations.streamvggt import step
+
+        step.COMPILE_HEADS = True
     streamvggt_on_path()
     device = _device(args)
     if args.first_frame:
         print(first_frame_seconds(args, device))
         return 0
     env = environment()
-    result = {**env, "size": args.size}
+    result = {**env, "size": args.size, "compile_heads": args.compile_heads}
     sections = {
         "parts": section_parts,
         "numerics": section_numerics,

@@ -7,6 +7,8 @@
 #   serve    fvkv serve with the full model (random weights), 8 sessions, beside stream_many in the same run;
 #   lanes    stream_many at 1 / 4 / 8 lanes (the lanes' frames through the pinned batch upload);
 #   frame_b8 the replayed frame by part at 8 lanes (what the lanes target's budget goes to);
+#   heads    the frame by part at 1 and 8 lanes with the DPT heads compiled (bench_frame --compile-heads) and not;
+#   replay   the README frame replayed from device-resident frames, with its kernel timeline and top kernels;
 #   sweep    the pool kernel's wide tile sweep.
 # STEPS picks them (default "kernels lingbot readme"); each step runs under its own cap of what BUDGET_S leaves.
 # Everything is written under $WORK and packed into $OUT/results.tgz after every step (the device returns at
@@ -57,6 +59,24 @@ if want lanes && (( $(left) > 90 )); then
 fi
 if want frame_b8 && (( $(left) > 90 )); then
   pending frame_b8 frame_b8 150; tail -16 "$WORK/frame_b8.log"
+fi
+if want heads && (( $(left) > 90 )); then
+  # the frame by part with the DPT heads compiled and without, in one run: at 1 lane, then at 8
+  mkdir -p "$WORK/heads"
+  for lanes in 1 8; do
+    for flag in "" "--compile-heads"; do
+      (( $(left) > 40 )) || break
+      name="b${lanes}${flag:+_compiled}"
+      timeout --signal=INT -k 10 "$(cap 90)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
+        python3 benchmarks/bench_frame.py --sections parts --batch "$lanes" $flag \
+        --out-dir "$WORK/heads/$name" >"$WORK/heads/$name.log" 2>&1
+      grep -o '"part": "[a-z_]*", "ms": [0-9.]*' "$WORK/heads/$name.log" | tr '\n' ' ' | sed "s/^/$name: /"; echo
+    done
+  done
+  pack
+fi
+if want replay && (( $(left) > 60 )); then
+  pending replay replay 120; tail -12 "$WORK/replay.log"
 fi
 if want sweep && (( $(left) > 90 )); then
   pending sweep sweep_wide 330; tail -8 "$WORK/sweep.log"

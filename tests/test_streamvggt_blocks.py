@@ -139,6 +139,29 @@ def test_compiled_step_traces_each_segment_once_without_graph_breaks_and_equals_
     torch._dynamo.reset()
 
 
+def test_compiled_heads_trace_once_each_without_graph_breaks_and_equal_eager(monkeypatch):
+    """step.COMPILE_HEADS: the depth and point heads as compiled functions too (aot_eager on the CPU): two more
+    graphs, no break, no recompile over the frames, the same outputs (fp32, 1e-6)."""
+    import torch._dynamo
+    from torch._dynamo.utils import counters
+
+    from fvkv.integrations.streamvggt import step as streamvggt_step
+
+    monkeypatch.setattr(streamvggt_blocks, "COMPILE_BACKEND", "aot_eager")
+    monkeypatch.setattr(streamvggt_step, "COMPILE_HEADS", True)
+    torch._dynamo.reset()
+    counters.clear()
+    model, frames = _model(), _frames(6)
+    eager = _run(model, frames, compile=False)
+    compiled = _run(model, frames, compile="always")
+    assert counters["stats"]["unique_graphs"] == 4 + 2, dict(counters["stats"])
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    for t, (a, b) in enumerate(zip(eager, compiled)):
+        for key in OUTPUTS:
+            torch.testing.assert_close(b[key], a[key], rtol=1e-6, atol=1e-6, msg=f"{key} at frame {t}")
+    torch._dynamo.reset()
+
+
 def test_a_failing_compiler_warns_once_and_the_step_runs_uncompiled(monkeypatch):
     monkeypatch.setattr(streamvggt_blocks, "COMPILE_BACKEND", _broken_backend)
     model, frames = _model(), _frames(3)

@@ -201,7 +201,7 @@ def _segment_blockers(agg) -> list[str]:
 COMPILE_BACKEND = "inductor"
 
 
-class _Compiled:
+class Compiled:
     """``fn`` through ``torch.compile`` (inductor's default mode), eager if compiling fails (said once)."""
 
     def __init__(self, fn, enabled: bool):
@@ -252,10 +252,10 @@ class StepBlocks:
             head_dim = agg.global_blocks[0].attn.head_dim
             self.tables = rope_tables(rope, positions, head_dim, q_dtype)
             check_rope(rope, positions, self.tables, head_dim, q_dtype)
-        self.embed = _Compiled(embed_tokens, compile)
-        self.first = _Compiled(_first_segment, compile)
-        self.middle = _Compiled(_middle_segment, compile)
-        self.last = _Compiled(_last_segment, compile)
+        self.embed = Compiled(embed_tokens, compile)
+        self.first = Compiled(_first_segment, compile)
+        self.middle = Compiled(_middle_segment, compile)
+        self.last = Compiled(_last_segment, compile)
         self._parts = None
 
     def run(self, images, mean, std, camera, register, attend, part=None) -> list[torch.Tensor | None]:
@@ -289,7 +289,7 @@ class StepBlocks:
         agg = self.agg
         if self._parts is None:  # one compiled function per part, made at the first timed frame
             enabled = self.embed.compiled is not None
-            self._parts = tuple(_Compiled(fn, enabled) for fn in (_frame_block, _global_before, _global_after))
+            self._parts = tuple(Compiled(fn, enabled) for fn in (_frame_block, _global_before, _global_after))
         frame, before, after = self._parts
         with part("embed"):
             tokens = self.embed(agg.patch_embed, images, mean, std, camera, register)

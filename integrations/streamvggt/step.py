@@ -17,7 +17,7 @@ import warnings
 import torch
 
 from fvkv.config import FrameStats
-from fvkv.integrations.streamvggt.blocks import CastWeights, StepBlocks, embed_tokens, needed_depths
+from fvkv.integrations.streamvggt.blocks import CastWeights, Compiled, StepBlocks, embed_tokens, needed_depths
 from fvkv.integrations.streamvggt.patch import StreamVGGTHandle
 
 
@@ -101,6 +101,14 @@ class FrameStep:
             CastWeights([] if head is None else [head], dtype=heads_dtype, memory_format=heads_layout) for head in heads
         )
         self._side_streams: list[torch.cuda.Stream] = []
+        # The DPT heads as compiled functions (inductor fuses their pointwise and resampling work around the
+        # convolutions); the autocast and the weight swap stay outside, as for the blocks.
+        compile_heads = compile and COMPILE_HEADS
+        self._dpt = {
+            name: Compiled(_dpt_call(getattr(model, name)), compile_heads)
+            for name in ("depth_head", "point_head")
+            if getattr(model, name, None) is not None
+        }
 
     def _patch_rope(self, rope, table_size: int) -> None:
         for name in ("_compute_frequency_components", "_apply_1d_rope"):
@@ -280,12 +288,12 @@ class FrameStep:
 
         def depth():
             with torch.autocast(self.device.type, **heads_autocast, cache_enabled=False), self.depth_weights.swapped():
-                value, conf = model.depth_head(tokens, images=images, patch_start_idx=start)
+                value, conf = self._dpt["depth_head"](tokens, images, start)
             return {"depth": value[:, 0, ..., 0].float(), "depth_conf": conf[:, 0].float()}
 
         def points():
             with torch.autocast(self.device.type, **heads_autocast, cache_enabled=False), self.point_weights.swapped():
-                value, conf = model.point_head(tokens, images=images, patch_start_idx=start)
+                value, conf = self._dpt["point_head"](tokens, images, start)
             return {"world_points": value[:, 0].float(), "world_points_conf": conf[:, 0].float()}
 
         branches = [("camera_head", camera)]
@@ -332,6 +340,19 @@ class FrameStep:
 
 #: Whether the frame step runs its heads on CUDA streams of their own (see :meth:`FrameStep._run_heads`).
 HEADS_ON_SIDE_STREAMS = True
+
+#: Whether a compiled frame step (``compile=True``) compiles the DPT heads too, not only the aggregator's blocks.
+#: Off until measured on a GPU: ``benchmarks/bench_frame.py --compile-heads`` times the heads both ways.
+COMPILE_HEADS = False
+
+
+def _dpt_call(head):
+    """``head(tokens, images=..., patch_start_idx=...)`` with positional arguments (what ``Compiled`` calls)."""
+
+    def call(tokens, images, start):
+        return head(tokens, images=images, patch_start_idx=start)
+
+    return call
 
 
 def _q_dtype(agg, device: torch.device, amp_dtype: torch.dtype | None) -> torch.dtype:
