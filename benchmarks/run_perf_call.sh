@@ -4,6 +4,7 @@
 #   lingbot  LingBot-Map's bf16 and replay GPU tests, then its fastest own path (FlashInfer + its compile) and
 #            fvkv's default (compiled replay, the pool kernel on the pool tier) over $LINGBOT_FRAMES frames;
 #   readme   the README example through stream() (read-ahead on), fvkv without anchors, StreamVGGT's own loop;
+#   readme_heads  the README example with the DPT heads compiled (bench_stream --compile-heads);
 #   serve    fvkv serve with the full model (random weights), 8 sessions, beside stream_many in the same run;
 #   lanes    stream_many at 1 / 4 / 8 lanes (the lanes' frames through the pinned batch upload);
 #   frame_b8 the replayed frame by part at 8 lanes (what the lanes target's budget goes to);
@@ -46,6 +47,14 @@ if want lingbot && (( $(left) > 120 )); then
 fi
 if want readme && (( $(left) > 90 )); then
   pending readme readme 230; tail -14 "$WORK/readme.log"
+fi
+if want readme_heads && (( $(left) > 90 )); then
+  # the README example again with the DPT heads compiled (step.COMPILE_HEADS), in the same run as readme's
+  mkdir -p "$WORK/readme_heads"
+  timeout --signal=INT -k 10 "$(cap 120)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
+    python3 benchmarks/bench_stream.py --all --frames 110 --modes full-fvkv-anchors --compile-heads \
+    --mode-timeout 110 --out-dir "$WORK/readme_heads" >"$WORK/readme_heads.log" 2>&1
+  pack; tail -4 "$WORK/readme_heads.log" | cut -c1-600
 fi
 if want serve && (( $(left) > 90 )); then
   mkdir -p "$WORK/serve"
