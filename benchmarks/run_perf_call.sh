@@ -37,7 +37,7 @@ python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip
   --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
 
 if want kernels && (( $(left) > 60 )); then
-  pending kernels kernels_gpu 110; tail -6 "$WORK/kernels.log"
+  pending kernels kernels_gpu 100; tail -6 "$WORK/kernels.log"
 fi
 if want lingbot && (( $(left) > 120 )); then
   OUT="$WORK/lingbot" TOTAL_BUDGET="$(cap 380)" TESTS_K="bf16" TESTS_TIMEOUT="${LINGBOT_TESTS_S:-75}" \
@@ -46,7 +46,13 @@ if want lingbot && (( $(left) > 120 )); then
   pack; grep -v "^ " "$WORK/lingbot.log" | tail -12 | cut -c1-400
 fi
 if want readme && (( $(left) > 90 )); then
-  pending readme readme 230; tail -14 "$WORK/readme.log"
+  # the README example (read-ahead on) and StreamVGGT's own loop to frame 102, in one run (README_MODES adds
+  # full-fvkv, the same without anchors)
+  mkdir -p "$WORK/readme"
+  timeout --signal=INT -k 10 "$(cap 200)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
+    python3 benchmarks/bench_stream.py --all --frames 110 --modes "${README_MODES:-full-fvkv-anchors,full-unbounded}" \
+    --unbounded-cap 102 --mode-timeout 110 --out-dir "$WORK/readme" >"$WORK/readme.log" 2>&1
+  pack; tail -6 "$WORK/readme.log" | cut -c1-600
 fi
 if want readme_heads && (( $(left) > 90 )); then
   # the README example again with the DPT heads compiled (step.COMPILE_HEADS), in the same run as readme's
