@@ -32,6 +32,9 @@ pending() {
   rm -rf "$scratch"; pack
 }
 
+python3 -m pip install -q --no-build-isolation --no-deps -e . >"$WORK/pip.log" 2>&1
+{ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader
+  python3 -c "import torch,triton;print('torch',torch.__version__,'triton',triton.__version__)"; } >"$WORK/gpu.txt" 2>&1
 # the serve extra, from wheels carried in .whl/serve (the device machine reaches no package index)
 python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip install -q --no-index \
   --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
