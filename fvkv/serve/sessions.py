@@ -51,7 +51,7 @@ class Session:
         self.started = False  # its first frame has run (its lane restarted with it)
         self.closing = False
         self.frames = 0
-        self.in_flight = 0  # frames taken into the step whose result is not delivered yet
+        self.in_flight = 0  # frames taken (into a step, or refused) whose result or error is not delivered yet
         self.dropped = {"queue": 0, "rate": 0}
         self._allowance = float(max_fps or 0.0)
         self._last = time.monotonic()
@@ -169,9 +169,8 @@ class LaneSessions:
             if session in self.waiting:  # it never had a lane: nothing of it ran or will
                 self.waiting.remove(session)
                 session.deliver("drained", None)
-            elif session.lane is not None and not session.inbox and not session.in_flight:
-                self._free_lane(session)
-                session.deliver("drained", None)
+            else:
+                self._drained_if_done(session)
             self._cond.notify_all()
 
     def idle(self, session: Session) -> bool:
@@ -192,11 +191,25 @@ class LaneSessions:
             for i, s in enumerate(self.waiting, 1):
                 s.deliver("queued", i)
 
+    def _drained_if_done(self, session: Session) -> None:
+        """Under the lock: a closing session with nothing left to run or answer leaves its lane, and "drained" is
+        its last message. One step behind, a session may have two frames in flight (and a refused one waiting for
+        its error): its lane is freed only when the last of them is answered."""
+        if session.closing and not session.inbox and not session.in_flight and session.lane is not None:
+            self._free_lane(session)
+            session.deliver("drained", None)
+
     def _take(self):
-        """Each lane's frame of the next step (under the lock): ``(sessions, frames, images, joining, hold)``."""
+        """Each lane's frame of the next step, under the lock: ``((sessions, frames, images, joining, hold),
+        refused)``.
+
+        ``refused``: ``(session, seq, message)`` of each frame not of the lanes' size; its error is sent after the
+        step before is delivered (:meth:`_refuse`), so that it follows the result of the session's previous frame.
+        """
         B = self.lanes
         sessions, frames = [None] * B, [None] * B
         images, joining, hold = [None] * B, [False] * B, [True] * B
+        refused = []
         size = self.image_hw  # before the first step, the first frame taken sets the lanes' size
         for lane, session in enumerate(self.lane_of):
             if session is None or not session.inbox:
@@ -205,11 +218,12 @@ class LaneSessions:
             hw = tuple(pending.image.shape[1:])
             size = size or hw
             if hw != size:
+                # ``size``, not ``self.image_hw``: at the first step the latter is still None.
                 self.errors_total += 1
-                session.deliver(
-                    "error",
-                    ("frame_size", f"frame of {hw[1]}x{hw[0]} pixels, the lanes run {self.image_hw[1]}x"
-                     f"{self.image_hw[0]}: every session's frames must have the server's size", pending.seq),
+                session.in_flight += 1  # answered by its error, in the session's frame order
+                refused.append(
+                    (session, pending.seq, f"frame of {hw[1]}x{hw[0]} pixels, the lanes run {size[1]}x{size[0]}: "
+                     "every session's frames must have the server's size"),
                 )  # fmt: skip
                 continue
             sessions[lane], frames[lane] = session, pending
@@ -217,7 +231,14 @@ class LaneSessions:
             joining[lane], hold[lane] = not session.started, False
             session.started = True
             session.in_flight += 1
-        return sessions, frames, images, joining, hold
+        return (sessions, frames, images, joining, hold), refused
+
+    def _refuse(self, refused) -> None:
+        with self._cond:
+            for session, seq, message in refused:
+                session.in_flight -= 1
+                session.deliver("error", ("frame_size", message, seq))
+                self._drained_if_done(session)  # a closing session's refused last frame ends it
 
     def _has_frames(self) -> bool:
         return any(s is not None and s.inbox for s in self.lane_of)
@@ -231,9 +252,12 @@ class LaneSessions:
             with self._cond:
                 while not self._stop and behind is None and not self._has_frames():
                     self._cond.wait()
-                if self._stop:
-                    return
-                taken = self._take() if self._has_frames() else None
+                stop = self._stop
+                taken, refused = self._take() if not stop and self._has_frames() else (None, ())
+            if stop:
+                if behind is not None:  # a step already run is still answered, as before the pipeline
+                    self._deliver(*behind)
+                return
             launched = failed = None
             if taken is not None and not all(taken[4]):
                 try:
@@ -244,6 +268,8 @@ class LaneSessions:
                 self._deliver(*behind)  # results reach each session in the order of its frames
             if failed is not None:
                 self._step_failed(*failed)
+            if refused:
+                self._refuse(refused)
             behind = launched
 
     def _launch(self, sessions, frames, images, joining, hold):
@@ -270,6 +296,7 @@ class LaneSessions:
                     session.in_flight -= 1
                     self.errors_total += 1
                     session.deliver("fatal", ("step_failed", f"the lane step failed: {text}", frames[lane].seq))
+                    self._drained_if_done(session)  # closed while this step was in flight: nothing else frees it
 
     def _deliver(self, sessions, frames, copies, began) -> None:
         """Wait for one step's results on the host and hand each of its sessions its row."""
@@ -305,9 +332,7 @@ class LaneSessions:
                 session.in_flight -= 1
                 self.frames_total += 1
                 self._recent.append((now, 1))
-                if session.closing and not session.inbox and session.lane is not None:
-                    self._free_lane(session)
-                    session.deliver("drained", None)
+                self._drained_if_done(session)
 
     # ------------------------------------------------------------------ metrics
     def snapshot(self) -> dict:
