@@ -373,6 +373,37 @@ def test_stop_with_a_step_in_flight_answers_it_and_returns(thread_errors):
     assert a.in_flight == 0 and [f.seq for f in a.inbox] == [2] and not thread_errors
 
 
+def test_a_server_stopped_with_a_step_in_flight_stops_without_an_error_in_the_worker(thread_errors):
+    """The server's event loop closes before the worker's last deliveries (uvicorn stops first; step 1 still runs
+    and step 0 is undelivered): they must not raise in the worker thread (was: ``RuntimeError: Event loop is
+    closed``, the thread died)."""
+    import time
+
+    from fvkv.serve import Client, ServeOptions
+    from fvkv.serve.server import Server
+
+    step = FakeStep(lanes=1, gates=(0, 1))
+    lanes = _lanes(step)
+    server = Server(lanes, ServeOptions(port=0), lambda image: image)
+    session = Client(server.start(), timeout=WAIT).session(depth="f32")
+    session.send(_frame(0, hw=(4, 4)))
+    session.send(_frame(1, hw=(4, 4)))
+    assert step.entered(0)
+    deadline = time.monotonic() + WAIT
+    while lanes.snapshot()["frames_queued"] < 1:  # frame 1 waits: step 1 is queued before step 0 is delivered
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    step.release(0)
+    assert step.entered(1)
+    released = threading.Timer(0.5, step.release, args=(1,))  # the step ends after the server's loop has closed
+    released.start()
+    server.stop()
+    released.join()
+    assert not lanes._thread.is_alive() and not thread_errors
+    assert lanes.steps_total == 2  # both steps were read back (their messages had nowhere to go)
+    session._abort()
+
+
 def test_a_client_that_sends_and_closes_at_once_gets_every_result_and_metrics_count_them():
     """Through the real server and lane step: frames sent back to back and a clean close right after, so frames
     are in flight one step behind when the close arrives; the close still returns every result (equal to the

@@ -204,7 +204,12 @@ class Server:
         outbox: asyncio.Queue = asyncio.Queue()
 
         def deliver(kind, payload):
-            loop.call_soon_threadsafe(outbox.put_nowait, (kind, payload))
+            try:
+                loop.call_soon_threadsafe(outbox.put_nowait, (kind, payload))
+            except RuntimeError:
+                # The event loop has closed (the server stopped while a step of this session was in flight):
+                # nobody reads this session any more, and raising here would kill the lanes' worker thread.
+                pass
 
         try:
             session, position = self.sessions.open(deliver)
