@@ -96,9 +96,9 @@ class Log:
             assert self._cond.wait_for(lambda: event in self.events, WAIT), f"{event} never came: {self.events}"
 
 
-def _lanes(step, lanes=1, outputs=("depth",), memory=None) -> LaneSessions:
-    return LaneSessions(step, memory or step.memory, lanes=lanes, outputs=outputs, max_waiting=4, queue_frames=8,
-                        max_fps=None)  # fmt: skip
+def _lanes(step, lanes=1, outputs=("depth",), memory=None, queue_frames=8) -> LaneSessions:
+    return LaneSessions(step, memory or step.memory, lanes=lanes, outputs=outputs, max_waiting=4,
+                        queue_frames=queue_frames, max_fps=None)  # fmt: skip
 
 
 @pytest.fixture
@@ -221,6 +221,28 @@ def test_frames_that_arrive_before_the_step_before_is_delivered_come_back_in_ord
     assert a.in_flight == b.in_flight == 0 and a.frames == 3 and b.frames == 2
     stats = lanes.snapshot()
     assert stats["steps_total"] == 3 and stats["frames_total"] == 5 and stats["errors_total"] == 0
+
+
+def test_drop_oldest_while_a_step_runs_keeps_the_newest_frames_and_their_order():
+    """Frames that overflow the inbox while step 0 runs: the oldest are dropped (counted in every later result),
+    the newest run in order, and the frame counter counts only frames that ran."""
+    step = FakeStep(lanes=1, gates=(0,))
+    lanes, log = _lanes(step, queue_frames=2), Log()
+    a, _ = lanes.open(log.deliver("a"))
+    lanes.submit(a, 0, _frame(0))
+    lanes.start()
+    try:
+        assert step.entered(0)
+        for seq in range(1, 5):
+            lanes.submit(a, seq, _frame(seq))
+        step.release(0)
+        log.wait_for(("a", "result", 4))
+    finally:
+        lanes.stop()
+    results = log.results["a"]
+    assert [r["seq"] for r in results] == [0, 3, 4] and [r["frame"] for r in results] == [0, 1, 2]
+    assert [r["dropped"] for r in results[1:]] == [{"queue": 2, "rate": 0}] * 2
+    assert [v for v, _, _ in step.calls] == [[0.0], [3.0], [4.0]] and a.in_flight == 0
 
 
 def test_a_step_that_fails_right_after_a_good_one_delivers_the_good_results_first():
