@@ -11,7 +11,8 @@
 #   heads    the frame by part at 1 and 8 lanes with the DPT heads compiled (bench_frame --compile-heads) and not;
 #   replay   the README frame replayed from device-resident frames, with its kernel timeline and top kernels;
 #   sweep    the pool kernel's wide tile sweep.
-# STEPS picks them (default "kernels lingbot readme"); each step runs under its own cap of what BUDGET_S leaves.
+# STEPS picks them and their order (default "kernels lingbot readme"); each runs under its own cap of what
+# BUDGET_S leaves.
 # Everything is written under $WORK and packed into $OUT/results.tgz after every step (the device returns at
 # most 8 files). Needs .third_party/src (StreamVGGT) and .third_party/lingbot-map, .whl (FlashInfer's sdist).
 set -u
@@ -23,7 +24,6 @@ STEPS="${STEPS:-kernels lingbot readme}"
 BUDGET_S="${BUDGET_S:-560}"
 t0=$(date +%s)
 left() { echo $(( BUDGET_S - ($(date +%s) - t0) )); }
-want() { case " $STEPS " in *" $1 "*) return 0 ;; esac; return 1; }
 cap() { local l; l=$(left); echo $(( l < $1 ? l : $1 )); }
 # pending NAME PART CAP: run_pending.sh's PART with its files under $WORK/NAME (its own pack goes to a scratch dir).
 pending() {
@@ -39,16 +39,19 @@ python3 -m pip install -q --no-build-isolation --no-deps -e . >"$WORK/pip.log" 2
 python3 -c "import starlette, uvicorn, websockets" 2>/dev/null || python3 -m pip install -q --no-index \
   --find-links .whl/serve starlette uvicorn websockets >"$WORK/serve_pip.log" 2>&1
 
-if want kernels && (( $(left) > 60 )); then
+step_kernels() {
+  (( $(left) > 60 )) || { echo "kernels skipped: $(left)s left"; return; }
   pending kernels kernels_gpu 100; tail -6 "$WORK/kernels.log"
-fi
-if want lingbot && (( $(left) > 120 )); then
+}
+step_lingbot() {
+  (( $(left) > 120 )) || { echo "lingbot skipped: $(left)s left"; return; }
   OUT="$WORK/lingbot" TOTAL_BUDGET="$(cap 380)" TESTS_K="bf16" TESTS_TIMEOUT="${LINGBOT_TESTS_S:-75}" \
     MODES="flashinfer-compiled,fvkv-graph-compiled" FRAMES="${LINGBOT_FRAMES:-1000}" MODE_BUDGET=150 \
     bash benchmarks/run_lingbot_gpu.sh >"$WORK/lingbot.log" 2>&1
   pack; grep -v "^ " "$WORK/lingbot.log" | tail -12 | cut -c1-400
-fi
-if want readme && (( $(left) > 90 )); then
+}
+step_readme() {
+  (( $(left) > 90 )) || { echo "readme skipped: $(left)s left"; return; }
   # the README example (read-ahead on) and StreamVGGT's own loop to frame 102, in one run (README_MODES adds
   # full-fvkv, the same without anchors)
   mkdir -p "$WORK/readme"
@@ -56,29 +59,34 @@ if want readme && (( $(left) > 90 )); then
     python3 benchmarks/bench_stream.py --all --frames 110 --modes "${README_MODES:-full-fvkv-anchors,full-unbounded}" \
     --unbounded-cap 102 --mode-timeout 110 --out-dir "$WORK/readme" >"$WORK/readme.log" 2>&1
   pack; tail -6 "$WORK/readme.log" | cut -c1-600
-fi
-if want readme_heads && (( $(left) > 90 )); then
+}
+step_readme_heads() {
+  (( $(left) > 90 )) || { echo "readme_heads skipped: $(left)s left"; return; }
   # the README example again with the DPT heads compiled (step.COMPILE_HEADS), in the same run as readme's
   mkdir -p "$WORK/readme_heads"
   timeout --signal=INT -k 10 "$(cap 120)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
     python3 benchmarks/bench_stream.py --all --frames 110 --modes full-fvkv-anchors --compile-heads \
     --mode-timeout 110 --out-dir "$WORK/readme_heads" >"$WORK/readme_heads.log" 2>&1
   pack; tail -4 "$WORK/readme_heads.log" | cut -c1-600
-fi
-if want serve && (( $(left) > 90 )); then
+}
+step_serve() {
+  (( $(left) > 90 )) || { echo "serve skipped: $(left)s left"; return; }
   mkdir -p "$WORK/serve"
   timeout --signal=INT -k 10 "$(cap 200)" env PYTHONPATH="$PWD/.third_party/src:${PYTHONPATH:-}" \
     python3 benchmarks/bench_serve.py --sessions 8 --frames 40 --cuda-graph --timeout 170 \
     --out "$WORK/serve/serve.json" >"$WORK/serve.log" 2>&1
   pack; tail -8 "$WORK/serve.log"
-fi
-if want lanes && (( $(left) > 90 )); then
+}
+step_lanes() {
+  (( $(left) > 90 )) || { echo "lanes skipped: $(left)s left"; return; }
   pending lanes lanes 150; tail -10 "$WORK/lanes.log"
-fi
-if want frame_b8 && (( $(left) > 90 )); then
+}
+step_frame_b8() {
+  (( $(left) > 90 )) || { echo "frame_b8 skipped: $(left)s left"; return; }
   pending frame_b8 frame_b8 150; tail -16 "$WORK/frame_b8.log"
-fi
-if want heads && (( $(left) > 90 )); then
+}
+step_heads() {
+  (( $(left) > 90 )) || { echo "heads skipped: $(left)s left"; return; }
   # the frame by part with the DPT heads compiled and without, in one run: at 1 lane, then at 8
   mkdir -p "$WORK/heads"
   for lanes in 1 8; do
@@ -92,11 +100,17 @@ if want heads && (( $(left) > 90 )); then
     done
   done
   pack
-fi
-if want replay && (( $(left) > 60 )); then
+}
+step_replay() {
+  (( $(left) > 60 )) || { echo "replay skipped: $(left)s left"; return; }
   pending replay replay 120; tail -12 "$WORK/replay.log"
-fi
-if want sweep && (( $(left) > 90 )); then
+}
+step_sweep() {
+  (( $(left) > 90 )) || { echo "sweep skipped: $(left)s left"; return; }
   pending sweep sweep_wide 330; tail -8 "$WORK/sweep.log"
-fi
+}
+
+for name in $STEPS; do
+  if declare -F "step_$name" >/dev/null; then "step_$name"; else echo "unknown step: $name"; fi
+done
 echo "done in $(( $(date +%s) - t0 ))s"
