@@ -453,19 +453,14 @@ class LaneStep:
         """Each lane's frame into the batch buffer; an empty or held lane's row is zeros (computed and
         discarded, never mixed into the others). CPU frames go through one pinned upload of the whole batch."""
         rows = [None if frame is None or held else frame for frame, held in zip(images, hold)]
-        if self._upload is None or any(r is not None and r.device.type != "cpu" for r in rows):
-            for lane, frame in enumerate(rows):
-                if frame is None:
-                    self._batch[lane].zero_()
-                else:
-                    self._batch[lane].copy_(frame)
-            return
-        host = self._upload.stage(self._batch.shape, self._batch.dtype)
+        staged = self._upload is not None and all(r is None or r.device.type == "cpu" for r in rows)
+        into = self._upload.stage(self._batch.shape, self._batch.dtype) if staged else self._batch
         for lane, frame in enumerate(rows):
             if frame is None:
-                host[lane].zero_()
+                into[lane].zero_()
             else:
-                host[lane].copy_(frame)
-        staged = self._upload.send()
-        self._batch.copy_(staged)
-        self._upload.consumed(staged)
+                into[lane].copy_(frame)
+        if staged:
+            uploaded = self._upload.send()
+            self._batch.copy_(uploaded)
+            self._upload.consumed(uploaded)
