@@ -164,6 +164,24 @@ def apply_pool_kernel_flag(args) -> dict:
     return {"auto_pool_kernel": streamvggt_patch.AUTO_USES_POOL_KERNEL}
 
 
+def add_compile_heads_flag(parser) -> None:
+    """``--compile-heads``: measure the frame step with its DPT heads compiled too."""
+    parser.add_argument(
+        "--compile-heads",
+        action="store_true",
+        help="compile the DPT heads too, as if fvkv.integrations.streamvggt.step.COMPILE_HEADS were True",
+    )
+
+
+def apply_compile_heads_flag(args) -> dict:
+    """Set the step's ``COMPILE_HEADS`` from ``args.compile_heads``; returns the results' ``compile_heads`` tag."""
+    from fvkv.integrations.streamvggt import step as streamvggt_step
+
+    if args.compile_heads:
+        streamvggt_step.COMPILE_HEADS = True
+    return {"compile_heads": streamvggt_step.COMPILE_HEADS}
+
+
 if __name__ == "__main__":  # ``python3 benchmarks/_common.py tag``: the shell scripts' part of a results name
     if sys.argv[1:] != ["tag"]:
         sys.exit("usage: python3 benchmarks/_common.py tag")

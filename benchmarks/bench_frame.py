@@ -37,7 +37,16 @@ import time
 from pathlib import Path
 
 import torch
-from _common import add_retention_flags, environment, results_path, retention_of, streamvggt_on_path, write_csv
+from _common import (
+    add_compile_heads_flag,
+    add_retention_flags,
+    apply_compile_heads_flag,
+    environment,
+    results_path,
+    retention_of,
+    streamvggt_on_path,
+    write_csv,
+)
 
 PARTS = (
     "embed",
@@ -475,24 +484,21 @@ def main(argv=None) -> int:
     p.add_argument("--sleep-cycles", type=float, default=4e8)
     p.add_argument("--compile", default="true", choices=("true", "false", "always"))
     p.add_argument("--heads-dtype", choices=("fp32", "bf16"), default="fp32")
-    p.add_argument("--compile-heads", action="store_true", help="compile the DPT heads too (step.COMPILE_HEADS)")
+    add_compile_heads_flag(p)
     p.add_argument("--check-frames", type=int, default=8)
     p.add_argument("--compile-timeout", type=int, default=240)
     p.add_argument("--first-frame", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out-dir", type=Path, default=None)
     args = p.parse_args(argv)
     args.compile = {"true": True, "false": False}.get(args.compile, args.compile)
-    if args.compile_heads:
-        from fvkv.integrations.streamvggt import step
-
-        step.COMPILE_HEADS = True
+    heads_tag = apply_compile_heads_flag(args)
     streamvggt_on_path()
     device = _device(args)
     if args.first_frame:
         print(first_frame_seconds(args, device))
         return 0
     env = environment()
-    result = {**env, "size": args.size, "compile_heads": args.compile_heads}
+    result = {**env, "size": args.size, **heads_tag}
     sections = {
         "parts": section_parts,
         "numerics": section_numerics,

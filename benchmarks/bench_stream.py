@@ -43,8 +43,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
     RESULTS_DIR,
+    add_compile_heads_flag,
     add_pool_kernel_flag,
     add_retention_flags,
+    apply_compile_heads_flag,
     apply_pool_kernel_flag,
     environment,
     results_path,
@@ -361,9 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --all: seconds one mode may run (its frames so far are kept)",
     )
     p.add_argument("--heads", action="store_true", help="also run the depth head")
-    p.add_argument(
-        "--compile-heads", action="store_true", help="full-fvkv* modes: compile the DPT heads too (step.COMPILE_HEADS)"
-    )
+    add_compile_heads_flag(p)
     p.add_argument("--profile-at", type=int, default=60, help="frame whose GPU time the profiler reads")
     p.add_argument("--out", type=Path, default=None, help="JSON of one mode (with --mode)")
     p.add_argument("--out-dir", type=Path, default=RESULTS_DIR, help="results directory (with --all)")
@@ -405,11 +405,8 @@ def main(argv: list[str] | None = None) -> int:
             "--combine, --plot-from and --model-size tiny work without one"
         )
     if not args.all:
-        if args.compile_heads:
-            from fvkv.integrations.streamvggt import step
-
-            step.COMPILE_HEADS = True
-        result = {**run_mode(args), "compile_heads": args.compile_heads}
+        heads_tag = apply_compile_heads_flag(args)
+        result = {**run_mode(args), **heads_tag}
         text = json.dumps(result)
         if args.out:
             args.out.write_text(text)
